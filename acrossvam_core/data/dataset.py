@@ -1,0 +1,237 @@
+"""Reading VRS datasets: :func:`open_dataset` returns a sized, indexable :class:`Dataset` of :class:`Clip`.
+
+The manifest is read and checked in full when the dataset is opened; a clip's arrays are loaded on
+first access and checked (dtype, shape, part consistency) before they are returned, so a caller never
+sees partial or inconsistent data: it gets the arrays or one :class:`DataError` line naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from functools import cached_property
+from pathlib import Path
+from typing import Any, overload
+
+import numpy as np
+
+from acrossvam_core.data.format import (
+    CLIPS_DIR,
+    DATASET_JSON,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MANIFEST,
+    ClipRecord,
+    DataError,
+    check_array,
+    check_masks,
+    expected_shapes,
+)
+
+
+class Clip:
+    """One clip: manifest fields plus lazily loaded, validated arrays.
+
+    ``frames`` uint8 (T, 128, 128, 3); ``masks`` bool (T, 3, 128, 128) in the order robot, arm, gripper,
+    or None for a clip flagged "no masks"; ``depth`` float16 (T, 128, 128) or None; ``ee`` float32
+    (T, E, 3), ``gripper`` float32 (T, E) and ``joints`` float32 (T, J) or None.
+    """
+
+    def __init__(self, record: ClipRecord, folder: Path) -> None:
+        self.record = record
+        self.folder = folder
+
+    # Manifest fields -------------------------------------------------------------------------
+    @property
+    def clip_id(self) -> str:
+        return self.record.clip_id
+
+    @property
+    def split(self) -> str:
+        return self.record.split
+
+    @property
+    def robot(self) -> str:
+        return self.record.robot
+
+    @property
+    def instruction(self) -> str:
+        return self.record.instruction
+
+    @property
+    def protocol(self) -> str:
+        return self.record.protocol
+
+    @property
+    def group(self) -> str | None:
+        return self.record.group
+
+    @property
+    def has_masks(self) -> bool:
+        return self.record.has_masks
+
+    @property
+    def fps(self) -> float:
+        """Window frame rate in Hz (source fps divided by the frame stride)."""
+        return self.record.fps / self.record.frame_stride
+
+    # Arrays ------------------------------------------------------------------------------------
+    @cached_property
+    def frames(self) -> np.ndarray:
+        return self._load("frames")
+
+    @cached_property
+    def masks(self) -> np.ndarray | None:
+        if not self.record.has_masks:
+            return None
+        masks = self._load("masks")
+        check_masks(masks, str(self.folder / "masks.npy"))
+        return masks
+
+    @cached_property
+    def depth(self) -> np.ndarray | None:
+        return self._load("depth") if self.record.has_depth else None
+
+    @cached_property
+    def ee(self) -> np.ndarray | None:
+        return self._load("ee") if self.record.has_states else None
+
+    @cached_property
+    def gripper(self) -> np.ndarray | None:
+        return self._load("gripper") if self.record.has_states else None
+
+    @cached_property
+    def joints(self) -> np.ndarray | None:
+        return self._load("joints") if self.record.has_joints else None
+
+    def load_all(self) -> None:
+        """Load and check every array the record declares (what ``validate`` does)."""
+        for name in expected_shapes(self.record):
+            getattr(self, name)
+
+    def _load(self, name: str) -> np.ndarray:
+        path = self.folder / f"{name}.npy"
+        shape, dtype = expected_shapes(self.record)[name]
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise DataError(f"{path}: missing array file") from None
+        except (ValueError, OSError, EOFError) as err:
+            raise DataError(f"{path}: unreadable or truncated array ({err})") from None
+        check_array(name, arr, shape, dtype, str(path))
+        return arr
+
+    def __repr__(self) -> str:
+        return f"Clip({self.clip_id!r}, split={self.split!r}, robot={self.robot!r}, protocol={self.protocol!r})"
+
+
+class Dataset(Sequence[Clip]):
+    """A sized, indexable collection of clips (by position or by clip id)."""
+
+    def __init__(self, root: Path, clips: list[Clip], info: dict[str, Any]) -> None:
+        self.root = root
+        self._clips = clips
+        self._by_id = {c.clip_id: c for c in clips}
+        self.info = info
+
+    def __len__(self) -> int:
+        return len(self._clips)
+
+    @overload
+    def __getitem__(self, key: int | str) -> Clip: ...
+    @overload
+    def __getitem__(self, key: slice) -> Dataset: ...
+    def __getitem__(self, key: int | str | slice) -> Clip | Dataset:
+        if isinstance(key, str):
+            try:
+                return self._by_id[key]
+            except KeyError:
+                raise KeyError(f"no clip {key!r} in {self.root}") from None
+        if isinstance(key, slice):
+            return Dataset(self.root, self._clips[key], self.info)
+        return self._clips[key]
+
+    def __iter__(self) -> Iterator[Clip]:
+        return iter(self._clips)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._by_id if isinstance(key, str) else key in self._clips
+
+    @property
+    def clip_ids(self) -> list[str]:
+        return [c.clip_id for c in self._clips]
+
+    def split(self, name: str) -> Dataset:
+        """The clips of one split (``train``, ``val`` or ``test``), in manifest order."""
+        return self.filter(split=name)
+
+    def filter(self, *, split: str | None = None, robot: str | None = None,
+               protocol: str | None = None) -> Dataset:
+        keep = [c for c in self._clips
+                if (split is None or c.split == split) and (robot is None or c.robot == robot)
+                and (protocol is None or c.protocol == protocol)]
+        return Dataset(self.root, keep, self.info)
+
+    @property
+    def robots(self) -> list[str]:
+        return sorted({c.robot for c in self._clips})
+
+    def groups(self) -> dict[str, list[Clip]]:
+        """Counterfactual groups: group id -> clips sharing the same context."""
+        out: dict[str, list[Clip]] = {}
+        for c in self._clips:
+            if c.group is not None:
+                out.setdefault(c.group, []).append(c)
+        return out
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.root)!r}, {len(self)} clips)"
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    """Open a VRS dataset folder; raises :class:`DataError` (one line) on any format problem."""
+    root = Path(path)
+    if not root.is_dir():
+        raise DataError(f"{root}: not a dataset folder")
+    info_path, manifest = root / DATASET_JSON, root / MANIFEST
+    info = _read_json(info_path) if info_path.is_file() else {}
+    if info and (info.get("format") != FORMAT_NAME or info.get("version") != FORMAT_VERSION):
+        raise DataError(f"{info_path}: format {info.get('format')!r} v{info.get('version')!r}, "
+                        f"expected {FORMAT_NAME!r} v{FORMAT_VERSION}")
+    if not manifest.is_file():
+        raise DataError(f"{manifest}: missing manifest")
+    clips: list[Clip] = []
+    seen: set[str] = set()
+    for lineno, line in enumerate(manifest.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        where = f"{manifest}:{lineno}"
+        try:
+            raw = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise DataError(f"{where}: not valid JSON ({err.msg})") from None
+        if not isinstance(raw, dict):
+            raise DataError(f"{where}: a manifest line must be a JSON object")
+        try:
+            rec = ClipRecord.from_json(raw, where)
+        except TypeError as err:
+            raise DataError(f"{where}: bad manifest record ({err})") from None
+        if rec.clip_id in seen:
+            raise DataError(f"{where}: duplicate clip_id {rec.clip_id!r}")
+        seen.add(rec.clip_id)
+        folder = root / CLIPS_DIR / rec.clip_id
+        for name in expected_shapes(rec):
+            if not (folder / f"{name}.npy").is_file():
+                raise DataError(f"{folder / (name + '.npy')}: missing array file")
+        clips.append(Clip(rec, folder))
+    return Dataset(root, clips, info)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path}: not valid JSON ({err.msg})") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object")
+    return data

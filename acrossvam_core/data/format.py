@@ -1,0 +1,225 @@
+"""The VRS clip format, version 1 (spec: ``docs/vrs-format.md``).
+
+A dataset is a folder::
+
+    DATASET/
+      dataset.json            # {"format": "vrs", "version": 1, "name", "created_by", ...}
+      manifest.jsonl          # one ClipRecord per line, sorted by clip_id
+      clips/<clip_id>/        # one folder per clip, written atomically
+        meta.json             # the clip's ClipRecord (the manifest is rebuilt from these)
+        frames.npy            # uint8   (T, 128, 128, 3)
+        masks.npy             # bool    (T, 3, 128, 128)  robot, arm, gripper   [absent: no masks]
+        depth.npy             # float16 (T, 128, 128) metres                  [optional]
+        ee.npy                # float32 (T, E, 3) end-effector positions, world frame, metres [has_states]
+        gripper.npy           # float32 (T, E) gripper opening, 0 closed .. 1 open            [has_states]
+        joints.npy            # float32 (T, J) joint positions                                [has_joints]
+
+This module owns the constants, the record type, the checks and the atomic writer; reading lives in
+``dataset.py``. Every expected failure raises :class:`DataError` with one line naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_NAME = "vrs"
+FORMAT_VERSION = 1
+IMAGE_SIZE = 128
+NUM_PARTS = 3
+PART_NAMES = ("robot", "arm", "gripper")
+CONTEXT_FRAMES = 4
+FUTURE_FRAMES = 5
+WINDOW = CONTEXT_FRAMES + FUTURE_FRAMES
+FRAME_STRIDE = 3
+SIM_FPS = 20.0
+FRAME_DT = FRAME_STRIDE / SIM_FPS  # seconds between two window frames (0.15 s)
+SPLITS = ("train", "val", "test")
+PROTOCOLS = ("standard", "counterfactual")
+MANIFEST = "manifest.jsonl"
+DATASET_JSON = "dataset.json"
+CLIPS_DIR = "clips"
+ARRAY_FILES = ("frames", "masks", "depth", "ee", "gripper", "joints")
+
+
+class DataError(ValueError):
+    """An expected problem with a dataset file; ``str(err)`` is one line naming the file."""
+
+
+@dataclass(frozen=True)
+class ClipRecord:
+    """One manifest line.
+
+    ``fps`` is the source's native frame rate and ``frame_stride`` the step between window frames
+    in source frames, so window frames are ``frame_stride / fps`` seconds apart. ``task`` is the
+    structured form of the instruction where the source knows it (SimVRS), e.g.
+    ``{"skill": "move", "direction": "left"}``; ``flags`` lists caveats such as ``"empty_instruction"``.
+    """
+
+    clip_id: str
+    split: str
+    robot: str
+    instruction: str
+    protocol: str
+    group: str | None
+    fps: float
+    frame_stride: int
+    source: str
+    provenance: dict[str, Any]
+    num_frames: int = WINDOW
+    has_masks: bool = True
+    has_depth: bool = False
+    has_states: bool = False
+    has_joints: bool = False
+    task: dict[str, Any] | None = None
+    flags: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["flags"] = list(self.flags)
+        return d
+
+    @staticmethod
+    def from_json(d: dict[str, Any], where: str) -> ClipRecord:
+        required = ("clip_id", "split", "robot", "instruction", "protocol", "group", "fps",
+                    "frame_stride", "source", "provenance")
+        missing = [k for k in required if k not in d]
+        if missing:
+            raise DataError(f"{where}: missing manifest field(s) {', '.join(missing)}")
+        known = {f for f in ClipRecord.__dataclass_fields__}
+        kwargs = {k: v for k, v in d.items() if k in known}
+        kwargs["flags"] = tuple(d.get("flags", ()))
+        rec = ClipRecord(**kwargs)
+        rec.check(where)
+        return rec
+
+    def check(self, where: str) -> None:
+        """Raise DataError if a field is out of its domain."""
+        if not isinstance(self.clip_id, str) or not self.clip_id or "/" in self.clip_id:
+            raise DataError(f"{where}: bad clip_id {self.clip_id!r}")
+        if self.split not in SPLITS:
+            raise DataError(f"{where}: clip {self.clip_id}: split {self.split!r} not in {SPLITS}")
+        if self.protocol not in PROTOCOLS:
+            raise DataError(f"{where}: clip {self.clip_id}: protocol {self.protocol!r} not in {PROTOCOLS}")
+        if self.protocol == "counterfactual" and not self.group:
+            raise DataError(f"{where}: clip {self.clip_id}: counterfactual clip without a group id")
+        if not isinstance(self.instruction, str):
+            raise DataError(f"{where}: clip {self.clip_id}: instruction is not a string")
+        if self.num_frames < WINDOW:
+            raise DataError(f"{where}: clip {self.clip_id}: {self.num_frames} frames, need at least {WINDOW}")
+        if not (self.fps > 0 and self.frame_stride >= 1):
+            raise DataError(f"{where}: clip {self.clip_id}: bad fps/frame_stride {self.fps}/{self.frame_stride}")
+
+
+def expected_shapes(rec: ClipRecord) -> dict[str, tuple[tuple[int | None, ...], np.dtype[Any]]]:
+    """Shape (None = any) and dtype per array file for a record."""
+    t, s = rec.num_frames, IMAGE_SIZE
+    out: dict[str, tuple[tuple[int | None, ...], np.dtype[Any]]] = {
+        "frames": ((t, s, s, 3), np.dtype(np.uint8)),
+    }
+    if rec.has_masks:
+        out["masks"] = ((t, NUM_PARTS, s, s), np.dtype(np.bool_))
+    if rec.has_depth:
+        out["depth"] = ((t, s, s), np.dtype(np.float16))
+    if rec.has_states:
+        out["ee"] = ((t, None, 3), np.dtype(np.float32))
+        out["gripper"] = ((t, None), np.dtype(np.float32))
+    if rec.has_joints:
+        out["joints"] = ((t, None), np.dtype(np.float32))
+    return out
+
+
+def check_array(name: str, arr: np.ndarray, shape: tuple[int | None, ...], dtype: np.dtype[Any],
+                where: str) -> None:
+    if arr.dtype != dtype:
+        raise DataError(f"{where}: {name} has dtype {arr.dtype}, expected {dtype}")
+    if arr.ndim != len(shape) or any(w is not None and a != w for a, w in zip(arr.shape, shape, strict=True)):
+        want = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+        raise DataError(f"{where}: {name} has shape {tuple(arr.shape)}, expected {want}")
+
+
+def check_masks(masks: np.ndarray, where: str) -> None:
+    """Part consistency: gripper ⊆ robot, arm ⊆ robot, arm ∩ gripper = ∅."""
+    robot, arm, grip = masks[:, 0], masks[:, 1], masks[:, 2]
+    if (grip & ~robot).any():
+        raise DataError(f"{where}: gripper mask not inside robot mask")
+    if (arm & ~robot).any():
+        raise DataError(f"{where}: arm mask not inside robot mask")
+    if (arm & grip).any():
+        raise DataError(f"{where}: arm and gripper masks overlap")
+
+
+def write_clip(root: str | Path, rec: ClipRecord, arrays: dict[str, np.ndarray]) -> Path:
+    """Validate and write one clip atomically (temporary folder, then rename).
+
+    ``arrays`` holds the files named in :data:`ARRAY_FILES` that the record declares. An existing
+    clip folder is replaced. Raises DataError on inconsistent input, so no bad clip reaches disk.
+    """
+    root = Path(root)
+    where = f"clip {rec.clip_id}"
+    rec.check(where)
+    shapes = expected_shapes(rec)
+    if set(arrays) != set(shapes):
+        raise DataError(f"{where}: arrays {sorted(arrays)} do not match the record's {sorted(shapes)}")
+    for name, (shape, dtype) in shapes.items():
+        check_array(name, arrays[name], shape, dtype, where)
+    if "masks" in arrays:
+        check_masks(arrays["masks"], where)
+    clips = root / CLIPS_DIR
+    clips.mkdir(parents=True, exist_ok=True)
+    tmp = clips / f".tmp-{rec.clip_id}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        for name, arr in arrays.items():
+            np.save(tmp / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
+        (tmp / "meta.json").write_text(json.dumps(rec.to_json(), indent=1, sort_keys=True))
+        final = clips / rec.clip_id
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def clip_done(root: str | Path, clip_id: str) -> bool:
+    """True if a complete clip folder exists (used to resume an interrupted generation)."""
+    return (Path(root) / CLIPS_DIR / clip_id / "meta.json").is_file()
+
+
+def write_manifest(root: str | Path, info: dict[str, Any]) -> int:
+    """Rebuild ``manifest.jsonl`` and ``dataset.json`` from the clip folders; returns the clip count.
+
+    Leftover temporary folders from an interrupted run are removed.
+    """
+    root = Path(root)
+    clips = root / CLIPS_DIR
+    records = []
+    for d in sorted(clips.iterdir()) if clips.is_dir() else []:
+        if d.name.startswith(".tmp-"):
+            shutil.rmtree(d, ignore_errors=True)
+            continue
+        meta = d / "meta.json"
+        if meta.is_file():
+            records.append(json.loads(meta.read_text()))
+    records.sort(key=lambda r: r["clip_id"])
+    _atomic_write(root / MANIFEST, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    _atomic_write(root / DATASET_JSON, json.dumps(
+        {"format": FORMAT_NAME, "version": FORMAT_VERSION, **info, "num_clips": len(records)},
+        indent=1, sort_keys=True))
+    return len(records)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -1,0 +1,148 @@
+"""The causal motion–appearance decoder (§3.4): appearance encoder, residual prior and refiner.
+
+Every input is a function of ``(x_{1:C}, c, ẑ_{C+1:T})``: the last context frame ``x_C``, the renderer's
+proposals from context particles (``r_C, α_C``) and from predicted particles (``r_t, α_t``). Nothing
+here sees a future frame.
+
+- ``E_app``: ``h_C = E_app(x_C)``, a 4 × 32 × 32 residual code of the last context frame only;
+- ``P_ψ`` (DensePrior, deterministic): ``ĥ_t = h_C + P_ψ(h_C, r_C, α_C, r_t, α_t, t − C)``;
+- ``R_φ``: ``g_t = clip(x_C + R_φ(r_t, α_t, ĥ_t, x_C))``, a small U-Net predicting a residual on the
+  context frame, so static pixels start out as persistence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    code_channels: int = 4
+    code_size: int = 32
+    prior_width: int = 64
+    prior_blocks: int = 4
+    refiner_widths: tuple[int, int, int] = (32, 64, 128)
+    mask_width: int = 24
+    future: int = 5
+    image_size: int = 128
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.code_size:
+            raise ValueError("decoder.image_size must be a multiple of code_size")
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    k = 4 if stride == 2 else 3
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=1), nn.GroupNorm(8 if cout % 8 == 0 else 1, cout),
+                         nn.SiLU())
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, width: int, cond: int) -> None:
+        super().__init__()
+        self.c1, self.c2 = nn.Conv2d(width, width, 3, padding=1), nn.Conv2d(width, width, 3, padding=1)
+        self.n1, self.n2 = nn.GroupNorm(8, width), nn.GroupNorm(8, width)
+        self.film = nn.Linear(cond, 2 * width)
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        gamma, beta = self.film(cond)[:, :, None, None].chunk(2, dim=1)
+        h = F.silu(self.n1(self.c1(x)))
+        h = self.n2(self.c2(h)) * (1 + gamma) + beta
+        return x + F.silu(h)
+
+
+class AppearanceEncoder(nn.Module):
+    """``E_app``: x_C (B, 3, H, W) → h_C (B, code_channels, code_size, code_size)."""
+
+    def __init__(self, cfg: DecoderConfig) -> None:
+        super().__init__()
+        n_down = (cfg.image_size // cfg.code_size).bit_length() - 1
+        layers: list[nn.Module] = [_conv(3, 32)]
+        for i in range(n_down):
+            layers.append(_conv(32 if i == 0 else 64, 64, stride=2))
+        layers.append(nn.Conv2d(64, cfg.code_channels, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class DensePrior(nn.Module):
+    """``P_ψ``: residual-code prediction at the code resolution, conditioned on the step ``t − C``."""
+
+    def __init__(self, cfg: DecoderConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.prior_width
+        self.step_embed = nn.Embedding(cfg.future + 1, 32)
+        self.inp = nn.Conv2d(cfg.code_channels + 8, w, 3, padding=1)
+        self.blocks = nn.ModuleList(_ResBlock(w, 32) for _ in range(cfg.prior_blocks))
+        self.out = nn.Conv2d(w, cfg.code_channels, 3, padding=1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor) -> Tensor:
+        """h_c (B, 4, 32, 32); r (B, 3, H, W); α (B, 1, H, W); step (B,) in 1..future → ĥ_t (B, 4, 32, 32)."""
+        size = h_c.shape[-2:]
+        ctx = F.adaptive_avg_pool2d(torch.cat([r_c, a_c, r_t, a_t], 1), size)
+        x = self.inp(torch.cat([h_c, ctx], 1))
+        cond = self.step_embed(step)
+        for blk in self.blocks:
+            x = blk(x, cond)
+        return h_c + self.out(x)
+
+
+class Refiner(nn.Module):
+    """``R_φ``: a three-level U-Net → g_t (B, 3, H, W) = clip(x_C + residual)."""
+
+    def __init__(self, cfg: DecoderConfig) -> None:
+        super().__init__()
+        a, b, c = cfg.refiner_widths
+        self.e1 = nn.Sequential(_conv(3 + 1 + 3 + cfg.code_channels, a), _conv(a, a))
+        self.e2 = nn.Sequential(_conv(a, b, stride=2), _conv(b, b))
+        self.e3 = nn.Sequential(_conv(b + cfg.code_channels, c, stride=2), _conv(c, c))
+        self.d2 = nn.Sequential(_conv(c + b, b), _conv(b, b))
+        self.d1 = nn.Sequential(_conv(b + a, a), _conv(a, a))
+        self.out = nn.Conv2d(a, 3, 3, padding=1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        self.code_size = cfg.code_size
+
+    def forward(self, r_t: Tensor, a_t: Tensor, h_t: Tensor, x_c: Tensor) -> Tensor:
+        size = x_c.shape[-2:]
+        h_full = F.interpolate(h_t, size=size, mode="bilinear", align_corners=False)
+        e1 = self.e1(torch.cat([r_t, a_t, x_c, h_full], 1))
+        e2 = self.e2(e1)
+        h_half = F.interpolate(h_t, size=e2.shape[-2:], mode="bilinear", align_corners=False)
+        e3 = self.e3(torch.cat([e2, h_half], 1))
+        d2 = self.d2(torch.cat([F.interpolate(e3, size=e2.shape[-2:], mode="nearest"), e2], 1))
+        d1 = self.d1(torch.cat([F.interpolate(d2, size=size, mode="nearest"), e1], 1))
+        return (x_c + self.out(d1)).clamp(0, 1)
+
+
+class MotionAppearanceDecoder(nn.Module):
+    """``E_app``, ``P_ψ`` and ``R_φ`` together: one future frame's raw generation ``g_t``."""
+
+    def __init__(self, cfg: DecoderConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.app_encoder = AppearanceEncoder(cfg)
+        self.prior = DensePrior(cfg)
+        self.refiner = Refiner(cfg)
+
+    def forward(self, x_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor,
+                h_c: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """All images (B, ·, H, W) in [0, 1]; step (B,) = t − C ∈ 1..5 → (g_t, ĥ_t).
+
+        ``h_c`` may be passed when it was computed once for a clip (the inference session does).
+        """
+        if h_c is None:
+            h_c = self.app_encoder(x_c)
+        h_t = self.prior(h_c, r_c, a_c, r_t, a_t, step)
+        return self.refiner(r_t, a_t, h_t, x_c), h_t

@@ -1,0 +1,55 @@
+"""Delivery (§3.4, Eq. 5): blend the raw generation with persistence, ``x̂ = m ⊙ g + (1 − m) ⊙ x_C``.
+
+Two masks:
+
+- :func:`fixed_alpha_mask` — Table 1's fixed particle-alpha delivery: the union of where the
+  particles were (``α_C``) and are predicted to be (``α_t``), dilated by a few pixels;
+- :class:`BlendMask` — the learned causal confidence mask ``m_t ∈ [0, 1]^{H×W}``, computed only from
+  inference-time quantities: predicted alpha motion ``|α_t − α_C|``, the alphas themselves, and the
+  disagreement between candidates (``|g_t − x_C|``, ``|r_t − r_C|``, ``|g_t − r_t|``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+FIXED_ALPHA_DILATION = 2  # pixels
+
+
+def deliver(mask: Tensor, generation: Tensor, persistence: Tensor) -> Tensor:
+    """mask (B, 1, H, W), images (B, 3, H, W) → delivered frame."""
+    return mask * generation + (1 - mask) * persistence
+
+
+def fixed_alpha_mask(alpha_t: Tensor, alpha_c: Tensor, dilation: int = FIXED_ALPHA_DILATION) -> Tensor:
+    """(B, 1, H, W) alphas → (B, 1, H, W) mask = dilate(max(α_t, α_C))."""
+    m = torch.maximum(alpha_t, alpha_c)
+    if dilation > 0:
+        m = F.max_pool2d(m, 2 * dilation + 1, stride=1, padding=dilation)
+    return m
+
+
+def mask_features(g_t: Tensor, x_c: Tensor, r_t: Tensor, r_c: Tensor, a_t: Tensor, a_c: Tensor) -> Tensor:
+    """The six inference-time feature maps (B, 6, H, W) the learned mask sees."""
+    return torch.cat([a_t, a_c, (a_t - a_c).abs(), (g_t - x_c).abs().mean(1, keepdim=True),
+                      (r_t - r_c).abs().mean(1, keepdim=True), (g_t - r_t).abs().mean(1, keepdim=True)], 1)
+
+
+class BlendMask(nn.Module):
+    """Learned causal confidence mask: features (B, 6, H, W) → m_t (B, 1, H, W)."""
+
+    def __init__(self, width: int = 24) -> None:
+        super().__init__()
+        self.local = nn.Sequential(nn.Conv2d(6, width, 3, padding=1), nn.SiLU(),
+                                   nn.Conv2d(width, width, 3, padding=1), nn.SiLU())
+        self.wide = nn.Sequential(nn.Conv2d(width, width, 4, stride=2, padding=1), nn.SiLU(),
+                                  nn.Conv2d(width, width, 4, stride=2, padding=1), nn.SiLU())
+        self.out = nn.Conv2d(2 * width, 1, 3, padding=1)
+        nn.init.constant_(self.out.bias, -2.0)  # start close to persistence
+
+    def forward(self, features: Tensor) -> Tensor:
+        h = self.local(features)
+        w = F.interpolate(self.wide(h), size=h.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.sigmoid(self.out(torch.cat([h, w], 1)))

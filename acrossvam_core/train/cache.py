@@ -1,0 +1,102 @@
+"""Stage (ii): the particle cache — geometry and appearance per frame for every clip of a dataset.
+
+The cache file is keyed by the frozen codec's hash (``particles-<hash>.npz`` in the cache folder), and
+records the dataset's clip ids, so a cache built by another codec or for other clips is never used.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.model.codec import ParticleCodec
+from acrossvam_core.model.geometry import mask_geometry
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ParticleCache:
+    """clip_ids (N,); geometry float32 (N, T, K, 6); appearance float32 (N, T, K, A);
+    background float16 (N, T, C_b, g, g) — background latents of every frame."""
+
+    codec_hash: str
+    clip_ids: list[str]
+    geometry: np.ndarray
+    appearance: np.ndarray
+    background: np.ndarray
+
+    def index(self, clip_ids: list[str]) -> np.ndarray:
+        pos = {c: i for i, c in enumerate(self.clip_ids)}
+        return np.array([pos[c] for c in clip_ids], dtype=np.int64)
+
+
+def frames_tensor(frames: np.ndarray) -> torch.Tensor:
+    """uint8 (..., H, W, 3) → float (..., 3, H, W) in [0, 1]."""
+    t = torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255)
+    return t.movedim(-1, -3)
+
+
+def clip_geometry(clip: Clip) -> np.ndarray:
+    """Mask-derived geometry (T, K, 6) of a clip; raises ValueError for a clip without masks."""
+    if clip.masks is None:
+        raise ValueError(f"clip {clip.clip_id} has no masks: mask-based particles do not exist for it")
+    return mask_geometry(clip.masks, clip.depth)
+
+
+@torch.inference_mode()
+def encode_clips(codec: ParticleCodec, clips: list[Clip], *, batch: int = 8,
+                 progress: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Geometry, appearance and background latents for clips with masks."""
+    geo, app, bg = [], [], []
+    codec.eval()
+    for i in tqdm(range(0, len(clips), batch), desc="particle cache", unit="batch", disable=not progress):
+        chunk = clips[i:i + batch]
+        g = np.stack([clip_geometry(c) for c in chunk])
+        frames = frames_tensor(np.stack([c.frames for c in chunk]))
+        masks = torch.from_numpy(np.stack([c.masks for c in chunk]))  # type: ignore[misc]
+        particles, background = codec.particles(frames, masks, torch.from_numpy(g))
+        geo.append(g)
+        app.append(particles.appearance.numpy())  # type: ignore[union-attr]
+        bg.append(background.numpy().astype(np.float16))
+    return np.concatenate(geo), np.concatenate(app), np.concatenate(bg)
+
+
+def cache_path(folder: Path, codec_hash: str) -> Path:
+    return folder / f"particles-{codec_hash}.npz"
+
+
+def build_particle_cache(dataset: Dataset, codec: ParticleCodec, codec_hash: str, folder: Path, *,
+                         progress: bool = True) -> ParticleCache:
+    """Load the cache for (dataset, codec) from ``folder`` if it is current, else build and save it."""
+    clips = [c for c in dataset if c.has_masks]
+    ids = [c.clip_id for c in clips]
+    path = cache_path(folder, codec_hash)
+    cached = load_particle_cache(path, codec_hash, ids)
+    if cached is not None:
+        return cached
+    geometry, appearance, background = encode_clips(codec, clips, progress=progress)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, geometry=geometry, appearance=appearance, background=background,
+             meta=np.array(json.dumps({"version": CACHE_VERSION, "codec_hash": codec_hash, "clip_ids": ids})))
+    tmp.replace(path)
+    return ParticleCache(codec_hash, ids, geometry, appearance, background)
+
+
+def load_particle_cache(path: Path, codec_hash: str, clip_ids: list[str]) -> ParticleCache | None:
+    """The cache at ``path`` if it was built by this codec for exactly these clips, else None."""
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if (meta.get("version") != CACHE_VERSION or meta.get("codec_hash") != codec_hash
+                or meta.get("clip_ids") != clip_ids):
+            return None
+        return ParticleCache(codec_hash, clip_ids, z["geometry"], z["appearance"], z["background"])

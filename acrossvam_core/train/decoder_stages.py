@@ -1,0 +1,183 @@
+"""Training stages (iv) residual prior + refiner on rollout particles and (v) the learned blend mask.
+
+Inputs at every step are inference-time quantities only: the last context frame, the context
+particles' render and the render of particles *rolled out by the trained dynamics* (not ground-truth
+future particles). Future frames are targets; future robot masks only weight the loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm import tqdm
+
+from acrossvam_core.data.dataset import Dataset
+from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.eval.metrics import psnr, ssim
+from acrossvam_core.eval.trajectory import rollout_all
+from acrossvam_core.model.codec import ParticleCodec
+from acrossvam_core.model.decoder import MotionAppearanceDecoder
+from acrossvam_core.model.delivery import BlendMask, deliver, mask_features
+from acrossvam_core.model.text import TextEmbeddingCache
+from acrossvam_core.model.world_model import AcrossVAM
+from acrossvam_core.train.cache import ParticleCache, frames_tensor
+from acrossvam_core.train.config import StageSchedule
+from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
+from acrossvam_core.train.losses import AppearanceLoss
+
+C = CONTEXT_FRAMES
+MOTION_DILATION = 4
+
+
+@dataclass
+class RenderBank:
+    """Per clip: frames uint8 (N, T, H, W, 3), robot masks bool (N, T, H, W) (loss weights only),
+    context appearance (N, K, A) and background (N, C_b, g, g) of frame C, true context geometry
+    (N, K, 6) of frame C, rolled-out geometry (N, T, K, 6)."""
+
+    clip_ids: list[str]
+    frames: np.ndarray
+    robot: np.ndarray
+    app_c: Tensor
+    bg_c: Tensor
+    geom_c: Tensor
+    rollout: Tensor
+
+    def __len__(self) -> int:
+        return len(self.clip_ids)
+
+
+def render_bank(model: AcrossVAM, ds: Dataset, cache: ParticleCache, text: TextEmbeddingCache,
+                *, limit: int | None = None, progress: bool = True) -> RenderBank:
+    clips = [c for c in ds if c.has_masks][:limit]
+    ids = [c.clip_id for c in clips]
+    rows = cache.index(ids)
+    y = cache.geometry[rows]
+    e = text.encode([c.instruction for c in clips])
+    roll = rollout_all(model.dynamics, y, e)
+    frames = np.stack([c.frames for c in tqdm(clips, desc="load frames", unit="clip", disable=not progress)])
+    robot = np.stack([c.masks[:, 0] for c in clips])  # type: ignore[index]
+    return RenderBank(ids, frames, robot, torch.from_numpy(cache.appearance[rows, C - 1]).float(),
+                      torch.from_numpy(cache.background[rows, C - 1]).float(),
+                      torch.from_numpy(y[:, C - 1]).float(), torch.from_numpy(roll).float())
+
+
+@torch.no_grad()
+def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray) -> dict[str, Tensor]:
+    """Decoder inputs and targets for clips ``idx`` at frame indices ``t`` (C ≤ t < T)."""
+    i = torch.from_numpy(idx)
+    app, bg = bank.app_c[i], bank.bg_c[i]
+    r_c, a_c, _ = codec.render(bank.geom_c[i], app, bg)
+    r_t, a_t, _ = codec.render(bank.rollout[i, torch.from_numpy(t)], app, bg)
+    x_c = frames_tensor(bank.frames[idx, C - 1])
+    x_t = frames_tensor(bank.frames[idx, t])
+    region = torch.from_numpy(bank.robot[idx, C - 1] | bank.robot[idx, t]).float()[:, None]
+    region = F.max_pool2d(region, 2 * MOTION_DILATION + 1, stride=1, padding=MOTION_DILATION)
+    return {"x_c": x_c, "x_t": x_t, "r_c": r_c.float(), "a_c": a_c.float(), "r_t": r_t.float(),
+            "a_t": a_t.float(), "step": torch.from_numpy(t - (C - 1)).long(), "region": region}
+
+
+def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
+    n = len(bank)
+    idx = np.repeat(np.arange(n), 5)
+    t = np.tile(np.arange(C, C + 5), n)
+    return idx, t
+
+
+def _to_u8(x: Tensor) -> np.ndarray:
+    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def generate(decoder: MotionAppearanceDecoder, inp: dict[str, Tensor]) -> Tensor:
+    g, _ = decoder(inp["x_c"], inp["r_c"], inp["a_c"], inp["r_t"], inp["a_t"], inp["step"])
+    return g
+
+
+def train_decoder(model: AcrossVAM, train: RenderBank, val: RenderBank, sched: StageSchedule, *, seed: int,
+                  bf16: bool, progress: bool = True) -> tuple[LoopResult, bool]:
+    """Stage (iv): returns the loop result and whether LPIPS (real weights) was part of the loss."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    loss_fn = AppearanceLoss()
+    decoder = model.decoder.to(memory_format=torch.channels_last)
+    vi, vt = _val_index(val)
+
+    def step(_: int) -> tuple[Tensor, dict[str, float]]:
+        idx = rng.integers(0, len(train), sched.batch)
+        t = rng.integers(C, C + 5, sched.batch)
+        inp = renders(model.codec, train, idx, t)
+        g = generate(decoder, inp)
+        return loss_fn(g, inp["x_t"], inp["region"])
+
+    def validate() -> float:
+        scores = []
+        for s in range(0, len(vi), 64):
+            inp = renders(model.codec, val, vi[s:s + 64], vt[s:s + 64])
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                g = generate(decoder, inp)
+            scores.append(psnr(_to_u8(g), _to_u8(inp["x_t"])))
+        return float(np.mean(np.concatenate(scores)))
+
+    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16,
+                     seed=seed)
+    res = fit(decoder, step, validate, cfg, desc="stage iv: prior+refiner", progress=progress)
+    return res, loss_fn.has_lpips
+
+
+@dataclass
+class MaskBank:
+    """Precomputed candidates for stage (v): features (N, 6, H, W) f16, g / x_C / x_t (N, 3, H, W) u8."""
+
+    features: Tensor
+    g: Tensor
+    x_c: Tensor
+    x_t: Tensor
+
+
+@torch.no_grad()
+def mask_bank(model: AcrossVAM, bank: RenderBank, *, bf16: bool, progress: bool = True) -> MaskBank:
+    idx, t = _val_index(bank)
+    feats, gs, xcs, xts = [], [], [], []
+    for s in tqdm(range(0, len(idx), 64), desc="mask candidates", unit="batch", disable=not progress):
+        inp = renders(model.codec, bank, idx[s:s + 64], t[s:s + 64])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            g = generate(model.decoder, inp).float()
+        feats.append(mask_features(g, inp["x_c"], inp["r_t"], inp["r_c"], inp["a_t"], inp["a_c"]).half())
+        gs.append((g * 255 + 0.5).to(torch.uint8))
+        xcs.append((inp["x_c"] * 255 + 0.5).to(torch.uint8))
+        xts.append((inp["x_t"] * 255 + 0.5).to(torch.uint8))
+    return MaskBank(torch.cat(feats), torch.cat(gs), torch.cat(xcs), torch.cat(xts))
+
+
+def _delivered(mask: BlendMask, mb: MaskBank, i: Tensor) -> tuple[Tensor, Tensor]:
+    m = mask(mb.features[i].float())
+    return deliver(m, mb.g[i].float() / 255, mb.x_c[i].float() / 255), mb.x_t[i].float() / 255
+
+
+def train_mask(mask: BlendMask, train: MaskBank, val: MaskBank, sched: StageSchedule, *, seed: int,
+               progress: bool = True) -> LoopResult:
+    """Stage (v): L1 + (1 − SSIM) of the delivered frame; selected by validation SSIM."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    loss_fn = AppearanceLoss(lpips=0.0, motion_weight=0.0)
+    n = len(train.g)
+
+    def step(_: int) -> tuple[Tensor, dict[str, float]]:
+        i = torch.from_numpy(rng.integers(0, n, sched.batch))
+        pred, target = _delivered(mask, train, i)
+        return loss_fn(pred, target, torch.zeros_like(pred[:, :1]))
+
+    def validate() -> float:
+        out = []
+        for s in range(0, len(val.g), 128):
+            pred, target = _delivered(mask, val, torch.arange(s, min(s + 128, len(val.g))))
+            out.append(ssim(_to_u8(pred), _to_u8(target)))
+        return float(np.mean(np.concatenate(out)))
+
+    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=False,
+                     seed=seed)
+    return fit(mask, step, validate, cfg, desc=f"stage v: mask seed {seed}", progress=progress)

@@ -1,0 +1,118 @@
+"""One small training loop shared by every stage: progress, bf16 autocast, validation selection, resume.
+
+A stage supplies ``step(batch_index) -> (loss, logs)`` and ``validate() -> score`` (higher is better);
+the loop owns the optimiser, the schedule, the progress bar, the best-on-validation copy of the
+weights and a resumable state file. Selection uses validation data only.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    steps: int
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    warmup: int = 50
+    eval_every: int = 100
+    bf16: bool = True
+    grad_clip: float = 1.0
+    seed: int = 0
+
+
+@dataclass
+class LoopResult:
+    best_score: float
+    best_step: int
+    steps: int
+    seconds: float
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / self.seconds if self.seconds > 0 else float("nan")
+
+
+def autocast(enabled: bool) -> torch.autocast:
+    """bf16 autocast on the CPU (about 3–8x faster here for convolutions; see README benchmarks)."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
+def fit(model: nn.Module, step: Callable[[int], tuple[Tensor, dict[str, float]]],
+        validate: Callable[[], float], cfg: LoopConfig, *, desc: str,
+        state_path: Path | None = None, progress: bool = True) -> LoopResult:
+    """Train ``model`` for ``cfg.steps`` steps; on return it holds the best-on-validation weights.
+
+    With ``state_path`` the loop saves its state at every evaluation and resumes from it.
+    """
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    def lr_at(i: int) -> float:
+        if i < cfg.warmup:
+            return cfg.lr * (i + 1) / cfg.warmup
+        frac = (i - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+        return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+    start, best_score, best_step, history = 0, -math.inf, -1, []
+    best_state = copy.deepcopy(model.state_dict())
+    if state_path is not None and state_path.is_file():
+        saved = torch.load(state_path, weights_only=True)
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        best_state = saved["best"]
+        start, best_score, best_step = int(saved["step"]), float(saved["best_score"]), int(saved["best_step"])
+        history = json.loads(saved["history"])
+    t0, elapsed0 = time.perf_counter(), float(history[-1]["elapsed"]) if history else 0.0
+    bar = tqdm(range(start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=start,
+               total=cfg.steps)
+    running: dict[str, float] = {}
+    for i in bar:
+        model.train()
+        for g in opt.param_groups:
+            g["lr"] = lr_at(i)
+        with autocast(cfg.bf16):
+            loss, logs = step(i)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        for k, v in {"loss": loss.item(), **logs}.items():
+            running[k] = 0.9 * running.get(k, v) + 0.1 * v
+        bar.set_postfix({k: f"{v:.4f}" for k, v in list(running.items())[:3]}, refresh=False)
+        if (i + 1) % cfg.eval_every == 0 or i + 1 == cfg.steps:
+            model.eval()
+            with torch.inference_mode():
+                score = validate()
+            elapsed = elapsed0 + time.perf_counter() - t0
+            history.append({"step": i + 1, "val": score, "elapsed": elapsed, **running})
+            if score > best_score:
+                best_score, best_step = score, i + 1
+                best_state = copy.deepcopy(model.state_dict())
+            bar.set_postfix({"val": f"{score:.4f}", "best": f"{best_score:.4f}@{best_step}"}, refresh=False)
+            if state_path is not None:
+                state_path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = state_path.with_suffix(".tmp")
+                torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "best": best_state,
+                            "step": i + 1, "best_score": best_score, "best_step": best_step,
+                            "history": json.dumps(history)}, tmp)
+                tmp.replace(state_path)
+    bar.close()
+    model.load_state_dict(best_state)
+    model.eval()
+    seconds = elapsed0 + time.perf_counter() - t0
+    return LoopResult(best_score=best_score, best_step=best_step, steps=cfg.steps, seconds=seconds,
+                      history=history)

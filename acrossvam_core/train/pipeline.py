@@ -1,0 +1,166 @@
+"""``acrossvam train``: the training stages end to end, writing one checkpoint folder.
+
+Stages: (i) ``codec`` autoencoder, then frozen; (ii) ``cache`` particles per clip, keyed by the codec
+hash; (iii) ``dynamics`` FiLM particle Transformer on the cache (plus the evaluation protocol's
+variants: extra seeds and the pseudo-text / random-label controls). The checkpoint is rewritten after
+every stage, so ``--stages dynamics`` continues from a checkpoint whose codec is trained; each stage's
+loop state is kept under ``OUT/state/`` for ``--resume``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from acrossvam_core.data.dataset import Dataset, open_dataset
+from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
+from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
+from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
+from acrossvam_core.train import text_sources
+from acrossvam_core.train.cache import ParticleCache, build_particle_cache
+from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
+from acrossvam_core.train.stages import (
+    frame_bank,
+    recon_psnr,
+    train_codec,
+    train_dynamics,
+    trajectory_bank,
+)
+
+CHECKPOINT_DIR = "checkpoint"
+VARIANT_SEEDS = (1, 2)
+
+
+@dataclass
+class TrainReport:
+    checkpoint: Path
+    stages: list[str]
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        out = [f"checkpoint: {self.checkpoint} (stages {', '.join(self.stages)})"]
+        out += [f"  {k}: {v}" for k, v in self.metrics.items() if not isinstance(v, dict | list)]
+        return out
+
+
+def parse_stages(text: str) -> list[str]:
+    """``all`` or a comma list of stage names, returned in pipeline order."""
+    names = list(STAGES[:3]) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
+    unknown = [s for s in names if s not in STAGES]
+    if unknown:
+        raise ValueError(f"unknown stage(s) {', '.join(unknown)}; known: {', '.join(STAGES)}, all")
+    not_yet = [s for s in names if s not in STAGES[:3]]
+    if not_yet:
+        raise ValueError(f"stage(s) {', '.join(not_yet)} (decoder) are not part of this build yet")
+    return [s for s in STAGES if s in names]
+
+
+def run_training(data: str | Path, out: str | Path, *, preset: str = "default", stages: Sequence[str] = STAGES[:3],
+                 seed: int = 0, variants: bool = True, resume: bool = False,
+                 progress: bool = True) -> TrainReport:
+    """Run the requested stages; returns where the checkpoint went and the validation metrics."""
+    data, out = Path(data), Path(out)
+    ds = open_dataset(data)
+    tcfg = get_train_preset(preset)
+    ckpt_dir = out / CHECKPOINT_DIR
+    state = out / "state"
+    if not resume and state.exists():
+        for f in state.glob("*.pt"):
+            f.unlink()
+    if "codec" in stages:
+        model = build_model(preset)
+        extra: dict[str, Any] = {"stages_done": [], "metrics": {}, "history": {}}
+    else:
+        if not (ckpt_dir / "config.json").is_file():
+            raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to continue from; run the codec stage first")
+        loaded = load_checkpoint(ckpt_dir)
+        model, extra = loaded.model, loaded.extra
+    train, val = ds.split("train"), ds.split("val")
+    if not len(train) or not len(val):
+        raise ValueError(f"{data}: training needs clips in both the train and val splits")
+    extra.setdefault("provenance", {}).update(_provenance(ds, preset, seed, tcfg))
+    t_start = time.perf_counter()
+    if "codec" in stages:
+        _stage_codec(model, train, val, tcfg, seed, state if resume else None, progress, extra)
+        _save(model, ckpt_dir, extra, "codec")
+    cache: ParticleCache | None = None
+    if "cache" in stages or "dynamics" in stages:
+        t0 = time.perf_counter()
+        cache = build_particle_cache(ds, model.codec, model.codec_hash(), data / ".cache", progress=progress)
+        extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
+        if "cache" in stages:
+            _save(model, ckpt_dir, extra, "cache")
+    if "dynamics" in stages:
+        assert cache is not None
+        _stage_dynamics(model, train, val, cache, tcfg, seed, variants, state if resume else None, progress,
+                        extra)
+        _save(model, ckpt_dir, extra, "dynamics")
+    extra["metrics"]["train_seconds_this_run"] = round(time.perf_counter() - t_start, 1)
+    save_model(model, ckpt_dir, extra)
+    (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
+    return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
+
+
+def _stage_codec(model: AcrossVAM, train: Dataset, val: Dataset, tcfg: TrainConfig, seed: int,
+                 state: Path | None, progress: bool, extra: dict[str, Any]) -> None:
+    bank = frame_bank(train, tcfg.codec_frames_per_clip, seed, progress=progress)
+    vbank = frame_bank(val, 2, seed + 1, progress=progress)
+    res = train_codec(model.codec, bank, vbank, tcfg.codec, seed=seed, bf16=tcfg.bf16,
+                      state_path=state / "codec.pt" if state else None, progress=progress)
+    model.codec.requires_grad_(False)
+    with torch.inference_mode():
+        extra["metrics"]["codec_val_psnr"] = round(recon_psnr(model.codec, vbank), 3)
+    extra["metrics"].update(codec_seconds=round(res.seconds, 1), codec_best_step=res.best_step,
+                            codec_steps_per_s=round(res.steps_per_s, 3), codec_frames=len(bank.frames))
+    extra["history"]["codec"] = res.history
+
+
+def _stage_dynamics(model: AcrossVAM, train: Dataset, val: Dataset, cache: ParticleCache, tcfg: TrainConfig,
+                    seed: int, variants: bool, state: Path | None, progress: bool, extra: dict[str, Any]) -> None:
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    tr, va = trajectory_bank(train, cache, text), trajectory_bank(val, cache, text)
+    jobs: list[tuple[str, int, Any, Any]] = [("main", seed, tr, va)]
+    if variants:
+        jobs += [(f"seed{s}", seed + s, tr, va) for s in VARIANT_SEEDS]
+        # Language controls (Table 3): the same model trained on other text sources.
+        geo_tr, geo_va = tr.y.numpy(), va.y.numpy()
+        jobs.append(("pseudo_text", seed,
+                     trajectory_bank(train, cache, text, text_sources.pseudo_text(geo_tr)),
+                     trajectory_bank(val, cache, text, text_sources.pseudo_text(geo_va))))
+        rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
+        jobs.append(("random_label", seed,
+                     trajectory_bank(train, cache, rand, text_sources.random_labels(len(tr.clip_ids), seed)),
+                     trajectory_bank(val, cache, rand, text_sources.random_labels(len(va.clip_ids), seed + 1))))
+    for name, s, tbank, vbank in jobs:
+        torch.manual_seed(s)
+        net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
+        res = train_dynamics(net, tbank, vbank, tcfg.dynamics, seed=s, bf16=False,
+                             state_path=state / f"dynamics-{name}.pt" if state else None, progress=progress)
+        if name != "main":
+            model.variants[name] = net
+        extra["metrics"][f"dynamics_{name}_val_traj_error"] = round(-res.best_score, 5)
+        extra["metrics"][f"dynamics_{name}_seconds"] = round(res.seconds, 1)
+        extra["history"][f"dynamics_{name}"] = res.history
+    extra["metrics"]["dynamics_trainable_params"] = count_trainable(model.dynamics)
+
+
+def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str) -> None:
+    if stage not in extra["stages_done"]:
+        extra["stages_done"].append(stage)
+    save_model(model, folder, extra)
+
+
+def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig) -> dict[str, Any]:
+    return {"command": " ".join(["acrossvam", *sys.argv[1:]]) if sys.argv and "acrossvam" in sys.argv[0] else None,
+            "data": ds.info.get("name", str(ds.root)), "data_seed": ds.info.get("seed"),
+            "data_preset": ds.info.get("preset"), "clips": len(ds), "preset": preset, "seed": seed,
+            "train_config": tcfg.to_dict(), "torch": torch.__version__, "python": platform.python_version(),
+            "machine": f"{platform.machine()} {torch.get_num_threads()} threads", "date": time.strftime("%Y-%m-%d")}

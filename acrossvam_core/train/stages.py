@@ -1,0 +1,131 @@
+"""Training stages (i) codec autoencoder and (iii) text-conditioned particle dynamics (App. A).
+
+Each stage selects its weights on the validation split only; the test split is never read here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from acrossvam_core.data.dataset import Dataset
+from acrossvam_core.model.codec import ParticleCodec, codec_loss
+from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
+from acrossvam_core.model.text import TextEmbeddingCache
+from acrossvam_core.train.cache import ParticleCache, clip_geometry, frames_tensor
+from acrossvam_core.train.config import StageSchedule
+from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
+
+
+@dataclass
+class FrameBank:
+    """Frames sampled from a split for codec training: frames uint8 (N, H, W, 3), masks bool
+    (N, K, H, W), geometry float32 (N, K, 6)."""
+
+    frames: np.ndarray
+    masks: np.ndarray
+    geometry: np.ndarray
+
+    def batch(self, idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        frames = frames_tensor(self.frames[idx]).contiguous(memory_format=torch.channels_last)
+        return frames, torch.from_numpy(self.masks[idx]), torch.from_numpy(self.geometry[idx])
+
+
+def frame_bank(ds: Dataset, per_clip: int, seed: int, *, progress: bool = True) -> FrameBank:
+    """``per_clip`` frames of every clip with masks (deterministic for a seed)."""
+    rng = np.random.default_rng(seed)
+    frames, masks, geoms = [], [], []
+    for clip in tqdm(ds, desc="load frames", unit="clip", disable=not progress):
+        if not clip.has_masks:
+            continue
+        t = rng.choice(clip.frames.shape[0], size=min(per_clip, clip.frames.shape[0]), replace=False)
+        geom = clip_geometry(clip)
+        frames.append(clip.frames[t])
+        masks.append(clip.masks[t])  # type: ignore[index]
+        geoms.append(geom[t])
+    if not frames:
+        raise ValueError("no clips with masks to train the codec on")
+    return FrameBank(np.concatenate(frames), np.concatenate(masks), np.concatenate(geoms))
+
+
+def recon_psnr(codec: ParticleCodec, bank: FrameBank, batch: int = 32) -> float:
+    """Mean reconstruction PSNR (dB) over a frame bank."""
+    out = []
+    for i in range(0, len(bank.frames), batch):
+        idx = np.arange(i, min(i + batch, len(bank.frames)))
+        frames, masks, geom = bank.batch(idx)
+        recon, _, _ = codec(frames, masks, geom)
+        mse = ((recon.float().clamp(0, 1) - frames) ** 2).mean(dim=(1, 2, 3)).clamp_min(1e-10)
+        out.append(10 * torch.log10(1 / mse))
+    return float(torch.cat(out).mean())
+
+
+def train_codec(codec: ParticleCodec, train: FrameBank, val: FrameBank, sched: StageSchedule, *,
+                seed: int, bf16: bool, state_path: Path | None, progress: bool = True) -> LoopResult:
+    """Stage (i): autoencoder training; selection by validation reconstruction PSNR."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    codec.to(memory_format=torch.channels_last)
+
+    def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
+        frames, masks, geom = train.batch(rng.integers(0, len(train.frames), sched.batch))
+        return codec_loss(codec, frames, masks, geom)
+
+    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every,
+                     bf16=bf16, seed=seed)
+    return fit(codec, step, lambda: recon_psnr(codec, val), cfg, desc="stage i: codec",
+               state_path=state_path, progress=progress)
+
+
+@dataclass
+class TrajectoryBank:
+    """Cached geometry y (N, T, K, 6) and instruction embeddings e (N, E) of one split."""
+
+    clip_ids: list[str]
+    y: torch.Tensor
+    e: torch.Tensor
+
+
+def trajectory_bank(ds: Dataset, cache: ParticleCache, text: TextEmbeddingCache,
+                    instructions: list[str] | None = None) -> TrajectoryBank:
+    """Rows of the cache for the clips of ``ds`` with masks, and their (or the given) instructions."""
+    clips = [c for c in ds if c.has_masks]
+    ids = [c.clip_id for c in clips]
+    texts = instructions if instructions is not None else [c.instruction for c in clips]
+    y = torch.from_numpy(cache.geometry[cache.index(ids)]).float()
+    e = torch.from_numpy(text.encode(texts)).float()
+    return TrajectoryBank(ids, y, e)
+
+
+def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 256) -> float:
+    """Mean L2 position error over future steps and slots of autoregressive rollouts."""
+    c = model.config.context
+    errs = []
+    for i in range(0, len(bank.clip_ids), batch):
+        y, e = bank.y[i:i + batch], bank.e[i:i + batch]
+        pred = model.rollout(y[:, :c], e, steps=y.shape[1] - c)
+        errs.append((pred[:, c:, :, :2] - y[:, c:, :, :2]).norm(dim=-1).mean(dim=(1, 2)))
+    return float(torch.cat(errs).mean())
+
+
+def train_dynamics(model: ParticleDynamics, train: TrajectoryBank, val: TrajectoryBank,
+                   sched: StageSchedule, *, seed: int, bf16: bool, state_path: Path | None,
+                   progress: bool = True) -> LoopResult:
+    """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    n = len(train.clip_ids)
+
+    def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
+        idx = torch.from_numpy(rng.integers(0, n, min(sched.batch, n)))
+        loss, parts = dynamics_loss(model, train.y[idx], train.e[idx], return_parts=True)  # type: ignore[misc]
+        return loss, parts
+
+    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every,
+                     bf16=bf16, seed=seed)
+    return fit(model, step, lambda: -rollout_error(model, val), cfg, desc="stage iii: dynamics",
+               state_path=state_path, progress=progress)

@@ -1,0 +1,81 @@
+"""``acrossvam data …``: generate SimVRS, import DROID, validate, and draw contact sheets."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from acrossvam_core.data.format import SPLITS
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    data = sub.add_parser("data", help="make, import and check VRS datasets")
+    dsub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")
+
+    gen = dsub.add_parser("generate", help="render the SimVRS benchmark with MuJoCo")
+    gen.add_argument("--out", required=True, type=Path, help="dataset folder to create or resume")
+    gen.add_argument("--preset", default="small", choices=("small", "default"))
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    gen.add_argument("--splits", default=None, help=f"comma-separated subset of {','.join(SPLITS)}")
+    gen.add_argument("--clips", type=int, default=None, help="at most this many clips per split")
+    gen.add_argument("--holdout-robot", default=None, help="keep this embodiment out of train/val")
+    gen.set_defaults(func=_generate)
+
+    imp = dsub.add_parser("import-droid", help="import DROID-style episodes (no masks)")
+    imp.add_argument("src", type=Path, help="folder with videos/ and annotation/")
+    imp.add_argument("--out", required=True, type=Path)
+    imp.add_argument("--view", type=int, default=0, help="camera view (video file stem), default 0")
+    imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
+    imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
+    imp.set_defaults(func=_import_droid)
+
+    val = dsub.add_parser("validate", help="check every clip of a dataset")
+    val.add_argument("dataset", type=Path)
+    val.set_defaults(func=_validate)
+
+    show = dsub.add_parser("show", help="contact sheet of one clip (frames, masks, instruction)")
+    show.add_argument("dataset", type=Path)
+    show.add_argument("--clip", required=True, help="clip id")
+    show.add_argument("--out", required=True, type=Path, help="PNG file to write")
+    show.set_defaults(func=_show)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.simvrs import generate
+
+    splits = args.splits.split(",") if args.splits else None
+    report = generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers, splits=splits,
+                      clips=args.clips, holdout_robot=args.holdout_robot)
+    for line in report.lines():
+        print(line)
+    return 0
+
+
+def _import_droid(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.droid import import_droid
+
+    rep = import_droid(args.src, args.out, view=args.view, split=args.split, max_windows=args.max_windows)
+    print(f"imported {rep.clips} clips from {rep.episodes} episodes into {args.out} (no masks)")
+    for ep in rep.empty_instructions:
+        print(f"  episode {ep}: empty instruction, kept empty and flagged 'empty_instruction'")
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.validate import validate_dataset
+
+    for line in validate_dataset(args.dataset).lines():
+        print(line)
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.dataset import open_dataset
+    from acrossvam_core.data.sheet import save_contact_sheet
+
+    ds = open_dataset(args.dataset)
+    if args.clip not in ds:
+        raise FileNotFoundError(f"no clip {args.clip!r} in {args.dataset}")
+    print(f"wrote {save_contact_sheet(ds[args.clip], args.out)}")
+    return 0

@@ -1,0 +1,29 @@
+"""``acrossvam train``: run the training stages and write a checkpoint folder."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("train", help="train the model stages (i codec, ii cache, iii dynamics)")
+    p.add_argument("--data", required=True, type=Path, help="VRS dataset with train and val splits")
+    p.add_argument("--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint")
+    p.add_argument("--preset", default="default", choices=("tiny", "default"))
+    p.add_argument("--stages", default="all", help="comma list of codec,cache,dynamics, or 'all'")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-variants", action="store_true",
+                   help="skip the extra dynamics seeds and the pseudo-text / random-label controls")
+    p.add_argument("--resume", action="store_true", help="continue interrupted stages from OUT/state")
+    p.set_defaults(func=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from acrossvam_core.train.pipeline import parse_stages, run_training
+
+    report = run_training(args.data, args.out, preset=args.preset, stages=parse_stages(args.stages),
+                          seed=args.seed, variants=not args.no_variants, resume=args.resume)
+    for line in report.lines():
+        print(line)
+    return 0

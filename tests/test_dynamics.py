@@ -1,0 +1,190 @@
+"""Particle Transformer: shapes, zero-init FiLM, causality, size, and a tiny training sanity check."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from acrossvam_core.model.config import DynamicsConfig, get_preset
+from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable, dynamics_loss
+from acrossvam_core.model.text import RandomLabelTower
+
+DIRECTIONS = {
+    "move left": (-1.0, 0.0),
+    "move right": (1.0, 0.0),
+    "move up": (0.0, -1.0),
+    "move down": (0.0, 1.0),
+}
+
+
+def _model(text_dim: int = 384, seed: int = 0, **kw: object) -> ParticleDynamics:
+    torch.manual_seed(seed)
+    return ParticleDynamics(DynamicsConfig(text_dim=text_dim, **kw)).eval()  # type: ignore[arg-type]
+
+
+def _geometry(b: int, t: int = 9, k: int = 3, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    y = torch.rand(b, t, k, 6, generator=g)
+    y[..., 2:4] = 0.05 + 0.3 * y[..., 2:4]
+    y[..., 4] = 1.0 + y[..., 4]
+    return y
+
+
+def test_parameter_count_matches_paper() -> None:
+    n768 = count_trainable(_model(768))
+    n384 = count_trainable(_model(384))
+    assert 252_000 <= n768 <= 308_000, n768
+    assert n384 < n768
+    assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384
+
+
+def test_shapes_and_constraints() -> None:
+    m = _model()
+    y, e = _geometry(2), torch.randn(2, 384)
+    assert m.forward_teacher(y, e).shape == (2, 8, 3, 6)
+    out = m.rollout(y[:, :4], e, steps=5)
+    assert out.shape == (2, 9, 3, 6)
+    assert torch.equal(out[:, :4], y[:, :4])
+    assert bool((out[..., 5] >= 0).all() & (out[..., 5] <= 1).all())
+    assert bool((out[..., 2:4] > 0).all())
+    longer = m.rollout(y[:, :4], e, steps=12)  # beyond T: sliding window over the last T steps
+    assert longer.shape == (2, 16, 3, 6) and torch.equal(longer[:, :9], out)
+    with pytest.raises(ValueError):
+        m.rollout(y[:, :4], torch.randn(2, 100))
+
+
+def test_zero_init_film_makes_output_independent_of_text() -> None:
+    m = _model(768)
+    y = _geometry(3)
+    e1, e2 = torch.randn(3, 768), 5.0 * torch.randn(3, 768)
+    assert torch.equal(m.forward_teacher(y, e1), m.forward_teacher(y, e2))
+    assert torch.equal(m.rollout(y[:, :4], e1), m.rollout(y[:, :4], e2))
+    with torch.no_grad():  # sanity: once FiLM is non-zero the text does matter
+        for blk in m.blocks:
+            blk.film.weight.normal_(0, 0.05)
+    assert not torch.equal(m.forward_teacher(y, e1), m.forward_teacher(y, e2))
+
+
+@pytest.mark.parametrize("t", [0, 3, 6])
+def test_teacher_forcing_is_causal(t: int) -> None:
+    m = _model()
+    with torch.no_grad():
+        for blk in m.blocks:
+            blk.film.weight.normal_(0, 0.05)
+    y, e = _geometry(2), torch.randn(2, 384)
+    base = m.forward_teacher(y, e)
+    y2 = y.clone()
+    y2[:, t + 1 :] += torch.randn_like(y2[:, t + 1 :])
+    changed = m.forward_teacher(y2, e)
+    assert torch.equal(changed[:, : t + 1], base[:, : t + 1])
+    assert not torch.equal(changed[:, t + 1 :], base[:, t + 1 :])
+
+
+def test_rollout_agrees_with_teacher_forcing_and_grad_mode() -> None:
+    m = _model()
+    y, e = _geometry(2), torch.randn(2, 384)
+    first = m.rollout(y[:, :4], e, steps=1)[:, 4]
+    torch.testing.assert_close(first, m.forward_teacher(y, e)[:, 3], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        m.rollout(y[:, :4], e), m.rollout(y[:, :4], e, differentiable=True), rtol=0, atol=0
+    )
+
+
+def test_bf16_autocast_runs() -> None:
+    m = _model().train()
+    y, e = _geometry(4), torch.randn(4, 384)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss = dynamics_loss(m, y, e)
+    loss.backward()
+    assert torch.isfinite(loss) and m.head.weight.grad is not None
+
+
+def _batch(embs: torch.Tensor, names: list[str], b: int, gen: torch.Generator, start: int = 0) -> tuple:
+    """Constant-velocity tracks whose direction is the instruction's; motion begins at step ``start``."""
+    idx = torch.randint(len(names), (b,), generator=gen)
+    direction = torch.tensor([DIRECTIONS[names[i]] for i in idx.tolist()])
+    speed = 0.02 + 0.02 * torch.rand(b, 1, generator=gen)
+    steps = (torch.arange(9.0) - start).clamp_min(0)
+    y = torch.zeros(b, 9, 3, 6)
+    p0 = 0.3 + 0.4 * torch.rand(b, 1, 3, 2, generator=gen)
+    y[..., 0:2] = p0 + (speed * direction)[:, None, None, :] * steps[None, :, None, None]
+    y[..., 2:4] = 0.1 + 0.2 * torch.rand(b, 1, 3, 2, generator=gen)
+    y[..., 4] = 1.0 + torch.rand(b, 1, 3, generator=gen)
+    y[..., 5] = 1.0
+    return y, embs[idx]
+
+
+def _train(start: int, iters: int) -> tuple[ParticleDynamics, torch.Tensor, list[str], list[float]]:
+    torch.manual_seed(0)
+    names = list(DIRECTIONS)
+    embs = torch.from_numpy(RandomLabelTower(dim=384).encode(names))
+    cfg = dataclasses.replace(get_preset("tiny").dynamics, text_dim=384)
+    model = ParticleDynamics(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(1)
+    losses = []
+    for _ in range(iters):
+        y, e = _batch(embs, names, 64, gen, start)
+        loss = dynamics_loss(model, y, e)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return model.eval(), embs, names, losses
+
+
+def test_tiny_training_lowers_loss_and_beats_persistence() -> None:
+    model, embs, names, losses = _train(start=0, iters=100)
+    assert sum(losses[-10:]) / 10 < 0.5 * sum(losses[:10]) / 10
+    y, e = _batch(embs, names, 256, torch.Generator().manual_seed(99))
+    pred = model.rollout(y[:, :4], e, steps=5)
+    err = (pred[:, 4:] - y[:, 4:]).abs().mean()
+    persistence = (y[:, 3:4] - y[:, 4:]).abs().mean()
+    assert err < 0.5 * persistence, (float(err), float(persistence))
+
+
+def test_tiny_training_uses_the_text() -> None:
+    """Context ends at rest; only the instruction tells where the particles go."""
+    model, embs, names, _ = _train(start=3, iters=150)
+    y, e = _batch(embs, names, 256, torch.Generator().manual_seed(98), start=3)
+    err = (model.rollout(y[:, :4], e)[:, 4:] - y[:, 4:]).abs().mean()
+    wrong = (model.rollout(y[:, :4], e.roll(1, dims=0))[:, 4:] - y[:, 4:]).abs().mean()
+    persistence = (y[:, 3:4] - y[:, 4:]).abs().mean()
+    assert err < 0.6 * persistence and err < 0.6 * wrong, (float(err), float(wrong), float(persistence))
+
+
+def test_particles_value_type() -> None:
+    from acrossvam_core.model.particles import SLOT_NAMES, Particles
+
+    g = _geometry(2)
+    p = Particles(geometry=g, appearance=torch.randn(2, 9, 3, 5))
+    assert p.pos.shape == (2, 9, 3, 2) and p.scale.shape == (2, 9, 3, 2)
+    assert p.depth.shape == (2, 9, 3) and p.presence.shape == (2, 9, 3)
+    assert (p.batch_size, p.num_steps, p.num_slots, p.appearance_dim) == (2, 9, 3, 5)
+    assert p.index_time(3).geometry.shape == (2, 1, 3, 6) and p.index_time(slice(0, 4)).num_steps == 4
+    assert p.index_batch(-1).batch_size == 1 and p.to(torch.float64).geometry.dtype == torch.float64
+    rebuilt = Particles.from_parts(pos=p.pos, scale=p.scale, depth=p.depth, presence=p.presence)
+    assert torch.equal(rebuilt.geometry, g) and rebuilt.range_problems() == []
+    assert len(SLOT_NAMES) == 3
+    for bad in (torch.rand(2, 9, 3, 5), torch.rand(9, 3, 6), torch.zeros(2, 9, 3, 6, dtype=torch.long)):
+        with pytest.raises((ValueError, TypeError)):
+            Particles(geometry=bad)
+    with pytest.raises(ValueError):
+        Particles(geometry=g, appearance=torch.rand(2, 8, 3, 5))
+
+
+def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+    import json
+
+    from acrossvam_viz.commands import model as model_cmd
+
+    parser = argparse.ArgumentParser()
+    model_cmd.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["model", "summary", "--preset", "default", "--text-dim", "768", "--json"])
+    assert args.func(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert 252_000 <= out["total_trainable"] <= 308_000
+    assert out["modules"]["text_tower:openclip-convnext_large_d_320"]["frozen"] > 100_000_000
