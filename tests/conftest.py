@@ -22,3 +22,28 @@ def droid_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("droid") / "ds"
     import_droid(DROID_FIXTURE, out, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def simvrs_small(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """SimVRS preset ``small`` (27 clips, 4 robots, both protocols), rendered once per session."""
+    from acrossvam_core.data.simvrs import generate
+
+    out = tmp_path_factory.mktemp("simvrs") / "small"
+    generate(out, preset="small", seed=0, workers=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_run(simvrs_small: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder with a ``tiny`` checkpoint trained through every stage on ``simvrs_small``."""
+    from acrossvam_core.train.pipeline import run_training
+
+    out = tmp_path_factory.mktemp("run") / "tiny"
+    run_training(simvrs_small, out, preset="tiny", seed=0, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_run: Path) -> Path:
+    return tiny_run / "checkpoint"

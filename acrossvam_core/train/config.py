@@ -23,11 +23,20 @@ class StageSchedule:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Schedules for stages (i) codec and (iii) dynamics; stage (ii) has no schedule."""
+    """Schedules for stages (i) codec, (iii) dynamics, (iv) decoder and (v) mask; (ii) has none.
+
+    ``variant_steps`` is the schedule length of the extra dynamics (seeds, language controls).
+    """
 
     codec: StageSchedule
     dynamics: StageSchedule
+    decoder: StageSchedule
+    mask: StageSchedule
+    variant_steps: int
     codec_frames_per_clip: int = 3
+    mask_seeds: int = 3
+    mask_train_clips: int = 400
+    decoder_val_clips: int = 48
     bf16: bool = True
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
@@ -38,12 +47,18 @@ class TrainConfig:
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(
-        codec=StageSchedule(steps=40, batch=8, lr=2e-3, eval_every=20, warmup=5),
-        dynamics=StageSchedule(steps=150, batch=16, lr=2e-3, eval_every=50, warmup=10),
+        codec=StageSchedule(steps=16, batch=8, lr=3e-3, eval_every=8, warmup=2),
+        dynamics=StageSchedule(steps=80, batch=16, lr=3e-3, eval_every=40, warmup=5),
+        decoder=StageSchedule(steps=8, batch=4, lr=2e-3, eval_every=4, warmup=2),
+        mask=StageSchedule(steps=10, batch=8, lr=3e-3, eval_every=5, warmup=2),
+        variant_steps=30, codec_frames_per_clip=2, mask_seeds=3, mask_train_clips=6, decoder_val_clips=3,
         name="tiny"),
     "default": TrainConfig(
         codec=StageSchedule(steps=1200, batch=32, lr=1e-3, eval_every=200),
-        dynamics=StageSchedule(steps=6000, batch=128, lr=1e-3, eval_every=250, warmup=100),
+        dynamics=StageSchedule(steps=4000, batch=128, lr=1e-3, eval_every=250, warmup=100),
+        decoder=StageSchedule(steps=1500, batch=16, lr=1e-3, eval_every=250, warmup=50),
+        mask=StageSchedule(steps=600, batch=16, lr=2e-3, eval_every=100, warmup=20),
+        variant_steps=1500,
         name="default"),
 }
 

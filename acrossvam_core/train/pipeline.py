@@ -2,13 +2,15 @@
 
 Stages: (i) ``codec`` autoencoder, then frozen; (ii) ``cache`` particles per clip, keyed by the codec
 hash; (iii) ``dynamics`` FiLM particle Transformer on the cache (plus the evaluation protocol's
-variants: extra seeds and the pseudo-text / random-label controls). The checkpoint is rewritten after
+variants: extra seeds and the pseudo-text / random-label controls); (iv) ``decoder`` residual prior and
+refiner on rollout particles; (v) ``mask`` learned blend masks, one per mask seed. The checkpoint is rewritten after
 every stage, so ``--stages dynamics`` continues from a checkpoint whose codec is trained; each stage's
 loop state is kept under ``OUT/state/`` for ``--resume``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import platform
 import sys
@@ -21,10 +23,11 @@ from typing import Any
 import torch
 
 from acrossvam_core.data.dataset import Dataset, open_dataset
+from acrossvam_core.model.delivery import BlendMask
 from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
-from acrossvam_core.train import text_sources
+from acrossvam_core.train import decoder_stages, text_sources
 from acrossvam_core.train.cache import ParticleCache, build_particle_cache
 from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
 from acrossvam_core.train.stages import (
@@ -53,17 +56,14 @@ class TrainReport:
 
 def parse_stages(text: str) -> list[str]:
     """``all`` or a comma list of stage names, returned in pipeline order."""
-    names = list(STAGES[:3]) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
+    names = list(STAGES) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
     unknown = [s for s in names if s not in STAGES]
     if unknown:
         raise ValueError(f"unknown stage(s) {', '.join(unknown)}; known: {', '.join(STAGES)}, all")
-    not_yet = [s for s in names if s not in STAGES[:3]]
-    if not_yet:
-        raise ValueError(f"stage(s) {', '.join(not_yet)} (decoder) are not part of this build yet")
     return [s for s in STAGES if s in names]
 
 
-def run_training(data: str | Path, out: str | Path, *, preset: str = "default", stages: Sequence[str] = STAGES[:3],
+def run_training(data: str | Path, out: str | Path, *, preset: str = "default", stages: Sequence[str] = STAGES,
                  seed: int = 0, variants: bool = True, resume: bool = False,
                  progress: bool = True) -> TrainReport:
     """Run the requested stages; returns where the checkpoint went and the validation metrics."""
@@ -92,7 +92,7 @@ def run_training(data: str | Path, out: str | Path, *, preset: str = "default", 
         _stage_codec(model, train, val, tcfg, seed, state if resume else None, progress, extra)
         _save(model, ckpt_dir, extra, "codec")
     cache: ParticleCache | None = None
-    if "cache" in stages or "dynamics" in stages:
+    if {"cache", "dynamics", "decoder", "mask"} & set(stages):
         t0 = time.perf_counter()
         cache = build_particle_cache(ds, model.codec, model.codec_hash(), data / ".cache", progress=progress)
         extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
@@ -103,6 +103,12 @@ def run_training(data: str | Path, out: str | Path, *, preset: str = "default", 
         _stage_dynamics(model, train, val, cache, tcfg, seed, variants, state if resume else None, progress,
                         extra)
         _save(model, ckpt_dir, extra, "dynamics")
+    if "decoder" in stages or "mask" in stages:
+        assert cache is not None
+        _stage_decoder(model, train, val, cache, tcfg, seed, set(stages), progress, extra)
+        for stage in ("decoder", "mask"):
+            if stage in stages:
+                _save(model, ckpt_dir, extra, stage)
     extra["metrics"]["train_seconds_this_run"] = round(time.perf_counter() - t_start, 1)
     save_model(model, ckpt_dir, extra)
     (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
@@ -142,7 +148,10 @@ def _stage_dynamics(model: AcrossVAM, train: Dataset, val: Dataset, cache: Parti
     for name, s, tbank, vbank in jobs:
         torch.manual_seed(s)
         net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
-        res = train_dynamics(net, tbank, vbank, tcfg.dynamics, seed=s, bf16=False,
+        sched = tcfg.dynamics if name == "main" else dataclasses.replace(
+            tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps))
+        # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
+        res = train_dynamics(net, tbank, vbank, sched, seed=s, bf16=False,
                              state_path=state / f"dynamics-{name}.pt" if state else None, progress=progress)
         if name != "main":
             model.variants[name] = net
@@ -150,6 +159,36 @@ def _stage_dynamics(model: AcrossVAM, train: Dataset, val: Dataset, cache: Parti
         extra["metrics"][f"dynamics_{name}_seconds"] = round(res.seconds, 1)
         extra["history"][f"dynamics_{name}"] = res.history
     extra["metrics"]["dynamics_trainable_params"] = count_trainable(model.dynamics)
+
+
+def _stage_decoder(model: AcrossVAM, train: Dataset, val: Dataset, cache: ParticleCache, tcfg: TrainConfig,
+                   seed: int, stages: set[str], progress: bool, extra: dict[str, Any]) -> None:
+    """Stages (iv) prior + refiner and (v) blend masks (one per mask seed, selected by val SSIM)."""
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    vbank = decoder_stages.render_bank(model, val, cache, text, limit=tcfg.decoder_val_clips, progress=progress)
+    if "decoder" in stages:
+        tbank = decoder_stages.render_bank(model, train, cache, text, progress=progress)
+        res, has_lpips = decoder_stages.train_decoder(model, tbank, vbank, tcfg.decoder, seed=seed,
+                                                      bf16=tcfg.bf16, progress=progress)
+        model.decoder.requires_grad_(False)
+        extra["metrics"].update(decoder_val_raw_psnr=round(res.best_score, 3), decoder_seconds=round(res.seconds, 1),
+                                decoder_best_step=res.best_step, decoder_loss_lpips=has_lpips,
+                                decoder_steps_per_s=round(res.steps_per_s, 3))
+        extra["history"]["decoder"] = res.history
+        del tbank
+    if "mask" in stages:
+        mtrain_bank = decoder_stages.render_bank(model, train, cache, text, limit=tcfg.mask_train_clips,
+                                                 progress=progress)
+        mtrain = decoder_stages.mask_bank(model, mtrain_bank, bf16=tcfg.bf16, progress=progress)
+        mval = decoder_stages.mask_bank(model, vbank, bf16=tcfg.bf16, progress=progress)
+        for s in range(tcfg.mask_seeds):
+            torch.manual_seed(seed + s)
+            mask = BlendMask(model.config.decoder.mask_width)
+            res = decoder_stages.train_mask(mask, mtrain, mval, tcfg.mask, seed=seed + s, progress=progress)
+            model.masks[f"seed{s}"] = mask.requires_grad_(False)
+            extra["metrics"][f"mask_seed{s}_val_ssim"] = round(res.best_score, 5)
+            extra["metrics"][f"mask_seed{s}_best_step"] = res.best_step
+            extra["history"][f"mask_seed{s}"] = res.history
 
 
 def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str) -> None:

@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from acrossvam_core.data.format import SPLITS
+
+if TYPE_CHECKING:
+    from acrossvam_core.data.simvrs import GenerateReport
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -47,9 +52,16 @@ def _generate(args: argparse.Namespace) -> int:
     splits = args.splits.split(",") if args.splits else None
     report = generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers, splits=splits,
                       clips=args.clips, holdout_robot=args.holdout_robot)
-    for line in report.lines():
-        print(line)
+    print_generate_report(report)
     return 0
+
+
+def print_generate_report(report: GenerateReport) -> None:
+    print(f"SimVRS {report.preset} (seed {report.seed}) in {report.out}: {report.written} clips written, "
+          f"{report.skipped} already there, {report.manifest_clips} in the manifest "
+          f"({report.seconds:.1f} s, {report.clips_per_s:.2f} clips/s with {report.workers} workers)")
+    print(f"  splits {report.per_split}")
+    print(f"  robots {report.per_robot}")
 
 
 def _import_droid(args: argparse.Namespace) -> int:

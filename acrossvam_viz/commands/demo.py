@@ -26,11 +26,10 @@ def _demo(args: argparse.Namespace) -> int:
     from acrossvam_core.data.sheet import save_contact_sheet
     from acrossvam_core.data.simvrs import generate
     from acrossvam_core.data.validate import validate_dataset
+    from acrossvam_viz.commands.data import print_generate_report
 
     print(f"demo: SimVRS preset 'small' (seed {args.seed}) in {args.data}")
-    report = generate(args.data, preset="small", seed=args.seed, workers=args.workers)
-    for line in report.lines():
-        print(line)
+    print_generate_report(generate(args.data, preset="small", seed=args.seed, workers=args.workers))
     for line in validate_dataset(args.data, progress=False).lines():
         print(line)
     ds = open_dataset(args.data)

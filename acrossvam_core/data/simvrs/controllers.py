@@ -15,19 +15,23 @@ from dataclasses import dataclass, field
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from ..format import CONTEXT_FRAMES, FRAME_STRIDE, SIM_FPS, WINDOW  # noqa: E402
-from . import scene  # noqa: E402
-from .embodiments import ROBOT_CONFIGS, Embodiment, build_robot_spec  # noqa: E402
+from ..format import CONTEXT_FRAMES, FRAME_STRIDE, SIM_FPS, WINDOW
+from . import scene
+from .embodiments import ROBOT_CONFIGS, Embodiment, build_robot_spec
 
 STEPS = WINDOW * FRAME_STRIDE  # 27 control steps per clip
 CONTEXT_STEPS = CONTEXT_FRAMES * FRAME_STRIDE  # 12: steps whose frames are context
 FUTURE_STEPS = STEPS - CONTEXT_STEPS  # 15
 DIRECTIONS: dict[str, tuple[float, float, float]] = {
-    "left": (0, 1, 0), "right": (0, -1, 0), "forward": (1, 0, 0), "backward": (-1, 0, 0),
-    "up": (0, 0, 1), "down": (0, 0, -1),
+    "left": (0, 1, 0),
+    "right": (0, -1, 0),
+    "forward": (1, 0, 0),
+    "backward": (-1, 0, 0),
+    "up": (0, 0, 1),
+    "down": (0, 0, -1),
 }  # base frame: x forward (away from the robot), y left, z up
 PUSH_DIRECTIONS = ("left", "right", "forward", "backward")
 OPEN, CLOSED = -1.0, 1.0  # gripper commands
@@ -82,8 +86,9 @@ def reach(p0: np.ndarray, arm: int, target: np.ndarray, n: int, eased: bool) -> 
     return Motion(ee=ee, grip=np.full(n, OPEN))
 
 
-def push(p0: np.ndarray, arm: int, behind: np.ndarray, u: np.ndarray, dist: float, n: int,
-         approach: int) -> Motion:
+def push(
+    p0: np.ndarray, arm: int, behind: np.ndarray, u: np.ndarray, dist: float, n: int, approach: int
+) -> Motion:
     """Arm ``arm`` descends from ``p0`` to ``behind`` (the low point behind the object) in
     ``approach`` steps, then pushes ``dist`` along ``u``; the gripper stays closed."""
     ee = np.repeat(p0[None], n, 0)
@@ -117,10 +122,14 @@ class Recording:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The clip's array files in format dtypes."""
-        return {"frames": np.stack(self.rgb).astype(np.uint8), "masks": np.stack(self.masks).astype(bool),
-                "depth": np.stack(self.depth).astype(np.float16), "ee": np.stack(self.ee).astype(np.float32),
-                "gripper": np.stack(self.gripper).astype(np.float32),
-                "joints": np.stack(self.joints).astype(np.float32)}
+        return {
+            "frames": np.stack(self.rgb).astype(np.uint8),
+            "masks": np.stack(self.masks).astype(bool),
+            "depth": np.stack(self.depth).astype(np.float16),
+            "ee": np.stack(self.ee).astype(np.float32),
+            "gripper": np.stack(self.gripper).astype(np.float32),
+            "joints": np.stack(self.joints).astype(np.float32),
+        }
 
 
 class World:
@@ -133,7 +142,7 @@ class World:
     def __init__(self, robot: str) -> None:
         cfg = ROBOT_CONFIGS[robot]
         spec, parts = build_robot_spec(cfg)
-        scene.add_scene(spec, cfg, parts)
+        scene.add_scene(spec, cfg)
         self.model = spec.compile()
         self.emb = Embodiment(self.model, cfg, parts)
         self.d0 = self.emb.prepare()
@@ -142,8 +151,15 @@ class World:
         self.nsub = round(1.0 / SIM_FPS / self.model.opt.timestep)
         self.n_objects = 0
 
-    def reset(self, yaw: float, objects: list[scene.ObjectSpec], look: scene.Look, start_base: np.ndarray,
-              closed: bool, settle: int = 40) -> tuple[mujoco.MjData, list[np.ndarray], float]:
+    def reset(
+        self,
+        yaw: float,
+        objects: list[scene.ObjectSpec],
+        look: scene.Look,
+        start_base: np.ndarray,
+        closed: bool,
+        settle: int = 40,
+    ) -> tuple[mujoco.MjData, list[np.ndarray], float]:
         """Start state: arm IK'd to ``start_base`` ((E, 3) base frame, EE pointing down), gripper
         settled open/closed, objects resting on the table. Returns data, arm q and the IK error."""
         m, emb = self.model, self.emb
@@ -154,9 +170,13 @@ class World:
         mujoco.mj_copyData(d, m, self.d0)
         self.quats = emb.start_quats()
         targets = [emb.to_world(p) for p in start_base]
-        qs = [emb.ik(d, c, qh, t, qt, iters=200, rest=qh)
-              for c, qh, qt, t in zip(emb.chains, emb.q_home, self.quats, targets, strict=True)]
-        err = float(max(np.linalg.norm(d.site_xpos[c.site] - t) for c, t in zip(emb.chains, targets, strict=True)))
+        qs = [
+            emb.ik(d, c, qh, t, qt, iters=200, rest=qh)
+            for c, qh, qt, t in zip(emb.chains, emb.q_home, self.quats, targets, strict=True)
+        ]
+        err = float(
+            max(np.linalg.norm(d.site_xpos[c.site] - t) for c, t in zip(emb.chains, targets, strict=True))
+        )
         emb.set_gripper_state(d, closed)
         scene.place_objects(m, d, emb, objects)
         mujoco.mj_forward(m, d)
@@ -167,8 +187,9 @@ class World:
         mujoco.mj_kinematics(m, d)
         return d, qs, err
 
-    def rollout(self, d: mujoco.MjData, qs: list[np.ndarray], motion: Motion, cam: scene.CameraSpec,
-                t0: int) -> tuple[list[np.ndarray], Recording]:
+    def rollout(
+        self, d: mujoco.MjData, qs: list[np.ndarray], motion: Motion, cam: scene.CameraSpec, t0: int
+    ) -> tuple[list[np.ndarray], Recording]:
         """Track ``motion`` from global control step ``t0``; record a frame after every step whose
         global index ``t`` has ``(t + 1) % FRAME_STRIDE == 0``. Mutates ``d``; returns the final q."""
         m, emb, rec = self.model, self.emb, Recording()
@@ -214,8 +235,9 @@ MIN_PUSH = 0.025  # m the pushed object must travel the instructed way
 MAX_TRACK = 0.02  # m worst EE tracking error
 
 
-def check_task(task: dict[str, Any], rec: Recording, base_R: np.ndarray, arm: int = 0,
-               obj: int = -1) -> tuple[bool, dict[str, float]]:
+def check_task(
+    task: dict[str, Any], rec: Recording, base_R: np.ndarray, arm: int = 0, obj: int = -1
+) -> tuple[bool, dict[str, float]]:
     """Is the instruction true of the future frames? Measured between the last context frame and
     the last frame: EE displacement along the direction (dominant over the other axes) for
     ``move``, opening change for ``gripper``, distance to the object for ``reach``, object

@@ -16,10 +16,10 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from ..format import DataError  # noqa: E402
+from ..format import DataError
 
 Box = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
@@ -34,9 +34,10 @@ class RobotConfig:
     """Static description of one embodiment.
 
     ``home`` is the base-frame EE position every clip's start is drawn around (None: the EE where
-    ``q0`` puts it; bimanual: y is mirrored to each arm's side). ``sign`` maps a gripper command ``a`` (-1 open .. +1 closed) to each gripper actuator:
-    ``ctrl = mid + sign * half_range * a`` (robosuite's conventions, checked by finger distance).
-    ``workspace`` is the box (base frame) the EE is kept in; ``object_region`` the base-frame xy box
+    ``q0`` puts it; bimanual: y is mirrored to each arm's side). ``sign`` maps a gripper command
+    ``a`` (-1 open .. +1 closed) to each gripper actuator: ``ctrl = mid + sign * half_range * a``
+    (robosuite's conventions, checked by finger distance). ``workspace`` is the box of EE offsets
+    from home (base frame) starts and motions stay in; ``object_region`` the base-frame xy box
     objects are placed in; ``cam_azimuth`` is relative to the robot heading (180 = from the front).
     """
 
@@ -62,28 +63,66 @@ _PI = float(np.pi)
 ROBOT_CONFIGS: dict[str, RobotConfig] = {
     c.name: c
     for c in (
-        RobotConfig("panda", arm="panda", gripper="panda_gripper", sign=(-1, 1),
-                    q0=(0, _PI / 16, 0, -_PI / 2 - _PI / 3, 0, _PI - 0.2, _PI / 4)),
-        RobotConfig("sawyer", arm="sawyer", gripper="rethink_gripper", sign=(1, -1),
-                    q0=(0, -1.18, 0, 2.18, 0, 0.57, -1.57)),
-        RobotConfig("iiwa", arm="iiwa", gripper="robotiq_gripper_140", sign=(1, -1),
-                    q0=(0, 0.65, 0, -1.89, 0, 0.6, 0)),
-        RobotConfig("ur5e", arm="ur5e", gripper="robotiq_gripper_85", sign=(1, 1),
-                    q0=(-0.47, -1.735, 2.48, -2.275, -1.59, -1.991)),
-        RobotConfig("xarm7", arm="xarm7", gripper="xarm7_gripper", sign=(1,),
-                    q0=(0, 0, 0, 1.2252, 0, 1.2252, 0)),
-        RobotConfig("kinova3", arm="kinova3", gripper="robotiq_gripper_85", sign=(1, 1),
-                    q0=(0, 0.65, 0, 1.89, 0, 0.6, -1.5708)),
+        RobotConfig(
+            "panda",
+            arm="panda",
+            gripper="panda_gripper",
+            sign=(-1, 1),
+            q0=(0, _PI / 16, 0, -_PI / 2 - _PI / 3, 0, _PI - 0.2, _PI / 4),
+        ),
+        RobotConfig(
+            "sawyer",
+            arm="sawyer",
+            gripper="rethink_gripper",
+            sign=(1, -1),
+            q0=(0, -1.18, 0, 2.18, 0, 0.57, -1.57),
+        ),
+        RobotConfig(
+            "iiwa", arm="iiwa", gripper="robotiq_gripper_140", sign=(1, -1), q0=(0, 0.65, 0, -1.89, 0, 0.6, 0)
+        ),
+        RobotConfig(
+            "ur5e",
+            arm="ur5e",
+            gripper="robotiq_gripper_85",
+            sign=(1, 1),
+            q0=(-0.47, -1.735, 2.48, -2.275, -1.59, -1.991),
+        ),
+        RobotConfig(
+            "xarm7", arm="xarm7", gripper="xarm7_gripper", sign=(1,), q0=(0, 0, 0, 1.2252, 0, 1.2252, 0)
+        ),
+        RobotConfig(
+            "kinova3",
+            arm="kinova3",
+            gripper="robotiq_gripper_85",
+            sign=(1, 1),
+            q0=(0, 0.65, 0, 1.89, 0, 0.6, -1.5708),
+        ),
         # The Jaco's "closed" hand still leaves ~14 cm between thumb and fingers: objects slip
         # through instead of being pushed, so it has no push skill.
-        RobotConfig("jaco", arm="jaco", gripper="jaco_three_finger_gripper", sign=(-1, -1, -1),
-                    q0=(3.192, 3.68, 0, 1.17, 0.05, 3.76, 3.142), skills=("move", "gripper", "reach"), fit_gripper_range=True),
+        RobotConfig(
+            "jaco",
+            arm="jaco",
+            gripper="jaco_three_finger_gripper",
+            sign=(-1, -1, -1),
+            q0=(3.192, 3.68, 0, 1.17, 0.05, 3.76, 3.142),
+            skills=("move", "gripper", "reach"),
+            fit_gripper_range=True,
+        ),
         # ALOHA's 6-DOF arms point sideways; holding full EE orientation forces big wrist swings, so
         # track position only. Base frame: x = +y world, y = -x world, origin between the arms.
-        RobotConfig("aloha", sign=(-1, 1), q0=(0, -0.96, 1.16, 0, -0.3, 0) * 2, rot_w=0.0, home=(0.05, 0.16, 0.24),
-                    workspace=ALOHA_WORKSPACE, object_region=((-0.05, 0.25), (-0.2, 0.2)),
-                    yaw_range=0.0, cam_azimuth=(-40.0, 40.0), cam_elevation=(-55.0, -35.0),
-                    frame_bodies=("vx300s_left/lower_forearm_link", "vx300s_right/lower_forearm_link")),
+        RobotConfig(
+            "aloha",
+            sign=(-1, 1),
+            q0=(0, -0.96, 1.16, 0, -0.3, 0) * 2,
+            rot_w=0.0,
+            home=(0.05, 0.16, 0.24),
+            workspace=ALOHA_WORKSPACE,
+            object_region=((-0.05, 0.25), (-0.2, 0.2)),
+            yaw_range=0.0,
+            cam_azimuth=(-40.0, 40.0),
+            cam_elevation=(-55.0, -35.0),
+            frame_bodies=("vx300s_left/lower_forearm_link", "vx300s_right/lower_forearm_link"),
+        ),
     )
 }
 ROBOTS: tuple[str, ...] = tuple(ROBOT_CONFIGS)
@@ -155,8 +194,13 @@ def _build_robosuite(cfg: RobotConfig) -> tuple[mujoco.MjSpec, RobotParts]:
     arm.option.integrator = spec.option.integrator  # else attach warns about the mismatch
     spec.worldbody.add_frame(pos=[0, 0, TABLE_TOP]).attach_body(arm.worldbody.first_body(), "robot0_", "")
     p = "robot0_gripper0_"  # prefixes nest
-    return spec, RobotParts(roots=("robot0_base",), grippers=(p + gname,), sites=(p + "grip_site",),
-                            base_body="robot0_base", base_pos=(0.0, 0.0, TABLE_TOP))
+    return spec, RobotParts(
+        roots=("robot0_base",),
+        grippers=(p + gname,),
+        sites=(p + "grip_site",),
+        base_body="robot0_base",
+        base_pos=(0.0, 0.0, TABLE_TOP),
+    )
 
 
 def _build_aloha() -> tuple[mujoco.MjSpec, RobotParts]:
@@ -171,10 +215,14 @@ def _build_aloha() -> tuple[mujoco.MjSpec, RobotParts]:
     for side in ("left", "right"):  # EE site between the finger tips
         spec.body(f"vx300s_{side}/gripper_link").add_site(name=f"{side}_ee", pos=[0.11, 0, 0])
     base_R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
-    return spec, RobotParts(roots=("vx300s_left", "vx300s_right"),
-                            grippers=("vx300s_left/gripper_link", "vx300s_right/gripper_link"),
-                            sites=("left_ee", "right_ee"), base_body=None, base_pos=(0.0, 0.5, 0.0),
-                            base_R=base_R)
+    return spec, RobotParts(
+        roots=("vx300s_left", "vx300s_right"),
+        grippers=("vx300s_left/gripper_link", "vx300s_right/gripper_link"),
+        sites=("left_ee", "right_ee"),
+        base_body=None,
+        base_pos=(0.0, 0.5, 0.0),
+        base_R=base_R,
+    )
 
 
 @dataclass
@@ -225,10 +273,12 @@ class Embodiment:
         if len(sign) != len(self.grip_act):
             raise DataError(f"{cfg.name}: {len(self.grip_act)} gripper actuators, {len(sign)} signs")
         self.g_mid, self.g_half = (lo + hi) / 2, sign * (hi - lo) / 2
-        self.grip_qadr = np.array([m.jnt_qposadr[j] for j in range(m.njnt) if self._in_gripper(m.jnt_bodyid[j])],
-                                  int)
-        self.grip_dadr = np.array([m.jnt_dofadr[j] for j in range(m.njnt) if self._in_gripper(m.jnt_bodyid[j])],
-                                  int)
+        self.grip_qadr = np.array(
+            [m.jnt_qposadr[j] for j in range(m.njnt) if self._in_gripper(m.jnt_bodyid[j])], int
+        )
+        self.grip_dadr = np.array(
+            [m.jnt_dofadr[j] for j in range(m.njnt) if self._in_gripper(m.jnt_bodyid[j])], int
+        )
         self._base_quat0 = m.body_quat[self._body(parts.base_body)].copy() if parts.base_body else None
         self.base_R = parts.base_R.copy()
         self.base_pos = np.asarray(parts.base_pos, float)
@@ -258,21 +308,38 @@ class Embodiment:
 
     def _actuated_joints(self) -> set[int]:
         m = self.model
-        return {int(m.actuator_trnid[a, 0]) for a in range(m.nu)
-                if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT}
+        return {
+            int(m.actuator_trnid[a, 0])
+            for a in range(m.nu)
+            if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+        }
 
     def _chain(self, root: int, site: str) -> Chain:
         """Actuated hinges under ``root`` not strictly below the gripper (Sawyer's head_pan is skipped)."""
         m, actuated = self.model, self._actuated_joints()
-        j = np.array([j for j in range(m.njnt) if self._under(int(m.jnt_bodyid[j]), [root])
-                      and not self._in_gripper(int(m.jnt_bodyid[j]))
-                      and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and j in actuated], int)
+        j = np.array(
+            [
+                j
+                for j in range(m.njnt)
+                if self._under(int(m.jnt_bodyid[j]), [root])
+                and not self._in_gripper(int(m.jnt_bodyid[j]))
+                and m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
+                and j in actuated
+            ],
+            int,
+        )
         sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
         if sid < 0 or len(j) == 0:
             raise DataError(f"{self.cfg.name}: no EE site {site!r} or no arm joints")
-        return Chain(site=int(sid), jids=j, qadr=m.jnt_qposadr[j].copy(), dadr=m.jnt_dofadr[j].copy(),
-                     lo=m.jnt_range[j, 0].copy(), hi=m.jnt_range[j, 1].copy(),
-                     limited=m.jnt_limited[j].astype(bool))
+        return Chain(
+            site=int(sid),
+            jids=j,
+            qadr=m.jnt_qposadr[j].copy(),
+            dadr=m.jnt_dofadr[j].copy(),
+            lo=m.jnt_range[j, 0].copy(),
+            hi=m.jnt_range[j, 1].copy(),
+            limited=m.jnt_limited[j].astype(bool),
+        )
 
     def _arm_servos(self) -> list[tuple[int, int, int]]:
         """(actuator, chain, joint index) of position servos on arm joints (ALOHA): they get
@@ -354,8 +421,18 @@ class Embodiment:
         frac = np.clip((q - self.q_closed) / np.where(np.abs(span) < 1e-9, 1.0, span), 0.0, 1.0)
         return frac.reshape(len(self.chains), -1).mean(axis=1)
 
-    def ik(self, d: mujoco.MjData, c: Chain, q: np.ndarray, target_p: np.ndarray, target_quat: np.ndarray,
-           iters: int = 3, lam: float = 0.05, rest: np.ndarray | None = None, k_null: float = 0.1) -> np.ndarray:
+    def ik(
+        self,
+        d: mujoco.MjData,
+        c: Chain,
+        q: np.ndarray,
+        target_p: np.ndarray,
+        target_quat: np.ndarray,
+        iters: int = 3,
+        lam: float = 0.05,
+        rest: np.ndarray | None = None,
+        k_null: float = 0.1,
+    ) -> np.ndarray:
         """Damped least squares on the EE site: position plus ``rot_w``-weighted orientation, and for
         redundant arms a null-space pull toward ``rest``. Leaves ``d`` at the returned q."""
         m, rw = self.model, self.cfg.rot_w
@@ -392,7 +469,9 @@ class Embodiment:
         m, d = self.model, mujoco.MjData(self.model)
         self.set_base_yaw(0.0)
         # qpos0 = 0 can violate slide limits (ALOHA fingers stay stuck there): clip first.
-        for j in np.flatnonzero(m.jnt_limited.astype(bool) & (m.jnt_type >= int(mujoco.mjtJoint.mjJNT_SLIDE))):
+        for j in np.flatnonzero(
+            m.jnt_limited.astype(bool) & (m.jnt_type >= int(mujoco.mjtJoint.mjJNT_SLIDE))
+        ):
             d.qpos[m.jnt_qposadr[j]] = np.clip(d.qpos[m.jnt_qposadr[j]], *m.jnt_range[j])
         sizes = np.cumsum([len(c.qadr) for c in self.chains])[:-1]
         qs = [q.astype(float) for q in np.split(np.asarray(self.cfg.q0, float), sizes)]
@@ -415,8 +494,10 @@ class Embodiment:
         mujoco.mj_copyData(closed, m, d)
         for _ in range(settle_closed):
             self.substep(closed, qs, self.gripper_ctrl(1.0))
-        self._grip_state = {False: (d.qpos[self.grip_qadr].copy(), d.qvel[self.grip_dadr].copy()),
-                            True: (closed.qpos[self.grip_qadr].copy(), closed.qvel[self.grip_dadr].copy())}
+        self._grip_state = {
+            False: (d.qpos[self.grip_qadr].copy(), d.qvel[self.grip_dadr].copy()),
+            True: (closed.qpos[self.grip_qadr].copy(), closed.qvel[self.grip_dadr].copy()),
+        }
         adr = m.jnt_qposadr[self.grip_act_joint]
         self.q_open, self.q_closed = d.qpos[adr].copy(), closed.qpos[adr].copy()
         self._fit_servo_range()
@@ -426,14 +507,14 @@ class Embodiment:
         """With ``cfg.fit_gripper_range``: position servos whose joint cannot reach the whole ctrl
         range (Jaco's fingers stop at 0.33 of 1.51 rad) would saturate early in a ramp, so map
         open/closed to the reached positions. (Not for Robotiq: its linkage needs the full range.)"""
-        m = self.model
-        if not self.cfg.fit_gripper_range:
+        m, q_open, q_closed = self.model, self.q_open, self.q_closed
+        if not self.cfg.fit_gripper_range or q_open is None or q_closed is None:
             return
         for k, a in enumerate(self.grip_act):
             servo = m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and m.actuator_biastype[a] != 0
-            if servo and abs(self.q_open[k] - self.q_closed[k]) > 1e-4:
-                self.g_mid[k] = (self.q_open[k] + self.q_closed[k]) / 2
-                self.g_half[k] = (self.q_closed[k] - self.q_open[k]) / 2
+            if servo and abs(q_open[k] - q_closed[k]) > 1e-4:
+                self.g_mid[k] = (q_open[k] + q_closed[k]) / 2
+                self.g_half[k] = (q_closed[k] - q_open[k]) / 2
 
     def _down_quats(self, d: mujoco.MjData) -> list[np.ndarray]:
         """Per chain: world orientation with the EE z axis pointing down, keeping the current yaw."""

@@ -24,15 +24,15 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import mujoco
+import numpy as np
+from tqdm import tqdm
 
-from .. import format as fmt  # noqa: E402
-from . import controllers as C  # noqa: E402
-from . import scene  # noqa: E402
-from .embodiments import ROBOTS, RobotConfig  # noqa: E402
-from .instructions import sample_instruction  # noqa: E402
+from .. import format as fmt
+from . import controllers as C
+from . import scene
+from .embodiments import ROBOTS, RobotConfig
+from .instructions import sample_instruction
 
 GENERATOR = "acrossvam simvrs"
 VERSION = 1
@@ -78,8 +78,9 @@ def _key(seed: int, preset: str, split: str, *rest: int) -> list[int]:
     return [int(seed), zlib.crc32(preset.encode()), fmt.SPLITS.index(split), *rest]
 
 
-def plan_split(preset: str, seed: int, split: str, holdout_robot: str | None = None,
-               clips: int | None = None) -> list[Unit]:
+def plan_split(
+    preset: str, seed: int, split: str, holdout_robot: str | None = None, clips: int | None = None
+) -> list[Unit]:
     """The split's units, in clip order. The layout repeats a cycle of one counterfactual group of
     g in {3, 4} clips followed by 2g standard clips (1/3 counterfactual); robots rotate through
     shuffled rounds; ``holdout_robot`` is left out of train and val."""
@@ -96,10 +97,20 @@ def plan_split(preset: str, seed: int, split: str, holdout_robot: str | None = N
             if index + size > cap:
                 return units
             u = len(units)
-            order = np.random.default_rng(_key(seed, preset, split, 1, u // len(robots))).permutation(len(robots))
-            units.append(Unit(split=split, index=index, size=size, protocol="counterfactual" if cf else "standard",
-                              group=f"{split}-cf-{n_groups:04d}" if cf else None,
-                              robot=robots[order[u % len(robots)]], key=tuple(_key(seed, preset, split, 2, index))))
+            order = np.random.default_rng(_key(seed, preset, split, 1, u // len(robots))).permutation(
+                len(robots)
+            )
+            units.append(
+                Unit(
+                    split=split,
+                    index=index,
+                    size=size,
+                    protocol="counterfactual" if cf else "standard",
+                    group=f"{split}-cf-{n_groups:04d}" if cf else None,
+                    robot=robots[order[u % len(robots)]],
+                    key=tuple(_key(seed, preset, split, 2, index)),
+                )
+            )
             n_groups += cf
             index += size
         cycle += 1
@@ -149,8 +160,13 @@ def _homes(world: C.World) -> np.ndarray:
     return np.stack(world.emb.home_base)
 
 
-def _offset(rng: np.random.Generator, cfg: RobotConfig, v: Sequence[float] = (0, 0, 0), dist: float = 0.0,
-            margin: float = 0.0) -> np.ndarray:
+def _offset(
+    rng: np.random.Generator,
+    cfg: RobotConfig,
+    v: Sequence[float] | np.ndarray = (0, 0, 0),
+    dist: float = 0.0,
+    margin: float = 0.0,
+) -> np.ndarray:
     """An EE start offset from home inside the workspace box (shrunk by ``margin`` per side) such
     that travelling ``dist`` along base direction ``v`` stays inside it."""
     lo = np.array([b[0] for b in cfg.workspace]) + margin
@@ -164,8 +180,13 @@ def _in_box(cfg: RobotConfig, off: np.ndarray) -> bool:
     return all(lo - 1e-9 <= x <= hi + 1e-9 for x, (lo, hi) in zip(off, cfg.workspace, strict=True))
 
 
-def _episode(rng: np.random.Generator, world: C.World, start: np.ndarray, closed: bool,
-             objects: list[scene.ObjectSpec] | None = None) -> Episode:
+def _episode(
+    rng: np.random.Generator,
+    world: C.World,
+    start: np.ndarray,
+    closed: bool,
+    objects: list[scene.ObjectSpec] | None = None,
+) -> Episode:
     cfg = world.emb.cfg
     yaw = float(rng.uniform(-cfg.yaw_range, cfg.yaw_range))
     look = scene.sample_look(rng)
@@ -207,7 +228,9 @@ def _std_gripper(rng: np.random.Generator, world: C.World) -> tuple[Episode, Bra
     def motion(d: mujoco.MjData) -> C.Motion:
         return C.actuate_gripper(world.emb.ee(d), C.STEPS, a_from, a_to)
 
-    return _episode(rng, world, start, action == "open"), Branch({"skill": "gripper", "action": action}, motion)
+    return _episode(rng, world, start, action == "open"), Branch(
+        {"skill": "gripper", "action": action}, motion
+    )
 
 
 def _reach_target(world: C.World, d: mujoco.MjData, obj: scene.ObjectSpec, i: int) -> np.ndarray:
@@ -224,7 +247,9 @@ def _std_reach(rng: np.random.Generator, world: C.World) -> tuple[Episode, Branc
     arm = _nearest_arm(world, target)
     for _ in range(50):
         start = _homes(world) + _offset(rng, cfg)
-        clear = all(np.hypot(*(start[arm][:2] - np.asarray(o.xy))) > 0.08 or start[arm][2] > 0.16 for o in ep.objects)
+        clear = all(
+            np.hypot(*(start[arm][:2] - np.asarray(o.xy))) > 0.08 or start[arm][2] > 0.16 for o in ep.objects
+        )
         if np.linalg.norm(start[arm] - target) >= MIN_REACH and clear:
             break
     else:
@@ -256,8 +281,12 @@ def _std_push(rng: np.random.Generator, world: C.World) -> tuple[Episode, Branch
     """Descend behind an object with the gripper closed, then push it PUSH_DIST along a direction."""
     cfg = world.emb.cfg
     ep = _episode(rng, world, _homes(world), True)
-    options = [(i, d) for i in range(len(ep.objects)) for d in C.PUSH_DIRECTIONS
-               if _push_path_clear(ep.objects, i, np.asarray(C.DIRECTIONS[d], float))]
+    options = [
+        (i, d)
+        for i in range(len(ep.objects))
+        for d in C.PUSH_DIRECTIONS
+        if _push_path_clear(ep.objects, i, np.asarray(C.DIRECTIONS[d], float))
+    ]
     if not options:
         raise _Retry("no clear push path")
     i, direction = options[int(rng.integers(len(options)))]
@@ -291,13 +320,22 @@ def _cf_episode(rng: np.random.Generator, world: C.World) -> tuple[Episode, list
     off = _offset(rng, cfg, margin=CF_DIST / 2)
     ep = _episode(rng, world, _homes(world) + off, bool(rng.random() < 0.3))
     grip = C.CLOSED if ep.closed else C.OPEN
-    moves = [_cf_move(world, d, grip) for d in rng.permutation(list(C.DIRECTIONS))
-             if _in_box(cfg, off + CF_DIST * np.asarray(C.DIRECTIONS[str(d)], float))]
+    moves = [
+        _cf_move(world, d, grip)
+        for d in rng.permutation(list(C.DIRECTIONS))
+        if _in_box(cfg, off + CF_DIST * np.asarray(C.DIRECTIONS[str(d)], float))
+    ]
     action = "open" if ep.closed else "close"
     a_from, a_to = (C.CLOSED, C.OPEN) if ep.closed else (C.OPEN, C.CLOSED)
-    others = [Branch({"skill": "gripper", "action": action},
-                     lambda d: C.Motion(ee=np.repeat(emb.ee(d)[None], C.FUTURE_STEPS, 0),
-                                        grip=a_from + (a_to - a_from) * np.minimum(np.arange(1, C.FUTURE_STEPS + 1) / 8, 1.0)))]
+    others = [
+        Branch(
+            {"skill": "gripper", "action": action},
+            lambda d: C.Motion(
+                ee=np.repeat(emb.ee(d)[None], C.FUTURE_STEPS, 0),
+                grip=a_from + (a_to - a_from) * np.minimum(np.arange(1, C.FUTURE_STEPS + 1) / 8, 1.0),
+            ),
+        )
+    ]
     for i, obj in enumerate(ep.objects):
         target = np.array([*obj.xy, cfg.table_z + 2 * obj.half_height + REACH_ABOVE])
         arm = _nearest_arm(world, target)
@@ -310,15 +348,20 @@ def _cf_episode(rng: np.random.Generator, world: C.World) -> tuple[Episode, list
 
 def _cf_move(world: C.World, direction: str, grip: float) -> Branch:
     v = np.asarray(C.DIRECTIONS[str(direction)], float)
-    return Branch({"skill": "move", "direction": str(direction)},
-                  lambda d: C.move(world.emb.ee(d), world.emb.base_R @ v, CF_DIST, C.FUTURE_STEPS, 2, grip),
-                  info={"distance": CF_DIST})
+    return Branch(
+        {"skill": "move", "direction": str(direction)},
+        lambda d: C.move(world.emb.ee(d), world.emb.base_R @ v, CF_DIST, C.FUTURE_STEPS, 2, grip),
+        info={"distance": CF_DIST},
+    )
 
 
 def _cf_reach(world: C.World, obj: scene.ObjectSpec, i: int, arm: int) -> Branch:
-    return Branch({"skill": "reach", "object": obj.name},
-                  lambda d: C.reach(world.emb.ee(d), arm, _reach_target(world, d, obj, i), C.FUTURE_STEPS, eased=True),
-                  arm=arm, obj=i)
+    return Branch(
+        {"skill": "reach", "object": obj.name},
+        lambda d: C.reach(world.emb.ee(d), arm, _reach_target(world, d, obj, i), C.FUTURE_STEPS, eased=True),
+        arm=arm,
+        obj=i,
+    )
 
 
 # -- simulating one unit ------------------------------------------------------------------------
@@ -326,14 +369,19 @@ _STANDARD = {"move": _std_move, "gripper": _std_gripper, "reach": _std_reach, "p
 Result = tuple[Branch, C.Recording, dict[str, float]]
 
 
-def _camera(rng: np.random.Generator, world: C.World, d: mujoco.MjData, motions: list[C.Motion],
-            n_objects: int) -> scene.CameraSpec:
-    """A random view that frames the robot now, every EE target of ``motions`` (with the wrist
-    above it) and the objects."""
+def _camera(
+    rng: np.random.Generator, world: C.World, d: mujoco.MjData, motions: list[C.Motion], n_objects: int
+) -> scene.CameraSpec:
+    """A random view that frames the robot now, the hand around every EE target of ``motions``
+    and the objects."""
     pts = [scene.robot_points(world.model, d, world.emb)]
+    # The hand and wrist extend up to ~0.1 m around the EE site, more upward (toward the wrist).
+    envelope = np.array(
+        [[0, 0, 0.15], [0.08, 0, 0], [-0.08, 0, 0], [0, 0.08, 0], [0, -0.08, 0], [0, 0, -0.03]]
+    )
     for m in motions:
         ee = m.ee.reshape(-1, 3)
-        pts += [ee, ee + np.array([0.0, 0.0, 0.1])]
+        pts += [ee + off for off in envelope]
     objs = scene.object_positions(world.model, d, n_objects)
     pts += [objs + np.array([0.0, 0.0, dz]) for dz in (-0.04, 0.04)]
     return scene.sample_camera(rng, world.model, world.emb, np.concatenate(pts))
@@ -367,8 +415,9 @@ def _run_standard(rng: np.random.Generator, world: C.World) -> tuple[Episode, sc
     return ep, cam, [(branch, rec, metrics)]
 
 
-def _run_counterfactual(rng: np.random.Generator, world: C.World,
-                        size: int) -> tuple[Episode, scene.CameraSpec, list[Result]]:
+def _run_counterfactual(
+    rng: np.random.Generator, world: C.World, size: int
+) -> tuple[Episode, scene.CameraSpec, list[Result]]:
     """Simulate and render the held-still context once, snapshot it, then branch: candidates are
     tried in order until ``size`` of them verifiably did what they say."""
     ep, candidates = _cf_episode(rng, world)
@@ -419,41 +468,82 @@ def simulate_unit(world: C.World, unit: Unit, seed: int, preset: str) -> list[tu
             why = str(e)
             continue
         return [_clip(unit, k, seed, preset, attempt, world, ep, cam, res) for k, res in enumerate(results)]
-    raise fmt.DataError(f"simvrs {unit.robot}: no valid clip for {clip_id(unit.split, unit.index)} "
-                        f"after {MAX_ATTEMPTS} attempts (last: {why})")
+    raise fmt.DataError(
+        f"simvrs {unit.robot}: no valid clip for {clip_id(unit.split, unit.index)} "
+        f"after {MAX_ATTEMPTS} attempts (last: {why})"
+    )
 
 
-def _clip(unit: Unit, k: int, seed: int, preset: str, attempt: int, world: C.World, ep: Episode,
-          cam: scene.CameraSpec, res: Result) -> tuple[fmt.ClipRecord, dict]:
+def _clip(
+    unit: Unit,
+    k: int,
+    seed: int,
+    preset: str,
+    attempt: int,
+    world: C.World,
+    ep: Episode,
+    cam: scene.CameraSpec,
+    res: Result,
+) -> tuple[fmt.ClipRecord, dict]:
     branch, rec, metrics = res
     emb = world.emb
-    instruction = sample_instruction(np.random.default_rng([*unit.key, 2, k]), branch.task,
-                                     bimanual=len(emb.chains) > 1)
+    instruction = sample_instruction(
+        np.random.default_rng([*unit.key, 2, k]), branch.task, bimanual=len(emb.chains) > 1
+    )
     prov = {
-        "generator": GENERATOR, "version": VERSION, "seed": int(seed), "preset": preset, "split": unit.split,
-        "index": unit.index + k, "attempt": attempt, "camera": cam.to_json(),
-        "base_rotation": _r(emb.base_R, 6), "base_position": _r(emb.base_pos, 6),
-        "image_size": fmt.IMAGE_SIZE, "control_hz": fmt.SIM_FPS, "mask_parts": list(fmt.PART_NAMES),
-        "objects": [o.to_json() for o in ep.objects], "look": ep.look.to_json(),
-        "ee_start_base": _r(ep.start, 4), "gripper_start": "closed" if ep.closed else "open",
-        "arm": branch.arm, "motion": _r(branch.info), "checks": _r(metrics),
+        "generator": GENERATOR,
+        "version": VERSION,
+        "seed": int(seed),
+        "preset": preset,
+        "split": unit.split,
+        "index": unit.index + k,
+        "attempt": attempt,
+        "camera": cam.to_json(),
+        "base_rotation": _r(emb.base_R, 6),
+        "base_position": _r(emb.base_pos, 6),
+        "image_size": fmt.IMAGE_SIZE,
+        "control_hz": fmt.SIM_FPS,
+        "mask_parts": list(fmt.PART_NAMES),
+        "objects": [o.to_json() for o in ep.objects],
+        "look": ep.look.to_json(),
+        "ee_start_base": _r(ep.start, 4),
+        "gripper_start": "closed" if ep.closed else "open",
+        "arm": branch.arm,
+        "motion": _r(branch.info),
+        "checks": _r(metrics),
     }
     if unit.protocol == "counterfactual":
         prov.update(branch=k, context="hold")
     record = fmt.ClipRecord(
-        clip_id=clip_id(unit.split, unit.index + k), split=unit.split, robot=unit.robot, instruction=instruction,
-        protocol=unit.protocol, group=unit.group, fps=fmt.SIM_FPS, frame_stride=fmt.FRAME_STRIDE,
-        source="simvrs", provenance=prov, has_masks=True, has_depth=True, has_states=True,
-        task=dict(branch.task))
+        clip_id=clip_id(unit.split, unit.index + k),
+        split=unit.split,
+        robot=unit.robot,
+        instruction=instruction,
+        protocol=unit.protocol,
+        group=unit.group,
+        fps=fmt.SIM_FPS,
+        frame_stride=fmt.FRAME_STRIDE,
+        source="simvrs",
+        provenance=prov,
+        has_masks=True,
+        has_depth=True,
+        has_states=True,
+        has_joints=True,
+        task=dict(branch.task),
+    )
     return record, rec.arrays()
 
 
 # -- the job ------------------------------------------------------------------------------------
-_WORLDS: dict[str, C.World] = {}  # per process: one compiled scene per robot, built on first use
+_WORLDS: dict[str, C.World] = {}  # per process: the compiled scene of the robot in use
 
 
 def _world(robot: str) -> C.World:
+    """The robot's world, built on first use. Only one is kept (a world holds ~100-300 MB of meshes
+    and GL buffers); jobs are sorted by robot, so each worker builds each robot about once."""
     if robot not in _WORLDS:
+        for other in list(_WORLDS):
+            _WORLDS.pop(other).close()
         _WORLDS[robot] = C.World(robot)
     return _WORLDS[robot]
 
@@ -516,8 +606,9 @@ def _check_target(out: Path, preset: str, seed: int, holdout: str | None) -> Non
         raise fmt.DataError(f"{meta}: unreadable ({e})") from e
     have = (info.get("preset"), info.get("seed"), info.get("holdout_robot"))
     if have != (preset, seed, holdout):
-        raise fmt.DataError(f"{out} holds preset/seed/holdout {have}, not {(preset, seed, holdout)}; "
-                            "use another folder")
+        raise fmt.DataError(
+            f"{out} holds preset/seed/holdout {have}, not {(preset, seed, holdout)}; use another folder"
+        )
 
 
 def _execute(jobs: list[tuple[str, Unit, int, str]], workers: int, progress: bool) -> list[UnitResult]:
@@ -540,9 +631,16 @@ def _execute(jobs: list[tuple[str, Unit, int, str]], workers: int, progress: boo
     return results
 
 
-def generate(out: Path | str, preset: str = "small", seed: int = 0, workers: int = 1,
-             splits: Sequence[str] | None = None, clips: int | None = None, holdout_robot: str | None = None,
-             progress: bool = True) -> GenerateReport:
+def generate(
+    out: Path | str,
+    preset: str = "small",
+    seed: int = 0,
+    workers: int = 1,
+    splits: Sequence[str] | None = None,
+    clips: int | None = None,
+    holdout_robot: str | None = None,
+    progress: bool = True,
+) -> GenerateReport:
     """Generate (or resume) a SimVRS dataset in ``out`` and rebuild its manifest.
 
     ``splits`` picks a subset of train/val/test; ``clips`` caps EACH split at that many clips (the
@@ -565,17 +663,33 @@ def generate(out: Path | str, preset: str = "small", seed: int = 0, workers: int
     out.mkdir(parents=True, exist_ok=True)
     units = [u for s in splits for u in plan_split(preset, seed, s, holdout_robot, clips)]
     t0 = time.perf_counter()
-    results = _execute([(str(out), u, seed, preset) for u in units], workers, progress)
+    jobs = sorted(units, key=lambda u: (u.robot, fmt.SPLITS.index(u.split), u.index))
+    results = _execute([(str(out), u, seed, preset) for u in jobs], workers, progress)
     seconds = time.perf_counter() - t0
-    info = {"name": f"simvrs-{preset}", "preset": preset, "seed": seed, "created_by": "acrossvam data generate",
-            "robots": list(p.robots), "holdout_robot": holdout_robot, "generator": GENERATOR,
-            "generator_version": VERSION}
+    info = {
+        "name": f"simvrs-{preset}",
+        "preset": preset,
+        "seed": seed,
+        "created_by": "acrossvam data generate",
+        "robots": list(p.robots),
+        "holdout_robot": holdout_robot,
+        "generator": GENERATOR,
+        "generator_version": VERSION,
+    }
     n_manifest = fmt.write_manifest(out, info)
     return _report(out, preset, seed, workers, units, results, seconds, n_manifest)
 
 
-def _report(out: Path, preset: str, seed: int, workers: int, units: list[Unit], results: list[UnitResult],
-            seconds: float, n_manifest: int) -> GenerateReport:
+def _report(
+    out: Path,
+    preset: str,
+    seed: int,
+    workers: int,
+    units: list[Unit],
+    results: list[UnitResult],
+    seconds: float,
+    n_manifest: int,
+) -> GenerateReport:
     per_split: dict[str, int] = {}
     per_robot: dict[str, int] = {}
     for u in units:
@@ -587,10 +701,20 @@ def _report(out: Path, preset: str, seed: int, workers: int, units: list[Unit], 
             secs.setdefault(r.robot, []).append(r.seconds / r.written)
     written = sum(r.written for r in results)
     return GenerateReport(
-        out=out, preset=preset, seed=seed, workers=workers, planned=sum(per_split.values()), written=written,
-        skipped=sum(r.skipped for r in results), seconds=seconds, clips_per_s=written / max(seconds, 1e-9),
-        per_split=per_split, per_robot=dict(sorted(per_robot.items())),
-        robot_seconds={k: float(np.mean(v)) for k, v in sorted(secs.items())}, manifest_clips=n_manifest)
+        out=out,
+        preset=preset,
+        seed=seed,
+        workers=workers,
+        planned=sum(per_split.values()),
+        written=written,
+        skipped=sum(r.skipped for r in results),
+        seconds=seconds,
+        clips_per_s=written / max(seconds, 1e-9),
+        per_split=per_split,
+        per_robot=dict(sorted(per_robot.items())),
+        robot_seconds={k: float(np.mean(v)) for k, v in sorted(secs.items())},
+        manifest_clips=n_manifest,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -604,11 +728,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--clips", type=int, default=None, help="cap per split")
     ap.add_argument("--holdout-robot", default=None)
     args = ap.parse_args(argv)
-    rep = generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,
-                   splits=args.splits.split(",") if args.splits else None, clips=args.clips,
-                   holdout_robot=args.holdout_robot)
-    tqdm.write(f"{rep.written} written, {rep.skipped} skipped, {rep.manifest_clips} in manifest, "
-               f"{rep.seconds:.1f} s ({rep.clips_per_s:.2f} clips/s)")
+    rep = generate(
+        args.out,
+        preset=args.preset,
+        seed=args.seed,
+        workers=args.workers,
+        splits=args.splits.split(",") if args.splits else None,
+        clips=args.clips,
+        holdout_robot=args.holdout_robot,
+    )
+    tqdm.write(
+        f"{rep.written} written, {rep.skipped} skipped, {rep.manifest_clips} in manifest, "
+        f"{rep.seconds:.1f} s ({rep.clips_per_s:.2f} clips/s)"
+    )
     return 0
 
 

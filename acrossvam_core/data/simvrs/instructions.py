@@ -67,7 +67,10 @@ def paraphrases(task: dict[str, Any], bimanual: bool = False) -> list[str]:
         extra = VERTICAL_TEMPLATES.get(task["direction"], ())
         out = [t.format(ee=ee, adv=adv, phrase=phrase) for t in (*MOVE_TEMPLATES, *extra)]
         if bimanual:
-            out = [s.replace("the arm", "both arms").replace("the end effector", "the end effectors") for s in out]
+            out = [
+                s.replace("the arm", "both arms").replace("the end effector", "the end effectors")
+                for s in out
+            ]
         return out
     if skill == "gripper":
         if task.get("action") not in GRIPPER_TEMPLATES:

@@ -14,29 +14,44 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from ..format import IMAGE_SIZE, DataError  # noqa: E402
-from .embodiments import TABLE_TOP, Embodiment, RobotConfig, RobotParts  # noqa: E402
+from ..format import IMAGE_SIZE, DataError
+from .embodiments import TABLE_TOP, Embodiment, RobotConfig
 
 G = mujoco.mjtGeom
 MAX_OBJECTS = 4
-SIZE_RANGE = (0.022, 0.034)  # object half-size / radius, m
-MIN_GAP = 0.11  # min centre distance between objects, m
+SIZE_RANGE = (0.025, 0.04)  # object half-size / radius, m
+MIN_GAP = 0.12  # min centre distance between objects, m
 HIDDEN_GROUP = 5  # geom group that is never drawn
 PARK = np.array([0.0, 0.0, -20.0])  # where unused object slots wait (gravity-compensated)
 COLOURS: dict[str, tuple[float, float, float]] = {
-    "red": (0.85, 0.1, 0.1), "green": (0.12, 0.65, 0.2), "blue": (0.12, 0.3, 0.9),
-    "yellow": (0.95, 0.82, 0.1), "purple": (0.55, 0.2, 0.8), "orange": (1.0, 0.5, 0.05),
+    "red": (0.85, 0.1, 0.1),
+    "green": (0.12, 0.65, 0.2),
+    "blue": (0.12, 0.3, 0.9),
+    "yellow": (0.95, 0.82, 0.1),
+    "purple": (0.55, 0.2, 0.8),
+    "orange": (1.0, 0.5, 0.05),
     "cyan": (0.1, 0.78, 0.82),
 }
 SHAPES: dict[str, int] = {"cube": G.mjGEOM_BOX, "sphere": G.mjGEOM_SPHERE, "cylinder": G.mjGEOM_CYLINDER}
-TABLE_TONES = ((0.55, 0.4, 0.28), (0.62, 0.5, 0.36), (0.45, 0.33, 0.24), (0.6, 0.6, 0.58), (0.42, 0.44, 0.47),
-               (0.7, 0.66, 0.58))
+TABLE_TONES = (
+    (0.55, 0.4, 0.28),
+    (0.62, 0.5, 0.36),
+    (0.45, 0.33, 0.24),
+    (0.6, 0.6, 0.58),
+    (0.42, 0.44, 0.47),
+    (0.7, 0.66, 0.58),
+)
 
 
-def add_scene(spec: mujoco.MjSpec, cfg: RobotConfig, parts: RobotParts) -> None:
+def _park(i: int) -> np.ndarray:
+    """Parking spot of object slot ``i`` (vector sum, not list concatenation)."""
+    return PARK + np.array([float(i), 0.0, 0.0])
+
+
+def add_scene(spec: mujoco.MjSpec, cfg: RobotConfig) -> None:
     """Add fast-render settings, sky, floor, table (robosuite arms), two lights and object slots."""
     spec.option.timestep = 0.002
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -47,31 +62,71 @@ def add_scene(spec: mujoco.MjSpec, cfg: RobotConfig, parts: RobotParts) -> None:
     # clip planes are relative to it (near = znear * extent).
     spec.stat.extent, spec.stat.center = 2.0, [0.3, 0.0, 0.5]
     spec.visual.map.znear, spec.visual.map.zfar = 0.01, 10.0
-    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
-                     builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, width=64, height=64,
-                     rgb1=[0.62, 0.68, 0.75], rgb2=[0.25, 0.27, 0.3])
-    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
-                     rgb1=[0.5, 0.5, 0.5], rgb2=[0.4, 0.4, 0.4])
+    _add_sky_and_floor(spec, floor_z=-0.75 if cfg.arm is None else 0.0)
+    L = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+    spec.worldbody.add_light(name="key", type=L, pos=[0, 0, 3], dir=[0.3, 0.3, -1], castshadow=False)
+    spec.worldbody.add_light(name="fill", type=L, pos=[0, 0, 3], dir=[-0.3, -0.2, -1], castshadow=False)
+    if cfg.arm is not None:
+        _add_table(spec.worldbody)
+    _add_object_slots(spec.worldbody)
+
+
+def _add_sky_and_floor(spec: mujoco.MjSpec, floor_z: float) -> None:
+    """Gradient skybox (no black void above the horizon) and a checker floor whose tint varies."""
+    T, B = mujoco.mjtTexture, mujoco.mjtBuiltin
+    spec.add_texture(
+        name="sky",
+        type=T.mjTEXTURE_SKYBOX,
+        builtin=B.mjBUILTIN_GRADIENT,
+        width=64,
+        height=64,
+        rgb1=[0.62, 0.68, 0.75],
+        rgb2=[0.25, 0.27, 0.3],
+    )
+    spec.add_texture(
+        name="grid",
+        type=T.mjTEXTURE_2D,
+        builtin=B.mjBUILTIN_CHECKER,
+        width=256,
+        height=256,
+        rgb1=[0.5, 0.5, 0.5],
+        rgb2=[0.4, 0.4, 0.4],
+    )
     mat = spec.add_material(name="floor", texrepeat=[8, 8])
     mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
-    wb = spec.worldbody
-    floor_z = -0.75 if cfg.arm is None else 0.0
-    wb.add_geom(name="floor", type=G.mjGEOM_PLANE, size=[5, 5, 0.05], pos=[0, 0, floor_z], material="floor")
-    L = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
-    wb.add_light(name="key", type=L, pos=[0, 0, 3], dir=[0.3, 0.3, -1], castshadow=False)
-    wb.add_light(name="fill", type=L, pos=[0, 0, 3], dir=[-0.3, -0.2, -1], castshadow=False)
-    if cfg.arm is not None:
-        _add_table(wb)
+    spec.worldbody.add_geom(
+        name="floor", type=G.mjGEOM_PLANE, size=[5, 5, 0.05], pos=[0, 0, floor_z], material="floor"
+    )
+
+
+def _add_object_slots(wb: mujoco.MjsBody) -> None:
+    """MAX_OBJECTS free bodies with one geom each, compiled at the largest size so bounding volumes
+    stay conservative. They start parked: gravity-compensated, hidden, collision-free
+    (:func:`apply_scene` activates the ones a clip uses)."""
+    s = SIZE_RANGE[1]
     for i in range(MAX_OBJECTS):
-        s = SIZE_RANGE[1]  # compiled at the largest size so bounding volumes stay conservative
         # Explicit inertia; ipos MUST be given (left unset it silently becomes `pos`).
-        # Slots start parked: gravity-compensated, hidden, collision-free (apply_scene activates them).
-        b = wb.add_body(name=f"obj{i}", pos=PARK + [i, 0, 0], mass=0.05, inertia=[0.05 * s * s / 2] * 3,
-                        ipos=[0, 0, 0], explicitinertial=True, gravcomp=1.0)
+        b = wb.add_body(
+            name=f"obj{i}",
+            pos=_park(i),
+            mass=0.05,
+            inertia=[0.05 * s * s / 2] * 3,
+            ipos=[0, 0, 0],
+            explicitinertial=True,
+            gravcomp=1.0,
+        )
         b.add_freejoint(name=f"obj{i}_free")
-        b.add_geom(name=f"obj{i}_geom", type=G.mjGEOM_BOX, size=[s, s, s], rgba=[1, 1, 1, 1],
-                   friction=[0.6, 0.005, 0.0001], condim=4, group=HIDDEN_GROUP, contype=0, conaffinity=0)
+        b.add_geom(
+            name=f"obj{i}_geom",
+            type=G.mjGEOM_BOX,
+            size=[s, s, s],
+            rgba=[1, 1, 1, 1],
+            friction=[0.6, 0.005, 0.0001],
+            condim=4,
+            group=HIDDEN_GROUP,
+            contype=0,
+            conaffinity=0,
+        )
 
 
 def _add_table(wb: mujoco.MjsBody) -> None:
@@ -80,8 +135,13 @@ def _add_table(wb: mujoco.MjsBody) -> None:
     tb = wb.add_body(name="table", pos=[cx, 0, 0])
     tb.add_geom(name="table_top", type=G.mjGEOM_BOX, size=[hx, hy, 0.025], pos=[0, 0, TABLE_TOP - 0.025])
     for sx, sy in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
-        tb.add_geom(name=f"table_leg{sx}{sy}", type=G.mjGEOM_BOX, size=[0.025, 0.025, TABLE_TOP / 2 - 0.025],
-                    pos=[sx * (hx - 0.05), sy * (hy - 0.05), TABLE_TOP / 2 - 0.025], rgba=[0.3, 0.22, 0.15, 1])
+        tb.add_geom(
+            name=f"table_leg{sx}{sy}",
+            type=G.mjGEOM_BOX,
+            size=[0.025, 0.025, TABLE_TOP / 2 - 0.025],
+            pos=[sx * (hx - 0.05), sy * (hy - 0.05), TABLE_TOP / 2 - 0.025],
+            rgba=[0.3, 0.22, 0.15, 1],
+        )
 
 
 @dataclass(frozen=True)
@@ -104,9 +164,15 @@ class ObjectSpec:
         return self.size
 
     def to_json(self) -> dict[str, Any]:
-        return {"name": self.name, "colour": self.colour, "shape": self.shape, "size": round(self.size, 4),
-                "xy_base": [round(v, 4) for v in self.xy], "yaw": round(self.yaw, 4),
-                "rgb": [round(v, 3) for v in self.rgb]}
+        return {
+            "name": self.name,
+            "colour": self.colour,
+            "shape": self.shape,
+            "size": round(self.size, 4),
+            "xy_base": [round(v, 4) for v in self.xy],
+            "yaw": round(self.yaw, 4),
+            "rgb": [round(v, 3) for v in self.rgb],
+        }
 
 
 @dataclass(frozen=True)
@@ -122,12 +188,15 @@ class Look:
     head_diffuse: float
 
     def to_json(self) -> dict[str, Any]:
-        return {k: (round(v, 4) if isinstance(v, float) else [round(x, 4) for x in v])
-                for k, v in asdict(self).items()}
+        return {
+            k: (round(v, 4) if isinstance(v, float) else [round(x, 4) for x in v])
+            for k, v in asdict(self).items()
+        }
 
 
-def sample_objects(rng: np.random.Generator, cfg: RobotConfig, avoid: list[np.ndarray],
-                   avoid_r: float = 0.08) -> list[ObjectSpec]:
+def sample_objects(
+    rng: np.random.Generator, cfg: RobotConfig, avoid: list[np.ndarray], avoid_r: float = 0.08
+) -> list[ObjectSpec]:
     """2-4 objects with distinct colours, placed in the base-frame object region without overlaps
     and away from the base-frame xy points in ``avoid`` (e.g. below a low start EE)."""
     n = int(rng.integers(2, MAX_OBJECTS + 1))
@@ -138,15 +207,27 @@ def sample_objects(rng: np.random.Generator, cfg: RobotConfig, avoid: list[np.nd
         for _ in range(200):
             xy = rng.uniform((x0, y0), (x1, y1))
             if all(np.hypot(*(xy - o.xy)) >= MIN_GAP for o in out) and all(
-                    np.hypot(*(xy - a[:2])) >= avoid_r for a in avoid):
+                np.hypot(*(xy - a[:2])) >= avoid_r for a in avoid
+            ):
                 break
         else:
             raise DataError("could not place the objects without overlaps")
         rgb = np.clip(np.asarray(COLOURS[colour]) + rng.uniform(-0.05, 0.05, 3), 0, 1)
-        out.append(ObjectSpec(colour=colour, shape=str(rng.choice(list(SHAPES))),
-                              size=float(rng.uniform(*SIZE_RANGE)), xy=(float(xy[0]), float(xy[1])),
-                              yaw=float(rng.uniform(-np.pi, np.pi)), rgb=tuple(float(v) for v in rgb)))
+        out.append(
+            ObjectSpec(
+                colour=colour,
+                shape=str(rng.choice(list(SHAPES))),
+                size=float(rng.uniform(*SIZE_RANGE)),
+                xy=(float(xy[0]), float(xy[1])),
+                yaw=float(rng.uniform(-np.pi, np.pi)),
+                rgb=_rgb(rgb),
+            )
+        )
     return out
+
+
+def _rgb(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 def sample_look(rng: np.random.Generator) -> Look:
@@ -155,10 +236,15 @@ def sample_look(rng: np.random.Generator) -> Look:
     grey = float(rng.uniform(0.75, 1.1))
     az, el = rng.uniform(-np.pi, np.pi), rng.uniform(np.radians(35), np.radians(75))
     key = (float(np.cos(az) * np.cos(el)), float(np.sin(az) * np.cos(el)), float(-np.sin(el)))
-    return Look(table_rgb=tuple(float(v) for v in np.clip(tone, 0, 1)),
-                floor_rgb=tuple(float(v) for v in np.clip(grey * rng.uniform(0.92, 1.05, 3), 0, 1)),
-                key_dir=key, key_diffuse=float(rng.uniform(0.45, 0.75)), fill_diffuse=float(rng.uniform(0.1, 0.3)),
-                ambient=float(rng.uniform(0.25, 0.4)), head_diffuse=float(rng.uniform(0.25, 0.45)))
+    return Look(
+        table_rgb=_rgb(np.clip(tone, 0, 1)),
+        floor_rgb=_rgb(np.clip(grey * rng.uniform(0.92, 1.05, 3), 0, 1)),
+        key_dir=key,
+        key_diffuse=float(rng.uniform(0.45, 0.75)),
+        fill_diffuse=float(rng.uniform(0.1, 0.3)),
+        ambient=float(rng.uniform(0.25, 0.4)),
+        head_diffuse=float(rng.uniform(0.25, 0.45)),
+    )
 
 
 def _id(m: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
@@ -209,9 +295,9 @@ def place_objects(m: mujoco.MjModel, d: mujoco.MjData, emb: Embodiment, objects:
             pos = emb.to_world(np.array([o.xy[0], o.xy[1], emb.cfg.table_z + o.half_height + 1e-4]))
             yaw = o.yaw
         else:
-            pos, yaw = PARK + [i, 0, 0], 0.0
-        d.qpos[qa:qa + 7] = [*pos, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-        d.qvel[da:da + 6] = 0.0
+            pos, yaw = _park(i), 0.0
+        d.qpos[qa : qa + 7] = [*pos, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        d.qvel[da : da + 6] = 0.0
 
 
 def object_positions(m: mujoco.MjModel, d: mujoco.MjData, n: int) -> np.ndarray:
@@ -230,9 +316,13 @@ class CameraSpec:
     fovy: float
 
     def to_json(self) -> dict[str, Any]:
-        return {"azimuth": round(self.azimuth, 3), "elevation": round(self.elevation, 3),
-                "distance": round(self.distance, 4), "lookat": [round(v, 4) for v in self.lookat],
-                "fovy": round(self.fovy, 3)}
+        return {
+            "azimuth": round(self.azimuth, 3),
+            "elevation": round(self.elevation, 3),
+            "distance": round(self.distance, 4),
+            "lookat": [round(v, 4) for v in self.lookat],
+            "fovy": round(self.fovy, 3),
+        }
 
     def mjv(self) -> mujoco.MjvCamera:
         cam = mujoco.MjvCamera()
@@ -254,8 +344,9 @@ def robot_points(m: mujoco.MjModel, d: mujoco.MjData, emb: Embodiment) -> np.nda
     return np.concatenate(pts)
 
 
-def fit_camera(points: np.ndarray, azimuth: float, elevation: float, fovy: float,
-               margin: float = 0.9) -> tuple[np.ndarray, float]:
+def fit_camera(
+    points: np.ndarray, azimuth: float, elevation: float, fovy: float, margin: float = 0.86
+) -> tuple[np.ndarray, float]:
     """Look at the centre of ``points``' box and back off until every point is inside ``margin``
     of the half field of view (square image)."""
     look = (points.min(0) + points.max(0)) / 2
@@ -266,13 +357,18 @@ def fit_camera(points: np.ndarray, azimuth: float, elevation: float, fovy: float
     rel = points - look
     for dist in np.arange(0.5, 6.0, 0.02):
         z = rel @ f + dist
-        if (z > 0.05).all() and (np.abs(rel @ r) <= margin * t * z).all() and (
-                np.abs(rel @ u) <= margin * t * z).all():
+        if (
+            (z > 0.05).all()
+            and (np.abs(rel @ r) <= margin * t * z).all()
+            and (np.abs(rel @ u) <= margin * t * z).all()
+        ):
             return look, float(dist)
     raise DataError("camera could not frame the scene")
 
 
-def sample_camera(rng: np.random.Generator, m: mujoco.MjModel, emb: Embodiment, points: np.ndarray) -> CameraSpec:
+def sample_camera(
+    rng: np.random.Generator, m: mujoco.MjModel, emb: Embodiment, points: np.ndarray
+) -> CameraSpec:
     """A third-person view: azimuth (relative to the robot heading) and elevation from the robot's
     ranges, fov 40-50 deg, distance fitted to ``points`` then pushed back 0-15 %, small look jitter."""
     heading = float(np.degrees(np.arctan2(emb.base_R[1, 0], emb.base_R[0, 0])))
@@ -282,8 +378,13 @@ def sample_camera(rng: np.random.Generator, m: mujoco.MjModel, emb: Embodiment, 
     look, dist = fit_camera(points, az, el, fovy)
     look = look + rng.uniform(-0.02, 0.02, 3)
     m.vis.global_.fovy = fovy
-    return CameraSpec(azimuth=az, elevation=el, distance=dist * float(rng.uniform(1.0, 1.15)),
-                      lookat=(float(look[0]), float(look[1]), float(look[2])), fovy=fovy)
+    return CameraSpec(
+        azimuth=az,
+        elevation=el,
+        distance=dist * float(rng.uniform(1.0, 1.15)),
+        lookat=(float(look[0]), float(look[1]), float(look[2])),
+        fovy=fovy,
+    )
 
 
 _GL: Any = None  # one offscreen OpenGL context per process, shared by every model's renderer

@@ -1,0 +1,56 @@
+"""``acrossvam panel``: serve the interactive viser panel over a dataset and a checkpoint until Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    panel = sub.add_parser("panel", help="serve the interactive panel (edit instructions, watch rollouts)")
+    panel.add_argument("--data", type=Path, required=True, help="VRS dataset folder")
+    panel.add_argument(
+        "--checkpoint", type=Path, required=True, help="checkpoint folder (config.json + weights)"
+    )
+    panel.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    panel.add_argument("--port", type=int, default=8080)
+    panel.add_argument("--split", default="test", help="initial split filter ('all' for every clip)")
+    panel.add_argument("--record-dir", type=Path, default=Path("runs/panel"), help="where Record writes MCAP")
+    panel.set_defaults(func=_panel)
+
+
+def _panel(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.dataset import open_dataset
+    from acrossvam_core.data.format import SPLITS
+    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.model.checkpoint import CheckpointError
+    from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_viz.cli import UsageError
+    from acrossvam_viz.panel import PanelApp
+
+    if args.split not in (*SPLITS, "all"):
+        raise UsageError(f"--split must be one of {', '.join(SPLITS)} or all, got {args.split!r}")
+    if not 0 < args.port < 65536:
+        raise UsageError(f"--port must be in 1..65535, got {args.port}")
+    dataset = open_dataset(args.data)
+    if len(dataset) == 0:
+        raise UsageError(f"{args.data}: the dataset has no clips")
+    try:
+        loaded = load_checkpoint(args.checkpoint)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from None
+    print(f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]})")
+    try:
+        app = PanelApp(
+            InferenceSession(loaded.model),
+            dataset,
+            split=None if args.split == "all" else args.split,
+            host=args.host,
+            port=args.port,
+            record_dir=args.record_dir,
+        )
+    except OSError as err:
+        raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None
+    print(f"panel: open {app.url} (Ctrl-C to stop)", flush=True)
+    app.serve_forever()
+    return 0

@@ -1,0 +1,83 @@
+"""Entity paths, MCAP topics and timeline names, in one place.
+
+A Rerun entity path and the MCAP topic carrying the same data share one string (``/context/image`` is
+both), so a user who knows one layout knows the other, and replay maps topics to entities 1:1.
+"""
+
+from __future__ import annotations
+
+from acrossvam_core.data.format import PART_NAMES
+
+APPLICATION_ID = "acrossvam"
+
+# Timelines. Each clip is its own recording (see sinks/rerun_sink.py), so these restart at 0 per clip.
+FRAME = "frame"  # sequence 0..T-1: context frames then the future steps
+TIME = "time"  # duration in seconds, frame index / the clip's fps
+EVENT = "event"  # sequence, panel edits and other events in the events recording
+
+# Particle classes: class id k + 1 for part k (0 is left for background), in PART_NAMES order.
+PART_CLASS_IDS = tuple(range(1, len(PART_NAMES) + 1))
+PART_COLORS = ((230, 159, 0), (86, 180, 233), (0, 158, 115))  # Okabe-Ito: robot, arm, gripper
+
+# Images and overlays shared by both sinks.
+CONTEXT = "/context/image"
+GROUND_TRUTH = "/ground_truth"
+GT_IMAGE = "/ground_truth/image"
+PERSISTENCE = "/persistence"
+PERSISTENCE_IMAGE = "/persistence/image"
+PERSISTENCE_ERROR = "/persistence/error"
+PREDICTION = "/prediction"
+
+# Per-rollout leaves under /prediction/<label>/...
+DELIVERED = "image"  # delivered prediction (the model's output)
+RAW = "raw"  # raw generation g_t
+FIXED_ALPHA = "fixed_alpha"  # fixed particle-alpha delivery
+PROPOSAL = "proposal"  # renderer proposal r_t
+ALPHA = "alpha"  # renderer alpha α_t, float32
+MASK = "mask"  # learned blend mask m_t, float32
+ERROR = "error"  # per-pixel |delivered − ground truth| (Rerun only: derived, so not archived)
+BOXES = "boxes"
+POINTS = "points"
+TRAJECTORIES = "trajectories"
+PARTICLES = "particles"  # MCAP foxglove.ImageAnnotations
+GEOMETRY = "geometry"  # MCAP JSON: exact (K, 6) geometry per frame
+
+RGB_LEAVES = (DELIVERED, RAW, FIXED_ALPHA, PROPOSAL)
+FLOAT_LEAVES = (ALPHA, MASK)
+
+# Metrics: Rerun /metrics/<metric>/<series>; MCAP one JSON message per future frame.
+METRICS = "/metrics"
+PERSISTENCE_SERIES = "persistence"
+
+# Text.
+INSTRUCTIONS = "/instructions"  # Rerun TextDocument; MCAP JSON (instruction, shuffled, each rollout's text)
+LOG = "/log"  # Rerun TextLog; MCAP foxglove.Log: notes such as "no particles for this clip"
+EVENTS = "/events"
+CLIP = "/clip"  # MCAP JSON: clip header (ids, fps, frame count, notes, clock origin)
+
+# MCAP schema names and metadata record names.
+SESSION_METADATA = "acrossvam.session"
+SESSION_END_METADATA = "acrossvam.session_end"
+JSON_SCHEMA_PREFIX = "acrossvam."
+
+
+def prediction(label: str, leaf: str) -> str:
+    """``/prediction/<label>/<leaf>``: entity path and topic of one rollout's image or overlay."""
+    return f"{PREDICTION}/{label}/{leaf}"
+
+
+def overlay(owner: str, leaf: str) -> str:
+    """Particle overlay path under an owner: ``/ground_truth/boxes`` or ``/prediction/correct/boxes``."""
+    return f"{owner}/{leaf}"
+
+
+def metric(name: str, series: str) -> str:
+    """``/metrics/<metric>/<series>``: one plot per metric, one line per series."""
+    return f"{METRICS}/{name}/{series}"
+
+
+def check_label(label: str) -> str:
+    """A rollout label becomes a path segment: letters, digits, ``_`` and ``-`` only."""
+    if not label or not all(ch.isalnum() or ch in "_-" for ch in label):
+        raise ValueError(f"rollout label {label!r} must be letters, digits, '_' or '-'")
+    return label

@@ -1,0 +1,293 @@
+"""Pure panel state: clip catalogue and filters, per-client texts, rollout requests and results.
+
+Nothing here knows viser: a :class:`PanelState` is driven by plain method calls, and
+:func:`compute_result` turns a :class:`RolloutRequest` into a :class:`PanelResult` through the
+:class:`~acrossvam_core.inference.InferenceSession`, so the panel's logic is testable without a browser.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import unicodedata
+import zlib
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.inference import InferenceSession, Prediction
+from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_viz.record import trajectory_error
+
+MAX_INSTRUCTION_CHARS = 1000
+LABELS = ("correct", "edited", "shuffled")
+NO_PARTICLES = "This clip has no masks: mask-based particles do not exist for it, so nothing is rolled out."
+
+
+@dataclass(frozen=True)
+class InstructionCheck:
+    """A checked instruction: ``text`` to roll out (None: nothing to roll out) and a user ``message``."""
+
+    text: str | None
+    message: str = ""
+
+
+def check_instruction(raw: object) -> InstructionCheck:
+    """Normalise typed text: whitespace runs become one space, control characters and lone surrogates
+    go, over :data:`MAX_INSTRUCTION_CHARS` characters are cut. Non-Latin text and emoji pass through."""
+    if not isinstance(raw, str):
+        return InstructionCheck(None, f"Instruction must be text, not {type(raw).__name__}.")
+    cleaned = "".join(" " if unicodedata.category(ch) in ("Cc", "Cs") else ch for ch in raw)
+    text = " ".join(cleaned.split())
+    if not text:
+        return InstructionCheck(
+            None, "Type an instruction: an empty or whitespace-only text is not rolled out."
+        )
+    if len(text) > MAX_INSTRUCTION_CHARS:
+        return InstructionCheck(
+            text[:MAX_INSTRUCTION_CHARS],
+            f"Instruction cut to its first {MAX_INSTRUCTION_CHARS:,} of {len(text):,} characters.",
+        )
+    return InstructionCheck(text)
+
+
+@dataclass(frozen=True)
+class Filters:
+    """Clip filters; None means any."""
+
+    split: str | None = "test"
+    robot: str | None = None
+    protocol: str | None = None
+
+
+class ClipCatalog:
+    """The dataset as the panel sees it: filtering, counterfactual siblings, shuffle pools and
+    ground-truth particles (computed from the masks once per clip, after prediction only)."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self._groups = dataset.groups()
+        self._gt: dict[str, np.ndarray | None] = {}
+        self._lock = threading.Lock()
+
+    def ids(self, filters: Filters) -> list[str]:
+        return self.dataset.filter(
+            split=filters.split, robot=filters.robot, protocol=filters.protocol
+        ).clip_ids
+
+    def clip(self, clip_id: str) -> Clip:
+        return self.dataset[clip_id]
+
+    def siblings(self, clip: Clip) -> list[Clip]:
+        """The other clips of the clip's counterfactual group (same context, other instruction)."""
+        return [c for c in self._groups.get(clip.group or "", []) if c.clip_id != clip.clip_id]
+
+    def shuffle_pool(self, clip: Clip) -> list[str]:
+        """Distinct instructions of other clips of the same split that differ from the clip's own."""
+        own = clip.instruction.strip()
+        pool = {c.instruction for c in self.dataset.split(clip.split) if c.clip_id != clip.clip_id}
+        return sorted(t for t in pool if t.strip() and t.strip() != own)
+
+    def default_shuffled(self, clip: Clip) -> str | None:
+        """A fixed shuffled-text draw per clip (crc32 of its id), so every client starts the same."""
+        pool = self.shuffle_pool(clip)
+        return pool[zlib.crc32(clip.clip_id.encode()) % len(pool)] if pool else None
+
+    def ground_truth(self, clip: Clip) -> np.ndarray | None:
+        """Particles (T, K, 6) from the clip's masks, or None without masks."""
+        with self._lock:
+            if clip.clip_id not in self._gt:
+                self._gt[clip.clip_id] = None if clip.masks is None else mask_geometry(clip.masks, clip.depth)
+            return self._gt[clip.clip_id]
+
+
+@dataclass(frozen=True)
+class RolloutRequest:
+    """One rollout to compute: the request number, the clip and the text per label."""
+
+    seq: int
+    clip_id: str
+    texts: dict[str, str]
+    client_id: int = 0
+
+
+@dataclass(frozen=True)
+class PanelResult:
+    """A computed request: predictions and per-step trajectory errors (F,) by label, the ground-truth
+    particles (T, K, 6), the correct–shuffled gap in percent and the server-side compute time."""
+
+    request: RolloutRequest
+    predictions: dict[str, Prediction]
+    gt_geometry: np.ndarray | None
+    errors: dict[str, np.ndarray]
+    gap_percent: float | None
+    compute_ms: float
+    notes: tuple[str, ...] = ()
+
+    @property
+    def seq(self) -> int:
+        return self.request.seq
+
+    def mean_error(self, label: str) -> float:
+        return float(np.mean(self.errors[label])) if label in self.errors else float("nan")
+
+
+class PredictionCache:
+    """LRU of predictions by (clip id, text): an edit recomputes only the edited text."""
+
+    def __init__(self, capacity: int = 48) -> None:
+        self.capacity = capacity
+        self._items: OrderedDict[tuple[str, str], Prediction] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[str, str]) -> Prediction | None:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+            return self._items.get(key)
+
+    def put(self, key: tuple[str, str], value: Prediction) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+
+def gap_percent(correct: float, shuffled: float) -> float | None:
+    """Relative trajectory-error increase under shuffled rather than correct text, in percent."""
+    if not (np.isfinite(correct) and np.isfinite(shuffled)) or correct <= 0:
+        return None
+    return (shuffled - correct) / correct * 100.0
+
+
+def compute_result(
+    session: InferenceSession,
+    catalog: ClipCatalog,
+    request: RolloutRequest,
+    cache: PredictionCache | None = None,
+) -> PanelResult:
+    """Encode the clip (cached), predict the texts not in ``cache`` in one batch, score each text."""
+    t0 = time.perf_counter()
+    clip = catalog.clip(request.clip_id)
+    if clip.masks is None:
+        raise ValueError(NO_PARTICLES)
+    session.encode(clip)
+    preds: dict[str, Prediction] = {}
+    for text in dict.fromkeys(request.texts.values()):
+        hit = cache.get((clip.clip_id, text)) if cache is not None else None
+        if hit is not None:
+            preds[text] = hit
+    todo = [t for t in dict.fromkeys(request.texts.values()) if t not in preds]
+    for text, pred in zip(todo, session.predict(todo) if todo else [], strict=True):
+        preds[text] = pred
+        if cache is not None:
+            cache.put((clip.clip_id, text), pred)
+    by_label = {label: preds[text] for label, text in request.texts.items()}
+    gt = catalog.ground_truth(clip)
+    errors = {} if gt is None else {k: trajectory_error(p.geometry, gt) for k, p in by_label.items()}
+    if gt is not None:
+        c = CONTEXT_FRAMES
+        errors["persistence"] = trajectory_error(
+            np.concatenate([gt[:c], np.repeat(gt[c - 1 : c], len(gt) - c, 0)]), gt
+        )
+    gap = None
+    if "correct" in errors and "shuffled" in errors:
+        gap = gap_percent(float(errors["correct"].mean()), float(errors["shuffled"].mean()))
+    return PanelResult(request, by_label, gt, errors, gap, (time.perf_counter() - t0) * 1e3)
+
+
+@dataclass
+class PanelState:
+    """One browser client's panel: filters, the current clip, the texts and the last shown result."""
+
+    catalog: ClipCatalog = field(repr=False)
+    client_id: int = 0
+    filters: Filters = field(default_factory=Filters)
+    clip_ids: list[str] = field(default_factory=list)
+    clip_id: str | None = None
+    instruction: str = ""
+    shuffled: str | None = None
+    message: str = ""
+    seq: int = 0
+    result: PanelResult | None = field(default=None, repr=False)
+    recording: bool = False
+    rng: np.random.Generator = field(default_factory=np.random.default_rng, repr=False)
+
+    def __post_init__(self) -> None:
+        self.set_filters(self.filters)
+
+    @property
+    def clip(self) -> Clip | None:
+        return self.catalog.clip(self.clip_id) if self.clip_id is not None else None
+
+    def set_filters(self, filters: Filters) -> None:
+        """Apply filters; keep the current clip if it still matches, else take the first match."""
+        self.filters = filters
+        self.clip_ids = self.catalog.ids(filters)
+        if not self.clip_ids:
+            self.message = "No clip matches these filters."
+        elif self.clip_id not in self.clip_ids:
+            self.select(self.clip_ids[0])
+
+    def select(self, clip_id: str) -> None:
+        """Show a clip: its own instruction in the text box, its default shuffled text, no result yet."""
+        clip = self.catalog.clip(clip_id)
+        self.clip_id, self.instruction = clip_id, clip.instruction
+        self.shuffled = self.catalog.default_shuffled(clip)
+        self.result = None
+        self.message = "" if clip.has_masks else NO_PARTICLES
+
+    def step(self, delta: int) -> None:
+        """Previous (−1) or next (+1) clip in the filtered list, wrapping around."""
+        if not self.clip_ids:
+            return
+        i = self.clip_ids.index(self.clip_id) if self.clip_id in self.clip_ids else -delta
+        self.select(self.clip_ids[(i + delta) % len(self.clip_ids)])
+
+    def set_instruction(self, raw: str) -> InstructionCheck:
+        self.instruction = raw
+        return check_instruction(raw)
+
+    def shuffle(self) -> str | None:
+        """Draw another clip's instruction from the same split for the shuffled-text row."""
+        clip = self.clip
+        pool = [t for t in self.catalog.shuffle_pool(clip) if t != self.shuffled] if clip else []
+        if pool:
+            self.shuffled = pool[int(self.rng.integers(len(pool)))]
+        return self.shuffled
+
+    def reset(self) -> None:
+        if self.clip_id is not None:
+            self.select(self.clip_id)
+
+    def request(self) -> RolloutRequest | None:
+        """The next rollout for the current texts, or None (with :attr:`message` saying why)."""
+        clip = self.clip
+        if clip is None:
+            self.message = "No clip selected."
+            return None
+        if not clip.has_masks:
+            self.message = NO_PARTICLES
+            return None
+        check = check_instruction(self.instruction)
+        self.message = check.message
+        if check.text is None:
+            return None
+        texts = {"correct": clip.instruction, "edited": check.text}
+        if self.shuffled is not None:
+            texts["shuffled"] = self.shuffled
+        self.seq += 1
+        return RolloutRequest(self.seq, clip.clip_id, texts, self.client_id)
+
+    def accept(self, result: PanelResult) -> bool:
+        """Keep a result only if it is for the current clip and newer than the one shown."""
+        if result.request.clip_id != self.clip_id or (
+            self.result is not None and result.seq <= self.result.seq
+        ):
+            return False
+        self.result = result
+        return True

@@ -1,0 +1,225 @@
+"""Image composition for the panel: particle overlays, blend-mask colour map, view strips, trajectories.
+
+Everything here is a pure numpy function of core outputs, so one update composes one strip per row
+type (5 future steps side by side) and the browser receives six small images, not thirty.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import cv2
+import numpy as np
+import viser
+
+from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
+from acrossvam_core.inference import Prediction
+
+# Overlay colours per particle slot (robot, arm, gripper), RGB.
+SLOT_COLORS: dict[str, tuple[int, int, int]] = {
+    "robot": (255, 214, 10),
+    "arm": (0, 214, 240),
+    "gripper": (255, 64, 200),
+}
+# Plot / 3D colours per text source.
+SOURCE_COLORS: dict[str, tuple[int, int, int]] = {
+    "ground_truth": (20, 20, 20),
+    "correct": (31, 119, 180),
+    "edited": (255, 127, 14),
+    "shuffled": (148, 103, 189),
+}
+ROW_LABELS: dict[str, str] = {
+    "ground_truth": "Ground truth",
+    "persistence": "Persistence",
+    "correct": "Correct text",
+    "edited": "Edited text",
+    "shuffled": "Shuffled text",
+    "mask": "Blend mask m_t, edited text (dark 0: keep x_C · yellow 1: take g_t)",
+}
+GAP = 4
+GAP_COLOR = 255
+MIN_PRESENCE = 0.05
+
+# A 5-stop approximation of viridis, interpolated to a 256-entry lookup table.
+_VIRIDIS_STOPS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], float)
+_LUT = np.stack(
+    [np.interp(np.linspace(0, 4, 256), np.arange(5), _VIRIDIS_STOPS[:, c]) for c in range(3)], axis=-1
+).astype(np.uint8)
+
+
+def hex_color(rgb: tuple[int, int, int]) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+def draw_particles(
+    frame: np.ndarray, geometry: np.ndarray, reference: np.ndarray | None = None
+) -> np.ndarray:
+    """Copy of ``frame`` (H, W, 3) uint8 with each slot of ``geometry`` (K, 6) drawn as a box of its
+    extent ``(sx, sy)`` around a centre dot (no box below presence 0.05); ``reference`` (K, 6), e.g. the
+    ground truth, adds a white cross at each of its slot centres."""
+    out = np.ascontiguousarray(frame).copy()
+    h, w = out.shape[:2]
+    if reference is not None:
+        for px, py in reference[:, :2]:
+            if np.isfinite([px, py]).all():
+                cv2.drawMarker(
+                    out, (round(float(px) * w), round(float(py) * h)), (255, 255, 255), cv2.MARKER_CROSS, 7, 1
+                )
+    for k, name in enumerate(PART_NAMES[: geometry.shape[0]]):
+        px, py, sx, sy, _, q = (float(v) for v in geometry[k])
+        if not np.isfinite([px, py, sx, sy]).all():
+            continue
+        cx, cy = px * w, py * h
+        x0, y0 = round(cx - sx * w / 2), round(cy - sy * h / 2)
+        x1, y1 = round(cx + sx * w / 2), round(cy + sy * h / 2)
+        color = SLOT_COLORS[name]
+        if q >= MIN_PRESENCE:
+            cv2.rectangle(out, (x0, y0), (x1, y1), color, 1, lineType=cv2.LINE_4)
+        cv2.circle(out, (round(cx), round(cy)), 2, color, -1, lineType=cv2.LINE_AA)
+    return out
+
+
+def strip(
+    tiles: np.ndarray, geometry: np.ndarray | None = None, reference: np.ndarray | None = None
+) -> np.ndarray:
+    """(F, H, W, 3) uint8 tiles (optional (F, K, 6) particles and reference) → one (H, F·W + gaps, 3)."""
+    f, h, w = tiles.shape[:3]
+    out = np.full((h, f * w + (f - 1) * GAP, 3), GAP_COLOR, np.uint8)
+    for i in range(f):
+        ref = None if reference is None else reference[i]
+        tile = tiles[i] if geometry is None else draw_particles(tiles[i], geometry[i], ref)
+        out[:, i * (w + GAP) : i * (w + GAP) + w] = tile
+    return out
+
+
+def mask_colors(mask: np.ndarray) -> np.ndarray:
+    """Blend mask (F, H, W) in [0, 1] → viridis uint8 (F, H, W, 3): dark keeps x_C, yellow takes g_t."""
+    idx = np.clip(np.nan_to_num(mask) * 255 + 0.5, 0, 255).astype(np.uint8)
+    return _LUT[idx]
+
+
+def message_strip(steps: int, size: int, text: str) -> np.ndarray:
+    """A grey strip of ``steps`` tiles with ``text`` in the first one (e.g. "no particles")."""
+    tiles = np.full((steps, size, size, 3), 96, np.uint8)
+    for i, line in enumerate(text.split("\n")):
+        cv2.putText(
+            tiles[0], line, (6, 24 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (240, 240, 240), 1, cv2.LINE_AA
+        )
+    return strip(tiles)
+
+
+def future_geometry(geometry: np.ndarray) -> np.ndarray:
+    """(T, K, 6) → the future rows (F, K, 6)."""
+    return geometry[CONTEXT_FRAMES:]
+
+
+def persisted_geometry(geometry: np.ndarray, steps: int) -> np.ndarray:
+    """Persistence of the particles: the last context row repeated ``steps`` times → (F, K, 6)."""
+    return np.repeat(geometry[CONTEXT_FRAMES - 1 : CONTEXT_FRAMES], steps, axis=0)
+
+
+def clip_strips(frames: np.ndarray, gt_geometry: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Ground-truth future and persistence strips of a clip (T, H, W, 3), with particles where known."""
+    future, steps = frames[CONTEXT_FRAMES:], len(frames) - CONTEXT_FRAMES
+    pers = np.repeat(frames[CONTEXT_FRAMES - 1 : CONTEXT_FRAMES], steps, axis=0)
+    if gt_geometry is None:
+        return {"ground_truth": strip(future), "persistence": strip(pers)}
+    return {
+        "ground_truth": strip(future, future_geometry(gt_geometry)),
+        "persistence": strip(pers, persisted_geometry(gt_geometry, steps), future_geometry(gt_geometry)),
+    }
+
+
+def prediction_strips(
+    predictions: Mapping[str, Prediction], gt_geometry: np.ndarray | None, mask_label: str = "edited"
+) -> dict[str, np.ndarray]:
+    """One strip per text (delivered frames with predicted boxes and ground-truth crosses) plus the
+    colour-mapped blend mask of ``mask_label``."""
+    ref = None if gt_geometry is None else future_geometry(gt_geometry)
+    out = {label: strip(p.delivered, future_geometry(p.geometry), ref) for label, p in predictions.items()}
+    if mask_label in predictions:
+        out["mask"] = strip(mask_colors(predictions[mask_label].mask))
+    return out
+
+
+def plot_data(
+    geometries: Mapping[str, np.ndarray], slot: int, axis: int
+) -> tuple[tuple[np.ndarray, ...], tuple[dict[str, object], ...]]:
+    """uPlot data and series for one slot and one axis (0 = x, 1 = y) against frame index t = 1..T.
+
+    ``geometries`` maps a source (``ground_truth``, ``correct``, ...) to (T, K, 6); returns
+    ``(t, y_source_1, ...)`` and the matching series configs (the first one is the x axis).
+    """
+    t_len = next(iter(geometries.values())).shape[0] if geometries else CONTEXT_FRAMES + 1
+    data: list[np.ndarray] = [np.arange(1, t_len + 1, dtype=np.float64)]
+    series: list[dict[str, object]] = [{"label": "t"}]
+    for source, geom in geometries.items():
+        data.append(np.asarray(geom[:, slot, axis], np.float64))
+        dash = {} if source == "ground_truth" else {"dash": (6.0, 3.0)}
+        series.append(
+            {
+                "label": source.replace("_", " "),
+                "stroke": hex_color(SOURCE_COLORS[source]),
+                "width": 2.0 if source == "ground_truth" else 1.5,
+                **dash,
+            }
+        )
+    return tuple(data), tuple(series)
+
+
+def trajectory_segments(geometry: np.ndarray, z_scale: float) -> np.ndarray:
+    """(T, K, 6) → line segments (T−1)·K × 2 × 3 in scene coordinates ``(px, 1 − py, t · z_scale)``,
+    so the ground image (the context frame, upright on the plane z = 0) lies under the trajectories."""
+    t_len, k = geometry.shape[:2]
+    pts = np.stack(
+        [
+            geometry[..., 0],
+            1.0 - geometry[..., 1],
+            np.broadcast_to(np.arange(t_len)[:, None] * z_scale, (t_len, k)),
+        ],
+        axis=-1,
+    )
+    seg = np.stack([pts[:-1], pts[1:]], axis=2)  # (T-1, K, 2, 3)
+    return np.ascontiguousarray(seg.reshape(-1, 2, 3), dtype=np.float32)
+
+
+def _short(text: str, n: int = 48) -> str:
+    text = text.replace("|", "/").replace("`", "'")
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def metrics_markdown(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None) -> str:
+    """The numbers of one rollout: mean trajectory error over the 5 future steps per text (and
+    persistence) with the change against the correct text, then the correct–shuffled gap."""
+    if not errors:
+        return "No ground-truth particles: trajectory errors do not exist for this clip."
+    ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
+    lines = ["| text | trajectory error ↓ | vs correct |", "|---|---|---|"]
+    for label in ("correct", "edited", "shuffled", "persistence"):
+        if label not in errors:
+            continue
+        e = float(np.mean(errors[label]))
+        rel = f"{(e - ref) / ref * 100:+.1f} %" if label != "correct" and ref > 0 else "—"
+        shown = f" “{_short(texts[label])}”" if label in texts else ""
+        lines.append(f"| **{label}**{shown} | {e:.4f} | {rel} |")
+    gap_text = "n/a" if gap is None else f"{gap:+.1f} %"
+    lines.append("")
+    lines.append(
+        f"**Correct–shuffled gap: {gap_text}** (relative trajectory-error increase under the "
+        "shuffled text, this clip; positive = the model uses the text)"
+    )
+    return "\n".join(lines)
+
+
+def show_ground(scene: viser.SceneApi, frame: np.ndarray) -> None:
+    """The context frame as the ground image (z = 0, x right, y up = image up); clears trajectories."""
+    scene.add_image("/ground", frame, 1.0, 1.0, position=(0.5, 0.5, 0.0), format="jpeg")
+    for source in SOURCE_COLORS:
+        scene.remove_by_name(f"/trajectories/{source}")
+
+
+def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray], z_scale: float) -> None:
+    """Each source's particle trajectories as (x, y, t) line segments in its colour."""
+    for source, geom in geometries.items():
+        seg = trajectory_segments(geom, z_scale)
+        scene.add_line_segments(f"/trajectories/{source}", seg, SOURCE_COLORS[source], thickness=0.006)

@@ -1,0 +1,278 @@
+"""Recorded sessions: a TOML spec in, a self-describing output folder out.
+
+Spec (paths relative to the spec file)::
+
+    data = "../data/simvrs-small"
+    checkpoint = "../runs/tiny/checkpoint"
+    split = "test"
+    clips = 4                        # the first N clips of the split, or a list of clip ids
+    instructions = ["lift the arm"]  # extra texts probed on every clip (labels probe_1, probe_2, ...)
+    seed = 0                         # the within-split derangement for the shuffled-text control
+    lpips = true
+
+Output ``sessions/<name>/``: ``manifest.json`` (config hash, checkpoint hash, library versions, start
+and end time; rewritten atomically at start and end, so it never reads half-written), ``session.rrd``,
+``session.mcap``, ``report.md`` and ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+import tomllib
+import uuid
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from acrossvam_core.data.format import SPLITS
+from acrossvam_viz.names import PERSISTENCE_SERIES, check_label
+from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.session_report import ClipSummary, summarise, write_report
+from acrossvam_viz.sinks.base import MultiSink, Sink
+from acrossvam_viz.sinks.mcap_sink import McapSink
+from acrossvam_viz.sinks.rerun_sink import RerunSink
+
+LIBRARIES = ("acrossvam", "numpy", "torch", "rerun-sdk", "mcap", "mcap-protobuf-support",
+             "foxglove-schemas-protobuf", "protobuf")
+SPEC_KEYS = {"name", "data", "checkpoint", "split", "clips", "instructions", "seed", "lpips"}
+
+
+class SessionError(ValueError):
+    """A bad session spec or input; ``str(err)`` is one line naming the file."""
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """What to log: ``clips`` is a count (first N of the split) or explicit clip ids."""
+
+    name: str
+    data: Path
+    checkpoint: Path
+    split: str = "test"
+    clips: int | tuple[str, ...] | None = None
+    instructions: tuple[str, ...] = ()
+    seed: int = 0
+    lpips: bool = True
+    source: Path | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise SessionError(f"split {self.split!r} is not one of {', '.join(SPLITS)}")
+        if isinstance(self.clips, int) and (isinstance(self.clips, bool) or self.clips < 1):
+            raise SessionError(f"clips must be a positive count or a list of clip ids, got {self.clips!r}")
+        ids = self.clips if isinstance(self.clips, tuple) else None
+        if ids is not None and (not ids or not all(isinstance(c, str) for c in ids)):
+            raise SessionError("clips must be a non-empty list of clip id strings")
+        if not all(isinstance(t, str) and t.strip() for t in self.instructions):
+            raise SessionError("instructions must be non-empty strings")
+        check_label(self.name.replace(".", "-"))
+
+    @property
+    def labels(self) -> list[str]:
+        """Rollout labels: correct, shuffled, then one per probe instruction."""
+        return ["correct", "shuffled", *(f"probe_{i + 1}" for i in range(len(self.instructions)))]
+
+    def config(self) -> dict[str, Any]:
+        """The spec as plain JSON (paths as given, resolved against the spec file)."""
+        d = asdict(self)
+        d.pop("source")
+        d["data"], d["checkpoint"] = str(self.data), str(self.checkpoint)
+        d["clips"] = list(self.clips) if isinstance(self.clips, tuple) else self.clips
+        d["instructions"] = list(self.instructions)
+        return d
+
+    def config_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.config(), sort_keys=True).encode()).hexdigest()
+
+    @property
+    def out_dir(self) -> Path:
+        base = self.source.parent if self.source is not None else Path("sessions")
+        return base / self.name
+
+
+def load_spec(path: str | Path) -> SessionSpec:
+    """Read and check a TOML spec; relative paths are taken from the spec file's folder."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SessionError(f"{path}: no such session spec") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SessionError(f"{path}: not valid TOML ({err})") from None
+    unknown = set(raw) - SPEC_KEYS
+    if unknown:
+        raise SessionError(f"{path}: unknown keys {sorted(unknown)} (known: {sorted(SPEC_KEYS)})")
+    for key in ("data", "checkpoint"):
+        if not isinstance(raw.get(key), str):
+            raise SessionError(f"{path}: {key!r} must be a path string")
+    clips = raw.get("clips")
+    try:
+        return SessionSpec(
+            name=str(raw.get("name", path.stem)), data=path.parent / raw["data"],
+            checkpoint=path.parent / raw["checkpoint"], split=raw.get("split", "test"),
+            clips=tuple(clips) if isinstance(clips, list) else clips,
+            instructions=tuple(raw.get("instructions", ())), seed=int(raw.get("seed", 0)),
+            lpips=bool(raw.get("lpips", True)), source=path)
+    except (SessionError, ValueError, TypeError) as err:
+        raise SessionError(f"{path}: {err}") from None
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write to a temporary file, fsync, then rename over ``path``: readers see old or new, never half."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True, allow_nan=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def library_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for lib in LIBRARIES:
+        try:
+            out[lib] = metadata.version(lib)
+        except metadata.PackageNotFoundError:
+            out[lib] = "not installed"
+    return out
+
+
+def _git_commit() -> str:
+    try:
+        proc = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).parent, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return proc.stdout.strip() or "unknown"
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+@dataclass
+class Inputs:
+    """A spec's opened inputs: the clips, an inference session on the checkpoint, LPIPS, and the texts."""
+
+    clips: list[Any]
+    session: Any
+    lpips: Any
+    shuffled: dict[str, str]
+    extra: dict[str, str]
+    info: dict[str, Any]
+
+
+def open_inputs(spec: SessionSpec) -> Inputs:
+    """Open the dataset split, select the clips, load the checkpoint and LPIPS (one clear error each)."""
+    from acrossvam_core.data.dataset import open_dataset
+    from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
+    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_core.train.text_sources import shuffled
+
+    split = open_dataset(spec.data).split(spec.split)
+    if not len(split):
+        raise SessionError(f"{spec.data}: split {spec.split!r} has no clips")
+    texts = dict(zip(split.clip_ids, shuffled([c.instruction for c in split], spec.seed), strict=True))
+    if isinstance(spec.clips, tuple):
+        missing = [c for c in spec.clips if c not in split]
+        if missing:
+            raise SessionError(f"{spec.data}: no clip {missing[0]!r} in split {spec.split!r}")
+        clips = [split[c] for c in spec.clips]
+    else:
+        clips = list(split)[: spec.clips]
+    ckpt = load_checkpoint(spec.checkpoint)
+    lpips = load_lpips() if spec.lpips else None
+    info = {"checkpoint_hash": ckpt.hash, "clips": len(clips), "dataset": str(spec.data),
+            "lpips": lpips.backbone if lpips is not None else (lpips_unavailable_reason() or "disabled")}
+    extra = {f"probe_{i + 1}": text for i, text in enumerate(spec.instructions)}
+    return Inputs(clips, InferenceSession(ckpt.model), lpips, texts, extra, info)
+
+
+def iter_records(inputs: Inputs) -> Iterator[DiagnosticRecord]:
+    """One record per selected clip: encode, roll out every text, score (the slow part)."""
+    from acrossvam_viz.record import build_record
+
+    for clip in inputs.clips:
+        yield build_record(inputs.session, clip, shuffled_instruction=inputs.shuffled[clip.clip_id],
+                           extra_texts=inputs.extra, lpips=inputs.lpips)
+
+
+def log_records(records: Iterable[DiagnosticRecord], sink: Sink, *, progress: bool = True,
+                total: int | None = None) -> list[ClipSummary]:
+    """Write each record, printing one progress line per clip; returns the report's per-clip summaries."""
+    kept: list[ClipSummary] = []
+    t0 = time.perf_counter()
+    for i, rec in enumerate(records, 1):
+        sink.write(rec)
+        summary = ClipSummary.of(rec)
+        kept.append(summary)
+        if progress:
+            psnr = summary.means.get("correct", {}).get("psnr", math.nan)
+            pers = summary.means[PERSISTENCE_SERIES].get("psnr", math.nan)
+            of = f"/{total}" if total else ""
+            print(f"  [{i}{of}] {rec.clip_id} ({rec.robot}): PSNR correct {psnr:.2f} dB, persistence "
+                  f"{pers:.2f} dB{'' if rec.has_particles else ' (no masks)'}"
+                  f"  {time.perf_counter() - t0:.0f} s", flush=True)
+    return kept
+
+
+def provenance(spec: SessionSpec, info: dict[str, Any], session_id: str, *,
+               git_commit: str | None = None) -> dict[str, str]:
+    """The strings every recording and archive carries: which spec, checkpoint, data and libraries."""
+    return {"session_id": session_id, "config_hash": spec.config_hash(),
+            "checkpoint_hash": str(info.get("checkpoint_hash", "none")), "dataset": str(spec.data),
+            "split": spec.split, "start_time": _now(), "git_commit": git_commit or _git_commit(),
+            "libraries": json.dumps(library_versions(), sort_keys=True)}
+
+
+@dataclass
+class SessionResult:
+    out: Path
+    manifest: dict[str, Any]
+    clips: list[ClipSummary]
+
+
+def run_session(spec: SessionSpec, *, out: Path | None = None, progress: bool = True,
+                records: Iterable[DiagnosticRecord] | None = None) -> SessionResult:
+    """Run a spec into its output folder. ``records`` replaces model inference (tests, replays)."""
+    out = Path(out) if out is not None else spec.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
+    session_id = f"{spec.name}-{stamp}-{uuid.uuid4().hex[:4]}"
+    manifest: dict[str, Any] = {
+        "session_id": session_id, "status": "running", "spec": spec.config(),
+        "config_hash": spec.config_hash(),
+        "spec_file": str(spec.source) if spec.source else None, "start_time": _now(), "end_time": None,
+        "libraries": library_versions(), "git_commit": _git_commit(), "host": platform.node(),
+        "outputs": {"rerun": "session.rrd", "mcap": "session.mcap", "report": "report.md",
+                    "metrics": "metrics.json"}}
+    write_json_atomic(out / "manifest.json", manifest)
+    info: dict[str, Any] = {"checkpoint_hash": "none (records given)"}
+    if records is None:
+        inputs = open_inputs(spec)
+        info, records = inputs.info, iter_records(inputs)
+    manifest.update(info)
+    write_json_atomic(out / "manifest.json", manifest)
+    prov = provenance(spec, info, session_id, git_commit=manifest["git_commit"])
+    rerun = RerunSink(out / "session.rrd", provenance=prov, session_id=session_id, labels=spec.labels)
+    mcap = McapSink(out / "session.mcap", provenance=prov, start_ns=int(started * 1e9))
+    with MultiSink(rerun, mcap) as sink:
+        kept = log_records(records, sink, progress=progress, total=info.get("clips"))
+    evaluation = summarise(kept, spec, info)
+    write_json_atomic(out / "metrics.json", evaluation)
+    write_report(out / "report.md", evaluation, manifest)
+    manifest.update(status="complete", end_time=_now(), wall_s=round(time.time() - started, 2),
+                    clips_logged=len(kept), mcap_topics=dict(sorted(mcap.counts.items())))
+    write_json_atomic(out / "manifest.json", manifest)
+    return SessionResult(out, manifest, kept)

@@ -1,0 +1,240 @@
+"""MCAP sink: a Foxglove-readable archive of the same records, which replay turns back into records.
+
+Images are ``foxglove.RawImage`` (``rgb8`` for uint8 RGB, ``32FC1`` for α_t and m_t: lossless);
+particles are ``foxglove.ImageAnnotations`` for display plus exact JSON geometry; metrics, clip headers,
+instructions and events are JSON-schema channels; notes are ``foxglove.Log``. Chunks are zstd.
+Topic strings equal the Rerun entity paths (see :mod:`acrossvam_viz.names`).
+
+Each clip gets its own stretch of the message clock: frame ``f`` of a clip starting at ``start_ns``
+is logged at ``start_ns + round(f / fps · 1e9)``; clips follow one another with a one-second gap, from
+the session's start time, and messages are written in log-time order. ``flush()`` closes the open
+chunk at least once per ``flush_interval`` seconds, so a SIGKILL loses at most the unflushed tail.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CircleAnnotation_pb2 import CircleAnnotation
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from google.protobuf.message import Message
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import register_schema
+
+from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
+from acrossvam_viz import names as n
+from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.sinks.base import SinkBase, SinkEvent
+
+CLIP_GAP_NS = 1_000_000_000
+FRAME_ID = "camera"
+_OBJ = {"type": "object"}
+_NUM_OR_NULL = {"type": ["number", "null"]}
+JSON_SCHEMAS: dict[str, dict[str, Any]] = {
+    "ClipInfo": {"properties": {
+        "clip_id": {"type": "string"}, "index": {"type": "integer"}, "robot": {"type": "string"},
+        "split": {"type": "string"}, "protocol": {"type": "string"}, "group": {"type": ["string", "null"]},
+        "fps": {"type": "number"}, "num_frames": {"type": "integer"}, "start_ns": {"type": "integer"},
+        "has_particles": {"type": "boolean"}, "lpips_backbone": {"type": ["string", "null"]},
+        "notes": {"type": "array", "items": {"type": "string"}}}},
+    "Instructions": {"properties": {
+        "clip_id": {"type": "string"}, "instruction": {"type": "string"},
+        "shuffled_instruction": {"type": ["string", "null"]},
+        "rollouts": {"type": "object", "additionalProperties": {"type": "string"}}}},
+    "Particles": {"properties": {
+        "clip_id": {"type": "string"}, "frame": {"type": "integer"}, "parts": {"type": "array"},
+        "geometry": {"type": "array", "description": "(K, 6) rows [px, py, sx, sy, d, q], image fractions",
+                     "items": {"type": "array", "items": {"type": "number"}}}}},
+    "Metrics": {"properties": {
+        "clip_id": {"type": "string"}, "frame": {"type": "integer"}, "step": {"type": "integer"},
+        "series": {"type": "object", "description": "series -> metric -> value (null = not applicable)",
+                   "additionalProperties": {"type": "object", "additionalProperties": _NUM_OR_NULL}}}},
+    "Event": {"properties": {"kind": {"type": "string"}, "message": {"type": "string"},
+                             "clip_id": {"type": ["string", "null"]}, "data": _OBJ}},
+}
+JSON_TOPICS = {n.CLIP: "ClipInfo", n.INSTRUCTIONS: "Instructions", n.METRICS: "Metrics", n.EVENTS: "Event"}
+
+
+def num(x: float) -> float | None:
+    """JSON has no NaN: not-applicable values are written as null."""
+    return float(x) if math.isfinite(x) else None
+
+
+def _stamp(ns: int) -> Timestamp:
+    t = Timestamp()
+    t.FromNanoseconds(ns)
+    return t
+
+
+def _color(rgb: tuple[int, int, int], a: float = 1.0) -> Color:
+    return Color(r=rgb[0] / 255, g=rgb[1] / 255, b=rgb[2] / 255, a=a)
+
+
+def raw_image(img: np.ndarray, ns: int) -> RawImage:
+    """uint8 (H, W, 3) → ``rgb8``; float32 (H, W) → ``32FC1`` (little-endian); bytes as they are."""
+    h, w = img.shape[:2]
+    if img.dtype == np.uint8 and img.ndim == 3:
+        enc, step = "rgb8", w * 3
+    elif img.dtype == np.float32 and img.ndim == 2:
+        enc, step, img = "32FC1", w * 4, img.astype("<f4", copy=False)
+    else:
+        raise ValueError(f"no RawImage encoding for {img.dtype} {img.shape}")
+    return RawImage(timestamp=_stamp(ns), frame_id=FRAME_ID, width=w, height=h, encoding=enc, step=step,
+                    data=np.ascontiguousarray(img).tobytes())
+
+
+def annotations(geom: np.ndarray, size: tuple[int, int], ns: int) -> ImageAnnotations:
+    """(K, 6) geometry → box outlines, centre circles and part labels in pixel coordinates."""
+    w, h = size
+    ann = ImageAnnotations()
+    for k, row in enumerate(geom):
+        cx, cy, hx, hy = row[0] * w, row[1] * h, row[2] * w / 2, row[3] * h / 2
+        col = _color(n.PART_COLORS[k % len(n.PART_COLORS)])
+        corners = [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)]
+        ann.points.append(PointsAnnotation(timestamp=_stamp(ns), type=PointsAnnotation.LINE_LOOP, thickness=1,
+                                           points=[Point2(x=x, y=y) for x, y in corners], outline_color=col))
+        ann.circles.append(CircleAnnotation(timestamp=_stamp(ns), position=Point2(x=cx, y=cy), diameter=3,
+                                            thickness=1, fill_color=col, outline_color=col))
+        ann.texts.append(TextAnnotation(timestamp=_stamp(ns), position=Point2(x=cx - hx, y=cy - hy),
+                                        text=PART_NAMES[k], font_size=9, text_color=col,
+                                        background_color=_color((0, 0, 0), 0.5)))
+    return ann
+
+
+class McapSink(SinkBase):
+    """Write records to one MCAP file; ``provenance`` becomes the ``acrossvam.session`` metadata record."""
+
+    def __init__(self, path: str | Path, *, provenance: Mapping[str, str] | None = None,
+                 start_ns: int | None = None, flush_interval: float = 1.0, chunk_size: int = 1 << 20) -> None:
+        super().__init__(flush_interval=flush_interval)
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                         use_summary_offsets=False)  # summary offsets make pymcap-cli doctor complain
+        self._w.start(profile="", library="acrossvam")
+        self.provenance = {k: str(v) for k, v in (provenance or {}).items()}
+        self._w.add_metadata(n.SESSION_METADATA, self.provenance)
+        self._clock = time.time_ns() if start_ns is None else start_ns
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.count = 0
+        self._w.flush()
+
+    # Channels ----------------------------------------------------------------------------------
+    def _channel(self, topic: str, schema: str, data: bytes | None, encoding: str) -> int:
+        if topic not in self._channels:
+            if schema not in self._schemas:
+                self._schemas[schema] = self._w.register_schema(schema, "jsonschema", data or b"")
+            self._channels[topic] = self._w.register_channel(topic, encoding, self._schemas[schema])
+        return self._channels[topic]
+
+    def _pb(self, topic: str, msg: Message, ns: int) -> None:
+        name = msg.DESCRIPTOR.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self._w, type(msg))
+            self._channels[topic] = self._w.register_channel(topic, "protobuf", self._schemas[name])
+        self._add(self._channels[topic], topic, msg.SerializeToString(), ns)
+
+    def _json(self, topic: str, schema: str, obj: dict[str, Any], ns: int) -> None:
+        title = n.JSON_SCHEMA_PREFIX + schema
+        body = json.dumps({"title": title, "type": "object", **JSON_SCHEMAS[schema]}).encode()
+        cid = self._channel(topic, title, body, "json")
+        self._add(cid, topic, json.dumps(obj, allow_nan=False).encode(), ns)
+
+    def _add(self, cid: int, topic: str, data: bytes, ns: int) -> None:
+        seq = self.counts.get(topic, 0)
+        self._w.add_message(cid, log_time=ns, publish_time=ns, data=data, sequence=seq)
+        self.counts[topic] = seq + 1
+
+    # Records -----------------------------------------------------------------------------------
+    def write(self, record: DiagnosticRecord) -> None:
+        self._check_open()
+        r, c = record, CONTEXT_FRAMES
+        t = len(r.frames)
+        start = self._clock
+        times = [start + round(f * 1e9 / r.fps) for f in range(t)]
+        size = (r.frames.shape[2], r.frames.shape[1])
+        self._json(n.CLIP, "ClipInfo", {
+            "clip_id": r.clip_id, "index": self.count, "robot": r.robot, "split": r.split,
+            "protocol": r.protocol, "group": r.group, "fps": r.fps, "num_frames": t, "start_ns": start,
+            "has_particles": r.has_particles, "lpips_backbone": r.lpips_backbone, "notes": r.notes}, start)
+        self._json(n.INSTRUCTIONS, "Instructions", {
+            "clip_id": r.clip_id, "instruction": r.instruction,
+            "shuffled_instruction": r.shuffled_instruction,
+            "rollouts": {lab: ro.prediction.instruction for lab, ro in r.rollouts.items()}}, start)
+        if not r.has_particles:
+            self._log(Log.WARNING, f"{r.clip_id}: no particles (no masks): frames, persistence and "
+                      "instruction only", start)
+        for note in r.notes:
+            self._log(Log.INFO, f"{r.clip_id}: {note}", start)
+        owners: list[tuple[str, np.ndarray]] = []
+        if r.gt_geometry is not None:
+            owners.append((n.GROUND_TRUTH, r.gt_geometry))
+        owners += [(f"{n.PREDICTION}/{lab}", ro.prediction.geometry) for lab, ro in r.rollouts.items()]
+        for f in range(t):
+            ns = times[f]
+            if f < c:
+                self._pb(n.CONTEXT, raw_image(r.frames[f], ns), ns)
+            else:
+                self._future_frame(r, f, ns)
+            for owner, geom in owners:
+                self._pb(n.overlay(owner, n.PARTICLES), annotations(geom[f], size, ns), ns)
+                self._json(n.overlay(owner, n.GEOMETRY), "Particles", {
+                    "clip_id": r.clip_id, "frame": f, "parts": list(PART_NAMES[: geom.shape[1]]),
+                    "geometry": geom[f].astype(np.float64).tolist()}, ns)
+        self._clock = times[-1] + CLIP_GAP_NS
+        self.count += 1
+        if self.flush_due():
+            self._w.flush()
+
+    def _future_frame(self, r: DiagnosticRecord, f: int, ns: int) -> None:
+        i = f - CONTEXT_FRAMES
+        self._pb(n.GT_IMAGE, raw_image(r.frames[f], ns), ns)
+        self._pb(n.PERSISTENCE_IMAGE, raw_image(r.persistence[i], ns), ns)
+        for lab, ro in r.rollouts.items():
+            p = ro.prediction
+            for leaf, arr in ((n.DELIVERED, p.delivered), (n.RAW, p.raw), (n.FIXED_ALPHA, p.fixed_alpha),
+                              (n.PROPOSAL, p.proposal), (n.ALPHA, p.alpha), (n.MASK, p.mask)):
+                self._pb(n.prediction(lab, leaf), raw_image(arr[i], ns), ns)
+        series = {n.PERSISTENCE_SERIES: r.persistence_metrics}
+        series |= {lab: ro.metrics for lab, ro in r.rollouts.items()}
+        self._json(n.METRICS, "Metrics", {"clip_id": r.clip_id, "frame": f, "step": i, "series": {
+            s: {m: num(v[i]) for m, v in vals.items()} for s, vals in series.items()}}, ns)
+
+    def _log(self, level: int, message: str, ns: int) -> None:
+        self._pb(n.LOG, Log(timestamp=_stamp(ns), level=level, message=message, name="acrossvam"), ns)  # type: ignore[arg-type]
+
+    def write_event(self, event: SinkEvent) -> None:
+        self._check_open()
+        ns = self._clock
+        self._json(n.EVENTS, "Event", {"kind": event.kind, "message": event.message, "clip_id": event.clip_id,
+                                       "data": event.data}, ns)
+        self._clock += 1_000_000  # keep log times strictly increasing
+        if self.flush_due():
+            self._w.flush()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        super().close()
+        self._w.add_metadata(n.SESSION_END_METADATA, {
+            "clips": str(self.count), "end_time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "topics": json.dumps(self.counts, sort_keys=True)})
+        self._w.finish()
+        self._file.close()

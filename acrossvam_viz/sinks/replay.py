@@ -1,0 +1,198 @@
+"""Read an AcrossVAM MCAP archive back into :class:`DiagnosticRecord` values, and replay it to Rerun.
+
+The reader streams records front to back without the summary section, so a file cut short by a crash
+(no footer, half a chunk) still gives every clip whose messages were flushed; a clip that is only
+partly there is dropped and counted. Replay rebuilds the Rerun recording from the decoded records
+(error maps are derived, so they are recomputed), bit-exact with what the live sink logged.
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.inference import Prediction
+from acrossvam_viz import names as n
+from acrossvam_viz.record import DiagnosticRecord, Rollout
+from acrossvam_viz.sinks.rerun_sink import RerunSink
+
+CUT_OFF = (McapError, zlib.error, zstandard.ZstdError, ValueError, EOFError)
+_PRED_FIELDS = {n.DELIVERED: "delivered", n.RAW: "raw", n.FIXED_ALPHA: "fixed_alpha", n.PROPOSAL: "proposal",
+                n.ALPHA: "alpha", n.MASK: "mask"}
+
+
+@dataclass
+class Archive:
+    """What a (possibly truncated) archive holds: metadata records by name, messages per topic, and
+    whether the file ended early (``truncated``) and how many partial clips were dropped."""
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+    truncated: bool = False
+    partial_clips: int = 0
+
+
+def decode_image(msg: RawImage) -> np.ndarray:
+    """``rgb8`` → uint8 (H, W, 3); ``32FC1`` → float32 (H, W)."""
+    if msg.encoding == "rgb8":
+        return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3).copy()
+    if msg.encoding == "32FC1":
+        return np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.width).astype(np.float32)
+    raise ValueError(f"unexpected RawImage encoding {msg.encoding!r}")
+
+
+def iter_messages(path: str | Path, archive: Archive | None = None,
+                  recover: bool = True) -> Iterator[tuple[str, str, Any]]:
+    """(topic, schema name, decoded payload) in file order; stops quietly at a cut-off end if ``recover``.
+
+    JSON channels decode to dicts, ``foxglove.RawImage`` to arrays; other protobuf payloads stay bytes.
+    """
+    arc = archive if archive is not None else Archive()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as f:
+        records = StreamReader(f, record_size_limit=1 << 30).records
+        while True:
+            try:
+                rec = next(records)
+            except StopIteration:
+                return
+            except CUT_OFF:  # the file ends inside a record: a crash before the last flush
+                if not recover:
+                    raise
+                arc.truncated = True
+                return
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Metadata):
+                arc.metadata[rec.name] = dict(rec.metadata)
+            elif isinstance(rec, Message):
+                ch = channels[rec.channel_id]
+                schema = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+                arc.counts[ch.topic] = arc.counts.get(ch.topic, 0) + 1
+                if ch.message_encoding == "json":
+                    yield ch.topic, schema, json.loads(rec.data)
+                elif schema == "foxglove.RawImage":
+                    yield ch.topic, schema, decode_image(RawImage.FromString(rec.data))
+                else:
+                    yield ch.topic, schema, rec.data
+
+
+def _nan(v: float | None) -> float:
+    return float("nan") if v is None else float(v)
+
+
+class _ClipBuilder:
+    """Collects one clip's messages; ``build()`` returns the record, or None if messages are missing."""
+
+    def __init__(self, info: dict[str, Any]) -> None:
+        self.info = info
+        self.instr: dict[str, Any] | None = None
+        self.images: dict[str, list[np.ndarray]] = {}
+        self.geometry: dict[str, list[list[list[float]]]] = {}
+        self.metrics: list[dict[str, Any]] = []
+
+    def add(self, topic: str, payload: Any) -> None:
+        if topic == n.INSTRUCTIONS:
+            self.instr = payload
+        elif topic == n.METRICS:
+            self.metrics.append(payload)
+        elif topic.endswith("/" + n.GEOMETRY):
+            self.geometry.setdefault(topic.rsplit("/", 1)[0], []).append(payload["geometry"])
+        elif isinstance(payload, np.ndarray):
+            self.images.setdefault(topic, []).append(payload)
+
+    def _stack(self, topic: str, count: int) -> np.ndarray | None:
+        imgs = self.images.get(topic, [])
+        return np.stack(imgs) if len(imgs) == count else None
+
+    def build(self) -> DiagnosticRecord | None:
+        info, c = self.info, CONTEXT_FRAMES
+        t = int(info["num_frames"])
+        ctx, fut = self._stack(n.CONTEXT, c), self._stack(n.GT_IMAGE, t - c)
+        pers = self._stack(n.PERSISTENCE_IMAGE, t - c)
+        if self.instr is None or ctx is None or fut is None or pers is None or len(self.metrics) != t - c:
+            return None
+        frames = np.concatenate([ctx, fut])
+        series: dict[str, dict[str, np.ndarray]] = {}
+        for m in sorted(self.metrics, key=lambda d: d["step"]):
+            for s, vals in m["series"].items():
+                for name, v in vals.items():
+                    series.setdefault(s, {}).setdefault(name, []).append(_nan(v))  # type: ignore[arg-type]
+        metrics = {s: {k: np.asarray(v, np.float64) for k, v in d.items()} for s, d in series.items()}
+        gt_geom = self._geometry(n.GROUND_TRUTH, t)
+        if info["has_particles"] and gt_geom is None:
+            return None
+        rec = DiagnosticRecord(
+            clip_id=info["clip_id"], robot=info["robot"], split=info["split"], protocol=info["protocol"],
+            group=info["group"], instruction=self.instr["instruction"],
+            shuffled_instruction=self.instr["shuffled_instruction"], fps=float(info["fps"]), frames=frames,
+            gt_geometry=gt_geom, persistence=pers, persistence_metrics=metrics.pop(n.PERSISTENCE_SERIES, {}),
+            lpips_backbone=info["lpips_backbone"], notes=list(info["notes"]))
+        for label, text in self.instr["rollouts"].items():
+            arrays = {attr: self._stack(n.prediction(label, leaf), t - c)
+                      for leaf, attr in _PRED_FIELDS.items()}
+            geom = self._geometry(f"{n.PREDICTION}/{label}", t)
+            if geom is None or any(a is None for a in arrays.values()):
+                return None
+            pred = Prediction(instruction=text, geometry=geom, persistence=frames[c - 1].copy(), **arrays)  # type: ignore[arg-type]
+            rec.rollouts[label] = Rollout(label, pred, metrics.get(label, {}))
+        return rec
+
+    def _geometry(self, owner: str, t: int) -> np.ndarray | None:
+        rows = self.geometry.get(owner, [])
+        return np.asarray(rows, np.float32) if len(rows) == t else None
+
+
+def read_records(path: str | Path, archive: Archive | None = None,
+                 recover: bool = True) -> Iterator[DiagnosticRecord]:
+    """Every complete clip of an archive, in order (see :class:`Archive` for what was left out)."""
+    arc = archive if archive is not None else Archive()
+    current: _ClipBuilder | None = None
+    for topic, _schema, payload in iter_messages(path, arc, recover=recover):
+        if topic == n.CLIP:
+            if current is not None:
+                yield from _finish(current, arc)
+            current = _ClipBuilder(payload)
+        elif current is not None and topic != n.EVENTS:
+            current.add(topic, payload)
+    if current is not None:
+        yield from _finish(current, arc)
+
+
+def _finish(builder: _ClipBuilder, arc: Archive) -> Iterator[DiagnosticRecord]:
+    rec = builder.build()
+    if rec is None:
+        arc.partial_clips += 1
+    else:
+        yield rec
+
+
+def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True) -> Archive:
+    """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive."""
+    arc = Archive()
+    records = read_records(mcap_path, arc, recover=recover)
+    first = next(records, None)
+    meta = arc.metadata.get(n.SESSION_METADATA, {})
+    labels = list(first.rollouts) if first is not None and first.rollouts else ["correct", "shuffled"]
+    with RerunSink(rrd_path, provenance=meta | {"replayed_from": str(mcap_path)},
+                   session_id=meta.get("session_id"), labels=labels) as sink:
+        if first is not None:
+            sink.write(first)
+        for rec in records:
+            sink.write(rec)
+    return arc

@@ -1,0 +1,184 @@
+"""What one clip looks like in Rerun: the default blueprint and the logging of a record into a stream.
+
+Every array goes in with ``send_columns`` (one call per entity, all frames at once, on both the
+``frame`` and ``time`` timelines); images stay raw (lossless), floats stay float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
+from acrossvam_viz import names as n
+from acrossvam_viz.record import METRIC_NAMES, DiagnosticRecord
+
+OVERLAYS = (n.BOXES, n.POINTS, n.TRAJECTORIES)
+ERROR_RANGE = (0.0, 0.3)  # |pred − gt| mean over RGB, in [0, 1]; 0.3 saturates the colour map
+METRIC_TITLES = {"psnr": "PSNR (dB) ↑", "ssim": "SSIM ↑", "lpips": "LPIPS ↓",
+                 "motion_psnr": "motion PSNR (dB) ↑", "trajectory_error": "trajectory error ↓"}
+SWATCHES = ("(orange)", "(blue)", "(green)")  # n.PART_COLORS in words, for the text beside the frames
+SERIES_COLORS = {"correct": (0, 114, 178), "shuffled": (213, 94, 0), n.PERSISTENCE_SERIES: (120, 120, 120)}
+
+
+def _view(name: str, origin: str, leaves: Sequence[str]) -> rrb.Spatial2DView:
+    return rrb.Spatial2DView(name=name, origin=origin, contents=[f"$origin/{leaf}" for leaf in leaves])
+
+
+def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
+    """Top: context | ground truth | prediction | persistence | mask | instructions; middle: the other
+    rollouts and the decoder's intermediates; bottom: one plot per metric and the notes."""
+    main = labels[0] if labels else "correct"
+    pred = f"{n.PREDICTION}/{main}"
+    top = rrb.Horizontal(
+        _view("context", "/context", ["image"]),
+        _view("ground truth + particles", n.GROUND_TRUTH, ["image", *OVERLAYS]),
+        _view(f"prediction ({main} text)", pred, [n.DELIVERED, *OVERLAYS]),
+        _view("persistence", n.PERSISTENCE, ["image"]),
+        _view("blend mask m_t", pred, [n.MASK]),
+        rrb.TextDocumentView(name="instructions", origin=n.INSTRUCTIONS),
+    )
+    others = [_view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS])
+              for lab in labels[1:]]
+    middle = rrb.Horizontal(
+        *others,
+        _view("raw generation g_t", pred, [n.RAW]),
+        _view("proposal r_t", pred, [n.PROPOSAL]),
+        _view("alpha α_t", pred, [n.ALPHA]),
+        _view(f"|error| {main} (0–{ERROR_RANGE[1]})", pred, [n.ERROR]),
+        _view(f"|error| persistence (0–{ERROR_RANGE[1]})", n.PERSISTENCE, [n.ERROR]),
+    )
+    plots = [rrb.TimeSeriesView(name=METRIC_TITLES.get(m, m), origin=f"{n.METRICS}/{m}",
+                                plot_legend=rrb.PlotLegend("LeftBottom", visible=i == 0))
+             for i, m in enumerate(METRIC_NAMES)]  # one legend: the series colours are the same everywhere
+    bottom = rrb.Horizontal(*plots, rrb.TextLogView(name="notes", origin=n.LOG))
+    return rrb.Blueprint(
+        rrb.Vertical(top, middle, bottom, row_shares=[3, 3, 2]),
+        rrb.TimePanel(state="collapsed", timeline=n.FRAME),
+        rrb.BlueprintPanel(state="expanded"),  # its recording list is the clip browser
+        rrb.SelectionPanel(state="collapsed"),
+    )
+
+
+def annotation_context() -> rr.AnnotationContext:
+    """Class ids → part names and colours for every particle overlay (logged once, at the root)."""
+    return rr.AnnotationContext([(cid, name, color) for cid, name, color
+                                 in zip(n.PART_CLASS_IDS, PART_NAMES, n.PART_COLORS, strict=True)])
+
+
+def error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """uint8 (F, H, W, 3) pair → float32 (F, H, W): per-pixel |pred − gt| averaged over RGB, in [0, 1]."""
+    return (np.abs(pred.astype(np.int16) - gt.astype(np.int16)).mean(axis=-1) / 255.0).astype(np.float32)
+
+
+def instructions_markdown(record: DiagnosticRecord) -> str:
+    """The text shown beside the frames: which clip, and every instruction its rollouts were given."""
+    paras = [f"### {record.clip_id}", f"{record.robot} · {record.split} · {record.protocol}",
+             f"**instruction:** {record.instruction or '(empty)'}"]
+    if record.shuffled_instruction is not None:
+        paras.append(f"**shuffled:** {record.shuffled_instruction}")
+    paras += [f"**{label}:** {ro.prediction.instruction}" for label, ro in record.rollouts.items()
+              if label not in ("correct", "shuffled")]
+    if record.has_particles:
+        parts = zip(PART_NAMES, SWATCHES, strict=True)
+        paras.append("particles: " + " · ".join(f"{name} {sw}" for name, sw in parts))
+    else:
+        paras.append("**No particles:** this clip has no masks, so it has no particles and no predictions.")
+    text = "\n\n".join(paras)
+    return text + "".join(f"\n- {note}" if i else f"\n\n- {note}" for i, note in enumerate(record.notes))
+
+
+class ClipLogger:
+    """Logs one record into one ``RecordingStream`` (the clip's own recording)."""
+
+    def __init__(self, stream: rr.RecordingStream, record: DiagnosticRecord) -> None:
+        self.s = stream
+        self.r = record
+        h, w = record.frames.shape[1:3]
+        self.size = np.array([w, h], np.float32)
+
+    def _times(self, frames: np.ndarray) -> list[rr.TimeColumn]:
+        return [rr.TimeColumn(n.FRAME, sequence=frames), rr.TimeColumn(n.TIME, duration=frames / self.r.fps)]
+
+    def rgb(self, path: str, images: np.ndarray, first: int) -> None:
+        """uint8 (N, H, W, 3) at frames first..first+N-1."""
+        num, h, w = images.shape[:3]
+        fmt = rr.components.ImageFormat(width=w, height=h, color_model="RGB", channel_datatype="U8")
+        self.s.log(path, rr.Image.from_fields(format=fmt), static=True)
+        self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)),
+                            columns=rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1)))
+
+    def scalar_image(self, path: str, images: np.ndarray, first: int, colormap: str,
+                     depth_range: tuple[float, float] = (0.0, 1.0)) -> None:
+        """float32 (N, H, W) shown through a colour map over ``depth_range``."""
+        num, h, w = images.shape
+        fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="F32")
+        self.s.log(path, rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range),
+                   static=True)
+        buf = np.ascontiguousarray(images, np.float32).reshape(num, -1).view(np.uint8)
+        self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)),
+                            columns=rr.DepthImage.columns(buffer=buf))
+
+    def particles(self, owner: str, geometry: np.ndarray) -> None:
+        """(T, K, 6) geometry → boxes, centre points and growing trajectories at every frame."""
+        t, k = geometry.shape[:2]
+        centers = (geometry[..., :2] * self.size).reshape(t * k, 2)
+        half = (geometry[..., 2:4] * self.size / 2).reshape(t * k, 2)
+        cids = np.tile(np.array(n.PART_CLASS_IDS[:k]), t)
+        labels = [f"{PART_NAMES[j]} q={geometry[i, j, 5]:.2f}" for i in range(t) for j in range(k)]
+        times = self._times(np.arange(t))
+        self.s.send_columns(n.overlay(owner, n.BOXES), indexes=times, columns=rr.Boxes2D.columns(
+            centers=centers, half_sizes=half, class_ids=cids, labels=labels,
+            show_labels=np.zeros(t * k, bool)).partition([k] * t))  # labels on hover: they overlap on screen
+        self.s.send_columns(n.overlay(owner, n.POINTS), indexes=times, columns=rr.Points2D.columns(
+            positions=centers, class_ids=cids, labels=labels, radii=np.full(t * k, 1.5, np.float32),
+            show_labels=np.zeros(t * k, bool)).partition([k] * t))
+        xy = geometry[..., :2] * self.size
+        strips = [xy[: i + 1, j] for i in range(t) for j in range(k)]
+        self.s.send_columns(n.overlay(owner, n.TRAJECTORIES), indexes=times, columns=rr.LineStrips2D.columns(
+            strips=strips, class_ids=cids).partition([k] * t))
+
+    def metrics(self, series: str, values: dict[str, np.ndarray]) -> None:
+        """Per-future-step scalars; NaN (not applicable) steps are left out rather than plotted."""
+        for name, arr in values.items():
+            path = n.metric(name, series)
+            frames = CONTEXT_FRAMES + np.arange(len(arr))
+            ok = np.isfinite(arr)
+            color = SERIES_COLORS.get(series, (0, 158, 115))
+            self.s.log(path, rr.SeriesLines(names=series, colors=[color]), static=True)
+            if ok.any():
+                self.s.send_columns(path, indexes=self._times(frames[ok]),
+                                    columns=rr.Scalars.columns(scalars=np.asarray(arr, np.float64)[ok]))
+
+    def log_all(self) -> None:
+        r, c = self.r, CONTEXT_FRAMES
+        self.s.log("/", annotation_context(), static=True)
+        self.s.log(n.INSTRUCTIONS, rr.TextDocument(instructions_markdown(r), media_type="text/markdown"),
+                   static=True)
+        self.s.set_time(n.FRAME, sequence=0)
+        self.s.set_time(n.TIME, duration=0.0)
+        if not r.has_particles:
+            self.s.log(n.LOG, rr.TextLog(f"{r.clip_id}: no particles (no masks): frames, persistence and "
+                                         "instruction only", level=rr.TextLogLevel.WARN))
+        for note in r.notes:
+            self.s.log(n.LOG, rr.TextLog(note, level=rr.TextLogLevel.INFO))
+        self.rgb(n.CONTEXT, r.context, 0)
+        self.rgb(n.GT_IMAGE, r.future, c)
+        self.rgb(n.PERSISTENCE_IMAGE, r.persistence, c)
+        self.scalar_image(n.PERSISTENCE_ERROR, error_map(r.persistence, r.future), c, "inferno", ERROR_RANGE)
+        self.metrics(n.PERSISTENCE_SERIES, r.persistence_metrics)
+        if r.gt_geometry is not None:
+            self.particles(n.GROUND_TRUTH, r.gt_geometry)
+        for label, ro in r.rollouts.items():
+            p = ro.prediction
+            for leaf in n.RGB_LEAVES:
+                self.rgb(n.prediction(label, leaf), getattr(p, {n.DELIVERED: "delivered"}.get(leaf, leaf)), c)
+            self.scalar_image(n.prediction(label, n.ALPHA), p.alpha, c, "grayscale")
+            self.scalar_image(n.prediction(label, n.MASK), p.mask, c, "viridis")
+            self.scalar_image(n.prediction(label, n.ERROR), error_map(p.delivered, r.future), c, "inferno",
+                              ERROR_RANGE)
+            self.particles(f"{n.PREDICTION}/{label}", p.geometry)
+            self.metrics(label, ro.metrics)

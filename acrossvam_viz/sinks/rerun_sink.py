@@ -1,0 +1,184 @@
+"""Rerun sink: one recording per clip, all in one ``.rrd`` file, through explicit ``RecordingStream``s.
+
+Why one recording per clip rather than a ``clip`` timeline: a clip is browsed by scrubbing its own
+``frame``/``time`` timeline (0..8). On a single recording with a ``clip`` timeline, scrubbing ``frame``
+would resolve every entity to whichever clip was logged last at that frame, and scrubbing ``clip``
+would show only each clip's last frame; separate recordings keep frames, particles and plots of one
+clip together, and the viewer's recording list becomes the clip browser (named "003 · clip-id · robot").
+
+Crash safety: each clip is written to its own complete part file (``OUT.rrd.parts/00003.rrd``, flushed
+and closed right after the clip); ``close()`` merges the parts into ``OUT.rrd`` with ``rerun rrd merge``
+(footer included, so ``rerun rrd verify`` passes) and removes them. A SIGKILL loses at most the clip
+being written; :func:`recover_rrd` merges what is left.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import uuid
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from acrossvam_viz import names as n
+from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.sinks.base import SinkBase, SinkEvent
+from acrossvam_viz.sinks.rerun_layout import ClipLogger, blueprint
+
+
+def rerun_cli() -> Path:
+    """The ``rerun`` executable shipped inside the rerun-sdk wheel (same version as the SDK)."""
+    import rerun_cli as pkg
+
+    exe = Path(pkg.__file__).parent / "rerun"
+    if not exe.is_file():
+        raise FileNotFoundError(f"{exe}: rerun executable missing from the rerun-sdk install")
+    return exe
+
+
+def merge_rrd(parts: Sequence[Path], out: Path) -> None:
+    """Merge .rrd files (each may hold several recordings, or be cut short) into one file, atomically."""
+    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
+    proc = subprocess.run([str(rerun_cli()), "rrd", "merge", "-o", str(tmp), *map(str, parts)],
+                          capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
+        raise RuntimeError(f"rerun rrd merge failed for {out}: {tail[0]}")
+    os.replace(tmp, out)
+
+
+def parts_dir(path: Path) -> Path:
+    return path.with_name(f"{path.name}.parts")
+
+
+def recover_rrd(path: str | Path) -> int:
+    """After a crash: merge ``PATH.parts/*.rrd`` into ``PATH``; returns how many part files were merged."""
+    path = Path(path)
+    parts = sorted(parts_dir(path).glob("*.rrd"))
+    if parts:
+        merge_rrd(parts, path)
+    return len(parts)
+
+
+def clip_means(record: DiagnosticRecord) -> dict[str, float]:
+    """``psnr_correct``, ``lpips_persistence``, ...: per-clip means, shown as columns of the viewer's clip
+    table (a multi-recording .rrd opens as a dataset whose segments are the clips)."""
+    series = {n.PERSISTENCE_SERIES: record.persistence_metrics}
+    series |= {lab: ro.metrics for lab, ro in record.rollouts.items()}
+    out = {}
+    for s, vals in series.items():
+        for m, v in vals.items():
+            v = np.asarray(v, np.float64)
+            if np.isfinite(v).any():
+                out[f"{m}_{s}"] = float(np.nanmean(v))
+    return out
+
+
+class RerunSink(SinkBase):
+    """Write records to an .rrd file and/or live: ``connect`` to a viewer URL, or ``serve_port`` (127.0.0.1).
+
+    ``labels`` names the rollouts the default blueprint lays out (first = the main prediction);
+    ``provenance`` is attached to every recording as the ``session`` property.
+    """
+
+    def __init__(self, path: str | Path | None = None, *, connect: str | None = None,
+                 serve_port: int | None = None, provenance: Mapping[str, str] | None = None,
+                 session_id: str | None = None, labels: Sequence[str] = ("correct", "shuffled"),
+                 flush_interval: float = 1.0, keep_parts: bool = False) -> None:
+        super().__init__(flush_interval=flush_interval)
+        if path is None and connect is None and serve_port is None:
+            raise ValueError("RerunSink needs a file path, a viewer URL to connect to, or a port to serve on")
+        self.path = Path(path) if path is not None else None
+        self.session_id = session_id or uuid.uuid4().hex[:12]
+        self.provenance = dict(provenance or {})
+        self.blueprint = blueprint([n.check_label(lab) for lab in labels])
+        self.keep_parts = keep_parts
+        self.count = 0
+        self.urls = [connect] if connect else []
+        self._server: rr.RecordingStream | None = None
+        self._events: rr.RecordingStream | None = None
+        self._event_seq = 0
+        if serve_port is not None:  # a stream that only holds the server; clip streams connect to it
+            self._server = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-server",
+                                              send_properties=False)
+            self._server.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_port))
+            self.urls.append(f"rerun+http://127.0.0.1:{serve_port}/proxy")
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            parts = parts_dir(self.path)
+            shutil.rmtree(parts, ignore_errors=True)  # leftovers of an earlier, crashed run of this output
+            parts.mkdir()
+
+    def _stream(self, recording_id: str, part: str, name: str) -> rr.RecordingStream:
+        stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id)
+        sinks: list[Any] = [rr.GrpcSink(url) for url in self.urls]
+        if self.path is not None:
+            sinks.insert(0, rr.FileSink(str(parts_dir(self.path) / part)))
+        first = self.count == 0 and self._events is None
+        stream.set_sinks(*sinks, default_blueprint=self.blueprint if first else None)
+        stream.send_recording_name(name)
+        if self.provenance:
+            stream.send_property("session", rr.AnyValues(**self.provenance))
+        return stream
+
+    def write(self, record: DiagnosticRecord) -> None:
+        self._check_open()
+        for label in record.rollouts:
+            n.check_label(label)
+        i = self.count
+        stream = self._stream(f"{self.session_id}-{i:05d}", f"{i:05d}.rrd", f"{i:03d} · {record.clip_id} · "
+                              f"{record.robot}")
+        stream.send_property("clip", rr.AnyValues(
+            clip_id=record.clip_id, robot=record.robot, split=record.split, protocol=record.protocol,
+            group=record.group, instruction=record.instruction,
+            shuffled_instruction=record.shuffled_instruction,
+            fps=record.fps, has_particles=record.has_particles, rollouts=list(record.rollouts) or None))
+        means = clip_means(record)
+        if means:
+            stream.send_property("metrics", rr.AnyValues(**means))
+        ClipLogger(stream, record).log_all()
+        stream.flush()
+        stream.disconnect()  # closes the part file: this clip is now safe from a crash
+        self.count += 1
+        self.flush_due()
+
+    def write_event(self, event: SinkEvent) -> None:
+        """Events (panel edits, ...) go to one extra recording named "events", as text logs."""
+        self._check_open()
+        if self._events is None:
+            self._events = self._stream(f"{self.session_id}-events", "events.rrd", "events")
+        self._events.set_time(n.EVENT, sequence=self._event_seq)
+        where = f"[{event.clip_id}] " if event.clip_id else ""
+        self._events.log(n.EVENTS, rr.TextLog(f"{event.kind}: {where}{event.message}"))
+        self._event_seq += 1
+        if self.flush_due():
+            self._events.flush()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        super().close()
+        if self._events is not None:
+            self._events.flush()
+            self._events.disconnect()
+        if self._server is not None:
+            self._server.disconnect()
+        if self.path is None:
+            return
+        parts = parts_dir(self.path)
+        files = sorted(parts.glob("*.rrd"))
+        if not files:  # an empty session still gives a valid file carrying the blueprint
+            empty = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-empty")
+            empty.set_sinks(rr.FileSink(str(parts / "empty.rrd")), default_blueprint=self.blueprint)
+            empty.send_recording_name("empty session")
+            empty.disconnect()
+            files = [parts / "empty.rrd"]
+        merge_rrd(files, self.path)
+        if not self.keep_parts:
+            shutil.rmtree(parts, ignore_errors=True)

@@ -1,0 +1,69 @@
+"""The inference session and the leakage audit of App. A."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acrossvam_core.data import open_dataset
+from acrossvam_core.data.dataset import Clip
+from acrossvam_core.inference import InferenceSession
+from acrossvam_core.model.world_model import load_checkpoint
+
+
+@pytest.fixture(scope="module")
+def session(tiny_checkpoint: Path) -> InferenceSession:
+    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
+
+
+def _perturbed(clip: Clip) -> Clip:
+    """The same clip with every future frame, mask and depth value changed."""
+    other = copy.copy(clip)
+    rng = np.random.default_rng(0)
+    frames, masks = clip.frames.copy(), clip.masks.copy()  # type: ignore[union-attr]
+    frames[4:] = rng.integers(0, 255, frames[4:].shape, dtype=np.uint8)
+    masks[4:] = False
+    masks[4:, :, 10:30, 10:30] = True
+    other.__dict__.update(frames=frames, masks=masks)
+    if clip.depth is not None:
+        depth = clip.depth.copy()
+        depth[4:] = 9.0
+        other.__dict__["depth"] = depth
+    other.__dict__["clip_id"] = clip.clip_id  # property source stays the record
+    return other
+
+
+def test_leakage_audit_future_inputs_do_not_change_predictions(session: InferenceSession,
+                                                               simvrs_small: Path) -> None:
+    clip = open_dataset(simvrs_small).split("test")[0]
+    texts = [clip.instruction, "move the gripper left"]
+    session._contexts.clear()
+    a = session.encode(clip) and session.predict(texts)
+    session._contexts.clear()
+    session.encode(_perturbed(clip))
+    b = session.predict(texts)
+    for pa, pb in zip(a, b, strict=True):
+        for name in ("geometry", "delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha", "persistence"):
+            np.testing.assert_array_equal(getattr(pa, name), getattr(pb, name), err_msg=name)
+
+
+def test_predict_shapes_and_batching(session: InferenceSession, simvrs_small: Path) -> None:
+    clip = open_dataset(simvrs_small).split("test")[1]
+    session.encode(clip)
+    preds = session.predict(["move left", "move right", ""])
+    assert len(preds) == 3
+    p = preds[0]
+    assert p.geometry.shape == (9, 3, 6) and p.delivered.shape == (5, 128, 128, 3) and p.delivered.dtype == np.uint8
+    assert p.mask.shape == (5, 128, 128) and 0 <= p.mask.min() and p.mask.max() <= 1
+    np.testing.assert_array_equal(p.geometry[:4], preds[1].geometry[:4])  # context rows are the input
+    single = session.predict("move left")[0]
+    np.testing.assert_allclose(single.geometry, p.geometry, atol=1e-5)
+
+
+def test_clip_without_masks_is_refused_clearly(session: InferenceSession, droid_dataset: Path) -> None:
+    clip = open_dataset(droid_dataset)[0]
+    with pytest.raises(ValueError, match="no masks"):
+        session.encode(clip)

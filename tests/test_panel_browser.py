@@ -1,0 +1,121 @@
+"""End-to-end: the panel served in-process on 127.0.0.1, driven in headless Chromium with Playwright."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from acrossvam_core.data import open_dataset
+from acrossvam_core.inference import InferenceSession
+from acrossvam_core.model.world_model import load_checkpoint
+from acrossvam_viz.panel import PanelApp
+
+sync_api = pytest.importorskip("playwright.sync_api")
+CHROMIUM = os.environ.get("ACROSSVAM_CHROMIUM", "/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
+# Sources of the four prediction images (correct, edited, shuffled, mask) in the Views panel.
+PRED_IMAGES = "Array.from(document.querySelectorAll('img[src^=\"blob:\"]')).slice(2).map(i => i.src)"
+pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def app(simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[PanelApp]:
+    session = InferenceSession(load_checkpoint(tiny_checkpoint).model)
+    app = PanelApp(session, open_dataset(simvrs_small), port=_free_port(),
+                   record_dir=tmp_path_factory.mktemp("panel-records"))  # fmt: skip
+    yield app
+    app.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def _open(browser: Any, app: PanelApp) -> tuple[Any, int]:
+    """A new page on the panel, waited until its first rollout shows; returns it and its client id."""
+    known = set(app.panels)
+    page = browser.new_page(viewport={"width": 1600, "height": 1000})
+    page.goto(app.url)
+    page.locator(INSTRUCTION).wait_for(timeout=60_000)
+    page.get_by_text("Rollout #1 ").first.wait_for(timeout=120_000)
+    (cid,) = set(app.panels) - known
+    return page, cid
+
+
+def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
+    """Type ``text`` into the Instruction box, click Roll out, wait for every prediction image to change."""
+    before = page.evaluate(PRED_IMAGES)
+    page.locator(INSTRUCTION).fill(text)
+    page.get_by_role("button", name="Roll out").click()
+    assert app.worker.wait_idle(120)
+    seq = app.states[cid].result.seq  # type: ignore[union-attr]
+    page.get_by_text(f"Rollout #{seq} ").first.wait_for(timeout=60_000)
+    page.wait_for_function(f"(b) => {{ const a = {PRED_IMAGES}; return a.length === b.length && "
+                           "a.every((s, i) => s !== b[i]) }", arg=before, timeout=60_000)  # fmt: skip
+
+
+def test_type_roll_out_and_check_server_state(browser: Any, app: PanelApp) -> None:
+    page, cid = _open(browser, app)
+    numbers = page.get_by_text("Correct–shuffled gap").first.inner_text()
+    table = page.locator("table").first.inner_text()
+    _roll(page, app, cid, "push the gripper to the left")
+    st = app.states[cid]
+    assert st.instruction == "push the gripper to the left" and st.result is not None
+    assert st.result.request.texts["edited"] == "push the gripper to the left"
+    assert st.result.request.texts["correct"] == st.clip.instruction  # type: ignore[union-attr]
+    assert page.locator("table").first.inner_text() != table  # the edited text's error changed
+    assert "push the gripper to the left" in page.locator("table").first.inner_text()
+    assert numbers  # the gap line is there
+    page.get_by_role("button", name="Next").click()
+    page.get_by_text(st.clip_ids[1]).first.wait_for(timeout=30_000)
+    assert app.worker.wait_idle(120) and app.states[cid].clip_id == st.clip_ids[1]
+    page.close()
+
+
+@pytest.mark.parametrize("text", ["", "   ", "x" * 10_000, "把夹爪向左移动", "move 🤖 left 👈"])
+def test_bad_input_gives_a_message_or_a_rollout(browser: Any, app: PanelApp, text: str) -> None:
+    page, cid = _open(browser, app)
+    if text.strip():
+        _roll(page, app, cid, text)
+        res = app.states[cid].result
+        assert res is not None and res.request.texts["edited"] == text[:1000]
+        if len(text) > 1000:
+            page.get_by_text("cut to its first").first.wait_for(timeout=30_000)
+    else:
+        page.locator(INSTRUCTION).fill(text)
+        page.get_by_role("button", name="Roll out").click()
+        page.get_by_text("empty or whitespace-only").first.wait_for(timeout=30_000)
+        _roll(page, app, cid, "open the fingers")  # the panel is still alive
+    page.close()
+
+
+def test_two_clients_keep_their_own_state(browser: Any, app: PanelApp) -> None:
+    (a, ca), (b, cb) = _open(browser, app), _open(browser, app)
+    _roll(a, app, ca, "lift the arm")
+    _roll(b, app, cb, "lower the arm")
+    assert app.states[ca].instruction == "lift the arm" and app.states[cb].instruction == "lower the arm"
+    assert a.locator(INSTRUCTION).input_value() == "lift the arm"
+    assert app.states[ca].result.request.texts["edited"] == "lift the arm"  # type: ignore[union-attr]
+    a.get_by_label("Record").check()
+    _roll(a, app, ca, "lift the arm higher")
+    assert app.recorder.records >= 1 and app.recorder.events >= 2
+    a.close()
+    b.close()

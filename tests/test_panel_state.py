@@ -1,0 +1,223 @@
+"""The panel without a browser: instruction checks, per-client state, the latest-only worker, results,
+view composition, and the GUI wiring driven by setting handle values from Python."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import threading
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acrossvam_core.data import open_dataset
+from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.inference import InferenceSession
+from acrossvam_core.model.world_model import load_checkpoint
+from acrossvam_viz.panel import (
+    MAX_INSTRUCTION_CHARS,
+    ClipCatalog,
+    Filters,
+    InferenceWorker,
+    PanelApp,
+    PanelState,
+    PredictionCache,
+    check_instruction,
+    compute_result,
+    to_record,
+)
+from acrossvam_viz.panel import _views as views
+from acrossvam_viz.panel._state import NO_PARTICLES, gap_percent
+
+
+@pytest.fixture(scope="module")
+def dataset(simvrs_small: Path) -> Dataset:
+    return open_dataset(simvrs_small)
+
+
+@pytest.fixture(scope="module")
+def catalog(dataset: Dataset) -> ClipCatalog:
+    return ClipCatalog(dataset)
+
+
+@pytest.fixture(scope="module")
+def session(tiny_checkpoint: Path) -> InferenceSession:
+    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
+
+
+def _without_masks(clip: Clip) -> Clip:
+    return Clip(dataclasses.replace(clip.record, clip_id=clip.clip_id + "-nomask", has_masks=False), clip.folder)
+
+
+@pytest.mark.parametrize(
+    ("raw", "ok", "text"),
+    [
+        ("", False, None),
+        ("  \t\n ", False, None),
+        ("move  the\ngripper\x00 left ", True, "move the gripper left"),
+        ("把夹爪向左移动", True, "把夹爪向左移动"),
+        ("move 🤖 left 👈", True, "move 🤖 left 👈"),
+        ("bad \ud800 surrogate", True, "bad surrogate"),
+    ],
+)
+def test_check_instruction(raw: str, ok: bool, text: str | None) -> None:
+    check = check_instruction(raw)
+    assert check.text == text
+    assert bool(check.message) != ok
+
+
+def test_check_instruction_cuts_long_text() -> None:
+    check = check_instruction("a" * 10_000)
+    assert check.text == "a" * MAX_INSTRUCTION_CHARS and "10,000" in check.message
+
+
+def test_state_filters_browse_shuffle_reset(catalog: ClipCatalog) -> None:
+    st = PanelState(catalog, filters=Filters(split="test"))
+    assert st.clip_ids and all(catalog.clip(c).split == "test" for c in st.clip_ids)
+    first = st.clip_id
+    st.step(-1)
+    assert st.clip_id == st.clip_ids[-1]
+    st.step(+1)
+    assert st.clip_id == first
+    robot = catalog.clip(first).robot  # type: ignore[arg-type]
+    st.set_filters(Filters(split=None, robot=robot, protocol="standard"))
+    assert all(catalog.clip(c).robot == robot and catalog.clip(c).protocol == "standard" for c in st.clip_ids)
+    st.set_filters(Filters(split="test", robot="no-such-robot"))
+    assert st.clip_ids == [] and "No clip" in st.message
+    st.set_filters(Filters(split="test"))
+    clip = st.clip
+    assert clip is not None and st.instruction == clip.instruction
+    split_texts = {c.instruction for c in catalog.dataset.split("test")}
+    for _ in range(3):
+        drawn = st.shuffle()
+        assert drawn in split_texts and drawn != clip.instruction
+    st.set_instruction("something else")
+    st.reset()
+    assert st.instruction == clip.instruction and st.shuffled == catalog.default_shuffled(clip)
+
+
+def test_state_requests_and_result_order(catalog: ClipCatalog) -> None:
+    st = PanelState(catalog)
+    st.set_instruction("   ")
+    assert st.request() is None and "empty" in st.message
+    st.set_instruction("x" * 10_000)
+    req = st.request()
+    assert req is not None and len(req.texts["edited"]) == MAX_INSTRUCTION_CHARS and "cut" in st.message
+    assert set(req.texts) == {"correct", "edited", "shuffled"} and req.texts["correct"] == st.clip.instruction
+    later = st.request()
+    assert later is not None and later.seq == req.seq + 1
+    fake = types.SimpleNamespace(request=later, seq=later.seq)
+    assert st.accept(fake) and not st.accept(types.SimpleNamespace(request=req, seq=req.seq))  # type: ignore[arg-type]
+
+
+def test_siblings_share_a_group(catalog: ClipCatalog) -> None:
+    group, clips = next(iter(catalog.dataset.groups().items()))
+    sibs = catalog.siblings(clips[0])
+    assert len(sibs) == len(clips) - 1 and all(c.group == group for c in sibs)
+
+
+def test_worker_keeps_only_the_latest_request_per_client() -> None:
+    gate, started, ran = threading.Event(), threading.Event(), []
+    with InferenceWorker() as worker:
+        blocker = worker.submit("a", lambda: started.set() or gate.wait())
+        assert started.wait(10)  # the worker is busy from here on: later jobs queue
+        futs = [worker.submit("a", lambda i=i: ran.append(("a", i)) or i) for i in range(5)]
+        other = worker.submit("b", lambda: ran.append(("b", 0)) or "b")
+        boom = worker.submit("c", lambda: 1 / 0)
+        gate.set()
+        assert worker.wait_idle(10)
+        assert blocker.result() is True
+        assert [f.cancelled() for f in futs] == [True] * 4 + [False] and futs[-1].result() == 4
+        assert other.result() == "b" and ran == [("a", 4), ("b", 0)]
+        assert isinstance(boom.exception(), ZeroDivisionError)
+        assert worker.submit("a", lambda: "alive").result(5) == "alive"  # an error never kills the thread
+
+
+def test_compute_result_scores_and_caches(session: InferenceSession, catalog: ClipCatalog) -> None:
+    st = PanelState(catalog)
+    cache = PredictionCache()
+    req = st.request()
+    assert req is not None
+    res = compute_result(session, catalog, req, cache)
+    assert set(res.predictions) == {"correct", "edited", "shuffled"}
+    assert res.errors["correct"].shape == (5,) and "persistence" in res.errors
+    assert res.gap_percent == pytest.approx(gap_percent(res.mean_error("correct"), res.mean_error("shuffled")))
+    st.set_instruction("move the gripper to the left 🤖")
+    calls: list[list[str]] = []
+    predict = session.predict
+    session.predict = lambda texts, **kw: calls.append(list(texts)) or predict(texts, **kw)  # type: ignore[method-assign]
+    try:
+        res2 = compute_result(session, catalog, st.request(), cache)  # type: ignore[arg-type]
+    finally:
+        del session.predict
+    assert calls == [["move the gripper to the left 🤖"]]  # correct and shuffled came from the cache
+    assert res2.predictions["correct"] is res.predictions["correct"]
+    rec = to_record(res2, st.clip)  # type: ignore[arg-type]
+    assert set(rec.rollouts) == {"correct", "edited", "shuffled"}
+    assert rec.rollouts["edited"].metrics["trajectory_error"].shape == (5,)
+    strips = views.prediction_strips(res2.predictions, res2.gt_geometry)
+    assert set(strips) == {"correct", "edited", "shuffled", "mask"}
+    assert all(s.shape == (128, 5 * 128 + 4 * views.GAP, 3) and s.dtype == np.uint8 for s in strips.values())
+    md = views.metrics_markdown(res2.request.texts, res2.errors, res2.gap_percent)
+    assert "Correct–shuffled gap" in md and "edited" in md
+
+
+def test_clip_without_masks_has_frames_but_no_particles(session: InferenceSession, dataset: Dataset) -> None:
+    clip = _without_masks(dataset.split("test")[0])
+    catalog = ClipCatalog(Dataset(dataset.root, [clip, *dataset.split("test")], dataset.info))
+    st = PanelState(catalog)
+    assert st.clip_id == clip.clip_id and st.message == NO_PARTICLES
+    assert st.request() is None and st.message == NO_PARTICLES
+    assert catalog.ground_truth(clip) is None
+    strips = views.clip_strips(clip.frames, None)
+    assert strips["ground_truth"].shape == strips["persistence"].shape == (128, 656, 3)
+
+
+def test_views_draw_particles_and_trajectories() -> None:
+    frame = np.zeros((128, 128, 3), np.uint8)
+    geom = np.array([[0.5, 0.5, 0.4, 0.6, 1.0, 1.0], [0.3, 0.3, 0.1, 0.1, 1.0, 1.0],
+                     [0.7, 0.7, 0.1, 0.1, 1.0, 0.0]], np.float32)
+    out = views.draw_particles(frame, geom, reference=geom)
+    assert out.any() and not frame.any()
+    assert tuple(out[64, 64 - 26]) == views.SLOT_COLORS["robot"]  # the robot box's left edge
+    mask = views.mask_colors(np.linspace(0, 1, 128 * 128).reshape(1, 128, 128))
+    assert mask.shape == (1, 128, 128, 3) and tuple(mask[0, 0, 0]) == (68, 1, 84)
+    traj = np.random.default_rng(0).random((9, 3, 6))
+    seg = views.trajectory_segments(traj, 0.1)
+    assert seg.shape == (8 * 3, 2, 3) and np.allclose(seg[0, 0], [traj[0, 0, 0], 1 - traj[0, 0, 1], 0])
+    data, series = views.plot_data({"ground_truth": traj, "edited": traj}, slot=2, axis=1)
+    assert len(data) == len(series) == 3 and np.allclose(data[2], traj[:, 2, 1])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_gui_wiring_from_python(session: InferenceSession, dataset: Dataset) -> None:
+    """The client GUI built on the server-wide API (no browser): setting a handle's value fires its
+    callback, as a user's edit would; bad input gives a message, never an exception."""
+    app = PanelApp(session, dataset, port=_free_port())
+    try:
+        fake = types.SimpleNamespace(gui=app.server.gui, scene=app.server.scene, atomic=app.server.atomic,
+                                     camera=types.SimpleNamespace(), client_id=7)
+        app._connect(fake)  # type: ignore[arg-type]
+        panel = app.panels[7]
+        assert app.worker.wait_idle(60)
+        first = panel.state.result
+        assert first is not None and "Rollout #" in panel.status.content
+        panel.text.value = "lift the arm 🤖"
+        assert app.worker.wait_idle(60)
+        res = app.states[7].result
+        assert res is not None and res.seq > first.seq and res.request.texts["edited"] == "lift the arm 🤖"
+        assert not np.array_equal(panel.images["edited"].image, views.message_strip(5, 128, "rolling out…"))
+        panel.text.value = "   "
+        assert "empty" in panel.status.content and app.states[7].result is res
+        panel.robot.value = dataset[0].robot
+        assert app.worker.wait_idle(60)
+        assert panel.state.clip is not None and panel.state.clip.robot == dataset[0].robot
+    finally:
+        app.close()

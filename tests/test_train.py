@@ -1,0 +1,59 @@
+"""The training pipeline end to end on tiny data, and the checkpoint it writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from acrossvam_core.data import open_dataset
+from acrossvam_core.model.world_model import load_checkpoint, save_model
+from acrossvam_core.train.cache import build_particle_cache, cache_path
+from acrossvam_core.train.pipeline import parse_stages
+
+
+def test_tiny_pipeline_runs_every_stage_and_lowers_losses(tiny_run: Path) -> None:
+    report = json.loads((tiny_run / "train_report.json").read_text())
+    assert report["stages_done"] == ["codec", "cache", "dynamics", "decoder", "mask"]
+    hist = report["history"]
+    for stage, key in (("codec", "loss"), ("dynamics_main", "loss")):
+        first, last = hist[stage][0][key], hist[stage][-1][key]
+        assert last < first, f"{stage} loss did not fall: {first} -> {last}"
+    assert set(report["history"]) >= {"mask_seed0", "mask_seed1", "mask_seed2"}
+    m = report["metrics"]
+    assert m["dynamics_main_val_traj_error"] > 0 and np.isfinite(m["codec_val_psnr"])
+
+
+def test_checkpoint_round_trip_is_exact(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    a = load_checkpoint(tiny_checkpoint)
+    save_model(a.model, tmp_path / "copy", a.extra)
+    b = load_checkpoint(tmp_path / "copy")
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert sa.keys() == sb.keys() and len(sa) > 50
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    assert set(a.model.variants) == {"seed1", "seed2", "pseudo_text", "random_label"}
+    assert set(a.model.masks) == {"seed0", "seed1", "seed2"}
+    assert a.hash == b.hash
+
+
+def test_particle_cache_is_keyed_by_codec(tiny_checkpoint: Path, simvrs_small: Path) -> None:
+    model = load_checkpoint(tiny_checkpoint).model
+    ds = open_dataset(simvrs_small)
+    h = model.codec_hash()
+    assert cache_path(simvrs_small / ".cache", h).is_file(), "training built the cache under this hash"
+    cache = build_particle_cache(ds, model.codec, h, simvrs_small / ".cache", progress=False)
+    assert cache.geometry.shape == (len(ds), 9, 3, 6) and cache.codec_hash == h
+    with torch.no_grad():
+        next(model.codec.parameters()).add_(1.0)
+    assert model.codec_hash() != h, "a changed codec must not reuse the old cache"
+
+
+def test_stage_names() -> None:
+    assert parse_stages("all") == ["codec", "cache", "dynamics", "decoder", "mask"]
+    assert parse_stages("dynamics,codec") == ["codec", "dynamics"]
+    with pytest.raises(ValueError, match="unknown stage"):
+        parse_stages("codec,warp")
