@@ -15,7 +15,7 @@ import torch
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
 from acrossvam_core.model.delivery import deliver, fixed_alpha_mask, mask_features
-from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_core.model.geometry import context_geometry
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
@@ -78,8 +78,7 @@ class InferenceSession:
         if clip.masks is None:
             raise ValueError(f"clip {clip.clip_id} has no masks: mask-based particles do not exist for it")
         c = CONTEXT_FRAMES
-        depth = clip.depth[:c] if clip.depth is not None else None
-        geom = torch.from_numpy(mask_geometry(clip.masks[:c], depth))[None]
+        geom = torch.from_numpy(context_geometry(clip.masks, clip.depth, c))[None]
         frames = frames_tensor(clip.frames[:c])[None]
         masks = torch.from_numpy(np.ascontiguousarray(clip.masks[:c]))[None]
         codec = self.model.codec
@@ -87,8 +86,16 @@ class InferenceSession:
         app_c, bg_c = particles.appearance[:, c - 1], background[:, c - 1]  # type: ignore[index]
         r_c, a_c, _ = codec.render(geom[:, c - 1], app_c, bg_c)
         x_c = frames[:, c - 1]
-        self.context = EncodedContext(clip.clip_id, particles, background, clip.frames[c - 1], x_c,
-                                      self.model.decoder.app_encoder(x_c), r_c, a_c)
+        self.context = EncodedContext(
+            clip.clip_id,
+            particles,
+            background,
+            clip.frames[c - 1],
+            x_c,
+            self.model.decoder.app_encoder(x_c),
+            r_c,
+            a_c,
+        )
         self._contexts[clip.clip_id] = self.context
         return self.context
 
@@ -129,8 +136,17 @@ class InferenceSession:
         out = []
         for i in range(n):
             sl = slice(i * f, (i + 1) * f)
-            out.append(Prediction(
-                instruction=texts[i], geometry=geom[i].numpy(), delivered=_u8(deliver(mask[sl], g[sl], x_c[sl])),
-                raw=_u8(g[sl]), fixed_alpha=_u8(deliver(fixed[sl], g[sl], x_c[sl])), proposal=_u8(r_t[sl]),
-                mask=mask[sl, 0].numpy(), alpha=a_t[sl, 0].numpy(), persistence=ctx.last_frame))
+            out.append(
+                Prediction(
+                    instruction=texts[i],
+                    geometry=geom[i].numpy(),
+                    delivered=_u8(deliver(mask[sl], g[sl], x_c[sl])),
+                    raw=_u8(g[sl]),
+                    fixed_alpha=_u8(deliver(fixed[sl], g[sl], x_c[sl])),
+                    proposal=_u8(r_t[sl]),
+                    mask=mask[sl, 0].numpy(),
+                    alpha=a_t[sl, 0].numpy(),
+                    persistence=ctx.last_frame,
+                )
+            )
         return out

@@ -11,7 +11,7 @@ from acrossvam_core.data.format import DataError
 
 # Modules under acrossvam_viz.commands, each with ``register(subparsers)``; a handler is stored as
 # ``func`` on its parser and gets the parsed namespace.
-COMMAND_MODULES = ("data", "model", "train", "demo", "panel", "log", "session")
+COMMAND_MODULES = ("data", "model", "train", "evaluate", "demo", "panel", "log", "session")
 
 
 class UsageError(Exception):

@@ -67,8 +67,9 @@ class DiagnosticRecord:
         return self.gt_geometry is not None
 
 
-def frame_metrics(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None,
-                  lpips: LPIPSMetric | None) -> dict[str, np.ndarray]:
+def frame_metrics(
+    pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None, lpips: LPIPSMetric | None
+) -> dict[str, np.ndarray]:
     """Per-frame PSNR, SSIM, LPIPS (NaN without real weights) and motion PSNR (NaN on a static clip)."""
     out = {"psnr": np.asarray(psnr(pred, gt), np.float64), "ssim": np.asarray(ssim(pred, gt), np.float64)}
     out["lpips"] = lpips(pred, gt) if lpips is not None else np.full(len(pred), np.nan)
@@ -83,8 +84,14 @@ def trajectory_error(pred_geometry: np.ndarray, gt_geometry: np.ndarray) -> np.n
     return np.linalg.norm(pred_geometry[c:, :, :2] - gt_geometry[c:, :, :2], axis=-1).mean(axis=1)
 
 
-def build_record(session: InferenceSession, clip: Clip, *, shuffled_instruction: str | None,
-                 extra_texts: dict[str, str] | None = None, lpips: LPIPSMetric | None = None) -> DiagnosticRecord:
+def build_record(
+    session: InferenceSession,
+    clip: Clip,
+    *,
+    shuffled_instruction: str | None,
+    extra_texts: dict[str, str] | None = None,
+    lpips: LPIPSMetric | None = None,
+) -> DiagnosticRecord:
     """Encode a clip, roll out the correct (and shuffled, and any extra) text, and score every step.
 
     Future frames and masks are read here only to score and to show ground truth, after prediction.
@@ -92,12 +99,21 @@ def build_record(session: InferenceSession, clip: Clip, *, shuffled_instruction:
     c = CONTEXT_FRAMES
     frames = clip.frames
     future = frames[c:]
-    pers = np.repeat(frames[c - 1:c], len(future), axis=0)
+    pers = np.repeat(frames[c - 1 : c], len(future), axis=0)
     rec = DiagnosticRecord(
-        clip_id=clip.clip_id, robot=clip.robot, split=clip.split, protocol=clip.protocol, group=clip.group,
-        instruction=clip.instruction, shuffled_instruction=shuffled_instruction, fps=clip.fps,
-        frames=frames, gt_geometry=None, persistence=pers,
-        lpips_backbone=lpips.backbone if lpips is not None else None)
+        clip_id=clip.clip_id,
+        robot=clip.robot,
+        split=clip.split,
+        protocol=clip.protocol,
+        group=clip.group,
+        instruction=clip.instruction,
+        shuffled_instruction=shuffled_instruction,
+        fps=clip.fps,
+        frames=frames,
+        gt_geometry=None,
+        persistence=pers,
+        lpips_backbone=lpips.backbone if lpips is not None else None,
+    )
     if not clip.instruction.strip():
         rec.notes.append("empty instruction (kept as recorded)")
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None
@@ -107,8 +123,9 @@ def build_record(session: InferenceSession, clip: Clip, *, shuffled_instruction:
         return rec
     rec.gt_geometry = mask_geometry(clip.masks, clip.depth)
     rec.persistence_metrics["trajectory_error"] = trajectory_error(
-        np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1:c], len(future), 0)]),
-        rec.gt_geometry)
+        np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1 : c], len(future), 0)]),
+        rec.gt_geometry,
+    )
     session.encode(clip)
     texts = {"correct": clip.instruction}
     if shuffled_instruction is not None:

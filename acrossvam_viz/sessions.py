@@ -116,8 +116,9 @@ def load_spec(path: str | Path) -> SessionSpec:
     clips = raw.get("clips")
     try:
         return SessionSpec(
-            name=str(raw.get("name", path.stem)), data=path.parent / raw["data"],
-            checkpoint=path.parent / raw["checkpoint"], split=raw.get("split", "test"),
+            name=str(raw.get("name", path.stem)), data=Path(os.path.normpath(path.parent / raw["data"])),
+            checkpoint=Path(os.path.normpath(path.parent / raw["checkpoint"])),
+            split=raw.get("split", "test"),
             clips=tuple(clips) if isinstance(clips, list) else clips,
             instructions=tuple(raw.get("instructions", ())), seed=int(raw.get("seed", 0)),
             lpips=bool(raw.get("lpips", True)), source=path)

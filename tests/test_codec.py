@@ -51,7 +51,9 @@ def test_render_shapes_and_ranges() -> None:
     geom = torch.from_numpy(mask_geometry(_box_masks(2)))
     frames = torch.rand(2, 3, 128, 128)
     rgb, alpha, parts = codec(frames, masks, geom)
-    assert rgb.shape == (2, 3, 128, 128) and alpha.shape == (2, 1, 128, 128) and parts.shape == (2, 3, 128, 128)
+    assert (
+        rgb.shape == (2, 3, 128, 128) and alpha.shape == (2, 1, 128, 128) and parts.shape == (2, 3, 128, 128)
+    )
     assert float(alpha.min()) >= 0 and float(alpha.max()) <= 1
     far = (parts[:, :, :4, :4] == 0).all()  # nothing drawn far outside every box
     assert bool(far)

@@ -15,9 +15,19 @@ from acrossvam_core.data.validate import validate_dataset
 
 
 def _record(clip_id: str, **kw: object) -> ClipRecord:
-    base: dict[str, object] = dict(clip_id=clip_id, split="train", robot="panda", instruction="move left",
-                                   protocol="standard", group=None, fps=20.0, frame_stride=3, source="test",
-                                   provenance={"test": True}, has_depth=True)
+    base: dict[str, object] = dict(
+        clip_id=clip_id,
+        split="train",
+        robot="panda",
+        instruction="move left",
+        protocol="standard",
+        group=None,
+        fps=20.0,
+        frame_stride=3,
+        source="test",
+        provenance={"test": True},
+        has_depth=True,
+    )
     base.update(kw)
     return ClipRecord(**base)  # type: ignore[arg-type]
 
@@ -27,8 +37,11 @@ def _arrays(rng: np.random.Generator, t: int = 9) -> dict[str, np.ndarray]:
     masks[:, 1, 20:60, 30:70] = True  # arm
     masks[:, 2, 60:70, 30:70] = True  # gripper
     masks[:, 0] = masks[:, 1] | masks[:, 2]
-    return {"frames": rng.integers(0, 255, (t, 128, 128, 3), dtype=np.uint8), "masks": masks,
-            "depth": rng.random((t, 128, 128)).astype(np.float16)}
+    return {
+        "frames": rng.integers(0, 255, (t, 128, 128, 3), dtype=np.uint8),
+        "masks": masks,
+        "depth": rng.random((t, 128, 128)).astype(np.float16),
+    }
 
 
 @pytest.fixture()
@@ -67,15 +80,18 @@ def _one_line(err: BaseException) -> str:
     return msg
 
 
-@pytest.mark.parametrize("damage, expect", [
-    ("truncate_frames", "frames.npy: unreadable or truncated"),
-    ("wrong_dtype", "frames has dtype float32"),
-    ("short_clip", "frames has shape (5, 128, 128, 3)"),
-    ("missing_field", "missing manifest field(s) robot"),
-    ("bad_masks", "gripper mask not inside robot"),
-    ("missing_file", "depth.npy: missing array file"),
-    ("bad_json", "not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "damage, expect",
+    [
+        ("truncate_frames", "frames.npy: unreadable or truncated"),
+        ("wrong_dtype", "frames has dtype float32"),
+        ("short_clip", "frames has shape (5, 128, 128, 3)"),
+        ("missing_field", "missing manifest field(s) robot"),
+        ("bad_masks", "gripper mask not inside robot"),
+        ("missing_file", "depth.npy: missing array file"),
+        ("bad_json", "not valid JSON"),
+    ],
+)
 def test_bad_input_fails_with_one_clear_line(tiny_ds: Path, damage: str, expect: str) -> None:
     clip = tiny_ds / "clips" / "c1"
     manifest = tiny_ds / "manifest.jsonl"

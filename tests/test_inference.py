@@ -36,8 +36,9 @@ def _perturbed(clip: Clip) -> Clip:
     return other
 
 
-def test_leakage_audit_future_inputs_do_not_change_predictions(session: InferenceSession,
-                                                               simvrs_small: Path) -> None:
+def test_leakage_audit_future_inputs_do_not_change_predictions(
+    session: InferenceSession, simvrs_small: Path
+) -> None:
     clip = open_dataset(simvrs_small).split("test")[0]
     texts = [clip.instruction, "move the gripper left"]
     session._contexts.clear()
@@ -46,7 +47,16 @@ def test_leakage_audit_future_inputs_do_not_change_predictions(session: Inferenc
     session.encode(_perturbed(clip))
     b = session.predict(texts)
     for pa, pb in zip(a, b, strict=True):
-        for name in ("geometry", "delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha", "persistence"):
+        for name in (
+            "geometry",
+            "delivered",
+            "raw",
+            "fixed_alpha",
+            "proposal",
+            "mask",
+            "alpha",
+            "persistence",
+        ):
             np.testing.assert_array_equal(getattr(pa, name), getattr(pb, name), err_msg=name)
 
 
@@ -56,8 +66,12 @@ def test_predict_shapes_and_batching(session: InferenceSession, simvrs_small: Pa
     preds = session.predict(["move left", "move right", ""])
     assert len(preds) == 3
     p = preds[0]
-    assert p.geometry.shape == (9, 3, 6) and p.delivered.shape == (5, 128, 128, 3) and p.delivered.dtype == np.uint8
-    assert p.mask.shape == (5, 128, 128) and 0 <= p.mask.min() and p.mask.max() <= 1
+    assert (
+        p.geometry.shape == (9, 3, 6)
+        and p.delivered.shape == (5, 128, 128, 3)
+        and p.delivered.dtype == np.uint8
+    )
+    assert p.mask.shape == (5, 128, 128) and p.mask.min() >= 0 and p.mask.max() <= 1
     np.testing.assert_array_equal(p.geometry[:4], preds[1].geometry[:4])  # context rows are the input
     single = session.predict("move left")[0]
     np.testing.assert_allclose(single.geometry, p.geometry, atol=1e-5)

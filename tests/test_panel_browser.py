@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import socket
 from collections.abc import Iterator
@@ -21,8 +22,8 @@ CHROMIUM = os.environ.get("ACROSSVAM_CHROMIUM", "/usr/bin/chromium")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
-# Sources of the four prediction images (correct, edited, shuffled, mask) in the Views panel.
-PRED_IMAGES = "Array.from(document.querySelectorAll('img[src^=\"blob:\"]')).slice(2).map(i => i.src)"
+# Sources of the edited text's prediction and blend-mask images (rows 4 and 6 of the Views panel).
+PRED_IMAGES = "(() => { const a = document.querySelectorAll('img[src^=\"blob:\"]'); return [a[3].src, a[5].src]; })()"
 pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
 
 
@@ -55,19 +56,19 @@ def _open(browser: Any, app: PanelApp) -> tuple[Any, int]:
     page = browser.new_page(viewport={"width": 1600, "height": 1000})
     page.goto(app.url)
     page.locator(INSTRUCTION).wait_for(timeout=60_000)
-    page.get_by_text("Rollout #1 ").first.wait_for(timeout=120_000)
+    page.get_by_text(re.compile(r"Rollout #1 ·")).first.wait_for(timeout=120_000)
     (cid,) = set(app.panels) - known
     return page, cid
 
 
 def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
-    """Type ``text`` into the Instruction box, click Roll out, wait for every prediction image to change."""
+    """Type ``text`` into the Instruction box, click Roll out, wait for the edited views to change."""
     before = page.evaluate(PRED_IMAGES)
     page.locator(INSTRUCTION).fill(text)
     page.get_by_role("button", name="Roll out").click()
     assert app.worker.wait_idle(120)
     seq = app.states[cid].result.seq  # type: ignore[union-attr]
-    page.get_by_text(f"Rollout #{seq} ").first.wait_for(timeout=60_000)
+    page.get_by_text(re.compile(rf"Rollout #{seq} ·")).first.wait_for(timeout=60_000)
     page.wait_for_function(f"(b) => {{ const a = {PRED_IMAGES}; return a.length === b.length && "
                            "a.every((s, i) => s !== b[i]) }", arg=before, timeout=60_000)  # fmt: skip
 
@@ -114,7 +115,7 @@ def test_two_clients_keep_their_own_state(browser: Any, app: PanelApp) -> None:
     assert app.states[ca].instruction == "lift the arm" and app.states[cb].instruction == "lower the arm"
     assert a.locator(INSTRUCTION).input_value() == "lift the arm"
     assert app.states[ca].result.request.texts["edited"] == "lift the arm"  # type: ignore[union-attr]
-    a.get_by_label("Record").check()
+    a.locator('xpath=//label[normalize-space()="Record"]/following::input[1]').check()
     _roll(a, app, ca, "lift the arm higher")
     assert app.recorder.records >= 1 and app.recorder.events >= 2
     a.close()

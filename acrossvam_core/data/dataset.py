@@ -122,7 +122,9 @@ class Clip:
         return arr
 
     def __repr__(self) -> str:
-        return f"Clip({self.clip_id!r}, split={self.split!r}, robot={self.robot!r}, protocol={self.protocol!r})"
+        return (
+            f"Clip({self.clip_id!r}, split={self.split!r}, robot={self.robot!r}, protocol={self.protocol!r})"
+        )
 
 
 class Dataset(Sequence[Clip]):
@@ -165,11 +167,16 @@ class Dataset(Sequence[Clip]):
         """The clips of one split (``train``, ``val`` or ``test``), in manifest order."""
         return self.filter(split=name)
 
-    def filter(self, *, split: str | None = None, robot: str | None = None,
-               protocol: str | None = None) -> Dataset:
-        keep = [c for c in self._clips
-                if (split is None or c.split == split) and (robot is None or c.robot == robot)
-                and (protocol is None or c.protocol == protocol)]
+    def filter(
+        self, *, split: str | None = None, robot: str | None = None, protocol: str | None = None
+    ) -> Dataset:
+        keep = [
+            c
+            for c in self._clips
+            if (split is None or c.split == split)
+            and (robot is None or c.robot == robot)
+            and (protocol is None or c.protocol == protocol)
+        ]
         return Dataset(self.root, keep, self.info)
 
     @property
@@ -196,8 +203,10 @@ def open_dataset(path: str | Path) -> Dataset:
     info_path, manifest = root / DATASET_JSON, root / MANIFEST
     info = _read_json(info_path) if info_path.is_file() else {}
     if info and (info.get("format") != FORMAT_NAME or info.get("version") != FORMAT_VERSION):
-        raise DataError(f"{info_path}: format {info.get('format')!r} v{info.get('version')!r}, "
-                        f"expected {FORMAT_NAME!r} v{FORMAT_VERSION}")
+        raise DataError(
+            f"{info_path}: format {info.get('format')!r} v{info.get('version')!r}, "
+            f"expected {FORMAT_NAME!r} v{FORMAT_VERSION}"
+        )
     if not manifest.is_file():
         raise DataError(f"{manifest}: missing manifest")
     clips: list[Clip] = []

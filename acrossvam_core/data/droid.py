@@ -33,8 +33,9 @@ from acrossvam_core.data.format import (
     write_manifest,
 )
 
-DROID_CITATION = ("DROID: A Large-Scale In-the-Wild Robot Manipulation Dataset (Khazatsky et al., RSS 2024), "
-                  "CC-BY-4.0")
+DROID_CITATION = (
+    "DROID: A Large-Scale In-the-Wild Robot Manipulation Dataset (Khazatsky et al., RSS 2024), CC-BY-4.0"
+)
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ def square_resize(frames: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
     _, h, w, _ = frames.shape
     side = min(h, w)
     y0, x0 = (h - side) // 2, (w - side) // 2
-    crop = frames[:, y0:y0 + side, x0:x0 + side]
+    crop = frames[:, y0 : y0 + side, x0 : x0 + side]
     return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in crop])
 
 
@@ -95,8 +96,9 @@ def matching_stride(fps: float, dt: float = FRAME_DT) -> int:
     return max(1, round(fps * dt))
 
 
-def episode_clips(ep: DroidEpisode, *, view: int, split: str | None,
-                  max_windows: int | None) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
+def episode_clips(
+    ep: DroidEpisode, *, view: int, split: str | None, max_windows: int | None
+) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
     """Cut one episode into 9-frame windows with their records."""
     ann = _read_annotation(ep.annotation)
     frames, fps = read_video(ep.video)
@@ -125,15 +127,33 @@ def episode_clips(ep: DroidEpisode, *, view: int, split: str | None,
         if joints is not None:
             arrays["joints"] = joints[idx].copy()
         rec = ClipRecord(
-            clip_id=f"droid-{ep.split}-{ep.episode}-w{w:02d}", split=out_split, robot="franka",
-            instruction=instruction, protocol="standard", group=None, fps=fps, frame_stride=stride,
-            source="droid", has_masks=False, has_depth=False, has_states=True, has_joints=joints is not None,
+            clip_id=f"droid-{ep.split}-{ep.episode}-w{w:02d}",
+            split=out_split,
+            robot="franka",
+            instruction=instruction,
+            protocol="standard",
+            group=None,
+            fps=fps,
+            frame_stride=stride,
+            source="droid",
+            has_masks=False,
+            has_depth=False,
+            has_states=True,
+            has_joints=joints is not None,
             flags=flags,
-            provenance={"dataset": "DROID", "citation": DROID_CITATION, "licence": "CC-BY-4.0",
-                        "episode_id": ann.get("episode_id", ep.episode), "source_split": ep.split,
-                        "view": view, "source_frames": [int(i) for i in idx], "success": ann.get("success"),
-                        "video": str(Path("videos") / ep.split / ep.episode / f"{view}.mp4")},
-            extra={"states_fields": ["x", "y", "z", "roll", "pitch", "yaw", "gripper_closed"]})
+            provenance={
+                "dataset": "DROID",
+                "citation": DROID_CITATION,
+                "licence": "CC-BY-4.0",
+                "episode_id": ann.get("episode_id", ep.episode),
+                "source_split": ep.split,
+                "view": view,
+                "source_frames": [int(i) for i in idx],
+                "success": ann.get("success"),
+                "video": str(Path("videos") / ep.split / ep.episode / f"{view}.mp4"),
+            },
+            extra={"states_fields": ["x", "y", "z", "roll", "pitch", "yaw", "gripper_closed"]},
+        )
         clips.append((rec, arrays))
     return clips
 
@@ -145,8 +165,15 @@ class ImportReport:
     empty_instructions: list[str]
 
 
-def import_droid(src: str | Path, out: str | Path, *, view: int = 0, split: str | None = None,
-                 max_windows: int | None = None, progress: bool = True) -> ImportReport:
+def import_droid(
+    src: str | Path,
+    out: str | Path,
+    *,
+    view: int = 0,
+    split: str | None = None,
+    max_windows: int | None = None,
+    progress: bool = True,
+) -> ImportReport:
     """Import every episode of ``src`` into the dataset folder ``out`` (created or extended)."""
     src, out = Path(src), Path(out)
     episodes = find_episodes(src, view)
@@ -158,8 +185,16 @@ def import_droid(src: str | Path, out: str | Path, *, view: int = 0, split: str 
             if "empty_instruction" in rec.flags and f"{ep.split}/{ep.episode}" not in empty:
                 empty.append(f"{ep.split}/{ep.episode}")
         n_clips += len(clips)
-    write_manifest(out, {"name": out.name, "created_by": "acrossvam data import-droid",
-                         "source": str(src), "view": view, "attribution": DROID_CITATION})
+    write_manifest(
+        out,
+        {
+            "name": out.name,
+            "created_by": "acrossvam data import-droid",
+            "source": str(src),
+            "view": view,
+            "attribution": DROID_CITATION,
+        },
+    )
     return ImportReport(episodes=len(episodes), clips=n_clips, empty_instructions=empty)
 
 

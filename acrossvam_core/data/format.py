@@ -89,8 +89,18 @@ class ClipRecord:
 
     @staticmethod
     def from_json(d: dict[str, Any], where: str) -> ClipRecord:
-        required = ("clip_id", "split", "robot", "instruction", "protocol", "group", "fps",
-                    "frame_stride", "source", "provenance")
+        required = (
+            "clip_id",
+            "split",
+            "robot",
+            "instruction",
+            "protocol",
+            "group",
+            "fps",
+            "frame_stride",
+            "source",
+            "provenance",
+        )
         missing = [k for k in required if k not in d]
         if missing:
             raise DataError(f"{where}: missing manifest field(s) {', '.join(missing)}")
@@ -116,7 +126,9 @@ class ClipRecord:
         if self.num_frames < WINDOW:
             raise DataError(f"{where}: clip {self.clip_id}: {self.num_frames} frames, need at least {WINDOW}")
         if not (self.fps > 0 and self.frame_stride >= 1):
-            raise DataError(f"{where}: clip {self.clip_id}: bad fps/frame_stride {self.fps}/{self.frame_stride}")
+            raise DataError(
+                f"{where}: clip {self.clip_id}: bad fps/frame_stride {self.fps}/{self.frame_stride}"
+            )
 
 
 def expected_shapes(rec: ClipRecord) -> dict[str, tuple[tuple[int | None, ...], np.dtype[Any]]]:
@@ -137,8 +149,9 @@ def expected_shapes(rec: ClipRecord) -> dict[str, tuple[tuple[int | None, ...], 
     return out
 
 
-def check_array(name: str, arr: np.ndarray, shape: tuple[int | None, ...], dtype: np.dtype[Any],
-                where: str) -> None:
+def check_array(
+    name: str, arr: np.ndarray, shape: tuple[int | None, ...], dtype: np.dtype[Any], where: str
+) -> None:
     if arr.dtype != dtype:
         raise DataError(f"{where}: {name} has dtype {arr.dtype}, expected {dtype}")
     if arr.ndim != len(shape) or any(w is not None and a != w for a, w in zip(arr.shape, shape, strict=True)):
@@ -213,9 +226,14 @@ def write_manifest(root: str | Path, info: dict[str, Any]) -> int:
             records.append(json.loads(meta.read_text()))
     records.sort(key=lambda r: r["clip_id"])
     _atomic_write(root / MANIFEST, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-    _atomic_write(root / DATASET_JSON, json.dumps(
-        {"format": FORMAT_NAME, "version": FORMAT_VERSION, **info, "num_clips": len(records)},
-        indent=1, sort_keys=True))
+    _atomic_write(
+        root / DATASET_JSON,
+        json.dumps(
+            {"format": FORMAT_NAME, "version": FORMAT_VERSION, **info, "num_clips": len(records)},
+            indent=1,
+            sort_keys=True,
+        ),
+    )
     return len(records)
 
 

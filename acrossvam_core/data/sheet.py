@@ -33,7 +33,7 @@ def contact_sheet(clip: Clip, scale: int = 2) -> Image.Image:
     Context frames have a grey border, future frames a green one.
     """
     frames = clip.frames
-    t, h, w, _ = frames.shape
+    t, h = frames.shape[:2]
     cell, pad = h * scale, 4
     header = 54
     rows = 2
@@ -42,12 +42,20 @@ def contact_sheet(clip: Clip, scale: int = 2) -> Image.Image:
     font = ImageFont.load_default()
     text = clip.instruction if clip.instruction.strip() else "(empty instruction)"
     group = f"  group {clip.group}" if clip.group else ""
-    draw.text((pad, 2), f"{clip.clip_id}  robot {clip.robot}  {clip.split}/{clip.protocol}{group}",
-              fill=(0, 0, 0), font=font)
+    draw.text(
+        (pad, 2),
+        f"{clip.clip_id}  robot {clip.robot}  {clip.split}/{clip.protocol}{group}",
+        fill=(0, 0, 0),
+        font=font,
+    )
     for i, line in enumerate(textwrap.wrap(f'"{text}"', width=max(40, t * cell // 7))[:2]):
         draw.text((pad, 16 + 12 * i), line, fill=(20, 20, 120), font=font)
-    draw.text((pad, 40), "context 1-4 (grey) | future 5-9 (green) | arm blue, gripper orange",
-              fill=(90, 90, 90), font=font)
+    draw.text(
+        (pad, 40),
+        "context 1-4 (grey) | future 5-9 (green) | arm blue, gripper orange",
+        fill=(90, 90, 90),
+        font=font,
+    )
     masks = clip.masks
     for i in range(t):
         x = pad + i * (cell + pad)

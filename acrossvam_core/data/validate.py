@@ -28,10 +28,12 @@ class ValidationReport:
     notes: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
-        out = [f"{self.root}: {self.clips} valid clips",
-               f"  splits    {dict(sorted(self.splits.items()))}",
-               f"  protocols {dict(sorted(self.protocols.items()))}  counterfactual groups: {self.groups}",
-               f"  robots    {dict(sorted(self.robots.items()))}"]
+        out = [
+            f"{self.root}: {self.clips} valid clips",
+            f"  splits    {dict(sorted(self.splits.items()))}",
+            f"  protocols {dict(sorted(self.protocols.items()))}  counterfactual groups: {self.groups}",
+            f"  robots    {dict(sorted(self.robots.items()))}",
+        ]
         if self.nonempty_mask_fraction is not None:
             out.append(f"  frames with a non-empty robot mask: {100 * self.nonempty_mask_fraction:.1f}%")
         if self.clips_without_masks:
@@ -60,8 +62,14 @@ def validate_dataset(path: str | Path, *, progress: bool = True) -> ValidationRe
     if empty_text and not all("empty_instruction" in c.record.flags for c in ds if not c.instruction.strip()):
         notes.append("some empty instructions are not flagged 'empty_instruction'")
     return ValidationReport(
-        root=str(path), clips=len(ds),
-        splits=dict(Counter(c.split for c in ds)), protocols=dict(Counter(c.protocol for c in ds)),
-        robots=dict(Counter(c.robot for c in ds)), groups=len(ds.groups()),
-        clips_without_masks=no_masks, empty_instructions=empty_text,
-        nonempty_mask_fraction=nonempty / total if total else None, notes=notes)
+        root=str(path),
+        clips=len(ds),
+        splits=dict(Counter(c.split for c in ds)),
+        protocols=dict(Counter(c.protocol for c in ds)),
+        robots=dict(Counter(c.robot for c in ds)),
+        groups=len(ds.groups()),
+        clips_without_masks=no_masks,
+        empty_instructions=empty_text,
+        nonempty_mask_fraction=nonempty / total if total else None,
+        notes=notes,
+    )

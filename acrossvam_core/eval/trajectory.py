@@ -18,6 +18,7 @@ import torch
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.model.dynamics import ParticleDynamics
+from acrossvam_core.model.geometry import context_geometry
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
 from acrossvam_core.train import text_sources
@@ -36,10 +37,16 @@ class WindowSet:
 
 
 def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
+    """Ground-truth geometry from the cache; its context rows are recomputed from the context masks
+    alone, so a part hidden in the context is never filled in from a future frame (leakage audit)."""
     clips = [c for c in ds if c.has_masks]
     ids = [c.clip_id for c in clips]
-    return WindowSet(ids, [c.robot for c in clips], [c.protocol for c in clips],
-                     cache.geometry[cache.index(ids)], [c.instruction for c in clips])
+    y = cache.geometry[cache.index(ids)].copy()
+    for i, clip in enumerate(clips):
+        y[i, :CONTEXT_FRAMES] = context_geometry(clip.masks, clip.depth, CONTEXT_FRAMES)  # type: ignore[arg-type]
+    return WindowSet(
+        ids, [c.robot for c in clips], [c.protocol for c in clips], y, [c.instruction for c in clips]
+    )
 
 
 def per_window_error(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -50,7 +57,7 @@ def per_window_error(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def persistence(y: np.ndarray) -> np.ndarray:
     c = CONTEXT_FRAMES
-    return np.concatenate([y[:, :c], np.repeat(y[:, c - 1:c], y.shape[1] - c, axis=1)], axis=1)
+    return np.concatenate([y[:, :c], np.repeat(y[:, c - 1 : c], y.shape[1] - c, axis=1)], axis=1)
 
 
 @torch.inference_mode()
@@ -58,8 +65,8 @@ def rollout_all(net: ParticleDynamics, y: np.ndarray, e: np.ndarray, batch: int 
     c = CONTEXT_FRAMES
     out = []
     for i in range(0, len(y), batch):
-        yy = torch.from_numpy(y[i:i + batch, :c]).float()
-        ee = torch.from_numpy(e[i:i + batch]).float()
+        yy = torch.from_numpy(y[i : i + batch, :c]).float()
+        ee = torch.from_numpy(e[i : i + batch]).float()
         out.append(net.rollout(yy, ee, steps=y.shape[1] - c).numpy())
     return np.concatenate(out)
 
@@ -72,20 +79,25 @@ def _reduction(model: float, persist: float) -> float:
     return 100.0 * (1.0 - model / persist) if persist > 0 else float("nan")
 
 
-def evaluate_trajectories(model: AcrossVAM, ws: WindowSet, *, shuffle_seed: int = 0,
-                          text: TextEmbeddingCache | None = None) -> dict[str, Any]:
+def evaluate_trajectories(
+    model: AcrossVAM, ws: WindowSet, *, shuffle_seed: int = 0, text: TextEmbeddingCache | None = None
+) -> dict[str, Any]:
     """Per protocol: persistence/model error and reduction, seeds, language gaps; per robot reduction."""
     text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
     y = ws.y
     err_p = per_window_error(persistence(y), y)
     sources: dict[str, tuple[ParticleDynamics, TextEmbeddingCache, list[str]]] = {
-        "correct": (model.dynamics, text, ws.instructions)}
+        "correct": (model.dynamics, text, ws.instructions)
+    }
     if "pseudo_text" in model.variants:
         sources["pseudo_text"] = (model.dynamics_variant("pseudo_text"), text, text_sources.pseudo_text(y))
     if "random_label" in model.variants:
         rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
-        sources["random_label"] = (model.dynamics_variant("random_label"), rand,
-                                   text_sources.random_labels(len(y), shuffle_seed + 7))
+        sources["random_label"] = (
+            model.dynamics_variant("random_label"),
+            rand,
+            text_sources.random_labels(len(y), shuffle_seed + 7),
+        )
     errs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     preds: dict[str, np.ndarray] = {}
     for name, (net, tower, texts) in sources.items():
@@ -101,26 +113,41 @@ def evaluate_trajectories(model: AcrossVAM, ws: WindowSet, *, shuffle_seed: int 
             seeds[name] = per_window_error(rollout_all(model.dynamics_variant(name), y, e_correct), y)
     protocols = np.array(ws.protocols)
     out: dict[str, Any] = {"trajectory": {}, "language": {}, "per_robot": {}, "seeds": {}}
-    for proto in sorted(set(ws.protocols)) + ["all"]:
+    for proto in [*sorted(set(ws.protocols)), "all"]:
         sel = protocols == proto if proto != "all" else np.ones(len(y), bool)
         pe, me = float(err_p[sel].mean()), float(errs["correct"][0][sel].mean())
-        out["trajectory"][proto] = {"persistence_error": pe, "model_error": me,
-                                    "reduction_pct": _reduction(me, pe), "windows": int(sel.sum())}
+        out["trajectory"][proto] = {
+            "persistence_error": pe,
+            "model_error": me,
+            "reduction_pct": _reduction(me, pe),
+            "windows": int(sel.sum()),
+        }
         out["language"][proto] = {
             ("shuffled" if name == "correct" else name): {
                 "gap_pct": _gap(float(sh[sel].mean()), float(co[sel].mean())),
-                "correct_error": float(co[sel].mean()), "shuffled_error": float(sh[sel].mean()),
-                "windows": int(sel.sum())}
-            for name, (co, sh) in errs.items()}
+                "correct_error": float(co[sel].mean()),
+                "shuffled_error": float(sh[sel].mean()),
+                "windows": int(sel.sum()),
+            }
+            for name, (co, sh) in errs.items()
+        }
         red = [_reduction(float(v[sel].mean()), pe) for v in seeds.values()]
-        out["seeds"][proto] = {"reduction_pct": dict(zip(seeds, red, strict=True)),
-                               "mean": float(np.mean(red)), "min": float(np.min(red)), "max": float(np.max(red))}
+        out["seeds"][proto] = {
+            "reduction_pct": dict(zip(seeds, red, strict=True)),
+            "mean": float(np.mean(red)),
+            "min": float(np.min(red)),
+            "max": float(np.max(red)),
+        }
     by_robot: dict[str, list[int]] = defaultdict(list)
     for i, r in enumerate(ws.robots):
         by_robot[r].append(i)
     for robot, idx in sorted(by_robot.items()):
         pe, me = float(err_p[idx].mean()), float(errs["correct"][0][idx].mean())
-        out["per_robot"][robot] = {"windows": len(idx), "persistence_error": pe, "model_error": me,
-                                   "reduction_pct": _reduction(me, pe)}
+        out["per_robot"][robot] = {
+            "windows": len(idx),
+            "persistence_error": pe,
+            "model_error": me,
+            "reduction_pct": _reduction(me, pe),
+        }
     out["predictions"] = preds["correct"]
     return out

@@ -175,7 +175,7 @@ class ParticleCodec(nn.Module):
         return self.render(geometry, appearance, background)
 
     def particles(self, frames: Tensor, masks: Tensor, geometry: Tensor) -> tuple[Particles, Tensor]:
-        """Frames of one or more windows (B, T, 3, H, W) → Particles (B, T, K, ·) and background (B, T, C_b, g, g)."""
+        """Windows (B, T, 3, H, W) → Particles (B, T, K, ·) and background latents (B, T, C_b, g, g)."""
         b, t = frames.shape[:2]
         app, bg = self.encode(frames.flatten(0, 1), masks.flatten(0, 1), geometry.flatten(0, 1))
         return (

@@ -37,8 +37,11 @@ class DecoderConfig:
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     k = 4 if stride == 2 else 3
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=1), nn.GroupNorm(8 if cout % 8 == 0 else 1, cout),
-                         nn.SiLU())
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride=stride, padding=1),
+        nn.GroupNorm(8 if cout % 8 == 0 else 1, cout),
+        nn.SiLU(),
+    )
 
 
 class _ResBlock(nn.Module):
@@ -87,7 +90,9 @@ class DensePrior(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor) -> Tensor:
+    def forward(
+        self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor
+    ) -> Tensor:
         """h_c (B, 4, 32, 32); r (B, 3, H, W); α (B, 1, H, W); step (B,) in 1..future → ĥ_t (B, 4, 32, 32)."""
         size = h_c.shape[-2:]
         ctx = F.adaptive_avg_pool2d(torch.cat([r_c, a_c, r_t, a_t], 1), size)
@@ -136,8 +141,16 @@ class MotionAppearanceDecoder(nn.Module):
         self.prior = DensePrior(cfg)
         self.refiner = Refiner(cfg)
 
-    def forward(self, x_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor,
-                h_c: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(
+        self,
+        x_c: Tensor,
+        r_c: Tensor,
+        a_c: Tensor,
+        r_t: Tensor,
+        a_t: Tensor,
+        step: Tensor,
+        h_c: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """All images (B, ·, H, W) in [0, 1]; step (B,) = t − C ∈ 1..5 → (g_t, ĥ_t).
 
         ``h_c`` may be passed when it was computed once for a clip (the inference session does).

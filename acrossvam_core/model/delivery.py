@@ -33,8 +33,17 @@ def fixed_alpha_mask(alpha_t: Tensor, alpha_c: Tensor, dilation: int = FIXED_ALP
 
 def mask_features(g_t: Tensor, x_c: Tensor, r_t: Tensor, r_c: Tensor, a_t: Tensor, a_c: Tensor) -> Tensor:
     """The six inference-time feature maps (B, 6, H, W) the learned mask sees."""
-    return torch.cat([a_t, a_c, (a_t - a_c).abs(), (g_t - x_c).abs().mean(1, keepdim=True),
-                      (r_t - r_c).abs().mean(1, keepdim=True), (g_t - r_t).abs().mean(1, keepdim=True)], 1)
+    return torch.cat(
+        [
+            a_t,
+            a_c,
+            (a_t - a_c).abs(),
+            (g_t - x_c).abs().mean(1, keepdim=True),
+            (r_t - r_c).abs().mean(1, keepdim=True),
+            (g_t - r_t).abs().mean(1, keepdim=True),
+        ],
+        1,
+    )
 
 
 class BlendMask(nn.Module):
@@ -42,10 +51,15 @@ class BlendMask(nn.Module):
 
     def __init__(self, width: int = 24) -> None:
         super().__init__()
-        self.local = nn.Sequential(nn.Conv2d(6, width, 3, padding=1), nn.SiLU(),
-                                   nn.Conv2d(width, width, 3, padding=1), nn.SiLU())
-        self.wide = nn.Sequential(nn.Conv2d(width, width, 4, stride=2, padding=1), nn.SiLU(),
-                                  nn.Conv2d(width, width, 4, stride=2, padding=1), nn.SiLU())
+        self.local = nn.Sequential(
+            nn.Conv2d(6, width, 3, padding=1), nn.SiLU(), nn.Conv2d(width, width, 3, padding=1), nn.SiLU()
+        )
+        self.wide = nn.Sequential(
+            nn.Conv2d(width, width, 4, stride=2, padding=1),
+            nn.SiLU(),
+            nn.Conv2d(width, width, 4, stride=2, padding=1),
+            nn.SiLU(),
+        )
         self.out = nn.Conv2d(2 * width, 1, 3, padding=1)
         nn.init.constant_(self.out.bias, -2.0)  # start close to persistence
 

@@ -31,7 +31,7 @@ def mask_geometry(masks: np.ndarray, depth: np.ndarray | None = None) -> np.ndar
 
     Columns: ``[px, py, sx, sy, d, q]``.
     """
-    t, k, h, w = masks.shape
+    h, w = masks.shape[2:]
     m = masks.astype(np.float64)
     area = m.sum(axis=(2, 3))  # (T, K)
     ys = (np.arange(h, dtype=np.float64) + 0.5) / h
@@ -50,6 +50,12 @@ def mask_geometry(masks: np.ndarray, depth: np.ndarray | None = None) -> np.ndar
         d = NO_DEPTH_BASE - NO_DEPTH_SLOPE * cy
     geom = np.stack([cx, cy, sx, sy, d, q], axis=-1)
     return _fill_missing(geom, area > 0).astype(np.float32)
+
+
+def context_geometry(masks: np.ndarray, depth: np.ndarray | None, context: int) -> np.ndarray:
+    """Geometry (C, K, 6) of the first ``context`` frames from their masks (and depth) alone, so a part
+    hidden in the context is never filled in from a future frame (the leakage audit)."""
+    return mask_geometry(masks[:context], depth[:context] if depth is not None else None)
 
 
 def _median_depth(masks: np.ndarray, depth: np.ndarray) -> np.ndarray:

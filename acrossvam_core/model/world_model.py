@@ -28,9 +28,16 @@ class AcrossVAM(nn.Module):
     ``masks`` holds the learned blend masks by seed (``seed0`` is the one delivered by default).
     """
 
-    def __init__(self, *, config: ModelConfig, codec: ParticleCodec, dynamics: ParticleDynamics,
-                 decoder: MotionAppearanceDecoder, masks: dict[str, BlendMask] | None = None,
-                 variants: dict[str, ParticleDynamics] | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        config: ModelConfig,
+        codec: ParticleCodec,
+        dynamics: ParticleDynamics,
+        decoder: MotionAppearanceDecoder,
+        masks: dict[str, BlendMask] | None = None,
+        variants: dict[str, ParticleDynamics] | None = None,
+    ) -> None:
         super().__init__()
         self.config = config
         self.codec = codec
@@ -67,8 +74,12 @@ def build_model(cfg: ModelConfig | str) -> AcrossVAM:
     """Build an untrained model from a config or a preset name (``tiny``, ``default``)."""
     if isinstance(cfg, str):
         cfg = get_preset(cfg)
-    return AcrossVAM(config=cfg, codec=ParticleCodec(cfg.codec), dynamics=ParticleDynamics(cfg.dynamics),
-                     decoder=MotionAppearanceDecoder(cfg.decoder))
+    return AcrossVAM(
+        config=cfg,
+        codec=ParticleCodec(cfg.codec),
+        dynamics=ParticleDynamics(cfg.dynamics),
+        decoder=MotionAppearanceDecoder(cfg.decoder),
+    )
 
 
 @dataclass

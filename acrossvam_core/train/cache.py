@@ -51,13 +51,14 @@ def clip_geometry(clip: Clip) -> np.ndarray:
 
 
 @torch.inference_mode()
-def encode_clips(codec: ParticleCodec, clips: list[Clip], *, batch: int = 8,
-                 progress: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def encode_clips(
+    codec: ParticleCodec, clips: list[Clip], *, batch: int = 8, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Geometry, appearance and background latents for clips with masks."""
     geo, app, bg = [], [], []
     codec.eval()
     for i in tqdm(range(0, len(clips), batch), desc="particle cache", unit="batch", disable=not progress):
-        chunk = clips[i:i + batch]
+        chunk = clips[i : i + batch]
         g = np.stack([clip_geometry(c) for c in chunk])
         frames = frames_tensor(np.stack([c.frames for c in chunk]))
         masks = torch.from_numpy(np.stack([c.masks for c in chunk]))  # type: ignore[misc]
@@ -72,8 +73,9 @@ def cache_path(folder: Path, codec_hash: str) -> Path:
     return folder / f"particles-{codec_hash}.npz"
 
 
-def build_particle_cache(dataset: Dataset, codec: ParticleCodec, codec_hash: str, folder: Path, *,
-                         progress: bool = True) -> ParticleCache:
+def build_particle_cache(
+    dataset: Dataset, codec: ParticleCodec, codec_hash: str, folder: Path, *, progress: bool = True
+) -> ParticleCache:
     """Load the cache for (dataset, codec) from ``folder`` if it is current, else build and save it."""
     clips = [c for c in dataset if c.has_masks]
     ids = [c.clip_id for c in clips]
@@ -84,8 +86,13 @@ def build_particle_cache(dataset: Dataset, codec: ParticleCodec, codec_hash: str
     geometry, appearance, background = encode_clips(codec, clips, progress=progress)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, geometry=geometry, appearance=appearance, background=background,
-             meta=np.array(json.dumps({"version": CACHE_VERSION, "codec_hash": codec_hash, "clip_ids": ids})))
+    np.savez(
+        tmp,
+        geometry=geometry,
+        appearance=appearance,
+        background=background,
+        meta=np.array(json.dumps({"version": CACHE_VERSION, "codec_hash": codec_hash, "clip_ids": ids})),
+    )
     tmp.replace(path)
     return ParticleCache(codec_hash, ids, geometry, appearance, background)
 
@@ -96,7 +103,10 @@ def load_particle_cache(path: Path, codec_hash: str, clip_ids: list[str]) -> Par
         return None
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
-        if (meta.get("version") != CACHE_VERSION or meta.get("codec_hash") != codec_hash
-                or meta.get("clip_ids") != clip_ids):
+        if (
+            meta.get("version") != CACHE_VERSION
+            or meta.get("codec_hash") != codec_hash
+            or meta.get("clip_ids") != clip_ids
+        ):
             return None
         return ParticleCache(codec_hash, clip_ids, z["geometry"], z["appearance"], z["background"])

@@ -51,8 +51,15 @@ class RenderBank:
         return len(self.clip_ids)
 
 
-def render_bank(model: AcrossVAM, ds: Dataset, cache: ParticleCache, text: TextEmbeddingCache,
-                *, limit: int | None = None, progress: bool = True) -> RenderBank:
+def render_bank(
+    model: AcrossVAM,
+    ds: Dataset,
+    cache: ParticleCache,
+    text: TextEmbeddingCache,
+    *,
+    limit: int | None = None,
+    progress: bool = True,
+) -> RenderBank:
     clips = [c for c in ds if c.has_masks][:limit]
     ids = [c.clip_id for c in clips]
     rows = cache.index(ids)
@@ -61,9 +68,15 @@ def render_bank(model: AcrossVAM, ds: Dataset, cache: ParticleCache, text: TextE
     roll = rollout_all(model.dynamics, y, e)
     frames = np.stack([c.frames for c in tqdm(clips, desc="load frames", unit="clip", disable=not progress)])
     robot = np.stack([c.masks[:, 0] for c in clips])  # type: ignore[index]
-    return RenderBank(ids, frames, robot, torch.from_numpy(cache.appearance[rows, C - 1]).float(),
-                      torch.from_numpy(cache.background[rows, C - 1]).float(),
-                      torch.from_numpy(y[:, C - 1]).float(), torch.from_numpy(roll).float())
+    return RenderBank(
+        ids,
+        frames,
+        robot,
+        torch.from_numpy(cache.appearance[rows, C - 1]).float(),
+        torch.from_numpy(cache.background[rows, C - 1]).float(),
+        torch.from_numpy(y[:, C - 1]).float(),
+        torch.from_numpy(roll).float(),
+    )
 
 
 @torch.no_grad()
@@ -77,8 +90,16 @@ def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarr
     x_t = frames_tensor(bank.frames[idx, t])
     region = torch.from_numpy(bank.robot[idx, C - 1] | bank.robot[idx, t]).float()[:, None]
     region = F.max_pool2d(region, 2 * MOTION_DILATION + 1, stride=1, padding=MOTION_DILATION)
-    return {"x_c": x_c, "x_t": x_t, "r_c": r_c.float(), "a_c": a_c.float(), "r_t": r_t.float(),
-            "a_t": a_t.float(), "step": torch.from_numpy(t - (C - 1)).long(), "region": region}
+    return {
+        "x_c": x_c,
+        "x_t": x_t,
+        "r_c": r_c.float(),
+        "a_c": a_c.float(),
+        "r_t": r_t.float(),
+        "a_t": a_t.float(),
+        "step": torch.from_numpy(t - (C - 1)).long(),
+        "region": region,
+    }
 
 
 def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
@@ -97,8 +118,16 @@ def generate(decoder: MotionAppearanceDecoder, inp: dict[str, Tensor]) -> Tensor
     return g
 
 
-def train_decoder(model: AcrossVAM, train: RenderBank, val: RenderBank, sched: StageSchedule, *, seed: int,
-                  bf16: bool, progress: bool = True) -> tuple[LoopResult, bool]:
+def train_decoder(
+    model: AcrossVAM,
+    train: RenderBank,
+    val: RenderBank,
+    sched: StageSchedule,
+    *,
+    seed: int,
+    bf16: bool,
+    progress: bool = True,
+) -> tuple[LoopResult, bool]:
     """Stage (iv): returns the loop result and whether LPIPS (real weights) was part of the loss."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -116,14 +145,15 @@ def train_decoder(model: AcrossVAM, train: RenderBank, val: RenderBank, sched: S
     def validate() -> float:
         scores = []
         for s in range(0, len(vi), 64):
-            inp = renders(model.codec, val, vi[s:s + 64], vt[s:s + 64])
+            inp = renders(model.codec, val, vi[s : s + 64], vt[s : s + 64])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 g = generate(decoder, inp)
             scores.append(psnr(_to_u8(g), _to_u8(inp["x_t"])))
         return float(np.mean(np.concatenate(scores)))
 
-    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16,
-                     seed=seed)
+    cfg = LoopConfig(
+        steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16, seed=seed
+    )
     res = fit(decoder, step, validate, cfg, desc="stage iv: prior+refiner", progress=progress)
     return res, loss_fn.has_lpips
 
@@ -143,7 +173,7 @@ def mask_bank(model: AcrossVAM, bank: RenderBank, *, bf16: bool, progress: bool 
     idx, t = _val_index(bank)
     feats, gs, xcs, xts = [], [], [], []
     for s in tqdm(range(0, len(idx), 64), desc="mask candidates", unit="batch", disable=not progress):
-        inp = renders(model.codec, bank, idx[s:s + 64], t[s:s + 64])
+        inp = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64])
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             g = generate(model.decoder, inp).float()
         feats.append(mask_features(g, inp["x_c"], inp["r_t"], inp["r_c"], inp["a_t"], inp["a_c"]).half())
@@ -158,8 +188,9 @@ def _delivered(mask: BlendMask, mb: MaskBank, i: Tensor) -> tuple[Tensor, Tensor
     return deliver(m, mb.g[i].float() / 255, mb.x_c[i].float() / 255), mb.x_t[i].float() / 255
 
 
-def train_mask(mask: BlendMask, train: MaskBank, val: MaskBank, sched: StageSchedule, *, seed: int,
-               progress: bool = True) -> LoopResult:
+def train_mask(
+    mask: BlendMask, train: MaskBank, val: MaskBank, sched: StageSchedule, *, seed: int, progress: bool = True
+) -> LoopResult:
     """Stage (v): L1 + (1 − SSIM) of the delivered frame; selected by validation SSIM."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -178,6 +209,12 @@ def train_mask(mask: BlendMask, train: MaskBank, val: MaskBank, sched: StageSche
             out.append(ssim(_to_u8(pred), _to_u8(target)))
         return float(np.mean(np.concatenate(out)))
 
-    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=False,
-                     seed=seed)
+    cfg = LoopConfig(
+        steps=sched.steps,
+        lr=sched.lr,
+        warmup=sched.warmup,
+        eval_every=sched.eval_every,
+        bf16=False,
+        seed=seed,
+    )
     return fit(mask, step, validate, cfg, desc=f"stage v: mask seed {seed}", progress=progress)

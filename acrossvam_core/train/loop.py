@@ -50,9 +50,16 @@ def autocast(enabled: bool) -> torch.autocast:
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
-def fit(model: nn.Module, step: Callable[[int], tuple[Tensor, dict[str, float]]],
-        validate: Callable[[], float], cfg: LoopConfig, *, desc: str,
-        state_path: Path | None = None, progress: bool = True) -> LoopResult:
+def fit(
+    model: nn.Module,
+    step: Callable[[int], tuple[Tensor, dict[str, float]]],
+    validate: Callable[[], float],
+    cfg: LoopConfig,
+    *,
+    desc: str,
+    state_path: Path | None = None,
+    progress: bool = True,
+) -> LoopResult:
     """Train ``model`` for ``cfg.steps`` steps; on return it holds the best-on-validation weights.
 
     With ``state_path`` the loop saves its state at every evaluation and resumes from it.
@@ -76,8 +83,9 @@ def fit(model: nn.Module, step: Callable[[int], tuple[Tensor, dict[str, float]]]
         start, best_score, best_step = int(saved["step"]), float(saved["best_score"]), int(saved["best_step"])
         history = json.loads(saved["history"])
     t0, elapsed0 = time.perf_counter(), float(history[-1]["elapsed"]) if history else 0.0
-    bar = tqdm(range(start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=start,
-               total=cfg.steps)
+    bar = tqdm(
+        range(start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=start, total=cfg.steps
+    )
     running: dict[str, float] = {}
     for i in bar:
         model.train()
@@ -106,13 +114,23 @@ def fit(model: nn.Module, step: Callable[[int], tuple[Tensor, dict[str, float]]]
             if state_path is not None:
                 state_path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = state_path.with_suffix(".tmp")
-                torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "best": best_state,
-                            "step": i + 1, "best_score": best_score, "best_step": best_step,
-                            "history": json.dumps(history)}, tmp)
+                torch.save(
+                    {
+                        "model": model.state_dict(),
+                        "opt": opt.state_dict(),
+                        "best": best_state,
+                        "step": i + 1,
+                        "best_score": best_score,
+                        "best_step": best_step,
+                        "history": json.dumps(history),
+                    },
+                    tmp,
+                )
                 tmp.replace(state_path)
     bar.close()
     model.load_state_dict(best_state)
     model.eval()
     seconds = elapsed0 + time.perf_counter() - t0
-    return LoopResult(best_score=best_score, best_step=best_step, steps=cfg.steps, seconds=seconds,
-                      history=history)
+    return LoopResult(
+        best_score=best_score, best_step=best_step, steps=cfg.steps, seconds=seconds, history=history
+    )

@@ -3,9 +3,9 @@
 Stages: (i) ``codec`` autoencoder, then frozen; (ii) ``cache`` particles per clip, keyed by the codec
 hash; (iii) ``dynamics`` FiLM particle Transformer on the cache (plus the evaluation protocol's
 variants: extra seeds and the pseudo-text / random-label controls); (iv) ``decoder`` residual prior and
-refiner on rollout particles; (v) ``mask`` learned blend masks, one per mask seed. The checkpoint is rewritten after
-every stage, so ``--stages dynamics`` continues from a checkpoint whose codec is trained; each stage's
-loop state is kept under ``OUT/state/`` for ``--resume``.
+refiner on rollout particles; (v) ``mask`` learned blend masks, one per mask seed. The checkpoint is
+rewritten after every stage, so ``--stages dynamics`` continues from a checkpoint whose codec is
+trained; the codec's and the dynamics' loop states are kept under ``OUT/state/`` for ``--resume``.
 """
 
 from __future__ import annotations
@@ -63,10 +63,23 @@ def parse_stages(text: str) -> list[str]:
     return [s for s in STAGES if s in names]
 
 
-def run_training(data: str | Path, out: str | Path, *, preset: str = "default", stages: Sequence[str] = STAGES,
-                 seed: int = 0, variants: bool = True, resume: bool = False,
-                 progress: bool = True) -> TrainReport:
-    """Run the requested stages; returns where the checkpoint went and the validation metrics."""
+def run_training(
+    data: str | Path,
+    out: str | Path,
+    *,
+    preset: str = "default",
+    stages: Sequence[str] = STAGES,
+    seed: int = 0,
+    variants: bool = True,
+    resume: bool = False,
+    loro: Sequence[str] = (),
+    progress: bool = True,
+) -> TrainReport:
+    """Run the requested stages; returns where the checkpoint went and the validation metrics.
+
+    ``loro`` names robots for leave-one-robot-out dynamics variants (``dynamics@loro_<robot>``),
+    trained on the train/val clips of every other robot; they need a trained codec (cache).
+    """
     data, out = Path(data), Path(out)
     ds = open_dataset(data)
     tcfg = get_train_preset(preset)
@@ -92,7 +105,7 @@ def run_training(data: str | Path, out: str | Path, *, preset: str = "default", 
         _stage_codec(model, train, val, tcfg, seed, state if resume else None, progress, extra)
         _save(model, ckpt_dir, extra, "codec")
     cache: ParticleCache | None = None
-    if {"cache", "dynamics", "decoder", "mask"} & set(stages):
+    if {"cache", "dynamics", "decoder", "mask"} & set(stages) or loro:
         t0 = time.perf_counter()
         cache = build_particle_cache(ds, model.codec, model.codec_hash(), data / ".cache", progress=progress)
         extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
@@ -100,9 +113,14 @@ def run_training(data: str | Path, out: str | Path, *, preset: str = "default", 
             _save(model, ckpt_dir, extra, "cache")
     if "dynamics" in stages:
         assert cache is not None
-        _stage_dynamics(model, train, val, cache, tcfg, seed, variants, state if resume else None, progress,
-                        extra)
+        _stage_dynamics(
+            model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra
+        )
         _save(model, ckpt_dir, extra, "dynamics")
+    for robot in loro:
+        assert cache is not None
+        _stage_loro(model, train, val, cache, tcfg, seed, robot, progress, extra)
+        save_model(model, ckpt_dir, extra)
     if "decoder" in stages or "mask" in stages:
         assert cache is not None
         _stage_decoder(model, train, val, cache, tcfg, seed, set(stages), progress, extra)
@@ -115,22 +133,52 @@ def run_training(data: str | Path, out: str | Path, *, preset: str = "default", 
     return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
 
 
-def _stage_codec(model: AcrossVAM, train: Dataset, val: Dataset, tcfg: TrainConfig, seed: int,
-                 state: Path | None, progress: bool, extra: dict[str, Any]) -> None:
+def _stage_codec(
+    model: AcrossVAM,
+    train: Dataset,
+    val: Dataset,
+    tcfg: TrainConfig,
+    seed: int,
+    state: Path | None,
+    progress: bool,
+    extra: dict[str, Any],
+) -> None:
     bank = frame_bank(train, tcfg.codec_frames_per_clip, seed, progress=progress)
     vbank = frame_bank(val, 2, seed + 1, progress=progress)
-    res = train_codec(model.codec, bank, vbank, tcfg.codec, seed=seed, bf16=tcfg.bf16,
-                      state_path=state / "codec.pt" if state else None, progress=progress)
+    res = train_codec(
+        model.codec,
+        bank,
+        vbank,
+        tcfg.codec,
+        seed=seed,
+        bf16=tcfg.bf16,
+        state_path=state / "codec.pt" if state else None,
+        progress=progress,
+    )
     model.codec.requires_grad_(False)
     with torch.inference_mode():
         extra["metrics"]["codec_val_psnr"] = round(recon_psnr(model.codec, vbank), 3)
-    extra["metrics"].update(codec_seconds=round(res.seconds, 1), codec_best_step=res.best_step,
-                            codec_steps_per_s=round(res.steps_per_s, 3), codec_frames=len(bank.frames))
+    extra["metrics"].update(
+        codec_seconds=round(res.seconds, 1),
+        codec_best_step=res.best_step,
+        codec_steps_per_s=round(res.steps_per_s, 3),
+        codec_frames=len(bank.frames),
+    )
     extra["history"]["codec"] = res.history
 
 
-def _stage_dynamics(model: AcrossVAM, train: Dataset, val: Dataset, cache: ParticleCache, tcfg: TrainConfig,
-                    seed: int, variants: bool, state: Path | None, progress: bool, extra: dict[str, Any]) -> None:
+def _stage_dynamics(
+    model: AcrossVAM,
+    train: Dataset,
+    val: Dataset,
+    cache: ParticleCache,
+    tcfg: TrainConfig,
+    seed: int,
+    variants: bool,
+    state: Path | None,
+    progress: bool,
+    extra: dict[str, Any],
+) -> None:
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
     tr, va = trajectory_bank(train, cache, text), trajectory_bank(val, cache, text)
     jobs: list[tuple[str, int, Any, Any]] = [("main", seed, tr, va)]
@@ -138,21 +186,46 @@ def _stage_dynamics(model: AcrossVAM, train: Dataset, val: Dataset, cache: Parti
         jobs += [(f"seed{s}", seed + s, tr, va) for s in VARIANT_SEEDS]
         # Language controls (Table 3): the same model trained on other text sources.
         geo_tr, geo_va = tr.y.numpy(), va.y.numpy()
-        jobs.append(("pseudo_text", seed,
-                     trajectory_bank(train, cache, text, text_sources.pseudo_text(geo_tr)),
-                     trajectory_bank(val, cache, text, text_sources.pseudo_text(geo_va))))
+        jobs.append(
+            (
+                "pseudo_text",
+                seed,
+                trajectory_bank(train, cache, text, text_sources.pseudo_text(geo_tr)),
+                trajectory_bank(val, cache, text, text_sources.pseudo_text(geo_va)),
+            )
+        )
         rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
-        jobs.append(("random_label", seed,
-                     trajectory_bank(train, cache, rand, text_sources.random_labels(len(tr.clip_ids), seed)),
-                     trajectory_bank(val, cache, rand, text_sources.random_labels(len(va.clip_ids), seed + 1))))
+        jobs.append(
+            (
+                "random_label",
+                seed,
+                trajectory_bank(train, cache, rand, text_sources.random_labels(len(tr.clip_ids), seed)),
+                trajectory_bank(val, cache, rand, text_sources.random_labels(len(va.clip_ids), seed + 1)),
+            )
+        )
     for name, s, tbank, vbank in jobs:
         torch.manual_seed(s)
         net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
-        sched = tcfg.dynamics if name == "main" else dataclasses.replace(
-            tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps))
+        sched = (
+            tcfg.dynamics
+            if name == "main"
+            else dataclasses.replace(
+                tcfg.dynamics,
+                steps=tcfg.variant_steps,
+                eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps),
+            )
+        )
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
-        res = train_dynamics(net, tbank, vbank, sched, seed=s, bf16=False,
-                             state_path=state / f"dynamics-{name}.pt" if state else None, progress=progress)
+        res = train_dynamics(
+            net,
+            tbank,
+            vbank,
+            sched,
+            seed=s,
+            bf16=False,
+            state_path=state / f"dynamics-{name}.pt" if state else None,
+            progress=progress,
+        )
         if name != "main":
             model.variants[name] = net
         extra["metrics"][f"dynamics_{name}_val_traj_error"] = round(-res.best_score, 5)
@@ -161,24 +234,70 @@ def _stage_dynamics(model: AcrossVAM, train: Dataset, val: Dataset, cache: Parti
     extra["metrics"]["dynamics_trainable_params"] = count_trainable(model.dynamics)
 
 
-def _stage_decoder(model: AcrossVAM, train: Dataset, val: Dataset, cache: ParticleCache, tcfg: TrainConfig,
-                   seed: int, stages: set[str], progress: bool, extra: dict[str, Any]) -> None:
+def _stage_loro(
+    model: AcrossVAM,
+    train: Dataset,
+    val: Dataset,
+    cache: ParticleCache,
+    tcfg: TrainConfig,
+    seed: int,
+    robot: str,
+    progress: bool,
+    extra: dict[str, Any],
+) -> None:
+    """Leave-one-robot-out dynamics: the main schedule on every robot but ``robot``."""
+    if robot not in {c.robot for c in train}:
+        raise ValueError(f"robot {robot!r} is not in the train split")
+    keep = [c for c in train if c.robot != robot]
+    keep_val = [c for c in val if c.robot != robot]
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    tr = trajectory_bank(Dataset(train.root, keep, train.info), cache, text)
+    va = trajectory_bank(Dataset(val.root, keep_val, val.info), cache, text)
+    net = ParticleDynamics(model.config.dynamics)
+    torch.manual_seed(seed)
+    res = train_dynamics(
+        net, tr, va, tcfg.dynamics, seed=seed, bf16=False, state_path=None, progress=progress
+    )
+    model.variants[f"loro_{robot}"] = net
+    extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)
+    extra["history"][f"dynamics_loro_{robot}"] = res.history
+
+
+def _stage_decoder(
+    model: AcrossVAM,
+    train: Dataset,
+    val: Dataset,
+    cache: ParticleCache,
+    tcfg: TrainConfig,
+    seed: int,
+    stages: set[str],
+    progress: bool,
+    extra: dict[str, Any],
+) -> None:
     """Stages (iv) prior + refiner and (v) blend masks (one per mask seed, selected by val SSIM)."""
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
-    vbank = decoder_stages.render_bank(model, val, cache, text, limit=tcfg.decoder_val_clips, progress=progress)
+    vbank = decoder_stages.render_bank(
+        model, val, cache, text, limit=tcfg.decoder_val_clips, progress=progress
+    )
     if "decoder" in stages:
         tbank = decoder_stages.render_bank(model, train, cache, text, progress=progress)
-        res, has_lpips = decoder_stages.train_decoder(model, tbank, vbank, tcfg.decoder, seed=seed,
-                                                      bf16=tcfg.bf16, progress=progress)
+        res, has_lpips = decoder_stages.train_decoder(
+            model, tbank, vbank, tcfg.decoder, seed=seed, bf16=tcfg.bf16, progress=progress
+        )
         model.decoder.requires_grad_(False)
-        extra["metrics"].update(decoder_val_raw_psnr=round(res.best_score, 3), decoder_seconds=round(res.seconds, 1),
-                                decoder_best_step=res.best_step, decoder_loss_lpips=has_lpips,
-                                decoder_steps_per_s=round(res.steps_per_s, 3))
+        extra["metrics"].update(
+            decoder_val_raw_psnr=round(res.best_score, 3),
+            decoder_seconds=round(res.seconds, 1),
+            decoder_best_step=res.best_step,
+            decoder_loss_lpips=has_lpips,
+            decoder_steps_per_s=round(res.steps_per_s, 3),
+        )
         extra["history"]["decoder"] = res.history
         del tbank
     if "mask" in stages:
-        mtrain_bank = decoder_stages.render_bank(model, train, cache, text, limit=tcfg.mask_train_clips,
-                                                 progress=progress)
+        mtrain_bank = decoder_stages.render_bank(
+            model, train, cache, text, limit=tcfg.mask_train_clips, progress=progress
+        )
         mtrain = decoder_stages.mask_bank(model, mtrain_bank, bf16=tcfg.bf16, progress=progress)
         mval = decoder_stages.mask_bank(model, vbank, bf16=tcfg.bf16, progress=progress)
         for s in range(tcfg.mask_seeds):
@@ -198,8 +317,19 @@ def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str) -> 
 
 
 def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig) -> dict[str, Any]:
-    return {"command": " ".join(["acrossvam", *sys.argv[1:]]) if sys.argv and "acrossvam" in sys.argv[0] else None,
-            "data": ds.info.get("name", str(ds.root)), "data_seed": ds.info.get("seed"),
-            "data_preset": ds.info.get("preset"), "clips": len(ds), "preset": preset, "seed": seed,
-            "train_config": tcfg.to_dict(), "torch": torch.__version__, "python": platform.python_version(),
-            "machine": f"{platform.machine()} {torch.get_num_threads()} threads", "date": time.strftime("%Y-%m-%d")}
+    return {
+        "command": " ".join(["acrossvam", *sys.argv[1:]])
+        if sys.argv and "acrossvam" in sys.argv[0]
+        else None,
+        "data": ds.info.get("name", str(ds.root)),
+        "data_seed": ds.info.get("seed"),
+        "data_preset": ds.info.get("preset"),
+        "clips": len(ds),
+        "preset": preset,
+        "seed": seed,
+        "train_config": tcfg.to_dict(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "machine": f"{platform.machine()} {torch.get_num_threads()} threads",
+        "date": time.strftime("%Y-%m-%d"),
+    }

@@ -64,8 +64,17 @@ def recon_psnr(codec: ParticleCodec, bank: FrameBank, batch: int = 32) -> float:
     return float(torch.cat(out).mean())
 
 
-def train_codec(codec: ParticleCodec, train: FrameBank, val: FrameBank, sched: StageSchedule, *,
-                seed: int, bf16: bool, state_path: Path | None, progress: bool = True) -> LoopResult:
+def train_codec(
+    codec: ParticleCodec,
+    train: FrameBank,
+    val: FrameBank,
+    sched: StageSchedule,
+    *,
+    seed: int,
+    bf16: bool,
+    state_path: Path | None,
+    progress: bool = True,
+) -> LoopResult:
     """Stage (i): autoencoder training; selection by validation reconstruction PSNR."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -75,10 +84,18 @@ def train_codec(codec: ParticleCodec, train: FrameBank, val: FrameBank, sched: S
         frames, masks, geom = train.batch(rng.integers(0, len(train.frames), sched.batch))
         return codec_loss(codec, frames, masks, geom)
 
-    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every,
-                     bf16=bf16, seed=seed)
-    return fit(codec, step, lambda: recon_psnr(codec, val), cfg, desc="stage i: codec",
-               state_path=state_path, progress=progress)
+    cfg = LoopConfig(
+        steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16, seed=seed
+    )
+    return fit(
+        codec,
+        step,
+        lambda: recon_psnr(codec, val),
+        cfg,
+        desc="stage i: codec",
+        state_path=state_path,
+        progress=progress,
+    )
 
 
 @dataclass
@@ -90,8 +107,9 @@ class TrajectoryBank:
     e: torch.Tensor
 
 
-def trajectory_bank(ds: Dataset, cache: ParticleCache, text: TextEmbeddingCache,
-                    instructions: list[str] | None = None) -> TrajectoryBank:
+def trajectory_bank(
+    ds: Dataset, cache: ParticleCache, text: TextEmbeddingCache, instructions: list[str] | None = None
+) -> TrajectoryBank:
     """Rows of the cache for the clips of ``ds`` with masks, and their (or the given) instructions."""
     clips = [c for c in ds if c.has_masks]
     ids = [c.clip_id for c in clips]
@@ -106,15 +124,23 @@ def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 25
     c = model.config.context
     errs = []
     for i in range(0, len(bank.clip_ids), batch):
-        y, e = bank.y[i:i + batch], bank.e[i:i + batch]
+        y, e = bank.y[i : i + batch], bank.e[i : i + batch]
         pred = model.rollout(y[:, :c], e, steps=y.shape[1] - c)
         errs.append((pred[:, c:, :, :2] - y[:, c:, :, :2]).norm(dim=-1).mean(dim=(1, 2)))
     return float(torch.cat(errs).mean())
 
 
-def train_dynamics(model: ParticleDynamics, train: TrajectoryBank, val: TrajectoryBank,
-                   sched: StageSchedule, *, seed: int, bf16: bool, state_path: Path | None,
-                   progress: bool = True) -> LoopResult:
+def train_dynamics(
+    model: ParticleDynamics,
+    train: TrajectoryBank,
+    val: TrajectoryBank,
+    sched: StageSchedule,
+    *,
+    seed: int,
+    bf16: bool,
+    state_path: Path | None,
+    progress: bool = True,
+) -> LoopResult:
     """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -125,7 +151,15 @@ def train_dynamics(model: ParticleDynamics, train: TrajectoryBank, val: Trajecto
         loss, parts = dynamics_loss(model, train.y[idx], train.e[idx], return_parts=True)  # type: ignore[misc]
         return loss, parts
 
-    cfg = LoopConfig(steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every,
-                     bf16=bf16, seed=seed)
-    return fit(model, step, lambda: -rollout_error(model, val), cfg, desc="stage iii: dynamics",
-               state_path=state_path, progress=progress)
+    cfg = LoopConfig(
+        steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16, seed=seed
+    )
+    return fit(
+        model,
+        step,
+        lambda: -rollout_error(model, val),
+        cfg,
+        desc="stage iii: dynamics",
+        state_path=state_path,
+        progress=progress,
+    )

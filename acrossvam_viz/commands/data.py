@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 from acrossvam_core.data.format import SPLITS
@@ -50,16 +49,25 @@ def _generate(args: argparse.Namespace) -> int:
     from acrossvam_core.data.simvrs import generate
 
     splits = args.splits.split(",") if args.splits else None
-    report = generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers, splits=splits,
-                      clips=args.clips, holdout_robot=args.holdout_robot)
+    report = generate(
+        args.out,
+        preset=args.preset,
+        seed=args.seed,
+        workers=args.workers,
+        splits=splits,
+        clips=args.clips,
+        holdout_robot=args.holdout_robot,
+    )
     print_generate_report(report)
     return 0
 
 
 def print_generate_report(report: GenerateReport) -> None:
-    print(f"SimVRS {report.preset} (seed {report.seed}) in {report.out}: {report.written} clips written, "
-          f"{report.skipped} already there, {report.manifest_clips} in the manifest "
-          f"({report.seconds:.1f} s, {report.clips_per_s:.2f} clips/s with {report.workers} workers)")
+    print(
+        f"SimVRS {report.preset} (seed {report.seed}) in {report.out}: {report.written} clips written, "
+        f"{report.skipped} already there, {report.manifest_clips} in the manifest "
+        f"({report.seconds:.1f} s, {report.clips_per_s:.2f} clips/s with {report.workers} workers)"
+    )
     print(f"  splits {report.per_split}")
     print(f"  robots {report.per_robot}")
 

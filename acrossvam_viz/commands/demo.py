@@ -14,7 +14,9 @@ DEFAULT_DATA = Path("data/simvrs-small")
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = sub.add_parser("demo", help="run the main job on the embedded default")
-    demo.add_argument("--data", type=Path, default=DEFAULT_DATA, help=f"dataset folder (default {DEFAULT_DATA})")
+    demo.add_argument(
+        "--data", type=Path, default=DEFAULT_DATA, help=f"dataset folder (default {DEFAULT_DATA})"
+    )
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--no-panel", action="store_true", help="do not serve the panel (scripts, tests)")
@@ -37,5 +39,7 @@ def _demo(args: argparse.Namespace) -> int:
     picks = {c.robot: c for c in ds.split("test")}
     for clip in list(picks.values())[:4]:
         print(f"  contact sheet: {save_contact_sheet(clip, sheets / f'{clip.clip_id}.png')}")
-    print(f"demo: look at a clip with: acrossvam data show {args.data} --clip {ds[0].clip_id} --out sheet.png")
+    print(
+        f"demo: look at a clip with: acrossvam data show {args.data} --clip {ds[0].clip_id} --out sheet.png"
+    )
     return 0

@@ -28,16 +28,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     log.set_defaults(func=_log)
 
     rep = sub.add_parser("replay", help="rebuild the Rerun recording of a session from its MCAP archive")
-    rep.add_argument("mcap", type=Path, help="SESSION.mcap (a file cut short by a crash is read up to the cut)")
+    rep.add_argument("mcap", type=Path, help="SESSION.mcap (a crashed, cut-off file reads up to the cut)")
     rep.add_argument("--rrd", required=True, type=Path, help="Rerun file to write")
-    rep.add_argument("--strict", action="store_true", help="fail on a truncated archive instead of recovering")
+    rep.add_argument("--strict", action="store_true", help="fail on a cut-off archive instead of recovering")
     rep.set_defaults(func=_replay)
 
 
 def _log(args: argparse.Namespace) -> int:
     from acrossvam_core.model.checkpoint import CheckpointError
     from acrossvam_viz.cli import UsageError
-    from acrossvam_viz.sessions import SessionError, SessionSpec, iter_records, log_records, open_inputs, provenance
+    from acrossvam_viz.sessions import SessionError, SessionSpec, iter_records, log_records, open_inputs
+    from acrossvam_viz.sessions import provenance as make_provenance
     from acrossvam_viz.sinks.base import MultiSink, Sink
     from acrossvam_viz.sinks.mcap_sink import McapSink
     from acrossvam_viz.sinks.rerun_sink import RerunSink
@@ -53,7 +54,7 @@ def _log(args: argparse.Namespace) -> int:
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     session_id = f"log-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
-    prov = provenance(spec, inputs.info, session_id)
+    prov = make_provenance(spec, inputs.info, session_id)
     sinks: list[Sink] = []
     if args.rrd or args.serve or args.connect:
         sinks.append(RerunSink(args.rrd, connect=args.connect, serve_port=args.serve, provenance=prov,
@@ -63,7 +64,7 @@ def _log(args: argparse.Namespace) -> int:
     if args.serve:
         print(f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
               f"rerun+http://127.0.0.1:{args.serve}/proxy)")
-    print(f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}, LPIPS: {inputs.info['lpips']}")
+    print(f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}")
     with MultiSink(*sinks) as sink:
         log_records(iter_records(inputs), sink, total=len(inputs.clips))
         if args.serve:

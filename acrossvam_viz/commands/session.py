@@ -11,7 +11,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ssub = session.add_subparsers(dest="session_command", required=True, metavar="ACTION")
     run = ssub.add_parser("run", help="run a spec: manifest, .rrd, .mcap, report")
     run.add_argument("spec", type=Path, help="sessions/NAME.toml")
-    run.add_argument("--out", type=Path, default=None, help="output folder (default: next to the spec, NAME/)")
+    run.add_argument("--out", type=Path, default=None, help="output folder (default: NAME/ next to the spec)")
     run.set_defaults(func=_run)
 
 

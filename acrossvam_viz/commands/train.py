@@ -9,12 +9,24 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("train", help="train the model stages (i codec, ii cache, iii dynamics)")
     p.add_argument("--data", required=True, type=Path, help="VRS dataset with train and val splits")
-    p.add_argument("--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint")
+    p.add_argument(
+        "--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint"
+    )
     p.add_argument("--preset", default="default", choices=("tiny", "default"))
-    p.add_argument("--stages", default="all", help="comma list of codec,cache,dynamics, or 'all'")
+    p.add_argument(
+        "--stages",
+        default="all",
+        help="comma list of codec,cache,dynamics,decoder,mask, or 'all'; '' with --loro adds only those",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-variants", action="store_true",
-                   help="skip the extra dynamics seeds and the pseudo-text / random-label controls")
+    p.add_argument(
+        "--no-variants",
+        action="store_true",
+        help="skip the extra dynamics seeds and the pseudo-text / random-label controls",
+    )
+    p.add_argument(
+        "--loro", default="", help="comma list of robots for leave-one-robot-out dynamics variants"
+    )
     p.add_argument("--resume", action="store_true", help="continue interrupted stages from OUT/state")
     p.set_defaults(func=_train)
 
@@ -22,8 +34,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _train(args: argparse.Namespace) -> int:
     from acrossvam_core.train.pipeline import parse_stages, run_training
 
-    report = run_training(args.data, args.out, preset=args.preset, stages=parse_stages(args.stages),
-                          seed=args.seed, variants=not args.no_variants, resume=args.resume)
+    report = run_training(
+        args.data,
+        args.out,
+        preset=args.preset,
+        stages=parse_stages(args.stages),
+        seed=args.seed,
+        variants=not args.no_variants,
+        resume=args.resume,
+        loro=[r for r in args.loro.split(",") if r],
+    )
     for line in report.lines():
         print(line)
     return 0

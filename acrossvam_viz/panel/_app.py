@@ -50,6 +50,7 @@ class ClientPanel:
 
     def __init__(self, app: PanelApp, client: viser.ClientHandle) -> None:
         self.app, self.client, self.lock, self.quiet = app, client, threading.RLock(), False
+        self.pushed_at = 0.0  # perf_counter when the last result's views were queued for the browser
         st = self.state = PanelState(
             app.catalog, client_id=client.client_id, filters=Filters(split=app.split)
         )
@@ -225,6 +226,7 @@ class ClientPanel:
                 )
                 note = f" · {self.state.message}" if self.state.message else ""
                 self.status.content = f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
+            self.pushed_at = time.perf_counter()
             recording = self.state.recording
         if recording:
             self.app.recorder.rollout(result, self.state)

@@ -106,12 +106,13 @@ class ClipCatalog:
 
 @dataclass(frozen=True)
 class RolloutRequest:
-    """One rollout to compute: the request number, the clip and the text per label."""
+    """One rollout to compute: the request number, the clip, the text per label, its creation time."""
 
     seq: int
     clip_id: str
     texts: dict[str, str]
     client_id: int = 0
+    created: float = field(default_factory=time.perf_counter, compare=False)
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ The reader streams records front to back without the summary section, so a file 
 (no footer, half a chunk) still gives every clip whose messages were flushed; a clip that is only
 partly there is dropped and counted. Replay rebuilds the Rerun recording from the decoded records
 (error maps are derived, so they are recomputed), bit-exact with what the live sink logged.
+A prediction's ``persistence`` is the last context frame by definition, so it is not archived twice.
 """
 
 from __future__ import annotations

@@ -41,10 +41,15 @@ def rerun_cli() -> Path:
     return exe
 
 
-def merge_rrd(parts: Sequence[Path], out: Path) -> None:
-    """Merge .rrd files (each may hold several recordings, or be cut short) into one file, atomically."""
+def merge_rrd(parts: Sequence[Path], out: Path, *, continue_on_error: bool = False) -> None:
+    """Merge .rrd files (each may hold several recordings, or be cut short) into one file, atomically.
+
+    The merged file's store order is not the input order (``rerun rrd merge`` does not keep it); the
+    recording names carry the clip index, so the viewer's clip table sorts back into session order.
+    """
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
-    proc = subprocess.run([str(rerun_cli()), "rrd", "merge", "-o", str(tmp), *map(str, parts)],
+    flags = ["--continue-on-error"] if continue_on_error else []
+    proc = subprocess.run([str(rerun_cli()), "rrd", "merge", *flags, "-o", str(tmp), *map(str, parts)],
                           capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         tmp.unlink(missing_ok=True)
@@ -62,7 +67,7 @@ def recover_rrd(path: str | Path) -> int:
     path = Path(path)
     parts = sorted(parts_dir(path).glob("*.rrd"))
     if parts:
-        merge_rrd(parts, path)
+        merge_rrd(parts, path, continue_on_error=True)  # the last part may be cut off mid-chunk
     return len(parts)
 
 
@@ -182,3 +187,23 @@ class RerunSink(SinkBase):
         merge_rrd(files, self.path)
         if not self.keep_parts:
             shutil.rmtree(parts, ignore_errors=True)
+
+
+def read_rrd(path: str | Path) -> dict[str, dict[str, list[Any]]]:
+    """Recording id → entity path → that entity's chunks (``rerun.chunk.Chunk``): checks and tests."""
+    reader = rr.chunk.RrdReader(str(path))
+    out: dict[str, dict[str, list[Any]]] = {}
+    for store in reader.recordings():
+        entities: dict[str, list[Any]] = {}
+        for chunk in reader.stream(store=store):
+            entities.setdefault(chunk.entity_path, []).append(chunk)
+        out[store.recording_id] = entities
+    return out
+
+
+def verify_rrd(path: str | Path) -> tuple[bool, str]:
+    """``rerun rrd verify PATH`` (footers included): (passed, last output line)."""
+    proc = subprocess.run([str(rerun_cli()), "rrd", "verify", str(path)], capture_output=True, text=True,
+                          check=False)
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    return proc.returncode == 0, lines[-1] if lines else ""

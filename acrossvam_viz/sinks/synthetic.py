@@ -43,8 +43,10 @@ def _scene(rng: np.random.Generator, t: int, size: int) -> tuple[np.ndarray, np.
     return frames, masks
 
 
-def _prediction(rng: np.random.Generator, text: str, future: np.ndarray, geom: np.ndarray,
+def _prediction(rng: np.random.Generator, text: str, frames: np.ndarray, geom: np.ndarray,
                 noise: float) -> Prediction:
+    future = frames[CONTEXT_FRAMES:]
+
     def rgb(scale: float) -> np.ndarray:
         return np.clip(future + rng.normal(0, scale, future.shape), 0, 255).astype(np.uint8)
 
@@ -57,7 +59,7 @@ def _prediction(rng: np.random.Generator, text: str, future: np.ndarray, geom: n
     g = geom.copy()
     g[CONTEXT_FRAMES:, :, :2] += rng.normal(0, noise, g[CONTEXT_FRAMES:, :, :2].shape).astype(np.float32)
     return Prediction(instruction=text, geometry=g, delivered=rgb(6), raw=rgb(12), fixed_alpha=rgb(8),
-                      proposal=rgb(20), mask=mask, alpha=alpha, persistence=future[0].copy())
+                      proposal=rgb(20), mask=mask, alpha=alpha, persistence=frames[CONTEXT_FRAMES - 1].copy())
 
 
 def _cheap_metrics(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -99,7 +101,7 @@ def synthetic_record(index: int = 0, *, seed: int = 0, masks: bool = True, size:
     rec.persistence_metrics["trajectory_error"] = trajectory_error(still, rec.gt_geometry)
     texts = {"correct": text, "shuffled": rec.shuffled_instruction or text, **(probes or {})}
     for i, (label, t) in enumerate(texts.items()):
-        pred = _prediction(rng, t, future, rec.gt_geometry, 0.01 * (i + 1))
+        pred = _prediction(rng, t, frames, rec.gt_geometry, 0.01 * (i + 1))
         metrics = score(pred.delivered, future, region)
         metrics["trajectory_error"] = trajectory_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, metrics)

@@ -1,0 +1,294 @@
+"""The paper's evaluation protocol (§4, App. A–B) as one function: every row, control, oracle and seed.
+
+Rows (future video, all future pixels; each metric the mean over future frames of its per-frame value,
+then the mean over clips — see docs/metrics.md):
+
+- ``persistence``: copies the last context frame ``x_C``;
+- ``raw_generation``: the decoder's ``g_t`` from rolled-out particles;
+- ``fixed_alpha``: ``g_t`` delivered through the fixed particle-alpha mask;
+- ``learned_mask``: delivered through each learned mask seed (mean ± sample s.d. over seeds);
+- ``particle_oracle``: the same decoder and mask fed ground-truth future particles (an upper bound);
+- ``pixel_oracle``: per pixel, whichever of ``g_t`` and ``x_C`` is closer to the truth (an upper bound).
+
+Nothing here selects anything: checkpoints, masks and thresholds were chosen on validation data during
+training, and every test row is computed once from the frozen checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
+from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
+from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
+from acrossvam_core.eval.trajectory import evaluate_trajectories, window_set
+from acrossvam_core.model.delivery import deliver, fixed_alpha_mask, mask_features
+from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
+from acrossvam_core.train.cache import build_particle_cache, frames_tensor
+
+C = CONTEXT_FRAMES
+ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
+PARTICLE_FIELDS = ("px", "py", "sx", "sy", "d", "q")  # D = 6 in predictions.npz
+METRICS_SCHEMA_VERSION = 1
+
+
+@dataclass
+class FrameScores:
+    """Per-clip, per-future-step scores of one row: arrays (N, F); motion PSNR NaN on static clips."""
+
+    psnr: list[np.ndarray] = field(default_factory=list)
+    ssim: list[np.ndarray] = field(default_factory=list)
+    lpips: list[np.ndarray] = field(default_factory=list)
+    motion_psnr: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, region: np.ndarray, lpips: Any) -> None:
+        self.psnr.append(np.asarray(psnr(pred, gt)))
+        self.ssim.append(np.asarray(ssim(pred, gt)))
+        self.lpips.append(lpips(pred, gt) if lpips is not None else np.full(len(pred), np.nan))
+        mp = motion_psnr(pred, gt, region) if region.any() else None
+        self.motion_psnr.append(np.asarray(mp) if mp is not None else np.full(len(pred), np.nan))
+
+    def summary(self, lpips_available: bool) -> dict[str, Any]:
+        per_clip = {k: np.stack(getattr(self, k)) for k in ("psnr", "ssim", "lpips", "motion_psnr")}
+        out: dict[str, Any] = {}
+        for k, v in per_clip.items():
+            clip_means = np.nanmean(v, axis=1) if k == "motion_psnr" else v.mean(axis=1)
+            valid = clip_means[np.isfinite(clip_means)]
+            out[k] = float(valid.mean()) if valid.size else None
+        if not lpips_available:
+            out["lpips"] = None
+        out["n_frames"] = int(per_clip["psnr"].size)
+        out["n_clips"] = int(per_clip["psnr"].shape[0])
+        out["motion_psnr_clips"] = int(np.isfinite(per_clip["motion_psnr"]).any(axis=1).sum())
+        out["psnr_per_step"] = [float(x) for x in per_clip["psnr"].mean(axis=0)]
+        return out
+
+
+def _u8(x: torch.Tensor) -> np.ndarray:
+    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+@torch.inference_mode()
+def _decode(
+    model: AcrossVAM, clip: Clip, app: torch.Tensor, bg: torch.Tensor, y_c: torch.Tensor, future: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Decoder outputs for one clip's 5 future steps given future geometry (F, K, 6)."""
+    f = future.shape[0]
+    codec = model.codec
+    app, bg = app.expand(f, -1, -1), bg.expand(f, -1, -1, -1)
+    r_c, a_c, _ = codec.render(y_c.expand(f, -1, -1), app, bg)
+    r_t, a_t, _ = codec.render(future, app, bg)
+    x_c = frames_tensor(clip.frames[C - 1])[None].expand(f, -1, -1, -1)
+    g, _ = model.decoder(x_c, r_c, a_c, r_t, a_t, torch.arange(1, f + 1))
+    feats = mask_features(g, x_c, r_t, r_c, a_t, a_c)
+    return {"g": g, "x_c": x_c, "a_t": a_t, "a_c": a_c, "feats": feats}
+
+
+def evaluate_video(
+    model: AcrossVAM,
+    clips: list[Clip],
+    cache: Any,
+    geometry_pred: np.ndarray,
+    geometry_gt: np.ndarray,
+    mask_seeds: list[str],
+    *,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Every video row over ``clips``; also returns the arrays for predictions.npz."""
+    lp = load_lpips("alex")
+    rows: dict[str, FrameScores] = {r: FrameScores() for r in ROWS if r != "learned_mask"}
+    seeds = {s: FrameScores() for s in mask_seeds}
+    arrays: dict[str, list[np.ndarray]] = {"gt": [], "delivered": [], "raw": [], "persistence": []}
+    rows_idx = cache.index([c.clip_id for c in clips])
+    for i, clip in enumerate(tqdm(clips, desc="eval video", unit="clip", disable=not progress)):
+        gt = clip.frames[C:]
+        region = motion_region(clip.masks[:, 0])  # type: ignore[index]
+        app = torch.from_numpy(cache.appearance[rows_idx[i], C - 1])[None].float()
+        bg = torch.from_numpy(cache.background[rows_idx[i], C - 1])[None].float()
+        y_c = torch.from_numpy(geometry_pred[i, C - 1])[None].float()  # context row: context masks only
+        out = _decode(model, clip, app, bg, y_c, torch.from_numpy(geometry_pred[i, C:]).float())
+        g, x_c = out["g"], out["x_c"]
+        pers = np.repeat(clip.frames[C - 1 : C], len(gt), axis=0)
+        raw = _u8(g)
+        rows["persistence"].add(pers, gt, region, lp)
+        rows["raw_generation"].add(raw, gt, region, lp)
+        rows["fixed_alpha"].add(
+            _u8(deliver(fixed_alpha_mask(out["a_t"], out["a_c"]), g, x_c)), gt, region, lp
+        )
+        delivered0 = None
+        with torch.inference_mode():
+            for s in mask_seeds:
+                d = _u8(deliver(model.mask(s)(out["feats"]), g, x_c))
+                seeds[s].add(d, gt, region, lp)
+                delivered0 = d if delivered0 is None else delivered0
+            oracle = _decode(model, clip, app, bg, y_c, torch.from_numpy(geometry_gt[i, C:]).float())
+            m0 = model.mask(mask_seeds[0])(oracle["feats"])
+            rows["particle_oracle"].add(_u8(deliver(m0, oracle["g"], oracle["x_c"])), gt, region, lp)
+        better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
+        rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp)
+        for k, v in (("gt", gt), ("delivered", delivered0), ("raw", raw), ("persistence", pers)):
+            arrays[k].append(v)
+    available = lp is not None
+    summary = {name: sc.summary(available) for name, sc in rows.items()}
+    per_seed = {s: sc.summary(available) for s, sc in seeds.items()}
+    summary["learned_mask"] = _mean_std(per_seed)
+    summary["learned_mask"]["seeds"] = per_seed
+    return {"rows": {r: summary[r] for r in ROWS}, "arrays": {k: np.stack(v) for k, v in arrays.items()}}
+
+
+def _mean_std(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k in ("psnr", "ssim", "lpips", "motion_psnr"):
+        vals = [v[k] for v in per_seed.values() if v[k] is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+        out[f"{k}_std"] = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
+    first = next(iter(per_seed.values()))
+    out.update(
+        n_frames=first["n_frames"],
+        n_clips=first["n_clips"],
+        n_seeds=len(per_seed),
+        motion_psnr_clips=first["motion_psnr_clips"],
+        psnr_per_step=list(np.mean([v["psnr_per_step"] for v in per_seed.values()], axis=0)),
+    )
+    return out
+
+
+def run_evaluation(
+    data: str | Path,
+    checkpoint: str | Path,
+    out: str | Path,
+    *,
+    split: str = "test",
+    seeds: tuple[int, ...] = (0, 1, 2),
+    protocol: str = "standard",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint on one split; writes metrics.json, report.md, plots and predictions.npz.
+
+    The video rows use the clips of ``protocol`` (the paper's setting: ``standard``); trajectory
+    metrics and language controls are reported for every protocol.
+    """
+    from acrossvam_core.eval.report import write_report
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    full = open_dataset(data)
+    ds: Dataset = full.split(split)
+    loaded = load_checkpoint(checkpoint)
+    model = loaded.model
+    missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
+    if missing:
+        raise ValueError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
+    cache = build_particle_cache(
+        full, model.codec, model.codec_hash(), full.root / ".cache", progress=progress
+    )
+    ws = window_set(ds, cache)
+    if not ws.clip_ids:
+        raise ValueError(f"{data}: split {split!r} has no clips with masks to evaluate")
+    traj = evaluate_trajectories(model, ws)
+    pred = traj.pop("predictions")
+    gt_geom = ws.y.copy()
+    gt_geom[:, :C] = cache.geometry[cache.index(ws.clip_ids)][:, :C]  # full-window truth for the npz
+    sel = [i for i, p in enumerate(ws.protocols) if p == protocol] or list(range(len(ws.clip_ids)))
+    clips = [ds[ws.clip_ids[i]] for i in sel]
+    video = evaluate_video(
+        model, clips, cache, pred[sel], ws.y[sel], [f"seed{s}" for s in seeds], progress=progress
+    )
+    reason = lpips_unavailable_reason("alex")
+    lp = load_lpips("alex")
+    metrics: dict[str, Any] = {
+        "schema_version": METRICS_SCHEMA_VERSION,
+        "split": split,
+        "n_clips": len(ws.clip_ids),
+        "video_protocol": protocol if len(sel) < len(ws.clip_ids) or protocol in ws.protocols else "all",
+        "video_clips": len(clips),
+        "checkpoint": loaded.hash,
+        "checkpoint_path": str(checkpoint),
+        "data": str(data),
+        "lpips_backbone": lp.backbone if lp is not None else None,
+        "lpips_unavailable": reason,
+        "rows": video["rows"],
+        **traj,
+        "seconds": None,
+        "particles_fields": list(PARTICLE_FIELDS),
+    }
+    metrics["leave_one_robot_out"] = _leave_one_robot_out(model, ws)
+    np.savez_compressed(
+        out / "predictions.npz",
+        clip_ids=np.array([c.clip_id for c in clips]),
+        particles_pred=pred[sel].astype(np.float32),
+        particles_gt=gt_geom[sel].astype(np.float32),
+        **video["arrays"],
+    )
+    metrics["seconds"] = round(time.perf_counter() - t0, 1)
+    _ledger(full.root, loaded.hash, split, metrics)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
+    write_report(metrics, out)
+    return metrics
+
+
+def _leave_one_robot_out(model: AcrossVAM, ws: Any) -> dict[str, Any]:
+    """Held-out-robot dynamics variants (``loro_<robot>``, trained without that robot) scored on that
+    robot's windows, beside the main dynamics (which saw the robot in training) on the same windows."""
+    from acrossvam_core.eval.trajectory import per_window_error, persistence, rollout_all
+    from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
+
+    out: dict[str, Any] = {}
+    names = [n for n in sorted(model.variants) if n.startswith("loro_")]
+    if not names:
+        return out
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    for name in names:
+        robot = name[len("loro_") :]
+        idx = [i for i, r in enumerate(ws.robots) if r == robot]
+        if not idx:
+            continue
+        y = ws.y[idx]
+        e = text.encode([ws.instructions[i] for i in idx])
+        pe = float(per_window_error(persistence(y), y).mean())
+        held = float(per_window_error(rollout_all(model.dynamics_variant(name), y, e), y).mean())
+        seen = float(per_window_error(rollout_all(model.dynamics, y, e), y).mean())
+        out[robot] = {
+            "windows": len(idx),
+            "persistence_error": pe,
+            "reduction_pct": 100 * (1 - held / pe),
+            "in_distribution_reduction_pct": 100 * (1 - seen / pe),
+        }
+    return out
+
+
+def _ledger(root: Path, ckpt_hash: str, split: str, metrics: dict[str, Any]) -> None:
+    """Record test evaluations per checkpoint; a repeat is flagged in the metrics, never re-selected."""
+    if split != "test":
+        return
+    path = root / ".cache" / "test-evaluations.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ledger = json.loads(path.read_text()) if path.is_file() else {}
+    previous = ledger.get(ckpt_hash)
+    metrics["test_evaluation"] = {
+        "first": previous is None,
+        "first_at": previous or time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    if previous is None:
+        ledger[ckpt_hash] = metrics["test_evaluation"]["first_at"]
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(ledger, indent=1))
+        tmp.replace(path)
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))

@@ -1,0 +1,113 @@
+"""``acrossvam eval`` and ``acrossvam predict``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    ev = sub.add_parser("eval", help="the paper's evaluation protocol on one split")
+    ev.add_argument("--data", required=True, type=Path)
+    ev.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder")
+    ev.add_argument("--out", required=True, type=Path, help="folder for metrics.json, report.md, plots")
+    ev.add_argument("--split", default="test", choices=("train", "val", "test"))
+    ev.add_argument("--seeds", default="0,1,2", help="blend-mask seeds to average (default 0,1,2)")
+    ev.add_argument(
+        "--protocol",
+        default="standard",
+        choices=("standard", "counterfactual"),
+        help="clips for the video rows (trajectory metrics cover every protocol)",
+    )
+    ev.set_defaults(func=_eval)
+
+    pr = sub.add_parser("predict", help="predict one clip's future frames, masks and particles")
+    pr.add_argument("--checkpoint", required=True, type=Path)
+    pr.add_argument("--data", required=True, type=Path)
+    pr.add_argument("--clip", required=True)
+    pr.add_argument("--out", required=True, type=Path)
+    pr.add_argument("--instruction", default=None, help="instead of the clip's own instruction")
+    pr.set_defaults(func=_predict)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from acrossvam_core.eval.protocol import run_evaluation
+
+    seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
+    m = run_evaluation(
+        args.data, args.checkpoint, args.out, split=args.split, seeds=seeds, protocol=args.protocol
+    )
+    rows = m["rows"]
+    print(f"evaluated {m['n_clips']} windows of {args.data} ({args.split}) in {m['seconds']} s -> {args.out}")
+    for name in ("persistence", "raw_generation", "learned_mask"):
+        r = rows[name]
+        lp = "n/a" if r["lpips"] is None else f"{r['lpips']:.4f}"
+        print(
+            f"  {name:15s} PSNR {r['psnr']:.3f}  SSIM {r['ssim']:.4f}  LPIPS {lp}  motion PSNR "
+            f"{r['motion_psnr'] if r['motion_psnr'] is None else round(r['motion_psnr'], 3)}"
+        )
+    for proto, t in m["trajectory"].items():
+        print(
+            f"  trajectory {proto:14s} reduction {t['reduction_pct']:+.1f}%  "
+            f"shuffled-text gap {m['language'][proto]['shuffled']['gap_pct']:+.1f}%"
+        )
+    print(f"  report: {args.out / 'report.md'}")
+    return 0
+
+
+def _predict(args: argparse.Namespace) -> int:
+    import numpy as np
+    from PIL import Image
+
+    from acrossvam_core.data import open_dataset
+    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.model.world_model import load_checkpoint
+
+    ds = open_dataset(args.data)
+    if args.clip not in ds:
+        raise FileNotFoundError(f"no clip {args.clip!r} in {args.data}")
+    clip = ds[args.clip]
+    session = InferenceSession(load_checkpoint(args.checkpoint).model)
+    session.encode(clip)
+    text = clip.instruction if args.instruction is None else args.instruction
+    p = session.predict(text)[0]
+    args.out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        args.out / "prediction.npz",
+        delivered=p.delivered,
+        raw=p.raw,
+        mask=p.mask,
+        alpha=p.alpha,
+        proposal=p.proposal,
+        fixed_alpha=p.fixed_alpha,
+        particles=p.geometry,
+        particle_fields=np.array(["px", "py", "sx", "sy", "d", "q"]),
+    )
+    strip = np.concatenate(
+        [
+            np.concatenate(list(x), axis=1)
+            for x in (
+                clip.frames[4:],
+                p.delivered,
+                p.raw,
+                (np.repeat(p.mask[..., None], 3, -1) * 255).astype(np.uint8),
+            )
+        ],
+        axis=0,
+    )
+    Image.fromarray(strip).save(args.out / "prediction.png")
+    (args.out / "prediction.json").write_text(
+        json.dumps(
+            {
+                "clip_id": clip.clip_id,
+                "instruction": text,
+                "rows": ["ground truth", "delivered", "raw", "mask"],
+            },
+            indent=1,
+        )
+    )
+    print(
+        f"wrote {args.out / 'prediction.npz'} and {args.out / 'prediction.png'} for {clip.clip_id} ({text!r})"
+    )
+    return 0

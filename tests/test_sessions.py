@@ -1,0 +1,113 @@
+"""Session specs, the runner's output folder, atomic manifests, and the CLI end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from acrossvam_viz import names as n
+from acrossvam_viz.cli import main
+from acrossvam_viz.sessions import SessionError, SessionSpec, load_spec, run_session, write_json_atomic
+from acrossvam_viz.sinks.replay import Archive, read_records
+from acrossvam_viz.sinks.rerun_sink import read_rrd, verify_rrd
+from acrossvam_viz.sinks.synthetic import synthetic_record
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write_spec(folder: Path, body: str, name: str = "s.toml") -> Path:
+    path = folder / name
+    path.write_text(body)
+    return path
+
+
+def test_example_specs_parse() -> None:
+    spec = load_spec(REPO / "sessions" / "example-test.toml")
+    assert spec.name == "example-test" and spec.split == "test" and spec.clips == 4
+    assert spec.data == REPO / "data" / "simvrs-small" and spec.out_dir == REPO / "sessions" / "example-test"
+    probe = load_spec(REPO / "sessions" / "probe-language.toml")
+    assert isinstance(probe.clips, tuple) and len(probe.instructions) == 4
+    assert probe.labels == ["correct", "shuffled", "probe_1", "probe_2", "probe_3", "probe_4"]
+
+
+@pytest.mark.parametrize(("body", "message"), [
+    ('data = "d"\ncheckpoint = "c"\nsplit = "dev"\n', "split 'dev'"),
+    ('data = "d"\ncheckpoint = "c"\nclips = 0\n', "positive count"),
+    ('data = "d"\ncheckpoint = "c"\nclipz = 3\n', "unknown keys"),
+    ('checkpoint = "c"\n', "'data' must be a path"),
+    ('data = "d"\ncheckpoint = "c"\ninstructions = [""]\n', "non-empty strings"),
+    ('data = "d"\ncheckpoint = \n', "not valid TOML"),
+])
+def test_bad_specs_fail_with_one_line(tmp_path: Path, body: str, message: str) -> None:
+    with pytest.raises(SessionError, match=message) as err:
+        load_spec(write_spec(tmp_path, body))
+    assert "\n" not in str(err.value) and "s.toml" in str(err.value)
+
+
+def test_config_hash_follows_the_spec() -> None:
+    def spec(clips: int) -> SessionSpec:
+        return SessionSpec(name="a", data=Path("d"), checkpoint=Path("c"), clips=clips)
+
+    assert spec(3).config_hash() == spec(3).config_hash() != spec(4).config_hash()
+
+
+def test_manifest_writes_are_atomic(tmp_path: Path) -> None:
+    path = tmp_path / "manifest.json"
+    write_json_atomic(path, {"status": "running"})
+    with pytest.raises(ValueError):
+        write_json_atomic(path, {"status": float("nan")})  # fails mid-write: the old file stays whole
+    assert json.loads(path.read_text()) == {"status": "running"}
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".tmp")) == ["manifest.json"]
+
+
+def test_run_session_writes_the_folder(tmp_path: Path) -> None:
+    spec = load_spec(write_spec(tmp_path, 'data = "d"\ncheckpoint = "c"\nclips = 3\n', "demo.toml"))
+    recs = [synthetic_record(0), synthetic_record(1), synthetic_record(2, masks=False)]
+    result = run_session(spec, records=iter(recs), progress=False)
+    out = tmp_path / "demo"
+    assert result.out == out
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "metrics.json", "report.md",
+                                                       "session.mcap", "session.rrd"]
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["status"] == "complete" and m["clips_logged"] == 3 and m["config_hash"] == spec.config_hash()
+    assert m["libraries"]["rerun-sdk"].startswith("0.41") and m["start_time"] and m["end_time"]
+    assert m["mcap_topics"][n.CLIP] == 3
+    assert verify_rrd(out / "session.rrd")[0]
+    assert len(read_rrd(out / "session.rrd")) == 3
+    arc = Archive()
+    assert [r.clip_id for r in read_records(out / "session.mcap", arc)] == [r.clip_id for r in recs]
+    assert arc.metadata[n.SESSION_METADATA]["session_id"] == m["session_id"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["clips"] == 3 and metrics["clips_without_masks"] == 1 and len(metrics["per_clip"]) == 3
+    assert metrics["series"]["correct"]["psnr"]["clips"] == 2
+    report = (out / "report.md").read_text()
+    assert m["session_id"] in report and "| correct |" in report and "no particles" in report
+
+
+@pytest.mark.slow
+def test_cli_session_log_and_replay_on_real_data(simvrs_small: Path, tiny_checkpoint: Path,
+                                                 tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = write_spec(tmp_path, f'data = "{simvrs_small}"\ncheckpoint = "{tiny_checkpoint}"\nclips = 2\n'
+                      'instructions = ["move the gripper left"]\nlpips = false\n', "real.toml")
+    assert main(["session", "run", str(spec)]) == 0
+    out = tmp_path / "real"
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["status"] == "complete" and m["clips_logged"] == 2 and len(m["checkpoint_hash"]) == 64
+    assert m["mcap_topics"][n.prediction("probe_1", n.DELIVERED)] == 10
+    rrd, mcap = tmp_path / "log.rrd", tmp_path / "log.mcap"
+    assert main(["log", "--data", str(simvrs_small), "--checkpoint", str(tiny_checkpoint), "--clips", "1",
+                 "--no-lpips", "--rrd", str(rrd), "--mcap", str(mcap)]) == 0
+    assert verify_rrd(rrd)[0]
+    back = tmp_path / "back.rrd"
+    assert main(["replay", str(mcap), "--rrd", str(back)]) == 0
+    assert "replayed 1 clips" in capsys.readouterr().out
+    assert sorted(read_rrd(back)) == sorted(read_rrd(rrd))
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["session", "run", str(tmp_path / "missing.toml")]) == 2
+    assert main(["replay", str(tmp_path / "missing.mcap"), "--rrd", str(tmp_path / "x.rrd")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("acrossvam: error:") for line in err)
