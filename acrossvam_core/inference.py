@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,8 +26,8 @@ from acrossvam_core.train.cache import frames_tensor
 @dataclass(frozen=True)
 class EncodedContext:
     """A clip's context, computed once: particles (1, C, K, ·), background latents (1, C, C_b, g, g),
-    the last context frame ``x_C`` (H, W, 3) and (1, 3, H, W), its residual code ``h_C`` and the
-    render ``r_C, α_C`` of the context particles."""
+    the last context frame ``x_C`` (H, W, 3) and (1, 3, H, W), its residual code ``h_C``, the
+    render ``r_C, α_C`` of the context particles and the decoded background (1, 3, H, W)."""
 
     clip_id: str
     particles: Particles
@@ -36,6 +37,7 @@ class EncodedContext:
     h_c: torch.Tensor
     r_c: torch.Tensor
     a_c: torch.Tensor
+    background_rgb: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -81,21 +83,15 @@ class InferenceSession:
         geom = torch.from_numpy(context_geometry(clip.masks, clip.depth, c))[None]
         frames = frames_tensor(clip.frames[:c])[None]
         masks = torch.from_numpy(np.ascontiguousarray(clip.masks[:c]))[None]
-        codec = self.model.codec
-        particles, background = codec.particles(frames, masks, geom)
-        app_c, bg_c = particles.appearance[:, c - 1], background[:, c - 1]  # type: ignore[index]
-        r_c, a_c, _ = codec.render(geom[:, c - 1], app_c, bg_c)
-        x_c = frames[:, c - 1]
-        self.context = EncodedContext(
-            clip.clip_id,
-            particles,
-            background,
-            clip.frames[c - 1],
-            x_c,
-            self.model.decoder.app_encoder(x_c),
-            r_c,
-            a_c,
-        )
+        particles, background = self.model.codec.particles(frames, masks, geom)
+        self.context = encode_context(
+            self.model,
+            clip_id=clip.clip_id,
+            frames=clip.frames[:c],
+            geometry=geom,
+            appearance=particles.appearance,
+            background=background,
+        )  # type: ignore[arg-type]
         self._contexts[clip.clip_id] = self.context
         return self.context
 
@@ -121,32 +117,97 @@ class InferenceSession:
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")
         geom = self.rollout(texts)  # (N, T, K, 6)
-        n, c = len(texts), CONTEXT_FRAMES
+        c = CONTEXT_FRAMES
         f = geom.shape[1] - c
-        codec, m = self.model.codec, self.model
-        app = ctx.particles.appearance[:, c - 1].expand(n * f, -1, -1)  # type: ignore[index]
-        bg = ctx.background[:, c - 1].expand(n * f, -1, -1, -1)
-        r_t, a_t, _ = codec.render(geom[:, c:].flatten(0, 1), app, bg)
-        rep = (n * f, -1, -1, -1)
-        x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
-        step = torch.arange(1, f + 1).repeat(n)
-        g, _ = m.decoder(x_c, r_c, a_c, r_t, a_t, step, h_c=h_c)
-        mask = m.mask(mask_seed)(mask_features(g, x_c, r_t, r_c, a_t, a_c))
-        fixed = fixed_alpha_mask(a_t, a_c)
-        out = []
-        for i in range(n):
+        out = decode_future(self.model, ctx, geom[:, c:], mask_seeds=(mask_seed,))
+        preds = []
+        for i, text in enumerate(texts):
             sl = slice(i * f, (i + 1) * f)
-            out.append(
+            preds.append(
                 Prediction(
-                    instruction=texts[i],
+                    instruction=text,
                     geometry=geom[i].numpy(),
-                    delivered=_u8(deliver(mask[sl], g[sl], x_c[sl])),
-                    raw=_u8(g[sl]),
-                    fixed_alpha=_u8(deliver(fixed[sl], g[sl], x_c[sl])),
-                    proposal=_u8(r_t[sl]),
-                    mask=mask[sl, 0].numpy(),
-                    alpha=a_t[sl, 0].numpy(),
+                    delivered=_u8(out["delivered"][sl]),
+                    raw=_u8(out["raw"][sl]),
+                    fixed_alpha=_u8(out["fixed_alpha"][sl]),
+                    proposal=_u8(out["proposal"][sl]),
+                    mask=out["mask"][sl, 0].float().numpy(),
+                    alpha=out["alpha"][sl, 0].float().numpy(),
                     persistence=ctx.last_frame,
                 )
             )
-        return out
+        return preds
+
+
+@torch.inference_mode()
+def encode_context(
+    model: AcrossVAM,
+    *,
+    clip_id: str,
+    frames: np.ndarray,
+    geometry: torch.Tensor,
+    appearance: torch.Tensor,
+    background: torch.Tensor,
+) -> EncodedContext:
+    """Context tensors from the context frames (C, H, W, 3), geometry (1, C, K, 6), appearance
+    (1, C, K, A) and background latents (1, C, C_b, g, g) — shared by the session and the evaluation."""
+    c = CONTEXT_FRAMES
+    codec = model.codec
+    bg_rgb = codec.decode_background(background[:, c - 1])
+    r_c, a_c, _ = codec.render(
+        geometry[:, c - 1], appearance[:, c - 1], background[:, c - 1], background_rgb=bg_rgb
+    )
+    x_c = frames_tensor(frames[c - 1])[None]
+    return EncodedContext(
+        clip_id,
+        Particles(geometry=geometry, appearance=appearance),
+        background,
+        frames[c - 1],
+        x_c,
+        model.decoder.app_encoder(x_c),
+        r_c,
+        a_c,
+        bg_rgb,
+    )
+
+
+@torch.inference_mode()
+def decode_future(
+    model: AcrossVAM, ctx: EncodedContext, future: torch.Tensor, *, mask_seeds: Sequence[str] = ("seed0",)
+) -> dict[str, Any]:
+    """Decode future geometry (N, F, K, 6) of one context into (N·F, ·, H, W) images and masks;
+    ``masks`` holds one blend mask per seed, and ``mask``/``delivered`` use the first.
+
+    The renderer runs in fp32; the prior, refiner and mask run under bf16 autocast with channels_last
+    (3–4× faster on this CPU), in the evaluation exactly as in the panel.
+    """
+    n, f = future.shape[:2]
+    c = CONTEXT_FRAMES
+    codec = model.codec
+    rep = (n * f, -1, -1, -1)
+    app = ctx.particles.appearance[:, c - 1].expand(n * f, -1, -1)  # type: ignore[index]
+    bg = ctx.background[:, c - 1].expand(*rep)
+    r_t, a_t, _ = codec.render(future.flatten(0, 1), app, bg, background_rgb=ctx.background_rgb.expand(*rep))
+    x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
+    step = torch.arange(1, f + 1).repeat(n)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        g, _ = model.decoder(
+            *(t.contiguous(memory_format=torch.channels_last) for t in (x_c, r_c, a_c, r_t, a_t)),
+            step,
+            h_c=h_c,
+        )
+        feats = mask_features(g, x_c, r_t, r_c, a_t, a_c)
+        masks = {s: model.mask(s)(feats).float() for s in mask_seeds}
+    g = g.float()
+    mask = masks[mask_seeds[0]]
+    fixed = fixed_alpha_mask(a_t, a_c)
+    return {
+        "raw": g,
+        "mask": mask,
+        "masks": masks,
+        "delivered": deliver(mask, g, x_c),
+        "fixed_alpha": deliver(fixed, g, x_c),
+        "proposal": r_t,
+        "alpha": a_t,
+        "x_c": x_c,
+    }

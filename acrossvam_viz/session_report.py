@@ -1,13 +1,16 @@
-"""A recorded session's report: ``metrics.json`` and ``report.md``.
+"""A recorded session's report: ``report.md`` and ``metrics.json`` in the session folder.
 
-The evaluation protocol proper lives in ``acrossvam_core.eval.protocol.run_evaluation``; while that
-is not available, the report summarises the logged records themselves (per-clip means of the
-per-step metrics, then the mean over clips) and says so in its first line.
+When ``acrossvam_core.eval.protocol.run_evaluation`` is available (and the spec does not say
+``evaluate = false``), it writes the evaluation proper (every row, control, oracle and seed over the
+whole split) into the session folder, and the logged clips are added to its report as one more
+section, with their per-clip numbers in ``clips.json``. Otherwise the report summarises the logged
+records themselves and its first line says why.
 """
 
 from __future__ import annotations
 
 import importlib
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,8 +24,9 @@ from acrossvam_viz.record import METRIC_NAMES, DiagnosticRecord
 if TYPE_CHECKING:
     from acrossvam_viz.sessions import SessionSpec
 
-PROTOCOL_MISSING = ("acrossvam_core.eval.protocol.run_evaluation is not available: this report summarises "
-                    "the logged records (mean over clips of each clip's mean over its 5 future steps)")
+PROTOCOL = "acrossvam_core.eval.protocol.run_evaluation"
+SUMMARY_NOTE = ("this report summarises the logged records (mean over clips of each clip's mean over its "
+                "future steps)")
 
 
 @dataclass(frozen=True)
@@ -53,9 +57,10 @@ def _json_num(x: float) -> float | None:
     return round(x, 6) if math.isfinite(x) else None
 
 
-def _protocol() -> Any:
+def protocol() -> Any:
+    """``run_evaluation`` if the core package has it, else None."""
     try:
-        mod = importlib.import_module("acrossvam_core.eval.protocol")
+        mod = importlib.import_module(PROTOCOL.rsplit(".", 1)[0])
     except ImportError:
         return None
     return getattr(mod, "run_evaluation", None)
@@ -72,24 +77,42 @@ def summarise(clips: list[ClipSummary], spec: SessionSpec, info: dict[str, Any])
             ok = [v for v in vals if math.isfinite(v)]
             table[s][m] = {"mean": _json_num(float(np.mean(ok))) if ok else None, "clips": len(ok),
                            "clips_not_applicable": len(vals) - len(ok)}
-    out: dict[str, Any] = {
-        "source": "records", "note": PROTOCOL_MISSING, "split": spec.split, "clips": len(clips),
+    return {
+        "source": "records", "note": SUMMARY_NOTE, "split": spec.split, "clips": len(clips),
         "clips_without_masks": sum(not c.has_particles for c in clips), "lpips": info.get("lpips"),
         "series": table,
         "per_clip": [{"clip_id": c.clip_id, "robot": c.robot, "protocol": c.protocol,
                       "has_particles": c.has_particles,
                       "means": {s: {m: _json_num(v) for m, v in d.items()} for s, d in c.means.items()}}
                      for c in clips]}
-    run_evaluation = _protocol()
-    if run_evaluation is not None:
+
+
+def evaluate(out: Path, clips: list[ClipSummary], spec: SessionSpec, *, info: dict[str, Any],
+             manifest: dict[str, Any], model_run: bool, progress: bool = True) -> str:
+    """Write report.md and metrics.json into ``out``; returns where the numbers came from (one line)."""
+    summary = summarise(clips, spec, info)
+    run = protocol()
+    why = None
+    if not spec.evaluate:
+        why = "evaluate = false in the spec"
+    elif not model_run:
+        why = "records were supplied, no checkpoint was run"
+    elif run is None:
+        why = f"{PROTOCOL} is not available"
+    else:
         try:
-            result = run_evaluation(spec.data, spec.checkpoint, split=spec.split, seed=spec.seed)
-        except TypeError as err:  # the protocol's signature changed: keep the record summary, say why
-            out["note"] = f"run_evaluation could not be called ({err}); summarised the logged records instead"
+            run(spec.data, spec.checkpoint, out, split=spec.split, progress=progress)
+        except (ValueError, OSError, TypeError) as err:  # e.g. a checkpoint without the mask seeds
+            why = f"{PROTOCOL} failed ({str(err).splitlines()[0]})"
         else:
-            as_dict = result if isinstance(result, dict) else getattr(result, "__dict__", str(result))
-            out.update(source="acrossvam_core.eval.protocol.run_evaluation", note=None, evaluation=as_dict)
-    return out
+            (out / "clips.json").write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n")
+            with open(out / "report.md", "a") as f:
+                f.write("\n" + "\n".join(_clip_section(summary, manifest)) + "\n")
+            return f"{PROTOCOL} (whole {spec.split} split) + the logged clips (clips.json)"
+    summary["note"] = f"{why}: {SUMMARY_NOTE}"
+    (out / "metrics.json").write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n")
+    write_report(out / "report.md", summary, manifest)
+    return f"logged records ({why})"
 
 
 def _fmt(cell: dict[str, Any]) -> str:
@@ -97,28 +120,31 @@ def _fmt(cell: dict[str, Any]) -> str:
     return "n/a" if mean is None else f"{mean:.4f}"
 
 
-def write_report(path: Path, summary: dict[str, Any], manifest: dict[str, Any]) -> None:
-    """A short markdown report: provenance, the metric table, and the clip list."""
-    lines = [f"# Session {manifest['session_id']}", ""]
-    if summary.get("note"):
-        lines += [f"> {summary['note']}", ""]
-    lines += [f"- spec: `{manifest.get('spec_file')}` (config hash `{manifest['config_hash'][:16]}`)",
-              f"- checkpoint hash: `{str(manifest.get('checkpoint_hash', 'none'))[:16]}`",
-              f"- data: `{manifest['spec']['data']}`, split `{summary['split']}`, {summary['clips']} clips "
-              f"({summary['clips_without_masks']} without masks)",
-              f"- LPIPS: {summary.get('lpips')}", f"- started {manifest['start_time']}", "",
-              "| series | " + " | ".join(METRIC_NAMES) + " |", "|---" * (len(METRIC_NAMES) + 1) + "|"]
+def _clip_section(summary: dict[str, Any], manifest: dict[str, Any]) -> list[str]:
+    """The logged clips: the metric table over them, then one line per clip."""
+    lines = [f"## Logged clips (session {manifest['session_id']})", "",
+             f"{summary['clips']} clips of split `{summary['split']}` "
+             f"({summary['clips_without_masks']} without masks); LPIPS: {summary.get('lpips')}.", "",
+             "| series | " + " | ".join(METRIC_NAMES) + " |", "|---" * (len(METRIC_NAMES) + 1) + "|"]
     for s, row in summary["series"].items():
         lines.append(f"| {s} | " + " | ".join(_fmt(row[m]) for m in METRIC_NAMES) + " |")
     lines += ["", "Means over clips of per-clip means; n/a where no clip has the metric (LPIPS without "
-              "weights, motion PSNR on a static clip, anything on a clip without masks).", "", "## Clips", ""]
+              "weights, motion PSNR on a static clip, anything on a clip without masks).", ""]
     for c in summary["per_clip"]:
         psnr = c["means"].get("correct", {}).get("psnr")
         pers = c["means"].get(PERSISTENCE_SERIES, {}).get("psnr")
-        tail = f"PSNR {psnr:.2f} dB vs persistence {pers:.2f} dB" if psnr is not None and pers is not None \
-            else "no particles (no masks)" if not c["has_particles"] else "n/a"
+        if psnr is not None and pers is not None:
+            tail = f"PSNR {psnr:.2f} dB vs persistence {pers:.2f} dB"
+        else:
+            tail = "no particles (no masks)" if not c["has_particles"] else "n/a"
         lines.append(f"- `{c['clip_id']}` {c['robot']} ({c['protocol']}): {tail}")
-    evaluation = summary.get("evaluation")
-    if evaluation is not None:
-        lines += ["", "## Evaluation protocol", "", "```", str(evaluation)[:4000], "```"]
-    path.write_text("\n".join(lines) + "\n")
+    return lines
+
+
+def write_report(path: Path, summary: dict[str, Any], manifest: dict[str, Any]) -> None:
+    """The report when the evaluation protocol did not run: provenance, then the logged clips."""
+    lines = [f"# Session {manifest['session_id']}", "", f"> {summary['note']}", "",
+             f"- spec: `{manifest.get('spec_file')}` (config hash `{manifest['config_hash'][:16]}`)",
+             f"- checkpoint hash: `{str(manifest.get('checkpoint_hash', 'none'))[:16]}`",
+             f"- data: `{manifest['spec']['data']}`; started {manifest['start_time']}", ""]
+    path.write_text("\n".join(lines + _clip_section(summary, manifest)) + "\n")

@@ -9,10 +9,13 @@ Spec (paths relative to the spec file)::
     instructions = ["lift the arm"]  # extra texts probed on every clip (labels probe_1, probe_2, ...)
     seed = 0                         # the within-split derangement for the shuffled-text control
     lpips = true
+    evaluate = true                  # run acrossvam_core.eval.protocol.run_evaluation for the report
 
 Output ``sessions/<name>/``: ``manifest.json`` (config hash, checkpoint hash, library versions, start
 and end time; rewritten atomically at start and end, so it never reads half-written), ``session.rrd``,
-``session.mcap``, ``report.md`` and ``metrics.json``.
+``session.mcap``, ``report.md``, ``metrics.json``, and ``session.rbl``: a Rerun blueprint for the
+archive itself (``rerun mcap convert session.mcap --application-id acrossvam -o m.rrd; rerun m.rrd
+session.rbl``); ``acrossvam replay session.mcap --rrd r.rrd`` rebuilds the full recording instead.
 """
 
 from __future__ import annotations
@@ -33,16 +36,17 @@ from pathlib import Path
 from typing import Any
 
 from acrossvam_core.data.format import SPLITS
-from acrossvam_viz.names import PERSISTENCE_SERIES, check_label
+from acrossvam_viz.names import APPLICATION_ID, PERSISTENCE_SERIES, check_label
 from acrossvam_viz.record import DiagnosticRecord
-from acrossvam_viz.session_report import ClipSummary, summarise, write_report
+from acrossvam_viz.session_report import ClipSummary, evaluate
 from acrossvam_viz.sinks.base import MultiSink, Sink
 from acrossvam_viz.sinks.mcap_sink import McapSink
+from acrossvam_viz.sinks.rerun_layout import mcap_blueprint
 from acrossvam_viz.sinks.rerun_sink import RerunSink
 
 LIBRARIES = ("acrossvam", "numpy", "torch", "rerun-sdk", "mcap", "mcap-protobuf-support",
              "foxglove-schemas-protobuf", "protobuf")
-SPEC_KEYS = {"name", "data", "checkpoint", "split", "clips", "instructions", "seed", "lpips"}
+SPEC_KEYS = {"name", "data", "checkpoint", "split", "clips", "instructions", "seed", "lpips", "evaluate"}
 
 
 class SessionError(ValueError):
@@ -61,6 +65,7 @@ class SessionSpec:
     instructions: tuple[str, ...] = ()
     seed: int = 0
     lpips: bool = True
+    evaluate: bool = True
     source: Path | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -121,7 +126,7 @@ def load_spec(path: str | Path) -> SessionSpec:
             split=raw.get("split", "test"),
             clips=tuple(clips) if isinstance(clips, list) else clips,
             instructions=tuple(raw.get("instructions", ())), seed=int(raw.get("seed", 0)),
-            lpips=bool(raw.get("lpips", True)), source=path)
+            lpips=bool(raw.get("lpips", True)), evaluate=bool(raw.get("evaluate", True)), source=path)
     except (SessionError, ValueError, TypeError) as err:
         raise SessionError(f"{path}: {err}") from None
 
@@ -257,9 +262,10 @@ def run_session(spec: SessionSpec, *, out: Path | None = None, progress: bool = 
         "spec_file": str(spec.source) if spec.source else None, "start_time": _now(), "end_time": None,
         "libraries": library_versions(), "git_commit": _git_commit(), "host": platform.node(),
         "outputs": {"rerun": "session.rrd", "mcap": "session.mcap", "report": "report.md",
-                    "metrics": "metrics.json"}}
+                    "metrics": "metrics.json", "mcap_blueprint": "session.rbl"}}
     write_json_atomic(out / "manifest.json", manifest)
     info: dict[str, Any] = {"checkpoint_hash": "none (records given)"}
+    model_run = records is None
     if records is None:
         inputs = open_inputs(spec)
         info, records = inputs.info, iter_records(inputs)
@@ -270,9 +276,9 @@ def run_session(spec: SessionSpec, *, out: Path | None = None, progress: bool = 
     mcap = McapSink(out / "session.mcap", provenance=prov, start_ns=int(started * 1e9))
     with MultiSink(rerun, mcap) as sink:
         kept = log_records(records, sink, progress=progress, total=info.get("clips"))
-    evaluation = summarise(kept, spec, info)
-    write_json_atomic(out / "metrics.json", evaluation)
-    write_report(out / "report.md", evaluation, manifest)
+    mcap_blueprint(spec.labels).save(APPLICATION_ID, str(out / "session.rbl"))
+    manifest["evaluation"] = evaluate(out, kept, spec, info=info, manifest=manifest,
+                                      model_run=model_run, progress=progress)
     manifest.update(status="complete", end_time=_now(), wall_s=round(time.time() - started, 2),
                     clips_logged=len(kept), mcap_topics=dict(sorted(mcap.counts.items())))
     write_json_atomic(out / "manifest.json", manifest)

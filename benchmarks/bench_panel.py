@@ -1,12 +1,18 @@
-"""Panel latency: an instruction edit until every view has updated in the browser.
+"""Panel latency: an instruction edit until every view that depends on it is shown in the browser.
 
 Serves the panel in-process on 127.0.0.1, opens it in headless Chromium (Playwright) and makes
-``--edits`` edits, each a new text typed into the Instruction box (the live update rolls it out).
-Per edit it records the server-side compute (encode cache hit, text embedding, prediction, scores
-and view composition, timed in the worker) and the browser round trip (from the edit until the
-status names the new rollout and the edited text's prediction and blend-mask images have new,
-loaded sources; the correct and shuffled rows do not depend on the edit). Writes
-``benchmarks/results/panel.json`` with p50/p95 of both; the target is a p50 round trip ≤ 150 ms.
+``--edits`` edits, each a new text put into the Instruction box the way typing does (the live
+update rolls it out). Per edit it records the server-side compute (encode cache hit, text embedding,
+prediction, scores, view composition; timed in the worker) and the browser round trip, timed inside
+the page: from the input event until the status names the new rollout, the edited text's prediction
+and blend-mask images have new decoded sources, and two frames have been painted (plots, 3D scene).
+The correct and shuffled rows do not depend on an edit (cached). The round trip is also split into
+its legs (input → server request, request → views queued, queued → shown). Writes
+``benchmarks/results/panel.json``; the target is a p50 round trip ≤ 150 ms on this machine.
+
+``--also-without-scene`` adds a diagnostic pass without the 3D scene's updates: on this machine the
+headless browser renders WebGL in software on the same two cores as the server, and viser renders
+continuously for 250 ms after each scene change, which slows both the page and the next compute.
 
     .venv/bin/python benchmarks/bench_panel.py [--edits 50] [--screenshot docs/images/panel.png]
 """
@@ -29,21 +35,38 @@ from acrossvam_core.data import open_dataset
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
 from acrossvam_viz.panel import PanelApp
+from acrossvam_viz.panel import _views as views
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
-# The views that depend on the edited text: its prediction strip and its blend mask (rows 4 and 6 of
-# ground truth, persistence, correct, edited, shuffled, mask); the correct and shuffled rows stay.
-EDIT_IMAGES = "(() => { const a = document.querySelectorAll('img[src^=\"blob:\"]'); return [a[3], a[5]]; })()"
-DONE = f"""([seq, before]) => {{
-  const st = Array.from(document.querySelectorAll('p')).some(p => p.textContent.startsWith(`Rollout #${{seq}} ·`));
-  const imgs = {EDIT_IMAGES};
-  return st && imgs.length === before.length && imgs.every((im, i) => im.src !== before[i] && im.complete);
-}}"""
+# One edit, measured inside the page: set the Instruction box's value as typing does (React's input
+# event), then resolve once the status names the new rollout, the images of the views that depend on
+# the edited text (its prediction and blend-mask strips, rows 4 and 6) have new, decoded sources, and
+# two animation frames have passed (so the plots and the 3D scene, same message batch, are painted).
+EDIT_JS = """async ([xpath, text, seq]) => {
+  const input = document.evaluate(xpath, document, null, XPathResult.FIRST_ORDERED_NODE_TYPE, null)
+    .singleNodeValue;
+  const imgs = () => { const a = document.querySelectorAll('img[src^="blob:"]'); return [a[3], a[5]]; };
+  const before = imgs().map(i => i.src);
+  const status = () => Array.from(document.querySelectorAll('p'))
+    .some(p => p.textContent.startsWith(`Rollout #${seq} ·`));
+  const done = () => status() && imgs().every((im, i) => im.src !== before[i]);
+  const t0 = performance.timeOrigin + performance.now();
+  await new Promise(resolve => {
+    const obs = new MutationObserver(() => { if (done()) { obs.disconnect(); resolve(); } });
+    obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
+    Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);
+    input.dispatchEvent(new Event('input', {bubbles: true}));
+  });
+  await Promise.all(imgs().map(i => i.decode()));
+  await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));  // painted, 3D scene too
+  return [t0, performance.timeOrigin + performance.now()];
+}"""
 VERBS = ("move", "push", "slide", "lift", "lower", "shift", "reach", "nudge")
 WHERE = ("left", "right", "up", "down", "forward", "backward", "toward the cube", "away from the robot")
 TARGET_P50_MS = 150.0
+TIMINGS = ("round_trip", "server_compute", "input_to_request", "request_to_push", "push_to_shown")
 
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
@@ -59,19 +82,16 @@ def _free_port() -> int:
 
 
 def _edit(page: Any, app: PanelApp, cid: int, text: str) -> dict[str, float]:
-    """One edit → ms of: round trip, server compute, and the round trip's three legs (browser input to
-    the server's request, request to views queued for the browser, queued to shown in the browser)."""
+    """One edit → ms of: the browser round trip, the server compute, and the round trip's legs (input
+    event to the server's request, request to views queued for the browser, queued to shown)."""
     seq = app.states[cid].seq + 1
-    before = page.evaluate(f"{EDIT_IMAGES}.map(i => i.src)")
-    t0 = time.perf_counter()
-    page.locator(INSTRUCTION).fill(text)
-    page.wait_for_function(DONE, arg=[seq, before], polling="raf", timeout=60_000)
-    t1 = time.perf_counter()
+    t0, t1 = page.evaluate(EDIT_JS, [INSTRUCTION.removeprefix("xpath="), text, seq])
     res, pushed = app.states[cid].result, app.panels[cid].pushed_at
     assert res is not None and res.seq == seq and res.request.texts["edited"] == text, (seq, text)
-    created = res.request.created
-    return {"round_trip": (t1 - t0) * 1e3, "server_compute": res.compute_ms, "input_to_request": (created - t0) * 1e3,
-            "request_to_push": (pushed - created) * 1e3, "push_to_shown": (t1 - pushed) * 1e3}  # fmt: skip
+    epoch = time.time() - time.perf_counter()  # perf_counter → epoch seconds (the page's clock)
+    created, pushed = (res.request.created + epoch) * 1e3, (pushed + epoch) * 1e3
+    return {"round_trip": t1 - t0, "server_compute": res.compute_ms, "input_to_request": created - t0,
+            "request_to_push": pushed - created, "push_to_shown": t1 - pushed}  # fmt: skip
 
 
 def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
@@ -79,25 +99,21 @@ def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
     _edit(page, app, cid, "move the gripper to the left")
     for close in page.locator("button.mantine-Notification-closeButton").all():
         close.click()
-    page.wait_for_timeout(1500)
+    page.set_viewport_size({"width": 1600, "height": 1400})  # tall enough for the plots and every row
+    page.wait_for_timeout(2000)
     path.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(path))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, default=Path("data/simvrs-small"))
-    ap.add_argument("--checkpoint", type=Path, default=Path("runs/tiny/checkpoint"))
-    ap.add_argument("--edits", type=int, default=50)
-    ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/panel.json"))
-    ap.add_argument("--screenshot", type=Path, default=None, help="also save a screenshot (PNG) here")
-    ap.add_argument("--chromium", default="/usr/bin/chromium")
-    args = ap.parse_args()
+def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None = None) -> dict[str, Any]:
+    """One panel, one page, ``--warmup`` + ``--edits`` edits → percentiles per timing."""
     from playwright.sync_api import sync_playwright
 
     session = InferenceSession(load_checkpoint(args.checkpoint).model)
     app = PanelApp(session, open_dataset(args.data), port=_free_port(), open_sink=lambda: None)  # type: ignore[arg-type, return-value]
+    shown = views.show_trajectories
+    if not scene:  # diagnostic: how much the 3D scene's re-render costs on this CPU-only machine
+        views.show_trajectories = lambda *a, **k: None  # type: ignore[assignment]
     load0 = os.getloadavg()
     try:
         with sync_playwright() as p:
@@ -112,24 +128,47 @@ def main() -> None:
             for t in texts[: args.warmup]:
                 _edit(page, app, cid, t)
             runs = [_edit(page, app, cid, t) for t in texts[args.warmup :]]
-            if args.screenshot is not None:
-                screenshot(page, app, cid, args.screenshot)
+            if screenshot_to is not None:
+                screenshot(page, app, cid, screenshot_to)
             browser.close()
     finally:
+        views.show_trajectories = shown
         app.close()
-    out = {
+    out: dict[str, Any] = {"loadavg_start": load0, "loadavg_end": os.getloadavg()}
+    out |= {k: _percentiles([r[k] for r in runs]) for k in runs[0]}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, default=Path("data/simvrs-small"))
+    ap.add_argument("--checkpoint", type=Path, default=Path("runs/tiny/checkpoint"))
+    ap.add_argument("--edits", type=int, default=50)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/panel.json"))
+    ap.add_argument("--screenshot", type=Path, default=None, help="also save a screenshot (PNG) here")
+    ap.add_argument("--chromium", default="/usr/bin/chromium")
+    ap.add_argument("--also-without-scene", action="store_true",
+                    help="a diagnostic pass without 3D scene updates")  # fmt: skip
+    args = ap.parse_args()
+    full = measure(args, scene=True, screenshot_to=args.screenshot)
+    out: dict[str, Any] = {
         "machine": {"cpu": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                    "torch_threads_in_panel": 1, "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+                    "torch_threads_in_panel": 1},
         "setup": {"data": str(args.data), "checkpoint": str(args.checkpoint), "edits": args.edits,
-                  "browser": "headless Chromium (Playwright)", "edit": "fill() of a new text in the Instruction box"},
-        **{k: _percentiles([r[k] for r in runs]) for k in runs[0]},
+                  "browser": "headless Chromium (Playwright), software WebGL, same 2 cores as the server",
+                  "edit": "new text in the Instruction box"},
+        **full,
         "target_p50_round_trip_ms": TARGET_P50_MS,
+        "meets_target": full["round_trip"]["p50_ms"] <= TARGET_P50_MS,
     }  # fmt: skip
-    out["meets_target"] = out["round_trip"]["p50_ms"] <= TARGET_P50_MS
+    if args.also_without_scene:
+        out["diagnostic_without_3d_scene_updates"] = measure(args, scene=False)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
-    for k in runs[0]:
-        print(f"{k:18s} p50 {out[k]['p50_ms']:7.1f} ms  p95 {out[k]['p95_ms']:7.1f} ms")
+    for name, res in [("full panel", full), ("without 3D", out.get("diagnostic_without_3d_scene_updates"))]:
+        for k in TIMINGS if res else ():
+            print(f"{name:11s} {k:17s} p50 {res[k]['p50_ms']:7.1f} ms  p95 {res[k]['p95_ms']:7.1f} ms")
     print(f"target p50 round trip <= {TARGET_P50_MS:.0f} ms: {'met' if out['meets_target'] else 'NOT met'}")
 
 

@@ -186,5 +186,8 @@ def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
     args = parser.parse_args(["model", "summary", "--preset", "default", "--text-dim", "768", "--json"])
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)
-    assert 252_000 <= out["total_trainable"] <= 308_000
+    assert 252_000 <= out["modules"]["dynamics"]["trainable"] <= 308_000  # the paper's 0.28M ± 10%
     assert out["modules"]["text_tower:openclip-convnext_large_d_320"]["frozen"] > 100_000_000
+    assert out["modules"]["codec"]["trainable"] == 0 and out["modules"]["codec"]["frozen"] > 0
+    parts = ("dynamics", "decoder.app_encoder", "decoder.prior", "decoder.refiner", "mask")
+    assert out["total_trainable"] == sum(out["modules"][p]["trainable"] for p in parts)

@@ -6,6 +6,7 @@ import os
 import re
 import shutil
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,9 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
 # Sources of the edited text's prediction and blend-mask images (rows 4 and 6 of the Views panel).
-PRED_IMAGES = "(() => { const a = document.querySelectorAll('img[src^=\"blob:\"]'); return [a[3].src, a[5].src]; })()"
+PRED_IMAGES = (
+    "(() => { const a = document.querySelectorAll('img[src^=\"blob:\"]'); return [a[3].src, a[5].src]; })()"
+)
 pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
 
 
@@ -34,7 +37,9 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def app(simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[PanelApp]:
+def app(
+    simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[PanelApp]:
     session = InferenceSession(load_checkpoint(tiny_checkpoint).model)
     app = PanelApp(session, open_dataset(simvrs_small), port=_free_port(),
                    record_dir=tmp_path_factory.mktemp("panel-records"))  # fmt: skip
@@ -54,69 +59,84 @@ def _open(browser: Any, app: PanelApp) -> tuple[Any, int]:
     """A new page on the panel, waited until its first rollout shows; returns it and its client id."""
     known = set(app.panels)
     page = browser.new_page(viewport={"width": 1600, "height": 1000})
-    page.goto(app.url)
-    page.locator(INSTRUCTION).wait_for(timeout=60_000)
-    page.get_by_text(re.compile(r"Rollout #1 ·")).first.wait_for(timeout=120_000)
+    try:
+        page.goto(app.url, wait_until="domcontentloaded", timeout=120_000)
+        page.locator(INSTRUCTION).wait_for(timeout=120_000)
+        page.get_by_text(re.compile(r"Rollout #1 ·")).first.wait_for(timeout=120_000)
+    except Exception:
+        page.close()
+        raise
     (cid,) = set(app.panels) - known
     return page, cid
 
 
+@pytest.fixture(scope="module")
+def client(browser: Any, app: PanelApp) -> Iterator[tuple[Any, int]]:
+    """One browser client shared by the tests (a page load costs seconds on a busy CPU)."""
+    page, cid = _open(browser, app)
+    yield page, cid
+    page.close()
+
+
 def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
     """Type ``text`` into the Instruction box, click Roll out, wait for the edited views to change."""
-    before = page.evaluate(PRED_IMAGES)
-    page.locator(INSTRUCTION).fill(text)
-    page.get_by_role("button", name="Roll out").click()
-    assert app.worker.wait_idle(120)
+    before, seq0 = page.evaluate(PRED_IMAGES), app.states[cid].seq
+    page.locator(INSTRUCTION).fill(text)  # the live edit: one request
+    page.get_by_role("button", name="Roll out").click()  # and one more
+    deadline = time.monotonic() + 60
+    while app.states[cid].seq < seq0 + 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert app.states[cid].seq == seq0 + 2 and app.worker.wait_idle(120)
     seq = app.states[cid].result.seq  # type: ignore[union-attr]
+    assert seq == seq0 + 2
     page.get_by_text(re.compile(rf"Rollout #{seq} ·")).first.wait_for(timeout=60_000)
     page.wait_for_function(f"(b) => {{ const a = {PRED_IMAGES}; return a.length === b.length && "
                            "a.every((s, i) => s !== b[i]) }", arg=before, timeout=60_000)  # fmt: skip
 
 
-def test_type_roll_out_and_check_server_state(browser: Any, app: PanelApp) -> None:
-    page, cid = _open(browser, app)
-    numbers = page.get_by_text("Correct–shuffled gap").first.inner_text()
+def test_type_roll_out_and_check_server_state(client: tuple[Any, int], app: PanelApp) -> None:
+    page, cid = client
     table = page.locator("table").first.inner_text()
+    assert page.get_by_text("Correct–shuffled gap").first.is_visible()
     _roll(page, app, cid, "push the gripper to the left")
     st = app.states[cid]
     assert st.instruction == "push the gripper to the left" and st.result is not None
     assert st.result.request.texts["edited"] == "push the gripper to the left"
     assert st.result.request.texts["correct"] == st.clip.instruction  # type: ignore[union-attr]
-    assert page.locator("table").first.inner_text() != table  # the edited text's error changed
-    assert "push the gripper to the left" in page.locator("table").first.inner_text()
-    assert numbers  # the gap line is there
+    after = page.locator("table").first.inner_text()
+    assert after != table and "push the gripper to the left" in after  # the edited text's numbers changed
     page.get_by_role("button", name="Next").click()
-    page.get_by_text(st.clip_ids[1]).first.wait_for(timeout=30_000)
+    page.get_by_text(st.clip_ids[1]).first.wait_for(timeout=60_000)
     assert app.worker.wait_idle(120) and app.states[cid].clip_id == st.clip_ids[1]
-    page.close()
 
 
 @pytest.mark.parametrize("text", ["", "   ", "x" * 10_000, "把夹爪向左移动", "move 🤖 left 👈"])
-def test_bad_input_gives_a_message_or_a_rollout(browser: Any, app: PanelApp, text: str) -> None:
-    page, cid = _open(browser, app)
+def test_bad_input_gives_a_message_or_a_rollout(client: tuple[Any, int], app: PanelApp, text: str) -> None:
+    page, cid = client
     if text.strip():
         _roll(page, app, cid, text)
         res = app.states[cid].result
         assert res is not None and res.request.texts["edited"] == text[:1000]
         if len(text) > 1000:
-            page.get_by_text("cut to its first").first.wait_for(timeout=30_000)
+            page.get_by_text("cut to its first").first.wait_for(timeout=60_000)
     else:
         page.locator(INSTRUCTION).fill(text)
         page.get_by_role("button", name="Roll out").click()
-        page.get_by_text("empty or whitespace-only").first.wait_for(timeout=30_000)
-        _roll(page, app, cid, "open the fingers")  # the panel is still alive
-    page.close()
+        page.get_by_text("empty or whitespace-only").first.wait_for(timeout=60_000)
+        _roll(page, app, cid, f"open the fingers ({len(text)})")  # still alive (a new text: new images)
 
 
-def test_two_clients_keep_their_own_state(browser: Any, app: PanelApp) -> None:
-    (a, ca), (b, cb) = _open(browser, app), _open(browser, app)
-    _roll(a, app, ca, "lift the arm")
-    _roll(b, app, cb, "lower the arm")
-    assert app.states[ca].instruction == "lift the arm" and app.states[cb].instruction == "lower the arm"
-    assert a.locator(INSTRUCTION).input_value() == "lift the arm"
-    assert app.states[ca].result.request.texts["edited"] == "lift the arm"  # type: ignore[union-attr]
-    a.locator('xpath=//label[normalize-space()="Record"]/following::input[1]').check()
-    _roll(a, app, ca, "lift the arm higher")
-    assert app.recorder.records >= 1 and app.recorder.events >= 2
-    a.close()
-    b.close()
+def test_two_clients_keep_their_own_state(client: tuple[Any, int], browser: Any, app: PanelApp) -> None:
+    (a, ca), (b, cb) = client, _open(browser, app)
+    try:
+        _roll(a, app, ca, "lift the arm")
+        _roll(b, app, cb, "lower the arm")
+        assert app.states[ca].instruction == "lift the arm" and app.states[cb].instruction == "lower the arm"
+        assert a.locator(INSTRUCTION).input_value() == "lift the arm"
+        assert b.locator(INSTRUCTION).input_value() == "lower the arm"
+        assert app.states[ca].result.request.texts["edited"] == "lift the arm"  # type: ignore[union-attr]
+        a.locator('xpath=//label[normalize-space()="Record"]/following::input[1]').check()
+        _roll(a, app, ca, "lift the arm higher")
+        assert app.recorder.records >= 1 and app.recorder.events >= 2
+    finally:
+        b.close()

@@ -7,10 +7,12 @@ import dataclasses
 import socket
 import threading
 import types
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from acrossvam_core.data import open_dataset
 from acrossvam_core.data.dataset import Clip, Dataset
@@ -22,14 +24,25 @@ from acrossvam_viz.panel import (
     Filters,
     InferenceWorker,
     PanelApp,
+    PanelRecorder,
     PanelState,
     PredictionCache,
     check_instruction,
     compute_result,
+    open_mcap_sink,
     to_record,
 )
 from acrossvam_viz.panel import _views as views
 from acrossvam_viz.panel._state import NO_PARTICLES, gap_percent
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> Iterator[None]:
+    """One intra-op thread, as the panel runs (two threads on two shared cores are several times slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +61,9 @@ def session(tiny_checkpoint: Path) -> InferenceSession:
 
 
 def _without_masks(clip: Clip) -> Clip:
-    return Clip(dataclasses.replace(clip.record, clip_id=clip.clip_id + "-nomask", has_masks=False), clip.folder)
+    return Clip(
+        dataclasses.replace(clip.record, clip_id=clip.clip_id + "-nomask", has_masks=False), clip.folder
+    )
 
 
 @pytest.mark.parametrize(
@@ -143,7 +158,9 @@ def test_compute_result_scores_and_caches(session: InferenceSession, catalog: Cl
     res = compute_result(session, catalog, req, cache)
     assert set(res.predictions) == {"correct", "edited", "shuffled"}
     assert res.errors["correct"].shape == (5,) and "persistence" in res.errors
-    assert res.gap_percent == pytest.approx(gap_percent(res.mean_error("correct"), res.mean_error("shuffled")))
+    assert res.gap_percent == pytest.approx(
+        gap_percent(res.mean_error("correct"), res.mean_error("shuffled"))
+    )
     st.set_instruction("move the gripper to the left 🤖")
     calls: list[list[str]] = []
     predict = session.predict
@@ -177,8 +194,10 @@ def test_clip_without_masks_has_frames_but_no_particles(session: InferenceSessio
 
 def test_views_draw_particles_and_trajectories() -> None:
     frame = np.zeros((128, 128, 3), np.uint8)
-    geom = np.array([[0.5, 0.5, 0.4, 0.6, 1.0, 1.0], [0.3, 0.3, 0.1, 0.1, 1.0, 1.0],
-                     [0.7, 0.7, 0.1, 0.1, 1.0, 0.0]], np.float32)
+    geom = np.array(
+        [[0.5, 0.5, 0.4, 0.6, 1.0, 1.0], [0.3, 0.3, 0.1, 0.1, 1.0, 1.0], [0.7, 0.7, 0.1, 0.1, 1.0, 0.0]],
+        np.float32,
+    )
     out = views.draw_particles(frame, geom, reference=geom)
     assert out.any() and not frame.any()
     assert tuple(out[64, 64 - 26]) == views.SLOT_COLORS["robot"]  # the robot box's left edge
@@ -202,8 +221,13 @@ def test_gui_wiring_from_python(session: InferenceSession, dataset: Dataset) -> 
     callback, as a user's edit would; bad input gives a message, never an exception."""
     app = PanelApp(session, dataset, port=_free_port())
     try:
-        fake = types.SimpleNamespace(gui=app.server.gui, scene=app.server.scene, atomic=app.server.atomic,
-                                     camera=types.SimpleNamespace(), client_id=7)
+        fake = types.SimpleNamespace(
+            gui=app.server.gui,
+            scene=app.server.scene,
+            atomic=app.server.atomic,
+            camera=types.SimpleNamespace(),
+            client_id=7,
+        )
         app._connect(fake)  # type: ignore[arg-type]
         panel = app.panels[7]
         assert app.worker.wait_idle(60)
@@ -219,5 +243,53 @@ def test_gui_wiring_from_python(session: InferenceSession, dataset: Dataset) -> 
         panel.robot.value = dataset[0].robot
         assert app.worker.wait_idle(60)
         assert panel.state.clip is not None and panel.state.clip.robot == dataset[0].robot
+        panel.robot.value, panel.protocol.value = "all", "counterfactual"  # a group: siblings to pick from
+        assert panel.sibling.visible and len(panel.sibling.options) >= 3
+        panel.sibling.value = panel.sibling.options[1]
+        assert app.worker.wait_idle(60)
+        sib_id, sib_text = panel.sibling.options[1].split(": ", 1)
+        res = panel.state.result
+        assert panel.text.value == sib_text and res is not None and res.request.texts["edited"] == sib_text
+        assert res.sibling == sib_id and res.errors["sibling"].shape == (5,)
+        assert "future of sibling" in panel.metrics.content
     finally:
         app.close()
+
+
+def test_record_writes_a_replayable_mcap(
+    session: InferenceSession, catalog: ClipCatalog, tmp_path: Path
+) -> None:
+    from acrossvam_viz import names
+    from acrossvam_viz.sinks.replay import iter_messages, read_records, replay
+
+    st = PanelState(catalog, client_id=3)
+    st.set_instruction("lift the arm")
+    res = compute_result(session, catalog, st.request())  # type: ignore[arg-type]
+    recorder = PanelRecorder(lambda: open_mcap_sink(tmp_path))
+    recorder.event("edit", "instruction edit", st.clip_id, instruction="lift the arm", gap=float("nan"))
+    recorder.rollout(res, st)
+    recorder.close()
+    (path,) = tmp_path.glob("panel-*.mcap")
+    (back,) = read_records(path)
+    assert back.clip_id == st.clip_id and set(back.rollouts) == {"correct", "edited", "shuffled"}
+    np.testing.assert_array_equal(
+        back.rollouts["edited"].prediction.geometry, res.predictions["edited"].geometry
+    )
+    np.testing.assert_array_equal(
+        back.rollouts["edited"].prediction.delivered, res.predictions["edited"].delivered
+    )
+    events = [p for topic, _, p in iter_messages(path) if topic == names.EVENTS]
+    assert [e["kind"] for e in events] == ["edit", "rollout"] and events[0]["data"]["gap"] is None
+    assert events[1]["data"]["texts"]["edited"] == "lift the arm" and events[1]["data"]["client"] == 3
+    replay(path, tmp_path / "panel.rrd")
+    assert (tmp_path / "panel.rrd").stat().st_size > 0
+
+
+def test_cli_panel_expected_errors_are_one_line(simvrs_small: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    from acrossvam_viz.cli import main
+
+    assert main(["panel", "--data", str(simvrs_small), "--checkpoint", str(tmp_path), "--split", "nope"]) == 2
+    assert main(["panel", "--data", str(simvrs_small), "--checkpoint", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("acrossvam: error: ") for line in err)

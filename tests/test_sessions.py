@@ -9,6 +9,7 @@ import pytest
 
 from acrossvam_viz import names as n
 from acrossvam_viz.cli import main
+from acrossvam_viz.session_report import PROTOCOL, ClipSummary, evaluate
 from acrossvam_viz.sessions import SessionError, SessionSpec, load_spec, run_session, write_json_atomic
 from acrossvam_viz.sinks.replay import Archive, read_records
 from acrossvam_viz.sinks.rerun_sink import read_rrd, verify_rrd
@@ -69,7 +70,7 @@ def test_run_session_writes_the_folder(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     assert result.out == out
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "metrics.json", "report.md",
-                                                       "session.mcap", "session.rrd"]
+                                                       "session.mcap", "session.rbl", "session.rrd"]
     m = json.loads((out / "manifest.json").read_text())
     assert m["status"] == "complete" and m["clips_logged"] == 3 and m["config_hash"] == spec.config_hash()
     assert m["libraries"]["rerun-sdk"].startswith("0.41") and m["start_time"] and m["end_time"]
@@ -84,13 +85,39 @@ def test_run_session_writes_the_folder(tmp_path: Path) -> None:
     assert metrics["series"]["correct"]["psnr"]["clips"] == 2
     report = (out / "report.md").read_text()
     assert m["session_id"] in report and "| correct |" in report and "no particles" in report
+    assert "records were supplied" in report and m["evaluation"].startswith("logged records")
+
+
+def test_evaluation_protocol_writes_the_report_when_available(tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+
+    def fake_run_evaluation(data: Path, checkpoint: Path, out: Path, *, split: str, progress: bool) -> dict:
+        calls.append((data, checkpoint, out, split))
+        (out / "metrics.json").write_text("{}")
+        (out / "report.md").write_text("# AcrossVAM evaluation\n")
+        return {}
+
+    monkeypatch.setattr("acrossvam_viz.session_report.protocol", lambda: fake_run_evaluation)
+    spec = SessionSpec(name="e", data=Path("d"), checkpoint=Path("c"))
+    clips = [ClipSummary.of(synthetic_record(0))]
+    manifest = {"session_id": "e-1", "config_hash": "0" * 64, "spec": spec.config(), "start_time": "now"}
+    how = evaluate(tmp_path, clips, spec, info={}, manifest=manifest, model_run=True, progress=False)
+    assert calls == [(Path("d"), Path("c"), tmp_path, "test")] and how.startswith(PROTOCOL)
+    report = (tmp_path / "report.md").read_text()
+    assert report.startswith("# AcrossVAM evaluation") and "## Logged clips (session e-1)" in report
+    assert json.loads((tmp_path / "clips.json").read_text())["per_clip"][0]["clip_id"] == "synth-0-0000"
+    monkeypatch.setattr("acrossvam_viz.session_report.protocol", lambda: None)
+    how = evaluate(tmp_path, clips, spec, info={}, manifest=manifest, model_run=True, progress=False)
+    assert "is not available" in how and "is not available" in (tmp_path / "report.md").read_text()
 
 
 @pytest.mark.slow
 def test_cli_session_log_and_replay_on_real_data(simvrs_small: Path, tiny_checkpoint: Path,
                                                  tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    spec = write_spec(tmp_path, f'data = "{simvrs_small}"\ncheckpoint = "{tiny_checkpoint}"\nclips = 2\n'
-                      'instructions = ["move the gripper left"]\nlpips = false\n', "real.toml")
+    body = (f'data = "{simvrs_small}"\ncheckpoint = "{tiny_checkpoint}"\nclips = 2\nlpips = false\n'
+            'instructions = ["move the gripper left"]\nevaluate = false\n')
+    spec = write_spec(tmp_path, body, "real.toml")
     assert main(["session", "run", str(spec)]) == 0
     out = tmp_path / "real"
     m = json.loads((out / "manifest.json").read_text())

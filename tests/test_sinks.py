@@ -151,3 +151,20 @@ def test_real_mask_free_droid_clip(droid_dataset: Path, tmp_path: Path) -> None:
     assert {n.CONTEXT, n.GT_IMAGE, n.PERSISTENCE_IMAGE, n.INSTRUCTIONS, n.LOG} <= set(content)
     assert not any(p.startswith((n.PREDICTION, n.GROUND_TRUTH + "/b")) for p in content)
     assert mcap_counts(tmp_path / "d.mcap")[n.LOG] == 1 + len(rec.notes)
+
+
+def test_serve_binds_loopback_only(records: list) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with RerunSink(serve_port=port, session_id="srv") as sink:
+        sink.write(records[0])
+        with socket.create_connection(("127.0.0.1", port), timeout=5):
+            pass
+        tcp = Path("/proc/net/tcp")
+        if tcp.is_file():
+            rows = [line.split() for line in tcp.read_text().splitlines()[1:]]
+            listening = [r[1] for r in rows if r[3] == "0A"]  # state 0A = LISTEN
+            assert f"0100007F:{port:04X}" in listening and f"00000000:{port:04X}" not in listening

@@ -44,9 +44,12 @@ def test_particle_cache_is_keyed_by_codec(tiny_checkpoint: Path, simvrs_small: P
     model = load_checkpoint(tiny_checkpoint).model
     ds = open_dataset(simvrs_small)
     h = model.codec_hash()
-    assert cache_path(simvrs_small / ".cache", h).is_file(), "training built the cache under this hash"
-    cache = build_particle_cache(ds, model.codec, h, simvrs_small / ".cache", progress=False)
-    assert cache.geometry.shape == (len(ds), 9, 3, 6) and cache.codec_hash == h
+    seen = [c.clip_id for c in ds if c.split != "test"]
+    assert cache_path(simvrs_small / ".cache", h, seen).is_file(), "training cached train+val under this hash"
+    test = ds.split("test")
+    cache = build_particle_cache(test, model.codec, h, simvrs_small / ".cache", progress=False)
+    assert cache.geometry.shape == (len(test), 9, 3, 6) and cache.codec_hash == h
+    assert cache.clip_ids == test.clip_ids
     with torch.no_grad():
         next(model.codec.parameters()).add_(1.0)
     assert model.codec_hash() != h, "a changed codec must not reuse the old cache"

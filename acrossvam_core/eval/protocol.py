@@ -31,9 +31,10 @@ from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
 from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
 from acrossvam_core.eval.trajectory import evaluate_trajectories, window_set
-from acrossvam_core.model.delivery import deliver, fixed_alpha_mask, mask_features
+from acrossvam_core.inference import decode_future, encode_context
+from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
-from acrossvam_core.train.cache import build_particle_cache, frames_tensor
+from acrossvam_core.train.cache import build_particle_cache
 
 C = CONTEXT_FRAMES
 ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
@@ -77,22 +78,6 @@ def _u8(x: torch.Tensor) -> np.ndarray:
     return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
 
 
-@torch.inference_mode()
-def _decode(
-    model: AcrossVAM, clip: Clip, app: torch.Tensor, bg: torch.Tensor, y_c: torch.Tensor, future: torch.Tensor
-) -> dict[str, torch.Tensor]:
-    """Decoder outputs for one clip's 5 future steps given future geometry (F, K, 6)."""
-    f = future.shape[0]
-    codec = model.codec
-    app, bg = app.expand(f, -1, -1), bg.expand(f, -1, -1, -1)
-    r_c, a_c, _ = codec.render(y_c.expand(f, -1, -1), app, bg)
-    r_t, a_t, _ = codec.render(future, app, bg)
-    x_c = frames_tensor(clip.frames[C - 1])[None].expand(f, -1, -1, -1)
-    g, _ = model.decoder(x_c, r_c, a_c, r_t, a_t, torch.arange(1, f + 1))
-    feats = mask_features(g, x_c, r_t, r_c, a_t, a_c)
-    return {"g": g, "x_c": x_c, "a_t": a_t, "a_c": a_c, "feats": feats}
-
-
 def evaluate_video(
     model: AcrossVAM,
     clips: list[Clip],
@@ -112,30 +97,31 @@ def evaluate_video(
     for i, clip in enumerate(tqdm(clips, desc="eval video", unit="clip", disable=not progress)):
         gt = clip.frames[C:]
         region = motion_region(clip.masks[:, 0])  # type: ignore[index]
-        app = torch.from_numpy(cache.appearance[rows_idx[i], C - 1])[None].float()
-        bg = torch.from_numpy(cache.background[rows_idx[i], C - 1])[None].float()
-        y_c = torch.from_numpy(geometry_pred[i, C - 1])[None].float()  # context row: context masks only
-        out = _decode(model, clip, app, bg, y_c, torch.from_numpy(geometry_pred[i, C:]).float())
-        g, x_c = out["g"], out["x_c"]
+        ctx = encode_context(
+            model,
+            clip_id=clip.clip_id,
+            frames=clip.frames[:C],
+            geometry=torch.from_numpy(geometry_pred[i, :C])[None].float(),  # context rows: context masks only
+            appearance=torch.from_numpy(cache.appearance[rows_idx[i], :C])[None].float(),
+            background=torch.from_numpy(cache.background[rows_idx[i], :C])[None].float(),
+        )
+        out = decode_future(
+            model, ctx, torch.from_numpy(geometry_pred[i, C:])[None].float(), mask_seeds=mask_seeds
+        )
         pers = np.repeat(clip.frames[C - 1 : C], len(gt), axis=0)
-        raw = _u8(g)
+        raw = _u8(out["raw"])
         rows["persistence"].add(pers, gt, region, lp)
         rows["raw_generation"].add(raw, gt, region, lp)
-        rows["fixed_alpha"].add(
-            _u8(deliver(fixed_alpha_mask(out["a_t"], out["a_c"]), g, x_c)), gt, region, lp
+        rows["fixed_alpha"].add(_u8(out["fixed_alpha"]), gt, region, lp)
+        for s in mask_seeds:
+            seeds[s].add(_u8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
+        oracle = decode_future(
+            model, ctx, torch.from_numpy(geometry_gt[i, C:])[None].float(), mask_seeds=mask_seeds[:1]
         )
-        delivered0 = None
-        with torch.inference_mode():
-            for s in mask_seeds:
-                d = _u8(deliver(model.mask(s)(out["feats"]), g, x_c))
-                seeds[s].add(d, gt, region, lp)
-                delivered0 = d if delivered0 is None else delivered0
-            oracle = _decode(model, clip, app, bg, y_c, torch.from_numpy(geometry_gt[i, C:]).float())
-            m0 = model.mask(mask_seeds[0])(oracle["feats"])
-            rows["particle_oracle"].add(_u8(deliver(m0, oracle["g"], oracle["x_c"])), gt, region, lp)
+        rows["particle_oracle"].add(_u8(oracle["delivered"]), gt, region, lp)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
         rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp)
-        for k, v in (("gt", gt), ("delivered", delivered0), ("raw", raw), ("persistence", pers)):
+        for k, v in (("gt", gt), ("delivered", _u8(out["delivered"])), ("raw", raw), ("persistence", pers)):
             arrays[k].append(v)
     available = lp is not None
     summary = {name: sc.summary(available) for name, sc in rows.items()}
@@ -189,9 +175,7 @@ def run_evaluation(
     missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
     if missing:
         raise ValueError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
-    cache = build_particle_cache(
-        full, model.codec, model.codec_hash(), full.root / ".cache", progress=progress
-    )
+    cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
     ws = window_set(ds, cache)
     if not ws.clip_ids:
         raise ValueError(f"{data}: split {split!r} has no clips with masks to evaluate")

@@ -139,12 +139,19 @@ class ParticleCodec(nn.Module):
         return torch.sigmoid(self.bg_dec(background))
 
     def render(
-        self, geometry: Tensor, appearance: Tensor, background: Tensor
+        self,
+        geometry: Tensor,
+        appearance: Tensor,
+        background: Tensor,
+        *,
+        background_rgb: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Composite particles over the background.
 
         geometry (N, K, 6), appearance (N, K, A), background (N, C_b, g, g) →
         rgb ``r`` (N, 3, H, W), alpha ``α`` (N, 1, H, W), per-part alpha (N, K, H, W).
+        ``background_rgb`` (N, 3, H, W) is ``decode_background(background)`` when the caller has it
+        already (a clip's context background is the same for every future step).
         """
         n, k = geometry.shape[:2]
         s = self.cfg.image_size
@@ -159,7 +166,7 @@ class ParticleCodec(nn.Module):
         alpha = (
             torch.sigmoid(placed[:, :, 3:]) * inside * geometry[:, :, PRESENCE, None, None, None].clamp(0, 1)
         )
-        rgb = self.decode_background(background)
+        rgb = self.decode_background(background) if background_rgb is None else background_rgb
         total = torch.zeros_like(rgb[:, :1])
         order = torch.argsort(geometry[:, :, DEPTH], dim=1, descending=True)  # far → near
         for i in range(k):

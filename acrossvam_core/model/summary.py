@@ -79,13 +79,24 @@ def text_tower_parameter_count(name: str) -> int:
 
 
 def model_summary(config: ModelConfig) -> dict[str, Any]:
-    """Summary of the trainable dynamics of ``config`` and its frozen text tower."""
-    from acrossvam_core.model.dynamics import ParticleDynamics
+    """Per-module counts of the model built from ``config``, as deployed after training.
 
-    dyn = ParticleDynamics(config.dynamics)
+    The codec is trained in stage (i) and then frozen, so it counts as frozen, like the text tower;
+    ``future_prediction_trainable`` is the paper's "trainable future-prediction stack" (dynamics,
+    appearance encoder, residual prior, refiner and one blend mask).
+    """
+    from acrossvam_core.model.world_model import build_model
+
+    model = build_model(config)
+    model.codec.requires_grad_(False)
+    d = model.decoder
+    modules: dict[str, nn.Module] = {"codec": model.codec, "dynamics": model.dynamics,
+                                     "decoder.app_encoder": d.app_encoder, "decoder.prior": d.prior,
+                                     "decoder.refiner": d.refiner, "mask": model.mask()}
     summary = parameter_summary(
-        {"dynamics": dyn}, {f"text_tower:{config.text_tower}": text_tower_parameter_count(config.text_tower)}
+        modules, {f"text_tower:{config.text_tower}": text_tower_parameter_count(config.text_tower)}
     )
+    summary["future_prediction_trainable"] = summary["total_trainable"]
     summary["preset"] = config.name
     summary["text_tower"] = config.text_tower
     summary["text_dim"] = config.dynamics.text_dim

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import nn
 
 from acrossvam_core.model import checkpoint as ckpt
@@ -111,4 +112,7 @@ def load_checkpoint(folder: str | Path) -> LoadedCheckpoint:
             raise ckpt.CheckpointError(f"{folder}: no weights for stage {name!r}")
         module.load_state_dict(states[name], strict=True)
     model.eval()
+    # Convolution weights in channels_last: with bf16 autocast the decoder runs ~1.5x faster on the CPU.
+    for part in (model.decoder, model.masks):
+        part.to(memory_format=torch.channels_last)
     return LoadedCheckpoint(model=model, extra=extra, folder=folder, hash=ckpt.checkpoint_hash(folder))

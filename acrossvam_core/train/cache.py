@@ -1,11 +1,13 @@
 """Stage (ii): the particle cache — geometry and appearance per frame for every clip of a dataset.
 
-The cache file is keyed by the frozen codec's hash (``particles-<hash>.npz`` in the cache folder), and
-records the dataset's clip ids, so a cache built by another codec or for other clips is never used.
+The cache file is keyed by the frozen codec's hash and the clip set (``particles-<hash>-<ids>.npz`` in
+the cache folder) and records the clip ids, so a cache built by another codec or for other clips is
+never used. Training caches its train and val clips only; evaluation caches the split it evaluates.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,8 +71,10 @@ def encode_clips(
     return np.concatenate(geo), np.concatenate(app), np.concatenate(bg)
 
 
-def cache_path(folder: Path, codec_hash: str) -> Path:
-    return folder / f"particles-{codec_hash}.npz"
+def cache_path(folder: Path, codec_hash: str, clip_ids: list[str]) -> Path:
+    """``particles-<codec hash>-<clip-set digest>.npz``: one file per (codec, clip set)."""
+    digest = hashlib.sha256("\n".join(clip_ids).encode()).hexdigest()[:10]
+    return folder / f"particles-{codec_hash}-{digest}.npz"
 
 
 def build_particle_cache(
@@ -79,7 +83,7 @@ def build_particle_cache(
     """Load the cache for (dataset, codec) from ``folder`` if it is current, else build and save it."""
     clips = [c for c in dataset if c.has_masks]
     ids = [c.clip_id for c in clips]
-    path = cache_path(folder, codec_hash)
+    path = cache_path(folder, codec_hash, ids)
     cached = load_particle_cache(path, codec_hash, ids)
     if cached is not None:
         return cached

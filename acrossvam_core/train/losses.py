@@ -34,6 +34,24 @@ def ssim_map(x: Tensor, y: Tensor) -> Tensor:
     return ((2 * mx * my + c1) * (2 * cov + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
 
 
+def lpips_loss(model: nn.Module, x: Tensor, y: Tensor) -> Tensor:
+    """LPIPS v0.1 (spatial average) of images in [-1, 1] with a gradient-safe feature normalisation.
+
+    ``lpips.normalize_tensor`` divides by ``sqrt(Σ f²)``, whose gradient is NaN where a feature vector is
+    exactly zero (frequent after ReLU); ``f · rsqrt(Σ f² + ε)`` has the same value there and a finite
+    gradient. Runs in fp32 whatever the surrounding autocast.
+    """
+    with torch.autocast("cpu", enabled=False):
+        fx = model.net.forward(model.scaling_layer(x.float()))
+        fy = model.net.forward(model.scaling_layer(y.float()))
+        total = x.new_zeros(x.shape[0], 1, 1, 1, dtype=torch.float32)
+        for k in range(model.L):
+            a = fx[k] * torch.rsqrt((fx[k] ** 2).sum(1, keepdim=True) + 1e-10)
+            b = fy[k] * torch.rsqrt((fy[k] ** 2).sum(1, keepdim=True) + 1e-10)
+            total = total + model.lins[k]((a - b) ** 2).mean(dim=(2, 3), keepdim=True)
+    return total
+
+
 class AppearanceLoss(nn.Module):
     """``λ1·L1_w + λs·(1 − SSIM) + λp·LPIPS``; ``L1_w`` weights pixels by ``1 + motion_weight · region``.
 
@@ -52,15 +70,22 @@ class AppearanceLoss(nn.Module):
         return self.lpips is not None
 
     def forward(self, pred: Tensor, target: Tensor, region: Tensor) -> tuple[Tensor, dict[str, float]]:
-        """pred, target (B, 3, H, W) in [0, 1]; region (B, 1, H, W) motion/foreground weight in [0, 1]."""
-        pred, target = pred.float(), target.float()
+        """pred, target (B, 3, H, W) in [0, 1]; region (B, 1, H, W) motion/foreground weight in [0, 1].
+
+        Computed in fp32 whatever the surrounding autocast: SSIM's variances (E[x²] − E[x]²) cancel
+        catastrophically in bf16 and turn the loss into −inf.
+        """
+        with torch.autocast("cpu", enabled=False):
+            return self._forward(pred.float(), target.float(), region.float())
+
+    def _forward(self, pred: Tensor, target: Tensor, region: Tensor) -> tuple[Tensor, dict[str, float]]:
         w = 1 + self.motion_weight * region
         l1 = ((pred - target).abs() * w).mean() / w.mean()
         s = 1 - ssim_map(pred, target).mean()
         loss = self.w_l1 * l1 + self.w_ssim * s
         logs = {"l1": l1.item(), "dssim": s.item()}
         if self.lpips is not None and self.w_lpips > 0:
-            lp = self.lpips(pred * 2 - 1, target * 2 - 1).mean()
+            lp = lpips_loss(self.lpips, pred * 2 - 1, target * 2 - 1).mean()
             loss = loss + self.w_lpips * lp
             logs["lpips"] = lp.item()
         return loss, logs

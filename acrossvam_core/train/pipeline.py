@@ -107,7 +107,9 @@ def run_training(
     cache: ParticleCache | None = None
     if {"cache", "dynamics", "decoder", "mask"} & set(stages) or loro:
         t0 = time.perf_counter()
-        cache = build_particle_cache(ds, model.codec, model.codec_hash(), data / ".cache", progress=progress)
+        # Train and val only: the test split is never read during training.
+        seen = Dataset(ds.root, [c for c in ds if c.split in ("train", "val")], ds.info)
+        cache = build_particle_cache(seen, model.codec, model.codec_hash(), data / ".cache", progress=progress)
         extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
         if "cache" in stages:
             _save(model, ckpt_dir, extra, "cache")
@@ -245,7 +247,7 @@ def _stage_loro(
     progress: bool,
     extra: dict[str, Any],
 ) -> None:
-    """Leave-one-robot-out dynamics: the main schedule on every robot but ``robot``."""
+    """Leave-one-robot-out dynamics: the variants' schedule on every robot but ``robot``."""
     if robot not in {c.robot for c in train}:
         raise ValueError(f"robot {robot!r} is not in the train split")
     keep = [c for c in train if c.robot != robot]
@@ -255,9 +257,10 @@ def _stage_loro(
     va = trajectory_bank(Dataset(val.root, keep_val, val.info), cache, text)
     net = ParticleDynamics(model.config.dynamics)
     torch.manual_seed(seed)
-    res = train_dynamics(
-        net, tr, va, tcfg.dynamics, seed=seed, bf16=False, state_path=None, progress=progress
+    sched = dataclasses.replace(
+        tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps)
     )
+    res = train_dynamics(net, tr, va, sched, seed=seed, bf16=False, state_path=None, progress=progress)
     model.variants[f"loro_{robot}"] = net
     extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)
     extra["history"][f"dynamics_loro_{robot}"] = res.history

@@ -1,45 +1,103 @@
 """``acrossvam demo``: the main job on the embedded default.
 
-Today it makes (or reuses) the small SimVRS benchmark, validates it and draws contact sheets; later
-stages (evaluation of the committed checkpoint, a recorded session, the panel) hook in here.
+1. makes (or reuses) a small SimVRS test split — the first clips of the ``default`` preset's test split,
+   the distribution the committed checkpoint was trained for;
+2. loads the checkpoint committed in the repository (``checkpoints/simvrs-default``);
+3. records a diagnostic session under ``sessions/demo/``: the evaluation report, a Rerun recording
+   and an MCAP archive;
+4. prints how to open each, then serves the panel on 127.0.0.1 until Ctrl-C (``--no-panel`` skips it).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
-DEFAULT_DATA = Path("data/simvrs-small")
+DEFAULT_DATA = Path("data/simvrs-demo")
+DEFAULT_CHECKPOINT = Path("checkpoints/simvrs-default")
+DEFAULT_SESSION = Path("sessions/demo")
+PROBES = ("move the gripper to the left", "move the gripper up", "open the gripper")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    demo = sub.add_parser("demo", help="run the main job on the embedded default")
+    demo = sub.add_parser(
+        "demo", help="run the main job on the embedded default (data, eval, session, panel)"
+    )
     demo.add_argument(
         "--data", type=Path, default=DEFAULT_DATA, help=f"dataset folder (default {DEFAULT_DATA})"
     )
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    demo.add_argument("--out", type=Path, default=DEFAULT_SESSION, help="session folder")
+    demo.add_argument("--clips", type=int, default=24, help="test clips to generate (default 24)")
+    demo.add_argument("--log-clips", type=int, default=6, help="clips to record to Rerun/MCAP (default 6)")
     demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--host", default="127.0.0.1")
+    demo.add_argument("--port", type=int, default=8080)
     demo.add_argument("--no-panel", action="store_true", help="do not serve the panel (scripts, tests)")
     demo.set_defaults(func=_demo)
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from acrossvam_core.data.dataset import open_dataset
-    from acrossvam_core.data.sheet import save_contact_sheet
     from acrossvam_core.data.simvrs import generate
-    from acrossvam_core.data.validate import validate_dataset
+    from acrossvam_viz.cli import UsageError
     from acrossvam_viz.commands.data import print_generate_report
+    from acrossvam_viz.sessions import SessionSpec, run_session
 
-    print(f"demo: SimVRS preset 'small' (seed {args.seed}) in {args.data}")
-    print_generate_report(generate(args.data, preset="small", seed=args.seed, workers=args.workers))
-    for line in validate_dataset(args.data, progress=False).lines():
-        print(line)
-    ds = open_dataset(args.data)
-    sheets = args.data / "sheets"
-    picks = {c.robot: c for c in ds.split("test")}
-    for clip in list(picks.values())[:4]:
-        print(f"  contact sheet: {save_contact_sheet(clip, sheets / f'{clip.clip_id}.png')}")
-    print(
-        f"demo: look at a clip with: acrossvam data show {args.data} --clip {ds[0].clip_id} --out sheet.png"
+    t0 = time.perf_counter()
+    if not (args.checkpoint / "config.json").is_file():
+        raise UsageError(f"{args.checkpoint}: no checkpoint (config.json) — pass --checkpoint FOLDER")
+    print(f"demo [1/4] SimVRS test clips in {args.data} (made once, then reused)")
+    print_generate_report(
+        generate(args.data, preset="default", seed=0, workers=args.workers, splits=["test"], clips=args.clips)
     )
+    print(f"demo [2/4] checkpoint {args.checkpoint}; [3/4] evaluating and recording a session in {args.out}")
+    spec = SessionSpec(
+        name="demo",
+        data=args.data,
+        checkpoint=args.checkpoint,
+        split="test",
+        clips=args.log_clips,
+        instructions=PROBES,
+        seed=0,
+    )
+    result = run_session(spec, out=args.out)
+    out = result.out
+    print(f"demo: session ready in {time.perf_counter() - t0:.0f} s")
+    print(f"  report      {out / 'report.md'}")
+    print(f"  Rerun       rerun {out / 'session.rrd'}")
+    print(
+        f"  MCAP        {out / 'session.mcap'}  (Foxglove, or: rerun mcap convert {out / 'session.mcap'} "
+        f"-o {out / 'from-mcap.rrd'})"
+    )
+    print(f"  replay      acrossvam replay {out / 'session.mcap'} --rrd {out / 'replayed.rrd'}")
+    if args.no_panel:
+        print(f"  panel       acrossvam panel --data {args.data} --checkpoint {args.checkpoint}")
+        return 0
+    return _serve_panel(args, t0)
+
+
+def _serve_panel(args: argparse.Namespace, t0: float) -> int:
+    from acrossvam_core.data.dataset import open_dataset
+    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_viz.panel import PanelApp
+
+    print("demo [4/4] panel")
+    app = PanelApp(
+        InferenceSession(load_checkpoint(args.checkpoint).model),
+        open_dataset(args.data),
+        split="test",
+        host=args.host,
+        port=args.port,
+        record_dir=args.out / "panel",
+    )
+    print(
+        f"  panel       {app.url}  (ready {time.perf_counter() - t0:.0f} s after start; Ctrl-C to stop)",
+        flush=True,
+    )
+    try:
+        app.serve_forever()
+    except KeyboardInterrupt:
+        app.close()
     return 0

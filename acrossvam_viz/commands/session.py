@@ -29,6 +29,6 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     m = result.manifest
     print(f"session {spec.name}: {m['clips_logged']} clips in {m['wall_s']:.0f} s -> {result.out}")
-    for name in ("manifest.json", "session.rrd", "session.mcap", "report.md", "metrics.json"):
+    for name in ("manifest.json", "session.rrd", "session.mcap", "report.md", "metrics.json", "session.rbl"):
         print(f"  {result.out / name}")
     return 0

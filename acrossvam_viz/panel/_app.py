@@ -40,9 +40,15 @@ from acrossvam_viz.panel._worker import InferenceWorker
 from acrossvam_viz.sinks.base import Sink
 
 ANY = "all"
+PICK = "(pick a sibling: same context, other text)"
 ROWS = ("ground_truth", "persistence", "correct", "edited", "shuffled", "mask")
-Z_SCALE = 0.035  # scene height per frame of the (x, y, t) trajectories
+Z_SCALE = 0.02  # scene height per frame of the (x, y, t) trajectories
 Update = tuple[PanelResult, dict[str, np.ndarray]]
+
+
+def _put(handle: Any, value: object) -> None:
+    """Set a GUI input's value (viser's typing marks ``value`` read-only on the concrete handles)."""
+    handle.value = value
 
 
 class ClientPanel:
@@ -51,6 +57,7 @@ class ClientPanel:
     def __init__(self, app: PanelApp, client: viser.ClientHandle) -> None:
         self.app, self.client, self.lock, self.quiet = app, client, threading.RLock(), False
         self.pushed_at = 0.0  # perf_counter when the last result's views were queued for the browser
+        self.lines: views.Lines = {}
         st = self.state = PanelState(
             app.catalog, client_id=client.client_id, filters=Filters(split=app.split)
         )
@@ -66,7 +73,7 @@ class ClientPanel:
             self.info = gui.add_markdown("")
         with gui.add_folder("Text"):
             self.text = gui.add_text("Instruction", st.instruction)
-            self.sibling = gui.add_dropdown("Sibling instruction", ("-",), visible=False)
+            self.sibling = gui.add_dropdown("Sibling instruction", (PICK,), visible=False)
             self.shuffled = gui.add_text("Shuffled text", st.shuffled or "", disabled=True)
             self.roll, self.shuffle = gui.add_button("Roll out"), gui.add_button("Shuffle")
             self.reset, self.record = gui.add_button("Reset"), gui.add_checkbox("Record", False)
@@ -74,23 +81,29 @@ class ClientPanel:
         with gui.add_folder("Trajectories"):
             self.slot = gui.add_dropdown("Slot", PART_NAMES, initial_value="gripper")
             zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCE_COLORS}, 0, 0)
-            self.plots = [gui.add_uplot(zeros, series, title=f"{a} vs frame t", aspect=1.8) for a in "xy"]
+            kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.2}
+            self.plots = [
+                gui.add_uplot(zeros, series, title=f"{a} (image fraction) vs frame t", **kw) for a in "xy"
+            ]
         panel = gui.add_panel()
         panel.dock_right()
         panel.set_width(690)
-        with panel.add_tab("Views · future steps t = 5 … 9"):
+        with panel.add_tab("Views, t = 5…9"):
             blank = np.full((128, 656, 3), 255, np.uint8)
             self.images = {r: gui.add_image(blank, label=views.ROW_LABELS[r], format="jpeg") for r in ROWS}
-        client.camera.position, client.camera.look_at = (0.5, -0.45, 0.95), (0.5, 0.5, 0.1)
+        client.camera.position, client.camera.look_at = (0.5, -0.4, 1.3), (0.5, 0.45, 0.05)
+        client.scene.configure_default_lights(cast_shadow=False)  # no shadow passes: cheap re-renders
         for h in (self.split, self.robot, self.protocol):
             self._bind(h, self._filter)
-        self._bind(self.clip, lambda: self.clip.value in st.clip_ids and st.select(self.clip.value) is None)
-        self._bind(self.browse, lambda: st.step(-1 if self.browse.value == "Previous" else 1) is None)
+        self._bind(
+            self.clip, lambda: self.clip.value in st.clip_ids and st.select(self.clip.value) is not None
+        )
+        self._bind(self.browse, lambda: st.step(-1 if self.browse.value == "Previous" else 1) is not None)
         self._bind(self.text, self._edit, edit=True)
         self._bind(self.roll, self._edit)
         self._bind(self.sibling, self._pick_sibling, edit=True)
         self._bind(self.shuffle, self._shuffle, edit=True)
-        self._bind(self.reset, lambda: st.reset() is None)
+        self._bind(self.reset, st.reset)
         self._bind(self.record, self._toggle_record, rollout=False)
         self._bind(self.slot, lambda: st.result is not None and self._show_plots(st.result), rollout=False)
         with self.lock:
@@ -138,18 +151,17 @@ class ClientPanel:
         return True
 
     def _pick_sibling(self) -> bool:
-        sib = next(
-            (c for c in self.app.catalog.siblings(self.state.clip) if c.clip_id == self.sibling.value), None
-        )
+        pick, clip = self.sibling.value.split(": ", 1)[0], self.state.clip
+        sib = next((c for c in self.app.catalog.siblings(clip) if c.clip_id == pick), None) if clip else None
         if sib is not None:
             with self._writing():
-                self.text.value = sib.instruction
+                _put(self.text, sib.instruction)
             self.state.set_instruction(sib.instruction)
         return sib is not None
 
     def _shuffle(self) -> bool:
         with self._writing():
-            self.shuffled.value = self.state.shuffle() or ""
+            _put(self.shuffled, self.state.shuffle() or "")
         return True
 
     def _toggle_record(self) -> bool:
@@ -168,28 +180,25 @@ class ClientPanel:
             self.clip.options = st.clip_ids or ("(none)",)
             if clip is None:
                 return
-            self.clip.value, self.text.value, self.shuffled.value = (
-                clip.clip_id,
-                st.instruction,
-                st.shuffled or "",
-            )
+            _put(self.clip, clip.clip_id)
+            _put(self.text, st.instruction)
+            _put(self.shuffled, st.shuffled or "")
             sibs = self.app.catalog.siblings(clip)
             self.sibling.visible = bool(sibs)
-            if sibs:
-                self.sibling.options = tuple(c.clip_id for c in sibs)
-                self.sibling.hint = " · ".join(f"{c.clip_id}: {c.instruction}" for c in sibs)
+            self.sibling.options = (PICK, *(f"{c.clip_id}: {c.instruction}" for c in sibs))
+            _put(self.sibling, PICK)
             group = f" · group `{clip.group}`" if clip.group else ""
             self.info.content = f"**{clip.clip_id}** · {clip.robot} · {clip.split} · {clip.protocol}{group}"
             gt = self.app.catalog.ground_truth(clip)
             for row, img in views.clip_strips(clip.frames, gt).items():
                 self.images[row].image = img
-            note = views.message_strip(
-                5, 128, "rolling out..." if gt is not None else "no masks:\nno particles"
-            )
+            note = "rolling out..." if gt is not None else "no masks:\nno particles"
             for row in ROWS[2:]:
-                self.images[row].image = note
-            views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1])
-            self.metrics.content = ""
+                self.images[row].image = views.message_strip(5, 128, note)
+            views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines)
+            self.metrics.content = "" if gt is not None else f"**{st.message}**"
+            for plot in self.plots:
+                plot.visible = False  # until this clip's first rollout
 
     def _submit(self, edit: bool = False) -> None:
         st = self.state
@@ -220,9 +229,9 @@ class ClientPanel:
                 for row, img in strips.items():
                     self.images[row].image = img
                 self._show_plots(result)
-                views.show_trajectories(self.client.scene, self._geometries(result), Z_SCALE)
+                views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
                 self.metrics.content = views.metrics_markdown(
-                    result.request.texts, result.errors, result.gap_percent
+                    result.request.texts, result.errors, result.gap_percent, result.sibling
                 )
                 note = f" · {self.state.message}" if self.state.message else ""
                 self.status.content = f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
@@ -239,6 +248,7 @@ class ClientPanel:
         slot = PART_NAMES.index(self.slot.value)
         for axis, plot in enumerate(self.plots):
             plot.data, plot.series = views.plot_data(self._geometries(result), slot, axis)
+            plot.visible = True
         return False
 
 

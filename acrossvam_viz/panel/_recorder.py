@@ -77,7 +77,8 @@ class PanelRecorder:
     """Appends rollouts (diagnostic records) and edits (events) to one sink, opened on first use."""
 
     def __init__(self, open_sink: Callable[[], Sink]) -> None:
-        self._open, self._sink, self._lock = open_sink, None, threading.Lock()
+        self._open, self._lock = open_sink, threading.Lock()
+        self._sink: Sink | None = None
         self.records = self.events = 0
 
     def event(self, kind: str, message: str, clip_id: str | None, **data: Any) -> None:

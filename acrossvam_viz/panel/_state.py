@@ -117,8 +117,10 @@ class RolloutRequest:
 
 @dataclass(frozen=True)
 class PanelResult:
-    """A computed request: predictions and per-step trajectory errors (F,) by label, the ground-truth
-    particles (T, K, 6), the correct–shuffled gap in percent and the server-side compute time."""
+    """A computed request: predictions and per-step trajectory errors (F,) by label (plus
+    ``persistence``, and ``sibling``: the edited text against the future of the counterfactual sibling
+    whose instruction it is), the ground-truth particles (T, K, 6), the correct–shuffled gap in percent
+    and the server-side compute time."""
 
     request: RolloutRequest
     predictions: dict[str, Prediction]
@@ -126,7 +128,7 @@ class PanelResult:
     errors: dict[str, np.ndarray]
     gap_percent: float | None
     compute_ms: float
-    notes: tuple[str, ...] = ()
+    sibling: str | None = None
 
     @property
     def seq(self) -> int:
@@ -198,7 +200,13 @@ def compute_result(
     gap = None
     if "correct" in errors and "shuffled" in errors:
         gap = gap_percent(float(errors["correct"].mean()), float(errors["shuffled"].mean()))
-    return PanelResult(request, by_label, gt, errors, gap, (time.perf_counter() - t0) * 1e3)
+    # The edited text is a counterfactual sibling's instruction: score it against that sibling's future too.
+    sib = next((c for c in catalog.siblings(clip) if c.instruction == request.texts.get("edited")), None)
+    sib_gt = catalog.ground_truth(sib) if sib is not None else None
+    if sib is not None and sib_gt is not None:
+        errors["sibling"] = trajectory_error(by_label["edited"].geometry, sib_gt)
+    sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
+    return PanelResult(request, by_label, gt, errors, gap, (time.perf_counter() - t0) * 1e3, sib_id)
 
 
 @dataclass
@@ -230,24 +238,25 @@ class PanelState:
         self.filters = filters
         self.clip_ids = self.catalog.ids(filters)
         if not self.clip_ids:
-            self.message = "No clip matches these filters."
+            self.clip_id, self.result, self.message = None, None, "No clip matches these filters."
         elif self.clip_id not in self.clip_ids:
             self.select(self.clip_ids[0])
 
-    def select(self, clip_id: str) -> None:
+    def select(self, clip_id: str) -> Clip:
         """Show a clip: its own instruction in the text box, its default shuffled text, no result yet."""
         clip = self.catalog.clip(clip_id)
         self.clip_id, self.instruction = clip_id, clip.instruction
         self.shuffled = self.catalog.default_shuffled(clip)
         self.result = None
         self.message = "" if clip.has_masks else NO_PARTICLES
+        return clip
 
-    def step(self, delta: int) -> None:
+    def step(self, delta: int) -> Clip | None:
         """Previous (−1) or next (+1) clip in the filtered list, wrapping around."""
         if not self.clip_ids:
-            return
+            return None
         i = self.clip_ids.index(self.clip_id) if self.clip_id in self.clip_ids else -delta
-        self.select(self.clip_ids[(i + delta) % len(self.clip_ids)])
+        return self.select(self.clip_ids[(i + delta) % len(self.clip_ids)])
 
     def set_instruction(self, raw: str) -> InstructionCheck:
         self.instruction = raw
@@ -261,15 +270,17 @@ class PanelState:
             self.shuffled = pool[int(self.rng.integers(len(pool)))]
         return self.shuffled
 
-    def reset(self) -> None:
+    def reset(self) -> bool:
+        """Back to the clip's own and default shuffled texts; False without a clip."""
         if self.clip_id is not None:
             self.select(self.clip_id)
+        return self.clip_id is not None
 
     def request(self) -> RolloutRequest | None:
         """The next rollout for the current texts, or None (with :attr:`message` saying why)."""
         clip = self.clip
         if clip is None:
-            self.message = "No clip selected."
+            self.message = "No clip matches these filters." if not self.clip_ids else "No clip selected."
             return None
         if not clip.has_masks:
             self.message = NO_PARTICLES

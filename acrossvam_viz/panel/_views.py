@@ -11,6 +11,7 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 import viser
+from viser import uplot
 
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
@@ -144,7 +145,7 @@ def prediction_strips(
 
 def plot_data(
     geometries: Mapping[str, np.ndarray], slot: int, axis: int
-) -> tuple[tuple[np.ndarray, ...], tuple[dict[str, object], ...]]:
+) -> tuple[tuple[np.ndarray, ...], tuple[uplot.Series, ...]]:
     """uPlot data and series for one slot and one axis (0 = x, 1 = y) against frame index t = 1..T.
 
     ``geometries`` maps a source (``ground_truth``, ``correct``, ...) to (T, K, 6); returns
@@ -152,18 +153,15 @@ def plot_data(
     """
     t_len = next(iter(geometries.values())).shape[0] if geometries else CONTEXT_FRAMES + 1
     data: list[np.ndarray] = [np.arange(1, t_len + 1, dtype=np.float64)]
-    series: list[dict[str, object]] = [{"label": "t"}]
+    series: list[uplot.Series] = [{"label": "t"}]
     for source, geom in geometries.items():
         data.append(np.asarray(geom[:, slot, axis], np.float64))
-        dash = {} if source == "ground_truth" else {"dash": (6.0, 3.0)}
-        series.append(
-            {
-                "label": source.replace("_", " "),
-                "stroke": hex_color(SOURCE_COLORS[source]),
-                "width": 2.0 if source == "ground_truth" else 1.5,
-                **dash,
-            }
-        )
+        gt = source == "ground_truth"
+        line: uplot.Series = {"label": source.replace("_", " "), "stroke": hex_color(SOURCE_COLORS[source]),
+                              "width": 2.0 if gt else 1.5}  # fmt: skip
+        if not gt:
+            line["dash"] = (6.0, 3.0)
+        series.append(line)
     return tuple(data), tuple(series)
 
 
@@ -188,19 +186,22 @@ def _short(text: str, n: int = 48) -> str:
     return text if len(text) <= n else text[: n - 1] + "…"
 
 
-def metrics_markdown(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None) -> str:
+def metrics_markdown(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
+                     sibling: str | None = None) -> str:  # fmt: skip
     """The numbers of one rollout: mean trajectory error over the 5 future steps per text (and
     persistence) with the change against the correct text, then the correct–shuffled gap."""
     if not errors:
         return "No ground-truth particles: trajectory errors do not exist for this clip."
     ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
     lines = ["| text | trajectory error ↓ | vs correct |", "|---|---|---|"]
-    for label in ("correct", "edited", "shuffled", "persistence"):
+    for label in ("correct", "edited", "shuffled", "persistence", "sibling"):
         if label not in errors:
             continue
         e = float(np.mean(errors[label]))
         rel = f"{(e - ref) / ref * 100:+.1f} %" if label != "correct" and ref > 0 else "—"
         shown = f" “{_short(texts[label])}”" if label in texts else ""
+        if label == "sibling":
+            label, shown = "edited", f" vs the future of sibling `{sibling}`"
         lines.append(f"| **{label}**{shown} | {e:.4f} | {rel} |")
     gap_text = "n/a" if gap is None else f"{gap:+.1f} %"
     lines.append("")
@@ -211,15 +212,30 @@ def metrics_markdown(texts: Mapping[str, str], errors: Mapping[str, np.ndarray],
     return "\n".join(lines)
 
 
-def show_ground(scene: viser.SceneApi, frame: np.ndarray) -> None:
+Lines = dict[str, tuple[np.ndarray, viser.LineSegmentsHandle]]  # source -> (geometry shown, handle)
+
+
+def show_ground(scene: viser.SceneApi, frame: np.ndarray, lines: Lines) -> None:
     """The context frame as the ground image (z = 0, x right, y up = image up); clears trajectories."""
-    scene.add_image("/ground", frame, 1.0, 1.0, position=(0.5, 0.5, 0.0), format="jpeg")
-    for source in SOURCE_COLORS:
-        scene.remove_by_name(f"/trajectories/{source}")
+    scene.add_image("/ground", frame, 1.0, 1.0, position=(0.5, 0.5, 0.0), format="jpeg", cast_shadow=False,
+                    receive_shadow=False)  # fmt: skip
+    for _, handle in lines.values():
+        handle.remove()
+    lines.clear()
 
 
-def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray], z_scale: float) -> None:
-    """Each source's particle trajectories as (x, y, t) line segments in its colour."""
+def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray], lines: Lines,
+                      z_scale: float) -> None:  # fmt: skip
+    """Each source's particle trajectories as (x, y, t) line segments in its colour; a source whose
+    geometry is the very array already shown (a cached prediction) is not sent again."""
     for source, geom in geometries.items():
+        if source in lines and lines[source][0] is geom:
+            continue
         seg = trajectory_segments(geom, z_scale)
-        scene.add_line_segments(f"/trajectories/{source}", seg, SOURCE_COLORS[source], thickness=0.006)
+        if source in lines:
+            lines[source][1].points = seg
+            lines[source] = (geom, lines[source][1])
+        else:
+            color = SOURCE_COLORS[source]
+            handle = scene.add_line_segments(f"/trajectories/{source}", seg, color, thickness=0.006)
+            lines[source] = (geom, handle)

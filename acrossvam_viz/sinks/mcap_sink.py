@@ -96,7 +96,7 @@ def raw_image(img: np.ndarray, ns: int) -> RawImage:
                     data=np.ascontiguousarray(img).tobytes())
 
 
-def annotations(geom: np.ndarray, size: tuple[int, int], ns: int) -> ImageAnnotations:
+def image_annotations(geom: np.ndarray, size: tuple[int, int], ns: int) -> ImageAnnotations:
     """(K, 6) geometry → box outlines, centre circles and part labels in pixel coordinates."""
     w, h = size
     ann = ImageAnnotations()
@@ -194,7 +194,7 @@ class McapSink(SinkBase):
             else:
                 self._future_frame(r, f, ns)
             for owner, geom in owners:
-                self._pb(n.overlay(owner, n.PARTICLES), annotations(geom[f], size, ns), ns)
+                self._pb(n.overlay(owner, n.PARTICLES), image_annotations(geom[f], size, ns), ns)
                 self._json(n.overlay(owner, n.GEOMETRY), "Particles", {
                     "clip_id": r.clip_id, "frame": f, "parts": list(PART_NAMES[: geom.shape[1]]),
                     "geometry": geom[f].astype(np.float64).tolist()}, ns)

@@ -129,11 +129,11 @@ class _ClipBuilder:
         if self.instr is None or ctx is None or fut is None or pers is None or len(self.metrics) != t - c:
             return None
         frames = np.concatenate([ctx, fut])
-        series: dict[str, dict[str, np.ndarray]] = {}
+        series: dict[str, dict[str, list[float]]] = {}
         for m in sorted(self.metrics, key=lambda d: d["step"]):
             for s, vals in m["series"].items():
                 for name, v in vals.items():
-                    series.setdefault(s, {}).setdefault(name, []).append(_nan(v))  # type: ignore[arg-type]
+                    series.setdefault(s, {}).setdefault(name, []).append(_nan(v))
         metrics = {s: {k: np.asarray(v, np.float64) for k, v in d.items()} for s, d in series.items()}
         gt_geom = self._geometry(n.GROUND_TRUTH, t)
         if info["has_particles"] and gt_geom is None:

@@ -7,6 +7,7 @@ Every array goes in with ``send_columns`` (one call per entity, all frames at on
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -17,11 +18,13 @@ from acrossvam_viz import names as n
 from acrossvam_viz.record import METRIC_NAMES, DiagnosticRecord
 
 OVERLAYS = (n.BOXES, n.POINTS, n.TRAJECTORIES)
+CMAP = rr.components.Colormap
 ERROR_RANGE = (0.0, 0.3)  # |pred − gt| mean over RGB, in [0, 1]; 0.3 saturates the colour map
 METRIC_TITLES = {"psnr": "PSNR (dB) ↑", "ssim": "SSIM ↑", "lpips": "LPIPS ↓",
                  "motion_psnr": "motion PSNR (dB) ↑", "trajectory_error": "trajectory error ↓"}
 SWATCHES = ("(orange)", "(blue)", "(green)")  # n.PART_COLORS in words, for the text beside the frames
 SERIES_COLORS = {"correct": (0, 114, 178), "shuffled": (213, 94, 0), n.PERSISTENCE_SERIES: (120, 120, 120)}
+PROBE_COLORS = ((0, 158, 115), (204, 121, 167), (240, 228, 66), (86, 180, 233), (230, 159, 0))
 
 
 def _view(name: str, origin: str, leaves: Sequence[str]) -> rrb.Spatial2DView:
@@ -41,8 +44,10 @@ def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
         _view("blend mask m_t", pred, [n.MASK]),
         rrb.TextDocumentView(name="instructions", origin=n.INSTRUCTIONS),
     )
-    others = [_view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS])
-              for lab in labels[1:]]
+    others: list[Any] = [_view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS])
+                         for lab in labels[1:]]
+    if len(others) > 1:  # shuffled and probe texts share one slot, as tabs
+        others = [rrb.Tabs(*others, name="other texts")]
     middle = rrb.Horizontal(
         *others,
         _view("raw generation g_t", pred, [n.RAW]),
@@ -61,6 +66,29 @@ def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
         rrb.BlueprintPanel(state="expanded"),  # its recording list is the clip browser
         rrb.SelectionPanel(state="collapsed"),
     )
+
+
+def mcap_blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
+    """A layout for ``rerun mcap convert --application-id acrossvam`` output, whose entity paths are the
+    archive's topics: images in the same places as :func:`blueprint`; particles, metrics and
+    instructions are JSON there (opaque to Rerun), so ``acrossvam replay`` is the full view."""
+    main = labels[0] if labels else "correct"
+    pred = f"{n.PREDICTION}/{main}"
+    others = [_view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED]) for lab in labels[1:]]
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(_view("context", "/context", ["image"]),
+                           _view("ground truth", n.GROUND_TRUTH, ["image"]),
+                           _view(f"prediction ({main} text)", pred, [n.DELIVERED]),
+                           _view("persistence", n.PERSISTENCE, ["image"]),
+                           _view("blend mask m_t", pred, [n.MASK])),
+            rrb.Horizontal(*others[:1], _view("raw generation g_t", pred, [n.RAW]),
+                           _view("proposal r_t", pred, [n.PROPOSAL]), _view("alpha α_t", pred, [n.ALPHA]),
+                           _view("fixed-alpha delivery", pred, [n.FIXED_ALPHA])),
+            rrb.Horizontal(rrb.TextLogView(name="notes", origin=n.LOG),
+                           rrb.DataframeView(name="metrics (JSON messages)", origin=n.METRICS)),
+            row_shares=[3, 3, 2]),
+        rrb.TimePanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
 
 
 def annotation_context() -> rr.AnnotationContext:
@@ -111,7 +139,7 @@ class ClipLogger:
         self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)),
                             columns=rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1)))
 
-    def scalar_image(self, path: str, images: np.ndarray, first: int, colormap: str,
+    def scalar_image(self, path: str, images: np.ndarray, first: int, colormap: rr.components.Colormap,
                      depth_range: tuple[float, float] = (0.0, 1.0)) -> None:
         """float32 (N, H, W) shown through a colour map over ``depth_range``."""
         num, h, w = images.shape
@@ -132,10 +160,10 @@ class ClipLogger:
         times = self._times(np.arange(t))
         self.s.send_columns(n.overlay(owner, n.BOXES), indexes=times, columns=rr.Boxes2D.columns(
             centers=centers, half_sizes=half, class_ids=cids, labels=labels,
-            show_labels=np.zeros(t * k, bool)).partition([k] * t))  # labels on hover: they overlap on screen
+            show_labels=[False] * (t * k)).partition([k] * t))  # labels on hover: they overlap on screen
         self.s.send_columns(n.overlay(owner, n.POINTS), indexes=times, columns=rr.Points2D.columns(
             positions=centers, class_ids=cids, labels=labels, radii=np.full(t * k, 1.5, np.float32),
-            show_labels=np.zeros(t * k, bool)).partition([k] * t))
+            show_labels=[False] * (t * k)).partition([k] * t))
         xy = geometry[..., :2] * self.size
         strips = [xy[: i + 1, j] for i in range(t) for j in range(k)]
         self.s.send_columns(n.overlay(owner, n.TRAJECTORIES), indexes=times, columns=rr.LineStrips2D.columns(
@@ -147,7 +175,7 @@ class ClipLogger:
             path = n.metric(name, series)
             frames = CONTEXT_FRAMES + np.arange(len(arr))
             ok = np.isfinite(arr)
-            color = SERIES_COLORS.get(series, (0, 158, 115))
+            color = SERIES_COLORS.get(series) or PROBE_COLORS[sum(map(ord, series)) % len(PROBE_COLORS)]
             self.s.log(path, rr.SeriesLines(names=series, colors=[color]), static=True)
             if ok.any():
                 self.s.send_columns(path, indexes=self._times(frames[ok]),
@@ -168,7 +196,8 @@ class ClipLogger:
         self.rgb(n.CONTEXT, r.context, 0)
         self.rgb(n.GT_IMAGE, r.future, c)
         self.rgb(n.PERSISTENCE_IMAGE, r.persistence, c)
-        self.scalar_image(n.PERSISTENCE_ERROR, error_map(r.persistence, r.future), c, "inferno", ERROR_RANGE)
+        pers_error = error_map(r.persistence, r.future)
+        self.scalar_image(n.PERSISTENCE_ERROR, pers_error, c, CMAP.Inferno, ERROR_RANGE)
         self.metrics(n.PERSISTENCE_SERIES, r.persistence_metrics)
         if r.gt_geometry is not None:
             self.particles(n.GROUND_TRUTH, r.gt_geometry)
@@ -176,9 +205,9 @@ class ClipLogger:
             p = ro.prediction
             for leaf in n.RGB_LEAVES:
                 self.rgb(n.prediction(label, leaf), getattr(p, {n.DELIVERED: "delivered"}.get(leaf, leaf)), c)
-            self.scalar_image(n.prediction(label, n.ALPHA), p.alpha, c, "grayscale")
-            self.scalar_image(n.prediction(label, n.MASK), p.mask, c, "viridis")
-            self.scalar_image(n.prediction(label, n.ERROR), error_map(p.delivered, r.future), c, "inferno",
+            self.scalar_image(n.prediction(label, n.ALPHA), p.alpha, c, CMAP.Grayscale)
+            self.scalar_image(n.prediction(label, n.MASK), p.mask, c, CMAP.Viridis)
+            self.scalar_image(n.prediction(label, n.ERROR), error_map(p.delivered, r.future), c, CMAP.Inferno,
                               ERROR_RANGE)
             self.particles(f"{n.PREDICTION}/{label}", p.geometry)
             self.metrics(label, ro.metrics)

@@ -71,6 +71,11 @@ def recover_rrd(path: str | Path) -> int:
     return len(parts)
 
 
+def any_values(values: Mapping[str, Any]) -> rr.AnyValues:
+    """Recording properties from a plain mapping (keys become the viewer's clip-table columns)."""
+    return rr.AnyValues(**dict(values))
+
+
 def clip_means(record: DiagnosticRecord) -> dict[str, float]:
     """``psnr_correct``, ``lpips_persistence``, ...: per-clip means, shown as columns of the viewer's clip
     table (a multi-recording .rrd opens as a dataset whose segments are the clips)."""
@@ -110,9 +115,11 @@ class RerunSink(SinkBase):
         self._events: rr.RecordingStream | None = None
         self._event_seq = 0
         if serve_port is not None:  # a stream that only holds the server; clip streams connect to it
-            self._server = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-server",
-                                              send_properties=False)
+            self._server = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-server")
             self._server.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_port))
+            self._server.send_recording_name(f"session {self.session_id}")
+            if self.provenance:
+                self._server.send_property("session", any_values(self.provenance))
             self.urls.append(f"rerun+http://127.0.0.1:{serve_port}/proxy")
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -129,7 +136,7 @@ class RerunSink(SinkBase):
         stream.set_sinks(*sinks, default_blueprint=self.blueprint if first else None)
         stream.send_recording_name(name)
         if self.provenance:
-            stream.send_property("session", rr.AnyValues(**self.provenance))
+            stream.send_property("session", any_values(self.provenance))
         return stream
 
     def write(self, record: DiagnosticRecord) -> None:
@@ -146,7 +153,7 @@ class RerunSink(SinkBase):
             fps=record.fps, has_particles=record.has_particles, rollouts=list(record.rollouts) or None))
         means = clip_means(record)
         if means:
-            stream.send_property("metrics", rr.AnyValues(**means))
+            stream.send_property("metrics", any_values(means))
         ClipLogger(stream, record).log_all()
         stream.flush()
         stream.disconnect()  # closes the part file: this clip is now safe from a crash

@@ -1,0 +1,176 @@
+"""Time logging a test split to .rrd and .mcap (every entity) beside a bare ``rr.log`` loop over the same
+images, in the same run; write benchmarks/results/logging.json.
+
+Usage: ``python benchmarks/bench_logging.py [--data DIR --checkpoint CKPT | --from-mcap SESSION.mcap]
+[--clips 108] [--out PATH]``.
+
+Records are ready before timing starts (model inference is not timed): built from the real test split
+with ``--data``/``--checkpoint``, or read back (bit-exact) from a session's archive with ``--from-mcap``;
+when there are fewer than ``--clips``, they are repeated under new clip ids (the JSON says so).
+Without either, synthetic records stand in. Each sink is timed once per repeat
+(best of ``--repeats``) on the same in-memory records, so the ratio sink / bare loop is the figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.sinks.mcap_sink import McapSink
+from acrossvam_viz.sinks.rerun_layout import error_map
+from acrossvam_viz.sinks.rerun_sink import RerunSink, verify_rrd
+from acrossvam_viz.sinks.synthetic import synthetic_record
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "logging.json"
+
+
+def repeat(base: list[DiagnosticRecord], clips: int) -> list[DiagnosticRecord]:
+    k = len(base)
+    return [dataclasses.replace(base[i % k], clip_id=f"{base[i % k].clip_id}-r{i // k}")
+            for i in range(clips)]
+
+
+def real_records(data: Path, checkpoint: Path, clips: int) -> tuple[list[DiagnosticRecord], str]:
+    from acrossvam_viz.sessions import SessionSpec, iter_records, open_inputs
+
+    inputs = open_inputs(SessionSpec(name="bench", data=data, checkpoint=checkpoint, clips=clips, lpips=True))
+    base = list(iter_records(inputs))
+    how = (f"{len(base)} real test records of {data} (checkpoint {checkpoint})"
+           + (f", repeated to {clips} clips under new ids" if len(base) < clips else ""))
+    return repeat(base, clips), how
+
+
+def archived_records(mcap: Path, clips: int) -> tuple[list[DiagnosticRecord], str]:
+    from acrossvam_viz.sinks.replay import Archive, read_records
+
+    arc = Archive()
+    base = list(read_records(mcap, arc))[:clips]
+    meta = arc.metadata.get("acrossvam.session", {})
+    how = (f"{len(base)} real records read back from {mcap} (dataset {meta.get('dataset')}, split "
+           f"{meta.get('split')}, checkpoint {meta.get('checkpoint_hash', '?')[:12]})"
+           + (f", repeated to {clips} clips under new ids" if len(base) < clips else ""))
+    return repeat(base, clips), how
+
+
+def images_of(rec: DiagnosticRecord) -> list[tuple[str, int, np.ndarray]]:
+    """(entity, frame, image) for every image the Rerun sink logs, error maps included."""
+    c = CONTEXT_FRAMES
+    out = [("/context/image", f, rec.frames[f]) for f in range(c)]
+    out += [("/ground_truth/image", c + i, im) for i, im in enumerate(rec.future)]
+    out += [("/persistence/image", c + i, im) for i, im in enumerate(rec.persistence)]
+    out += [("/persistence/error", c + i, im) for i, im in enumerate(error_map(rec.persistence, rec.future))]
+    for label, ro in rec.rollouts.items():
+        p = ro.prediction
+        for leaf, arr in (("image", p.delivered), ("raw", p.raw), ("fixed_alpha", p.fixed_alpha),
+                          ("proposal", p.proposal), ("alpha", p.alpha), ("mask", p.mask),
+                          ("error", error_map(p.delivered, rec.future))):
+            out += [(f"/prediction/{label}/{leaf}", c + i, im) for i, im in enumerate(arr)]
+    return out
+
+
+def bare_loop(path: Path, images: list[list[tuple[str, int, np.ndarray]]]) -> None:
+    """The reference: one stream, one ``rr.log`` per image, nothing else."""
+    stream = rr.RecordingStream("bench-bare", recording_id="bare")
+    stream.save(str(path))
+    for clip, imgs in enumerate(images):
+        stream.set_time("clip", sequence=clip)
+        for entity, frame, im in imgs:
+            stream.set_time("frame", sequence=frame)
+            stream.log(entity, rr.Image(im) if im.dtype == np.uint8 else rr.DepthImage(im))
+    stream.disconnect()
+
+
+def _best(fn: Callable[[], Any], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--from-mcap", type=Path, default=None, help="read the records from a session archive")
+    ap.add_argument("--clips", type=int, default=108)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = ap.parse_args()
+
+    if args.from_mcap:
+        records, source = archived_records(args.from_mcap, args.clips)
+    elif args.data and args.checkpoint:
+        records, source = real_records(args.data, args.checkpoint, args.clips)
+    else:
+        records = [synthetic_record(i) for i in range(args.clips)]
+        source = f"{args.clips} synthetic records (acrossvam_viz.sinks.synthetic): no data/checkpoint given"
+    images = [images_of(r) for r in records]
+    n_images = sum(len(x) for x in images)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-logging-"))
+    try:
+        close_s: list[float] = []
+
+        def rerun_sink() -> None:
+            sink = RerunSink(tmp / "s.rrd", session_id="bench")
+            for r in records:
+                sink.write(r)
+            t0 = time.perf_counter()
+            sink.close()  # merges the per-clip parts into one file
+            close_s.append(time.perf_counter() - t0)
+
+        def mcap_sink() -> None:
+            with McapSink(tmp / "s.mcap", start_ns=0) as sink:
+                for r in records:
+                    sink.write(r)
+
+        runs = {"bare_rr_log": lambda: bare_loop(tmp / "bare.rrd", images), "rerun_sink": rerun_sink,
+                "mcap_sink": mcap_sink}
+        res: dict[str, Any] = {}
+        files = {"bare_rr_log": "bare.rrd", "rerun_sink": "s.rrd", "mcap_sink": "s.mcap"}
+        for name, fn in runs.items():
+            wall = _best(fn, args.repeats)
+            res[name] = {"wall_s": round(wall, 3), "images_per_s": round(n_images / wall, 1),
+                         "clips_per_s": round(len(records) / wall, 2),
+                         "file_mb": round((tmp / files[name]).stat().st_size / 1e6, 1)}
+        res["rerun_sink"]["of_which_merge_at_close_s"] = round(min(close_s), 3)
+        res["rerun_sink"]["rrd_verify"] = verify_rrd(tmp / "s.rrd")[1]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    out = {
+        "source": source, "clips": len(records), "images": n_images,
+        "images_per_clip": round(n_images / len(records), 1),
+        "image_size": list(records[0].frames.shape[1:3]),
+        "what": "rerun_sink: every entity (images via send_columns, particles, trajectories, scalars, text, "
+                "properties) into per-clip recordings, merged into one .rrd at close; mcap_sink: Foxglove "
+                "protobuf images/annotations/logs + JSON channels, zstd chunks; bare_rr_log: one rr.log per "
+                "image (the same images, error maps precomputed), nothing else",
+        **res,
+        "ratio_rerun_sink_to_bare": round(res["rerun_sink"]["wall_s"] / res["bare_rr_log"]["wall_s"], 2),
+        "ratio_mcap_sink_to_bare": round(res["mcap_sink"]["wall_s"] / res["bare_rr_log"]["wall_s"], 2),
+        "statistic": f"min wall seconds over {args.repeats} repeats (records already in memory)",
+        "machine": {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
+                    "python": platform.python_version(), "rerun_sdk": rr.__version__},
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
