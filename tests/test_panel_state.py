@@ -200,7 +200,7 @@ def test_views_draw_particles_and_trajectories() -> None:
     )
     out = views.draw_particles(frame, geom, reference=geom)
     assert out.any() and not frame.any()
-    assert tuple(out[64, 64 - 26]) == views.SLOT_COLORS["robot"]  # the robot box's left edge
+    assert tuple(out[26, 38]) == views.SLOT_COLORS["robot"]  # the robot box's top-left corner bracket
     mask = views.mask_colors(np.linspace(0, 1, 128 * 128).reshape(1, 128, 128))
     assert mask.shape == (1, 128, 128, 3) and tuple(mask[0, 0, 0]) == (68, 1, 84)
     traj = np.random.default_rng(0).random((9, 3, 6))

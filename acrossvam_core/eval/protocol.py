@@ -67,6 +67,7 @@ class FrameScores:
             out[k] = float(valid.mean()) if valid.size else None
         if not lpips_available:
             out["lpips"] = None
+            out["lpips_reason"] = lpips_unavailable_reason("alex")
         out["n_frames"] = int(per_clip["psnr"].size)
         out["n_clips"] = int(per_clip["psnr"].shape[0])
         out["motion_psnr_clips"] = int(np.isfinite(per_clip["motion_psnr"]).any(axis=1).sum())

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -90,40 +90,46 @@ class ClientPanel:
         panel.set_width(690)
         with panel.add_tab("Views, t = 5…9"):
             blank = np.full((128, 656, 3), 255, np.uint8)
-            self.images = {r: gui.add_image(blank, label=views.ROW_LABELS[r], format="jpeg") for r in ROWS}
+            # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
+            self.images = {r: gui.add_image(blank, label=views.ROW_LABELS[r], format="png") for r in ROWS}
+            self.images["mask"].format = "jpeg"
         client.camera.position, client.camera.look_at = (0.5, -0.4, 1.3), (0.5, 0.45, 0.05)
         client.scene.configure_default_lights(cast_shadow=False)  # no shadow passes: cheap re-renders
         for h in (self.split, self.robot, self.protocol):
-            self._bind(h, self._filter)
+            self._bind(h, "clip", self._filter)
         self._bind(
-            self.clip, lambda: self.clip.value in st.clip_ids and st.select(self.clip.value) is not None
+            self.clip, "clip", lambda: self.clip.value in st.clip_ids and bool(st.select(self.clip.value))
         )
-        self._bind(self.browse, lambda: st.step(-1 if self.browse.value == "Previous" else 1) is not None)
-        self._bind(self.text, self._edit, edit=True)
-        self._bind(self.roll, self._edit)
-        self._bind(self.sibling, self._pick_sibling, edit=True)
-        self._bind(self.shuffle, self._shuffle, edit=True)
-        self._bind(self.reset, st.reset)
-        self._bind(self.record, self._toggle_record, rollout=False)
-        self._bind(self.slot, lambda: st.result is not None and self._show_plots(st.result), rollout=False)
+        self._bind(
+            self.browse, "clip", lambda: st.step(-1 if self.browse.value == "Previous" else 1) is not None
+        )
+        self._bind(self.reset, "clip", st.reset)
+        self._bind(self.roll, "text", self._edit)
+        self._bind(self.text, "edit", self._edit)
+        self._bind(self.sibling, "edit", self._pick_sibling)
+        self._bind(self.shuffle, "edit", self._shuffle)
+        self._bind(self.record, "view", self._toggle_record)
+        self._bind(self.slot, "view", lambda: st.result is not None and self._show_plots(st.result))
         with self.lock:
             self._show_clip()
             self._submit()
 
-    def _bind(self, handle: Any, action: Callable[[], bool | None], *, edit: bool = False,
-              rollout: bool = True) -> None:  # fmt: skip
-        """Run ``action`` on a user's update or click (serialised, echoes of our own writes ignored);
-        if it returns True, refresh the clip views (unless an edit) and request a rollout."""
+    def _bind(
+        self, handle: Any, kind: Literal["clip", "text", "edit", "view"], action: Callable[[], bool]
+    ) -> None:
+        """Run ``action`` on a user's update or click (serialised per client; echoes of the panel's own
+        writes ignored). If it returns True: ``clip`` redraws the clip's views and rolls out, ``text``
+        rolls out, ``edit`` records the edit (when recording) and rolls out, ``view`` does no more."""
 
         def callback(_: Any) -> None:
             with self.lock:
                 if self.quiet:
                     return
                 try:
-                    if action() and rollout:
-                        if not edit:
+                    if action() and kind != "view":
+                        if kind == "clip":
                             self._show_clip()
-                        self._submit(edit=edit)
+                        self._submit(edit=kind == "edit")
                 except Exception as err:  # a bad input must never freeze or kill the panel
                     self.status.content = f"**Error:** {type(err).__name__}: {err}"
 

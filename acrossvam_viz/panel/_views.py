@@ -56,8 +56,8 @@ def draw_particles(
     frame: np.ndarray, geometry: np.ndarray, reference: np.ndarray | None = None
 ) -> np.ndarray:
     """Copy of ``frame`` (H, W, 3) uint8 with each slot of ``geometry`` (K, 6) drawn as a box of its
-    extent ``(sx, sy)`` around a centre dot (no box below presence 0.05); ``reference`` (K, 6), e.g. the
-    ground truth, adds a white cross at each of its slot centres."""
+    extent ``(sx, sy)`` (corner brackets for the robot) around a centre dot, no box below presence
+    0.05; ``reference`` (K, 6), e.g. the ground truth, adds a white cross at each of its slot centres."""
     out = np.ascontiguousarray(frame).copy()
     h, w = out.shape[:2]
     if reference is not None:
@@ -74,7 +74,13 @@ def draw_particles(
         x0, y0 = round(cx - sx * w / 2), round(cy - sy * h / 2)
         x1, y1 = round(cx + sx * w / 2), round(cy + sy * h / 2)
         color = SLOT_COLORS[name]
-        if q >= MIN_PRESENCE:
+        if q >= MIN_PRESENCE and name == "robot":  # corner brackets: the whole robot's box holds the arm's
+            arm = max(2, min(x1 - x0, y1 - y0) // 4)
+            for (x, y), (dx, dy) in zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)),
+                                        ((1, 1), (-1, 1), (1, -1), (-1, -1)), strict=True):  # fmt: skip
+                cv2.line(out, (x, y), (x + dx * arm, y), color, 2)
+                cv2.line(out, (x, y), (x, y + dy * arm), color, 2)
+        elif q >= MIN_PRESENCE:
             cv2.rectangle(out, (x0, y0), (x1, y1), color, 1, lineType=cv2.LINE_4)
         cv2.circle(out, (round(cx), round(cy)), 2, color, -1, lineType=cv2.LINE_AA)
     return out
