@@ -109,7 +109,9 @@ def run_training(
         t0 = time.perf_counter()
         # Train and val only: the test split is never read during training.
         seen = Dataset(ds.root, [c for c in ds if c.split in ("train", "val")], ds.info)
-        cache = build_particle_cache(seen, model.codec, model.codec_hash(), data / ".cache", progress=progress)
+        cache = build_particle_cache(
+            seen, model.codec, model.codec_hash(), data / ".cache", progress=progress
+        )
         extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
         if "cache" in stages:
             _save(model, ckpt_dir, extra, "cache")
