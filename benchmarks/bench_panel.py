@@ -10,8 +10,8 @@ The correct and shuffled rows do not depend on an edit (cached). The round trip 
 its legs (input → server request, request → views queued, queued → shown). Writes
 ``benchmarks/results/panel.json``; the target is a p50 round trip ≤ 150 ms on this machine.
 
-``--also-without-scene`` adds a diagnostic pass without the 3D scene's updates: on this machine the
-headless browser renders WebGL in software on the same two cores as the server, and viser renders
+``--also-without-scene`` adds a pass with the panel's "3D follows edits" toggle off: on this machine
+the headless browser renders WebGL in software on the same two cores as the server, and viser renders
 continuously for 250 ms after each scene change, which slows both the page and the next compute.
 
     .venv/bin/python benchmarks/bench_panel.py [--edits 50] [--screenshot docs/images/panel.png]
@@ -35,7 +35,6 @@ from acrossvam_core.data import open_dataset
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
 from acrossvam_viz.panel import PanelApp
-from acrossvam_viz.panel import _views as views
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
@@ -110,10 +109,9 @@ def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None
     from playwright.sync_api import sync_playwright
 
     session = InferenceSession(load_checkpoint(args.checkpoint).model)
-    app = PanelApp(session, open_dataset(args.data), port=_free_port(), open_sink=lambda: None)  # type: ignore[arg-type, return-value]
-    shown = views.show_trajectories
-    if not scene:  # diagnostic: how much the 3D scene's re-render costs on this CPU-only machine
-        views.show_trajectories = lambda *a, **k: None  # type: ignore[assignment]
+    app = PanelApp(
+        session, open_dataset(args.data), port=_free_port(), open_sink=lambda: None, threads=args.threads
+    )  # type: ignore[arg-type, return-value]
     load0 = os.getloadavg()
     try:
         with sync_playwright() as p:
@@ -123,6 +121,7 @@ def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None
             page.locator(INSTRUCTION).wait_for(timeout=60_000)
             page.get_by_text("Rollout #1 ·").first.wait_for(timeout=120_000)
             (cid,) = app.panels
+            app.panels[cid].live3d.value = scene  # the "3D follows edits" toggle
             texts = [f"{VERBS[i % len(VERBS)]} the gripper {WHERE[(i // len(VERBS)) % len(WHERE)]} ({i})"
                      for i in range(args.warmup + args.edits)]  # fmt: skip
             for t in texts[: args.warmup]:
@@ -132,7 +131,6 @@ def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None
                 screenshot(page, app, cid, screenshot_to)
             browser.close()
     finally:
-        views.show_trajectories = shown
         app.close()
     out: dict[str, Any] = {"loadavg_start": load0, "loadavg_end": os.getloadavg()}
     out |= {k: _percentiles([r[k] for r in runs]) for k in runs[0]}
@@ -148,13 +146,14 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/panel.json"))
     ap.add_argument("--screenshot", type=Path, default=None, help="also save a screenshot (PNG) here")
     ap.add_argument("--chromium", default="/usr/bin/chromium")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the panel (default 1)")
     ap.add_argument("--also-without-scene", action="store_true",
-                    help="a diagnostic pass without 3D scene updates")  # fmt: skip
+                    help="a second pass with 3D updates off")  # fmt: skip
     args = ap.parse_args()
     full = measure(args, scene=True, screenshot_to=args.screenshot)
     out: dict[str, Any] = {
         "machine": {"cpu": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                    "torch_threads_in_panel": 1},
+                    "torch_threads_in_panel": args.threads},
         "setup": {"data": str(args.data), "checkpoint": str(args.checkpoint), "edits": args.edits,
                   "browser": "headless Chromium (Playwright), software WebGL, same 2 cores as the server",
                   "edit": "new text in the Instruction box"},
@@ -163,10 +162,10 @@ def main() -> None:
         "meets_target": full["round_trip"]["p50_ms"] <= TARGET_P50_MS,
     }  # fmt: skip
     if args.also_without_scene:
-        out["diagnostic_without_3d_scene_updates"] = measure(args, scene=False)
+        out["without_3d_scene_updates"] = measure(args, scene=False)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
-    for name, res in [("full panel", full), ("without 3D", out.get("diagnostic_without_3d_scene_updates"))]:
+    for name, res in [("full panel", full), ("without 3D", out.get("without_3d_scene_updates"))]:
         for k in TIMINGS if res else ():
             print(f"{name:11s} {k:17s} p50 {res[k]['p50_ms']:7.1f} ms  p95 {res[k]['p95_ms']:7.1f} ms")
     print(f"target p50 round trip <= {TARGET_P50_MS:.0f} ms: {'met' if out['meets_target'] else 'NOT met'}")

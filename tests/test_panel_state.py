@@ -238,6 +238,15 @@ def test_gui_wiring_from_python(session: InferenceSession, dataset: Dataset) -> 
         res = app.states[7].result
         assert res is not None and res.seq > first.seq and res.request.texts["edited"] == "lift the arm 🤖"
         assert not np.array_equal(panel.images["edited"].image, views.message_strip(5, 128, "rolling out…"))
+        assert panel.lines["edited"][0] is res.predictions["edited"].geometry  # the 3D scene follows edits
+        panel.live3d.value = False
+        panel.text.value = "lift the arm slowly"
+        assert app.worker.wait_idle(60)
+        res2 = app.states[7].result
+        assert res2 is not None and panel.lines["edited"][0] is res.predictions["edited"].geometry
+        panel.live3d.value = True  # catches up at once
+        assert panel.lines["edited"][0] is res2.predictions["edited"].geometry
+        res = res2
         panel.text.value = "   "
         assert "empty" in panel.status.content and app.states[7].result is res
         panel.robot.value = dataset[0].robot

@@ -15,6 +15,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     panel.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     panel.add_argument("--port", type=int, default=8080)
     panel.add_argument("--split", default="test", help="initial split filter ('all' for every clip)")
+    panel.add_argument(
+        "--threads", type=int, default=1, help="torch threads for inference (1 suits 2 shared cores)"
+    )
     panel.add_argument("--record-dir", type=Path, default=Path("runs/panel"), help="where Record writes MCAP")
     panel.set_defaults(func=_panel)
 
@@ -30,6 +33,8 @@ def _panel(args: argparse.Namespace) -> int:
 
     if args.split not in (*SPLITS, "all"):
         raise UsageError(f"--split must be one of {', '.join(SPLITS)} or all, got {args.split!r}")
+    if args.threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {args.threads}")
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535, got {args.port}")
     dataset = open_dataset(args.data)
@@ -48,6 +53,12 @@ def _panel(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.port,
             record_dir=args.record_dir,
+            provenance={
+                "data": str(args.data),
+                "checkpoint": str(args.checkpoint),
+                "checkpoint_hash": loaded.hash,
+            },
+            threads=args.threads,
         )
     except OSError as err:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None

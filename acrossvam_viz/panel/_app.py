@@ -2,8 +2,7 @@
 
 Callbacks run in viser's thread pool and touch only their own client's state (serialised per client
 by a lock); rollouts go through the single :class:`InferenceWorker`, which also composes the view
-strips, so one edit is one job on the server and six small JPEGs, two plots and a few line sets
-on the wire.
+strips: one edit is one job on the server and, on the wire, only the views that changed.
 """
 
 from __future__ import annotations
@@ -80,6 +79,9 @@ class ClientPanel:
             self.status, self.metrics = gui.add_markdown(""), gui.add_markdown("")
         with gui.add_folder("Trajectories"):
             self.slot = gui.add_dropdown("Slot", PART_NAMES, initial_value="gripper")
+            self.live3d = gui.add_checkbox(
+                "3D follows edits", True, hint="off: cheaper on a browser without a GPU"
+            )
             zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCE_COLORS}, 0, 0)
             kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.2}
             self.plots = [
@@ -110,6 +112,7 @@ class ClientPanel:
         self._bind(self.shuffle, "edit", self._shuffle)
         self._bind(self.record, "view", self._toggle_record)
         self._bind(self.slot, "view", lambda: st.result is not None and self._show_plots(st.result))
+        self._bind(self.live3d, "view", lambda: st.result is not None and self._show_3d(st.result))
         with self.lock:
             self._show_clip()
             self._submit()
@@ -171,11 +174,10 @@ class ClientPanel:
         return True
 
     def _toggle_record(self) -> bool:
-        self.state.recording = bool(self.record.value)
-        if self.state.recording:
-            self.app.recorder.event(
-                "record_start", "recording on", self.state.clip_id, client=self.state.client_id
-            )
+        st = self.state
+        st.recording = bool(self.record.value)
+        if st.recording:
+            self.app.recorder.event("record_start", "recording on", st.clip_id, client=st.client_id)
         return False
 
     # Updates -----------------------------------------------------------------------------------
@@ -216,9 +218,8 @@ class ClientPanel:
             self.status.content = f"**{st.message}**"
             return
         self.status.content = f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
-        self.app.worker.submit(st.client_id, functools.partial(self.app.compute, req)).add_done_callback(
-            self._deliver
-        )
+        fut = self.app.worker.submit(st.client_id, functools.partial(self.app.compute, req))
+        fut.add_done_callback(self._deliver)
 
     def _deliver(self, fut: Future[Update]) -> None:
         """Done-callback in the worker thread: push a result's views unless a newer one is on its way."""
@@ -235,7 +236,7 @@ class ClientPanel:
                 for row, img in strips.items():
                     self.images[row].image = img
                 self._show_plots(result)
-                views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
+                self._show_3d(result)
                 self.metrics.content = views.metrics_markdown(
                     result.request.texts, result.errors, result.gap_percent, result.sibling
                 )
@@ -249,6 +250,11 @@ class ClientPanel:
     def _geometries(self, result: PanelResult) -> dict[str, np.ndarray]:
         gt = {} if result.gt_geometry is None else {"ground_truth": result.gt_geometry}
         return gt | {k: p.geometry for k, p in result.predictions.items()}
+
+    def _show_3d(self, result: PanelResult) -> bool:
+        if self.live3d.value:
+            views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
+        return False
 
     def _show_plots(self, result: PanelResult) -> bool:
         slot = PART_NAMES.index(self.slot.value)

@@ -222,8 +222,12 @@ Lines = dict[str, tuple[np.ndarray, viser.LineSegmentsHandle]]  # source -> (geo
 
 
 def show_ground(scene: viser.SceneApi, frame: np.ndarray, lines: Lines) -> None:
-    """The context frame as the ground image (z = 0, x right, y up = image up); clears trajectories."""
-    scene.add_image("/ground", frame, 1.0, 1.0, position=(0.5, 0.5, 0.0), format="jpeg", cast_shadow=False,
+    """The context frame as the ground image (z = 0, x right, y up = image up); clears trajectories.
+
+    viser lays an image's first row at −y, so the frame goes in flipped: its top row lands at y = 1,
+    where :func:`trajectory_segments` puts ``py = 0``."""
+    image = np.ascontiguousarray(frame[::-1])
+    scene.add_image("/ground", image, 1.0, 1.0, position=(0.5, 0.5, 0.0), format="jpeg", cast_shadow=False,
                     receive_shadow=False)  # fmt: skip
     for _, handle in lines.values():
         handle.remove()
@@ -243,5 +247,7 @@ def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray
             lines[source] = (geom, lines[source][1])
         else:
             color = SOURCE_COLORS[source]
-            handle = scene.add_line_segments(f"/trajectories/{source}", seg, color, thickness=0.006)
+            handle = scene.add_line_segments(
+                f"/trajectories/{source}", seg, color, thickness=2.0, thickness_units="screen"
+            )
             lines[source] = (geom, handle)
