@@ -96,8 +96,10 @@ def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
     assert new is not None
     # The edited views must be re-sent whenever the server's edited rollout moved by more than a pixel
     # (viser sends nothing for an image whose pixels did not change, e.g. a text the model ignores).
-    moved = prev is None or bool(np.abs(new.predictions["edited"].geometry
-                                        - prev.predictions["edited"].geometry)[:, :, :2].max() > 1 / 128)
+    moved = prev is None or bool(
+        np.abs(new.predictions["edited"].geometry - prev.predictions["edited"].geometry)[:, :, :2].max()
+        > 1 / 128
+    )
     if moved:
         page.wait_for_function(f"(b) => {{ const a = {PRED_IMAGES}; return a.length === b.length && "
                                "a.some((s, i) => s !== b[i]) }", arg=before, timeout=60_000)  # fmt: skip
