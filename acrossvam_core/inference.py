@@ -179,7 +179,8 @@ def decode_future(
     ``masks`` holds one blend mask per seed, and ``mask``/``delivered`` use the first.
 
     The renderer runs in fp32; the prior, refiner and mask run under bf16 autocast with channels_last
-    (3–4× faster on this CPU), in the evaluation exactly as in the panel.
+    (5 frames: 224 → 78 ms here, with the background decoded once), in the evaluation exactly as in
+    the panel.
     """
     n, f = future.shape[:2]
     c = CONTEXT_FRAMES

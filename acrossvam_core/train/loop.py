@@ -46,7 +46,7 @@ class LoopResult:
 
 
 def autocast(enabled: bool) -> torch.autocast:
-    """bf16 autocast on the CPU (about 3–8x faster here for convolutions; see README benchmarks)."""
+    """bf16 autocast on the CPU (a codec training step at batch 32 measured ~8x faster here than fp32)."""
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
