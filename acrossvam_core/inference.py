@@ -6,7 +6,8 @@ from the context frames. Future frames, masks and particles are never read here 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import copy
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,19 +16,50 @@ import torch
 
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
-from acrossvam_core.model.delivery import deliver, fixed_alpha_mask, mask_features
-from acrossvam_core.model.geometry import context_geometry
+from acrossvam_core.model.decoder import MotionAppearanceDecoder
+from acrossvam_core.model.delivery import BlendMask, deliver, fixed_alpha_mask, mask_features
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
+from acrossvam_core.sources import SourcedParticles, resolve_source, source_particles
 from acrossvam_core.train.cache import frames_tensor
+
+
+@dataclass(frozen=True)
+class DecodeStack:
+    """The decoder and the blend masks as inference runs them: a copy with bf16 weights in
+    channels_last. Native bf16 runs the 5-frame decode ~1.3x faster on this CPU than the fp32 weights
+    under autocast, which re-casts every weight per call and keeps GroupNorm in fp32. Built once per
+    session or evaluation from a trained model; the model itself keeps its fp32 weights."""
+
+    decoder: MotionAppearanceDecoder
+    masks: Mapping[str, BlendMask]
+    dtype: torch.dtype
+
+    @classmethod
+    def from_model(cls, model: AcrossVAM, dtype: torch.dtype = torch.bfloat16) -> DecodeStack:
+        def cast(m: torch.nn.Module) -> Any:
+            return copy.deepcopy(m).to(dtype).to(memory_format=torch.channels_last).eval()
+
+        return cls(cast(model.decoder), {k: cast(v) for k, v in model.masks.items()}, dtype)
+
+    def mask(self, seed: str) -> BlendMask:
+        if seed not in self.masks:
+            raise KeyError(f"checkpoint has no blend mask {seed!r}; it has: {', '.join(self.masks)}")
+        return self.masks[seed]
+
+    def image(self, x: torch.Tensor) -> torch.Tensor:
+        """An fp32 (B, C, H, W) input in the stack's dtype and memory format."""
+        return x.to(self.dtype).contiguous(memory_format=torch.channels_last)
 
 
 @dataclass(frozen=True)
 class EncodedContext:
     """A clip's context, computed once: particles (1, C, K, ·), background latents (1, C, C_b, g, g),
     the last context frame ``x_C`` (H, W, 3) and (1, 3, H, W), its residual code ``h_C``, the
-    render ``r_C, α_C`` of the context particles and the decoded background (1, 3, H, W)."""
+    render ``r_C, α_C`` of the context particles, the decoded background (1, 3, H, W) and the
+    particles' decoded glimpses (1, K, 4, g, g); ``sourced`` says whether the particles came from
+    masks or proposals (and holds the proposals and tracks)."""
 
     clip_id: str
     particles: Particles
@@ -38,6 +70,8 @@ class EncodedContext:
     r_c: torch.Tensor
     a_c: torch.Tensor
     background_rgb: torch.Tensor
+    glimpses: torch.Tensor
+    sourced: SourcedParticles | None = None
 
 
 @dataclass(frozen=True)
@@ -67,32 +101,37 @@ class InferenceSession:
 
     def __init__(self, model: AcrossVAM, text: TextEmbeddingCache | None = None) -> None:
         self.model = model.eval()
+        self.stack = DecodeStack.from_model(model)
         self.text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
         self.context: EncodedContext | None = None
         self._contexts: dict[str, EncodedContext] = {}
 
     @torch.inference_mode()
-    def encode(self, clip: Clip) -> EncodedContext:
-        """Encode (and remember) the context frames of a clip with masks."""
-        if clip.clip_id in self._contexts:
-            self.context = self._contexts[clip.clip_id]
+    def encode(self, clip: Clip, particles: str = "auto") -> EncodedContext:
+        """Encode (and remember) a clip's context frames; ``particles`` is ``auto`` (masks when the
+        clip has them, else proposals), ``masks`` or ``proposals`` (see :mod:`acrossvam_core.sources`)."""
+        source = resolve_source(self.model, clip, particles)
+        key = f"{clip.clip_id}|{source}"
+        if key in self._contexts:
+            self.context = self._contexts[key]
             return self.context
-        if clip.masks is None:
-            raise ValueError(f"clip {clip.clip_id} has no masks: mask-based particles do not exist for it")
         c = CONTEXT_FRAMES
-        geom = torch.from_numpy(context_geometry(clip.masks, clip.depth, c))[None]
+        sourced = source_particles(self.model, clip, c, source)
+        geom = torch.from_numpy(sourced.geometry)[None]
         frames = frames_tensor(clip.frames[:c])[None]
-        masks = torch.from_numpy(np.ascontiguousarray(clip.masks[:c]))[None]
-        particles, background = self.model.codec.particles(frames, masks, geom)
+        masks = torch.from_numpy(sourced.masks)[None]
+        parts, background = self.model.codec.particles(frames, masks, geom)
         self.context = encode_context(
             self.model,
+            self.stack,
             clip_id=clip.clip_id,
             frames=clip.frames[:c],
             geometry=geom,
-            appearance=particles.appearance,
+            appearance=parts.appearance,  # type: ignore[arg-type]
             background=background,
-        )  # type: ignore[arg-type]
-        self._contexts[clip.clip_id] = self.context
+            sourced=sourced,
+        )
+        self._contexts[key] = self.context
         return self.context
 
     def embed(self, instructions: Sequence[str]) -> torch.Tensor:
@@ -119,7 +158,7 @@ class InferenceSession:
         geom = self.rollout(texts)  # (N, T, K, 6)
         c = CONTEXT_FRAMES
         f = geom.shape[1] - c
-        out = decode_future(self.model, ctx, geom[:, c:], mask_seeds=(mask_seed,))
+        out = decode_future(self.model, self.stack, ctx, geom[:, c:], mask_seeds=(mask_seed,))
         preds = []
         for i, text in enumerate(texts):
             sl = slice(i * f, (i + 1) * f)
@@ -142,20 +181,27 @@ class InferenceSession:
 @torch.inference_mode()
 def encode_context(
     model: AcrossVAM,
+    stack: DecodeStack,
     *,
     clip_id: str,
     frames: np.ndarray,
     geometry: torch.Tensor,
     appearance: torch.Tensor,
     background: torch.Tensor,
+    sourced: SourcedParticles | None = None,
 ) -> EncodedContext:
     """Context tensors from the context frames (C, H, W, 3), geometry (1, C, K, 6), appearance
     (1, C, K, A) and background latents (1, C, C_b, g, g) — shared by the session and the evaluation."""
     c = CONTEXT_FRAMES
     codec = model.codec
     bg_rgb = codec.decode_background(background[:, c - 1])
+    glimpses = codec.decode_glimpses(appearance[:, c - 1])
     r_c, a_c, _ = codec.render(
-        geometry[:, c - 1], appearance[:, c - 1], background[:, c - 1], background_rgb=bg_rgb
+        geometry[:, c - 1],
+        appearance[:, c - 1],
+        background[:, c - 1],
+        background_rgb=bg_rgb,
+        glimpses=glimpses,
     )
     x_c = frames_tensor(frames[c - 1])[None]
     return EncodedContext(
@@ -164,23 +210,29 @@ def encode_context(
         background,
         frames[c - 1],
         x_c,
-        model.decoder.app_encoder(x_c),
+        stack.decoder.app_encoder(stack.image(x_c)),
         r_c,
         a_c,
         bg_rgb,
+        glimpses,
+        sourced,
     )
 
 
 @torch.inference_mode()
 def decode_future(
-    model: AcrossVAM, ctx: EncodedContext, future: torch.Tensor, *, mask_seeds: Sequence[str] = ("seed0",)
+    model: AcrossVAM,
+    stack: DecodeStack,
+    ctx: EncodedContext,
+    future: torch.Tensor,
+    *,
+    mask_seeds: Sequence[str] = ("seed0",),
 ) -> dict[str, Any]:
-    """Decode future geometry (N, F, K, 6) of one context into (N·F, ·, H, W) images and masks;
+    """Decode future geometry (N, F, K, 6) of one context into (N·F, ·, H, W) fp32 images and masks;
     ``masks`` holds one blend mask per seed, and ``mask``/``delivered`` use the first.
 
-    The renderer runs in fp32; the prior, refiner and mask run under bf16 autocast with channels_last
-    (5 frames: 224 → 78 ms here, with the background decoded once), in the evaluation exactly as in
-    the panel.
+    The renderer runs in fp32 from the context's decoded background and glimpses; the prior, refiner
+    and masks run in the stack's bf16, in the evaluation exactly as in the panel.
     """
     n, f = future.shape[:2]
     c = CONTEXT_FRAMES
@@ -188,18 +240,20 @@ def decode_future(
     rep = (n * f, -1, -1, -1)
     app = ctx.particles.appearance[:, c - 1].expand(n * f, -1, -1)  # type: ignore[index]
     bg = ctx.background[:, c - 1].expand(*rep)
-    r_t, a_t, _ = codec.render(future.flatten(0, 1), app, bg, background_rgb=ctx.background_rgb.expand(*rep))
+    r_t, a_t, _ = codec.render(
+        future.flatten(0, 1),
+        app,
+        bg,
+        background_rgb=ctx.background_rgb.expand(*rep),
+        glimpses=ctx.glimpses.expand(n * f, -1, -1, -1, -1),
+    )
     x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
     step = torch.arange(1, f + 1).repeat(n)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        g, _ = model.decoder(
-            *(t.contiguous(memory_format=torch.channels_last) for t in (x_c, r_c, a_c, r_t, a_t)),
-            step,
-            h_c=h_c,
-        )
-        feats = mask_features(g, x_c, r_t, r_c, a_t, a_c)
-        masks = {s: model.mask(s)(feats).float() for s in mask_seeds}
-    g = g.float()
+    lx_c, lr_c, la_c, lr_t, la_t = (stack.image(t) for t in (x_c, r_c, a_c, r_t, a_t))
+    g_low, _ = stack.decoder(lx_c, lr_c, la_c, lr_t, la_t, step, h_c=h_c)
+    feats = mask_features(g_low, lx_c, lr_t, lr_c, la_t, la_c)
+    masks = {s: stack.mask(s)(feats).float() for s in mask_seeds}
+    g = g_low.float()
     mask = masks[mask_seeds[0]]
     fixed = fixed_alpha_mask(a_t, a_c)
     return {

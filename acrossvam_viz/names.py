@@ -45,6 +45,26 @@ GEOMETRY = "geometry"  # MCAP JSON: exact (K, 6) geometry per frame
 RGB_LEAVES = (DELIVERED, RAW, FIXED_ALPHA, PROPOSAL)
 FLOAT_LEAVES = (ALPHA, MASK)
 
+# Mask-free particles (acrossvam_core.sources: particles from RGB proposals, tracked over the clip).
+# Overlays under each owner are the leaves above (BOXES, POINTS, TRAJECTORIES; MCAP: PARTICLES, GEOMETRY).
+PROPOSALS_RAW = "/proposals/raw"  # each frame's P proposals before alignment, coloured by raw index
+PROPOSALS_ALIGNED = "/proposals/aligned"  # the same proposals after alignment, coloured by track
+TRACKS = "/tracks"  # the named robot/arm/gripper tracks over all T frames: the observed particles
+TRACK_CONFIDENCE = "/tracks/confidence"  # Rerun scalars .../<part>: p(part) of each named track per frame
+IDENTITY_SWITCHES = "/tracks/identity_switches"  # Rerun scalar: identity switches so far (vs the masks)
+ALIGNMENT = "/tracks/alignment"  # MCAP JSON per frame: perm, parts, confidence, matched truth part
+IDENTITY = "/tracks/identity"  # MCAP JSON once per clip: switches, label accuracy, mean IoU
+PROPOSAL_COLORS = (  # by raw proposal index (raw view) or by track index (aligned view), cycled
+    (228, 26, 28),
+    (55, 126, 184),
+    (77, 175, 74),
+    (152, 78, 163),
+    (255, 127, 0),
+    (255, 255, 51),
+    (166, 86, 40),
+    (247, 129, 191),
+)
+
 # Metrics: Rerun /metrics/<metric>/<series>; MCAP one JSON message per future frame.
 METRICS = "/metrics"
 PERSISTENCE_SERIES = "persistence"
@@ -74,6 +94,11 @@ def overlay(owner: str, leaf: str) -> str:
 def metric(name: str, series: str) -> str:
     """``/metrics/<metric>/<series>``: one plot per metric, one line per series."""
     return f"{METRICS}/{name}/{series}"
+
+
+def track_confidence(part: str) -> str:
+    """``/tracks/confidence/<part>``: one line per named track in the confidence plot."""
+    return f"{TRACK_CONFIDENCE}/{part}"
 
 
 def check_label(label: str) -> str:

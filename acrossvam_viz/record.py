@@ -2,6 +2,12 @@
 
 A record holds plain numpy arrays and strings only, so sinks never touch the model, and the same
 record written to Rerun and to MCAP carries the same bytes.
+
+Particles come from the clip's masks or, for a clip without masks (or with ``particles="proposals"``),
+from the mask-free proposal path (:mod:`acrossvam_core.sources`). On that path the record also keeps
+the proposal diagnostics over all T frames, computed after prediction: the raw proposals before
+alignment, the tracks after it, each named track's confidence, and identity switches against the
+masks where the clip has them.
 """
 
 from __future__ import annotations
@@ -9,15 +15,24 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from acrossvam_core.data.dataset import Clip
-from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.eval.lpips import LPIPSMetric
 from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_core.model.tracking import Proposals, Tracks, identity_scores
+from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source, source_particles
 
 METRIC_NAMES = ("psnr", "ssim", "lpips", "motion_psnr", "trajectory_error")
+LABEL_NAMES = (*PART_NAMES, "none")  # a proposal's label distribution, in this order
+NO_MASKS = "no masks: mask-based particles and predictions do not exist for this clip"
+NO_TRUTH = (
+    "no masks: no ground-truth particles, so trajectory error is n/a (NaN); the proposals and tracks "
+    "over all frames are diagnostics, not truth"
+)
 
 
 @dataclass
@@ -36,6 +51,16 @@ class DiagnosticRecord:
     ``frames`` uint8 (T, H, W, 3): context then ground-truth future; ``gt_geometry`` (T, K, 6) from the
     masks or None; ``persistence`` uint8 (F, H, W, 3); ``rollouts`` by label; ``persistence_metrics``
     per future step; ``notes`` says what is missing and why (e.g. a clip without masks).
+
+    ``particle_source`` is ``masks``, ``proposals`` or None (no particles). Proposal diagnostics
+    (None unless the source is ``proposals``), over all T frames and P proposals per frame:
+    ``proposal_geometry`` float32 (T, P, 6) and ``proposal_labels`` float32 (T, P, K + 1) as proposed
+    (before alignment); ``track_perms`` int64 (T, P), the proposal index of track i at frame t;
+    ``track_parts`` int64 (K,), the track named robot, arm, gripper; ``observed_geometry`` float32
+    (T, K, 6) of those named tracks; ``track_confidence`` float32 (T, K), each named track's
+    probability of its part. Against the masks, where the clip has them: ``identity_switches``,
+    ``identity_matched`` int64 (T, K), the ground-truth part matched to each named track per frame
+    (−1: none), ``identity_label_accuracy`` and ``identity_mean_iou``.
     """
 
     clip_id: str
@@ -53,6 +78,17 @@ class DiagnosticRecord:
     persistence_metrics: dict[str, np.ndarray] = field(default_factory=dict)
     lpips_backbone: str | None = None
     notes: list[str] = field(default_factory=list)
+    particle_source: str | None = None
+    proposal_geometry: np.ndarray | None = None
+    proposal_labels: np.ndarray | None = None
+    track_perms: np.ndarray | None = None
+    track_parts: np.ndarray | None = None
+    observed_geometry: np.ndarray | None = None
+    track_confidence: np.ndarray | None = None
+    identity_switches: int | None = None
+    identity_matched: np.ndarray | None = None
+    identity_label_accuracy: float | None = None
+    identity_mean_iou: float | None = None
 
     @property
     def context(self) -> np.ndarray:
@@ -63,8 +99,19 @@ class DiagnosticRecord:
         return self.frames[CONTEXT_FRAMES:]
 
     @property
-    def has_particles(self) -> bool:
+    def has_masks(self) -> bool:
+        """Ground-truth particles exist (the clip has masks)."""
         return self.gt_geometry is not None
+
+    @property
+    def has_particles(self) -> bool:
+        """Any particles: from the masks, or from proposals (observed tracks or rolled out)."""
+        return self.has_masks or self.observed_geometry is not None or bool(self.rollouts)
+
+    @property
+    def has_proposals(self) -> bool:
+        """The proposal diagnostics are present (see the class docstring)."""
+        return self.proposal_geometry is not None
 
 
 def frame_metrics(
@@ -78,10 +125,76 @@ def frame_metrics(
     return out
 
 
-def trajectory_error(pred_geometry: np.ndarray, gt_geometry: np.ndarray) -> np.ndarray:
-    """(T, K, 6) each → (F,) mean position error over slots per future step."""
+def trajectory_error(pred_geometry: np.ndarray, gt_geometry: np.ndarray | None) -> np.ndarray:
+    """(T, K, 6) each → (F,) mean position error over slots per future step; NaN without truth."""
     c = CONTEXT_FRAMES
+    if gt_geometry is None:
+        return np.full(pred_geometry.shape[0] - c, np.nan)
     return np.linalg.norm(pred_geometry[c:, :, :2] - gt_geometry[c:, :, :2], axis=-1).mean(axis=1)
+
+
+def switches_so_far(matched: np.ndarray) -> np.ndarray:
+    """``identity_matched`` (T, K) → (T,) int64: identity switches up to each frame; the last entry is
+    :attr:`IdentityScores.switches` (a track's matched part changing between frames where it is matched)."""
+    last = np.full(matched.shape[1], -1)
+    total, out = 0, np.zeros(len(matched), np.int64)
+    for t, row in enumerate(matched):
+        seen = row >= 0
+        total += int((seen & (last >= 0) & (row != last)).sum())
+        last = np.where(seen, row, last)
+        out[t] = total
+    return out
+
+
+def proposal_caption(labels: np.ndarray, index: int) -> str:
+    """``#2 gripper 0.71``: a raw proposal's index and its most likely label (K + 1,) with probability."""
+    j = int(np.argmax(labels))
+    return f"#{index} {LABEL_NAMES[j]} {float(labels[j]):.2f}"
+
+
+def track_caption(track: int, proposal: int, parts: np.ndarray) -> str:
+    """``track 1 = arm (#4)``: a track, the part it is named (if any) and the proposal it holds."""
+    named = [PART_NAMES[k] for k in range(len(parts)) if int(parts[k]) == track]
+    return f"track {track}" + (f" = {named[0]}" if named else "") + f" (#{proposal})"
+
+
+def add_proposal_diagnostics(
+    rec: DiagnosticRecord, proposals: Proposals, tracks: Tracks, gt_masks: np.ndarray | None
+) -> None:
+    """Store a clip's proposals (T frames) and their tracks in ``rec``; score identity against
+    ``gt_masks`` bool (T, K, H, W) where given. Dtypes are fixed here, so sinks and replay agree."""
+    rec.proposal_geometry = np.asarray(proposals.geometry, np.float32)
+    rec.proposal_labels = np.asarray(proposals.labels, np.float32)
+    rec.track_perms = np.asarray(tracks.perms, np.int64)
+    rec.track_parts = np.asarray(tracks.parts, np.int64)
+    rec.observed_geometry = np.asarray(tracks.geometry, np.float32)
+    rec.track_confidence = np.asarray(tracks.confidence, np.float32)
+    if gt_masks is None:
+        return
+    scores = identity_scores(tracks.masks, gt_masks)
+    rec.identity_switches = int(scores.switches)
+    rec.identity_matched = np.asarray(scores.matched, np.int64)
+    rec.identity_label_accuracy = float(scores.label_accuracy)
+    rec.identity_mean_iou = float(scores.mean_iou)
+    rec.notes.append(
+        f"identity against the masks over {len(gt_masks)} frames: {rec.identity_switches} switch(es), "
+        f"label accuracy {rec.identity_label_accuracy:.2f}, mean IoU {rec.identity_mean_iou:.2f}"
+    )
+
+
+def record_source(session: InferenceSession | None, clip: Clip, particles: str = "auto") -> str | None:
+    """The particle source of a clip's record, or None when it has none: a clip without masks under
+    ``masks``, or under ``auto`` with a checkpoint that has no proposal encoder. ``proposals``
+    without a proposal encoder is an error (:func:`~acrossvam_core.sources.resolve_source`)."""
+    if particles not in PARTICLE_SOURCES:
+        raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
+    if clip.masks is None and particles == "masks":
+        return None
+    if session is None:
+        raise ValueError(f"clip {clip.clip_id}: particles {particles!r} needs an inference session")
+    if clip.masks is None and particles == "auto" and session.model.proposals is None:
+        return None
+    return resolve_source(session.model, clip, particles)
 
 
 def build_record(
@@ -91,10 +204,13 @@ def build_record(
     shuffled_instruction: str | None,
     extra_texts: dict[str, str] | None = None,
     lpips: LPIPSMetric | None = None,
+    particles: str = "auto",
 ) -> DiagnosticRecord:
     """Encode a clip, roll out the correct (and shuffled, and any extra) text, and score every step.
 
-    Future frames and masks are read here only to score and to show ground truth, after prediction.
+    ``particles`` (``auto``, ``masks``, ``proposals``) picks where the context particles come from;
+    see :func:`record_source` for a clip that gets none. Future frames and masks are read here only
+    to score, to show ground truth and for the proposal diagnostics, after prediction.
     """
     c = CONTEXT_FRAMES
     frames = clip.frames
@@ -118,15 +234,29 @@ def build_record(
         rec.notes.append("empty instruction (kept as recorded)")
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None
     rec.persistence_metrics = frame_metrics(pers, future, region, lpips)
-    if clip.masks is None:
-        rec.notes.append("no masks: mask-based particles and predictions do not exist for this clip")
+    source = record_source(session, clip, particles)
+    if source is None:
+        why = (
+            "--particles masks; the mask-free path runs with auto or proposals"
+            if particles == "masks"
+            else "and the checkpoint has no proposal encoder for the mask-free path"
+        )
+        rec.notes.append(f"{NO_MASKS} ({why})")
         return rec
-    rec.gt_geometry = mask_geometry(clip.masks, clip.depth)
-    rec.persistence_metrics["trajectory_error"] = trajectory_error(
-        np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1 : c], len(future), 0)]),
-        rec.gt_geometry,
-    )
-    session.encode(clip)
+    rec.particle_source = source
+    if clip.masks is not None:
+        rec.gt_geometry = mask_geometry(clip.masks, clip.depth)
+        rec.persistence_metrics["trajectory_error"] = trajectory_error(
+            np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1 : c], len(future), 0)]),
+            rec.gt_geometry,
+        )
+    else:
+        rec.persistence_metrics["trajectory_error"] = np.full(len(future), np.nan)
+    ctx = session.encode(clip, source)
+    if source == "proposals":
+        rec.notes.append(ctx.sourced.note if ctx.sourced is not None else "particles from proposals")
+        if rec.gt_geometry is None:
+            rec.notes.append(NO_TRUTH)
     texts = {"correct": clip.instruction}
     if shuffled_instruction is not None:
         texts["shuffled"] = shuffled_instruction
@@ -136,4 +266,9 @@ def build_record(
         m = frame_metrics(pred.delivered, future, region, lpips)
         m["trajectory_error"] = trajectory_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, m)
+    if source == "proposals":  # after prediction: every frame may be read now
+        with torch.inference_mode():
+            whole = source_particles(session.model, clip, frames.shape[0], "proposals")
+        assert whole.proposals is not None and whole.tracks is not None
+        add_proposal_diagnostics(rec, whole.proposals, whole.tracks, clip.masks)
     return rec

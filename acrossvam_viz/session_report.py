@@ -25,13 +25,15 @@ if TYPE_CHECKING:
     from acrossvam_viz.sessions import SessionSpec
 
 PROTOCOL = "acrossvam_core.eval.protocol.run_evaluation"
-SUMMARY_NOTE = ("this report summarises the logged records (mean over clips of each clip's mean over its "
-                "future steps)")
+SUMMARY_NOTE = (
+    "this report summarises the logged records (mean over clips of each clip's mean over its future steps)"
+)
 
 
 @dataclass(frozen=True)
 class ClipSummary:
-    """What the report keeps of a record: ids and per-clip mean of each metric, by series."""
+    """What the report keeps of a record: ids, where its particles came from, per-clip mean of each
+    metric by series, and identity switches on the mask-free path (None: not measured)."""
 
     clip_id: str
     robot: str
@@ -39,13 +41,26 @@ class ClipSummary:
     has_particles: bool
     means: dict[str, dict[str, float]] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    has_masks: bool = True
+    particle_source: str | None = None
+    identity_switches: int | None = None
 
     @staticmethod
     def of(rec: DiagnosticRecord) -> ClipSummary:
         series = {PERSISTENCE_SERIES: rec.persistence_metrics}
         series |= {k: r.metrics for k, r in rec.rollouts.items()}
         means = {s: {m: _mean(v) for m, v in vals.items()} for s, vals in series.items()}
-        return ClipSummary(rec.clip_id, rec.robot, rec.protocol, rec.has_particles, means, tuple(rec.notes))
+        return ClipSummary(
+            rec.clip_id,
+            rec.robot,
+            rec.protocol,
+            rec.has_particles,
+            means,
+            tuple(rec.notes),
+            rec.has_masks,
+            rec.particle_source,
+            rec.identity_switches,
+        )
 
 
 def _mean(v: np.ndarray) -> float:
@@ -75,20 +90,45 @@ def summarise(clips: list[ClipSummary], spec: SessionSpec, info: dict[str, Any])
         for m in METRIC_NAMES:
             vals = [c.means[s][m] for c in clips if s in c.means and m in c.means[s]]
             ok = [v for v in vals if math.isfinite(v)]
-            table[s][m] = {"mean": _json_num(float(np.mean(ok))) if ok else None, "clips": len(ok),
-                           "clips_not_applicable": len(vals) - len(ok)}
+            table[s][m] = {
+                "mean": _json_num(float(np.mean(ok))) if ok else None,
+                "clips": len(ok),
+                "clips_not_applicable": len(vals) - len(ok),
+            }
     return {
-        "source": "records", "note": SUMMARY_NOTE, "split": spec.split, "clips": len(clips),
-        "clips_without_masks": sum(not c.has_particles for c in clips), "lpips": info.get("lpips"),
+        "source": "records",
+        "note": SUMMARY_NOTE,
+        "split": spec.split,
+        "clips": len(clips),
+        "clips_without_masks": sum(not c.has_masks for c in clips),
+        "clips_from_proposals": sum(c.particle_source == "proposals" for c in clips),
+        "lpips": info.get("lpips"),
         "series": table,
-        "per_clip": [{"clip_id": c.clip_id, "robot": c.robot, "protocol": c.protocol,
-                      "has_particles": c.has_particles,
-                      "means": {s: {m: _json_num(v) for m, v in d.items()} for s, d in c.means.items()}}
-                     for c in clips]}
+        "per_clip": [
+            {
+                "clip_id": c.clip_id,
+                "robot": c.robot,
+                "protocol": c.protocol,
+                "has_particles": c.has_particles,
+                "particles": c.particle_source,
+                "identity_switches": c.identity_switches,
+                "means": {s: {m: _json_num(v) for m, v in d.items()} for s, d in c.means.items()},
+            }
+            for c in clips
+        ],
+    }
 
 
-def evaluate(out: Path, clips: list[ClipSummary], spec: SessionSpec, *, info: dict[str, Any],
-             manifest: dict[str, Any], model_run: bool, progress: bool = True) -> str:
+def evaluate(
+    out: Path,
+    clips: list[ClipSummary],
+    spec: SessionSpec,
+    *,
+    info: dict[str, Any],
+    manifest: dict[str, Any],
+    model_run: bool,
+    progress: bool = True,
+) -> str:
     """Write report.md and metrics.json into ``out``; returns where the numbers came from (one line)."""
     summary = summarise(clips, spec, info)
     run = protocol()
@@ -101,7 +141,9 @@ def evaluate(out: Path, clips: list[ClipSummary], spec: SessionSpec, *, info: di
         why = f"{PROTOCOL} is not available"
     else:
         try:
-            run(spec.data, spec.checkpoint, out, split=spec.split, progress=progress)
+            run(
+                spec.data, spec.checkpoint, out, split=spec.split, particles=spec.particles, progress=progress
+            )
         except (ValueError, OSError, TypeError) as err:  # e.g. a checkpoint without the mask seeds
             why = f"{PROTOCOL} failed ({str(err).splitlines()[0]})"
         else:
@@ -122,14 +164,25 @@ def _fmt(cell: dict[str, Any]) -> str:
 
 def _clip_section(summary: dict[str, Any], manifest: dict[str, Any]) -> list[str]:
     """The logged clips: the metric table over them, then one line per clip."""
-    lines = [f"## Logged clips (session {manifest['session_id']})", "",
-             f"{summary['clips']} clips of split `{summary['split']}` "
-             f"({summary['clips_without_masks']} without masks); LPIPS: {summary.get('lpips')}.", "",
-             "| series | " + " | ".join(METRIC_NAMES) + " |", "|---" * (len(METRIC_NAMES) + 1) + "|"]
+    lines = [
+        f"## Logged clips (session {manifest['session_id']})",
+        "",
+        f"{summary['clips']} clips of split `{summary['split']}` "
+        f"({summary['clips_without_masks']} without masks, {summary['clips_from_proposals']} with "
+        f"particles from mask-free proposals); LPIPS: {summary.get('lpips')}.",
+        "",
+        "| series | " + " | ".join(METRIC_NAMES) + " |",
+        "|---" * (len(METRIC_NAMES) + 1) + "|",
+    ]
     for s, row in summary["series"].items():
         lines.append(f"| {s} | " + " | ".join(_fmt(row[m]) for m in METRIC_NAMES) + " |")
-    lines += ["", "Means over clips of per-clip means; n/a where no clip has the metric (LPIPS without "
-              "weights, motion PSNR on a static clip, anything on a clip without masks).", ""]
+    lines += [
+        "",
+        "Means over clips of per-clip means; n/a where no clip has the metric (LPIPS without "
+        "weights, motion PSNR on a static clip, trajectory error on a clip without masks, every "
+        "prediction metric on a clip without particles).",
+        "",
+    ]
     for c in summary["per_clip"]:
         psnr = c["means"].get("correct", {}).get("psnr")
         pers = c["means"].get(PERSISTENCE_SERIES, {}).get("psnr")
@@ -137,14 +190,24 @@ def _clip_section(summary: dict[str, Any], manifest: dict[str, Any]) -> list[str
             tail = f"PSNR {psnr:.2f} dB vs persistence {pers:.2f} dB"
         else:
             tail = "no particles (no masks)" if not c["has_particles"] else "n/a"
+        if c["particles"] == "proposals":
+            tail += " · particles from proposals"
+        if c["identity_switches"] is not None:
+            tail += f" · {c['identity_switches']} identity switches"
         lines.append(f"- `{c['clip_id']}` {c['robot']} ({c['protocol']}): {tail}")
     return lines
 
 
 def write_report(path: Path, summary: dict[str, Any], manifest: dict[str, Any]) -> None:
     """The report when the evaluation protocol did not run: provenance, then the logged clips."""
-    lines = [f"# Session {manifest['session_id']}", "", f"> {summary['note']}", "",
-             f"- spec: `{manifest.get('spec_file')}` (config hash `{manifest['config_hash'][:16]}`)",
-             f"- checkpoint hash: `{str(manifest.get('checkpoint_hash', 'none'))[:16]}`",
-             f"- data: `{manifest['spec']['data']}`; started {manifest['start_time']}", ""]
+    lines = [
+        f"# Session {manifest['session_id']}",
+        "",
+        f"> {summary['note']}",
+        "",
+        f"- spec: `{manifest.get('spec_file')}` (config hash `{manifest['config_hash'][:16]}`)",
+        f"- checkpoint hash: `{str(manifest.get('checkpoint_hash', 'none'))[:16]}`",
+        f"- data: `{manifest['spec']['data']}`; started {manifest['start_time']}",
+        "",
+    ]
     path.write_text("\n".join(lines + _clip_section(summary, manifest)) + "\n")

@@ -10,6 +10,7 @@ Spec (paths relative to the spec file)::
     seed = 0                         # the within-split derangement for the shuffled-text control
     lpips = true
     evaluate = true                  # run acrossvam_core.eval.protocol.run_evaluation for the report
+    particles = "auto"               # auto (masks where a clip has them, else proposals), masks, proposals
 
 Output ``sessions/<name>/``: ``manifest.json`` (config hash, checkpoint hash, library versions, start
 and end time; rewritten atomically at start and end, so it never reads half-written), ``session.rrd``,
@@ -36,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from acrossvam_core.data.format import SPLITS
+from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.names import APPLICATION_ID, PERSISTENCE_SERIES, check_label
 from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.session_report import ClipSummary, evaluate
@@ -44,9 +46,28 @@ from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_layout import mcap_blueprint
 from acrossvam_viz.sinks.rerun_sink import RerunSink
 
-LIBRARIES = ("acrossvam", "numpy", "torch", "rerun-sdk", "mcap", "mcap-protobuf-support",
-             "foxglove-schemas-protobuf", "protobuf")
-SPEC_KEYS = {"name", "data", "checkpoint", "split", "clips", "instructions", "seed", "lpips", "evaluate"}
+LIBRARIES = (
+    "acrossvam",
+    "numpy",
+    "torch",
+    "rerun-sdk",
+    "mcap",
+    "mcap-protobuf-support",
+    "foxglove-schemas-protobuf",
+    "protobuf",
+)
+SPEC_KEYS = {
+    "name",
+    "data",
+    "checkpoint",
+    "split",
+    "clips",
+    "instructions",
+    "seed",
+    "lpips",
+    "evaluate",
+    "particles",
+}
 
 
 class SessionError(ValueError):
@@ -55,7 +76,8 @@ class SessionError(ValueError):
 
 @dataclass(frozen=True)
 class SessionSpec:
-    """What to log: ``clips`` is a count (first N of the split) or explicit clip ids."""
+    """What to log: ``clips`` is a count (first N of the split) or explicit clip ids; ``particles``
+    where each clip's particles come from (:data:`~acrossvam_core.sources.PARTICLE_SOURCES`)."""
 
     name: str
     data: Path
@@ -66,6 +88,7 @@ class SessionSpec:
     seed: int = 0
     lpips: bool = True
     evaluate: bool = True
+    particles: str = "auto"
     source: Path | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -78,6 +101,10 @@ class SessionSpec:
             raise SessionError("clips must be a non-empty list of clip id strings")
         if not all(isinstance(t, str) and t.strip() for t in self.instructions):
             raise SessionError("instructions must be non-empty strings")
+        if self.particles not in PARTICLE_SOURCES:
+            raise SessionError(
+                f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {self.particles!r}"
+            )
         check_label(self.name.replace(".", "-"))
 
     @property
@@ -121,12 +148,18 @@ def load_spec(path: str | Path) -> SessionSpec:
     clips = raw.get("clips")
     try:
         return SessionSpec(
-            name=str(raw.get("name", path.stem)), data=Path(os.path.normpath(path.parent / raw["data"])),
+            name=str(raw.get("name", path.stem)),
+            data=Path(os.path.normpath(path.parent / raw["data"])),
             checkpoint=Path(os.path.normpath(path.parent / raw["checkpoint"])),
             split=raw.get("split", "test"),
             clips=tuple(clips) if isinstance(clips, list) else clips,
-            instructions=tuple(raw.get("instructions", ())), seed=int(raw.get("seed", 0)),
-            lpips=bool(raw.get("lpips", True)), evaluate=bool(raw.get("evaluate", True)), source=path)
+            instructions=tuple(raw.get("instructions", ())),
+            seed=int(raw.get("seed", 0)),
+            lpips=bool(raw.get("lpips", True)),
+            evaluate=bool(raw.get("evaluate", True)),
+            particles=raw.get("particles", "auto"),
+            source=path,
+        )
     except (SessionError, ValueError, TypeError) as err:
         raise SessionError(f"{path}: {err}") from None
 
@@ -154,8 +187,14 @@ def library_versions() -> dict[str, str]:
 
 def _git_commit() -> str:
     try:
-        proc = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).parent, check=False)
+        proc = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).parent,
+            check=False,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
     return proc.stdout.strip() or "unknown"
@@ -175,6 +214,7 @@ class Inputs:
     shuffled: dict[str, str]
     extra: dict[str, str]
     info: dict[str, Any]
+    particles: str = "auto"
 
 
 def open_inputs(spec: SessionSpec) -> Inputs:
@@ -197,11 +237,21 @@ def open_inputs(spec: SessionSpec) -> Inputs:
     else:
         clips = list(split)[: spec.clips]
     ckpt = load_checkpoint(spec.checkpoint)
+    if spec.particles == "proposals" and ckpt.model.proposals is None:
+        raise SessionError(
+            f"{spec.checkpoint}: particles 'proposals' needs a proposal encoder, and the checkpoint has "
+            "none (acrossvam train --stages proposals)"
+        )
     lpips = load_lpips() if spec.lpips else None
-    info = {"checkpoint_hash": ckpt.hash, "clips": len(clips), "dataset": str(spec.data),
-            "lpips": lpips.backbone if lpips is not None else (lpips_unavailable_reason() or "disabled")}
+    info = {
+        "checkpoint_hash": ckpt.hash,
+        "clips": len(clips),
+        "dataset": str(spec.data),
+        "lpips": lpips.backbone if lpips is not None else (lpips_unavailable_reason() or "disabled"),
+        "particles": spec.particles,
+    }
     extra = {f"probe_{i + 1}": text for i, text in enumerate(spec.instructions)}
-    return Inputs(clips, InferenceSession(ckpt.model), lpips, texts, extra, info)
+    return Inputs(clips, InferenceSession(ckpt.model), lpips, texts, extra, info, spec.particles)
 
 
 def iter_records(inputs: Inputs) -> Iterator[DiagnosticRecord]:
@@ -209,12 +259,19 @@ def iter_records(inputs: Inputs) -> Iterator[DiagnosticRecord]:
     from acrossvam_viz.record import build_record
 
     for clip in inputs.clips:
-        yield build_record(inputs.session, clip, shuffled_instruction=inputs.shuffled[clip.clip_id],
-                           extra_texts=inputs.extra, lpips=inputs.lpips)
+        yield build_record(
+            inputs.session,
+            clip,
+            shuffled_instruction=inputs.shuffled[clip.clip_id],
+            extra_texts=inputs.extra,
+            lpips=inputs.lpips,
+            particles=inputs.particles,
+        )
 
 
-def log_records(records: Iterable[DiagnosticRecord], sink: Sink, *, progress: bool = True,
-                total: int | None = None) -> list[ClipSummary]:
+def log_records(
+    records: Iterable[DiagnosticRecord], sink: Sink, *, progress: bool = True, total: int | None = None
+) -> list[ClipSummary]:
     """Write each record, printing one progress line per clip; returns the report's per-clip summaries."""
     kept: list[ClipSummary] = []
     t0 = time.perf_counter()
@@ -226,19 +283,38 @@ def log_records(records: Iterable[DiagnosticRecord], sink: Sink, *, progress: bo
             psnr = summary.means.get("correct", {}).get("psnr", math.nan)
             pers = summary.means[PERSISTENCE_SERIES].get("psnr", math.nan)
             of = f"/{total}" if total else ""
-            print(f"  [{i}{of}] {rec.clip_id} ({rec.robot}): PSNR correct {psnr:.2f} dB, persistence "
-                  f"{pers:.2f} dB{'' if rec.has_particles else ' (no masks)'}"
-                  f"  {time.perf_counter() - t0:.0f} s", flush=True)
+            print(
+                f"  [{i}{of}] {rec.clip_id} ({rec.robot}): PSNR correct {psnr:.2f} dB, persistence "
+                f"{pers:.2f} dB{_particles_tag(rec)}  {time.perf_counter() - t0:.0f} s",
+                flush=True,
+            )
     return kept
 
 
-def provenance(spec: SessionSpec, info: dict[str, Any], session_id: str, *,
-               git_commit: str | None = None) -> dict[str, str]:
+def _particles_tag(rec: DiagnosticRecord) -> str:
+    """`` (no masks)``, `` (proposals)``, `` (no masks, proposals, 2 identity switches)`` or nothing."""
+    tags = [] if rec.has_masks else ["no masks"]
+    if rec.particle_source == "proposals":
+        tags.append("proposals")
+    if rec.identity_switches is not None:
+        tags.append(f"{rec.identity_switches} identity switches")
+    return f" ({', '.join(tags)})" if tags else ""
+
+
+def provenance(
+    spec: SessionSpec, info: dict[str, Any], session_id: str, *, git_commit: str | None = None
+) -> dict[str, str]:
     """The strings every recording and archive carries: which spec, checkpoint, data and libraries."""
-    return {"session_id": session_id, "config_hash": spec.config_hash(),
-            "checkpoint_hash": str(info.get("checkpoint_hash", "none")), "dataset": str(spec.data),
-            "split": spec.split, "start_time": _now(), "git_commit": git_commit or _git_commit(),
-            "libraries": json.dumps(library_versions(), sort_keys=True)}
+    return {
+        "session_id": session_id,
+        "config_hash": spec.config_hash(),
+        "checkpoint_hash": str(info.get("checkpoint_hash", "none")),
+        "dataset": str(spec.data),
+        "split": spec.split,
+        "start_time": _now(),
+        "git_commit": git_commit or _git_commit(),
+        "libraries": json.dumps(library_versions(), sort_keys=True),
+    }
 
 
 @dataclass
@@ -248,8 +324,13 @@ class SessionResult:
     clips: list[ClipSummary]
 
 
-def run_session(spec: SessionSpec, *, out: Path | None = None, progress: bool = True,
-                records: Iterable[DiagnosticRecord] | None = None) -> SessionResult:
+def run_session(
+    spec: SessionSpec,
+    *,
+    out: Path | None = None,
+    progress: bool = True,
+    records: Iterable[DiagnosticRecord] | None = None,
+) -> SessionResult:
     """Run a spec into its output folder. ``records`` replaces model inference (tests, replays)."""
     out = Path(out) if out is not None else spec.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -257,12 +338,24 @@ def run_session(spec: SessionSpec, *, out: Path | None = None, progress: bool = 
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
     session_id = f"{spec.name}-{stamp}-{uuid.uuid4().hex[:4]}"
     manifest: dict[str, Any] = {
-        "session_id": session_id, "status": "running", "spec": spec.config(),
+        "session_id": session_id,
+        "status": "running",
+        "spec": spec.config(),
         "config_hash": spec.config_hash(),
-        "spec_file": str(spec.source) if spec.source else None, "start_time": _now(), "end_time": None,
-        "libraries": library_versions(), "git_commit": _git_commit(), "host": platform.node(),
-        "outputs": {"rerun": "session.rrd", "mcap": "session.mcap", "report": "report.md",
-                    "metrics": "metrics.json", "mcap_blueprint": "session.rbl"}}
+        "spec_file": str(spec.source) if spec.source else None,
+        "start_time": _now(),
+        "end_time": None,
+        "libraries": library_versions(),
+        "git_commit": _git_commit(),
+        "host": platform.node(),
+        "outputs": {
+            "rerun": "session.rrd",
+            "mcap": "session.mcap",
+            "report": "report.md",
+            "metrics": "metrics.json",
+            "mcap_blueprint": "session.rbl",
+        },
+    }
     write_json_atomic(out / "manifest.json", manifest)
     info: dict[str, Any] = {"checkpoint_hash": "none (records given)"}
     model_run = records is None
@@ -277,9 +370,15 @@ def run_session(spec: SessionSpec, *, out: Path | None = None, progress: bool = 
     with MultiSink(rerun, mcap) as sink:
         kept = log_records(records, sink, progress=progress, total=info.get("clips"))
     mcap_blueprint(spec.labels).save(APPLICATION_ID, str(out / "session.rbl"))
-    manifest["evaluation"] = evaluate(out, kept, spec, info=info, manifest=manifest,
-                                      model_run=model_run, progress=progress)
-    manifest.update(status="complete", end_time=_now(), wall_s=round(time.time() - started, 2),
-                    clips_logged=len(kept), mcap_topics=dict(sorted(mcap.counts.items())))
+    manifest["evaluation"] = evaluate(
+        out, kept, spec, info=info, manifest=manifest, model_run=model_run, progress=progress
+    )
+    manifest.update(
+        status="complete",
+        end_time=_now(),
+        wall_s=round(time.time() - started, 2),
+        clips_logged=len(kept),
+        mcap_topics=dict(sorted(mcap.counts.items())),
+    )
     write_json_atomic(out / "manifest.json", manifest)
     return SessionResult(out, manifest, kept)

@@ -40,8 +40,9 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "logging.json"
 
 def repeat(base: list[DiagnosticRecord], clips: int) -> list[DiagnosticRecord]:
     k = len(base)
-    return [dataclasses.replace(base[i % k], clip_id=f"{base[i % k].clip_id}-r{i // k}")
-            for i in range(clips)]
+    return [
+        dataclasses.replace(base[i % k], clip_id=f"{base[i % k].clip_id}-r{i // k}") for i in range(clips)
+    ]
 
 
 def real_records(data: Path, checkpoint: Path, clips: int) -> tuple[list[DiagnosticRecord], str]:
@@ -49,8 +50,9 @@ def real_records(data: Path, checkpoint: Path, clips: int) -> tuple[list[Diagnos
 
     inputs = open_inputs(SessionSpec(name="bench", data=data, checkpoint=checkpoint, clips=clips, lpips=True))
     base = list(iter_records(inputs))
-    how = (f"{len(base)} real test records of {data} (checkpoint {checkpoint})"
-           + (f", repeated to {clips} clips under new ids" if len(base) < clips else ""))
+    how = f"{len(base)} real test records of {data} (checkpoint {checkpoint})" + (
+        f", repeated to {clips} clips under new ids" if len(base) < clips else ""
+    )
     return repeat(base, clips), how
 
 
@@ -60,9 +62,11 @@ def archived_records(mcap: Path, clips: int) -> tuple[list[DiagnosticRecord], st
     arc = Archive()
     base = list(read_records(mcap, arc))[:clips]
     meta = arc.metadata.get("acrossvam.session", {})
-    how = (f"{len(base)} real records read back from {mcap} (dataset {meta.get('dataset')}, split "
-           f"{meta.get('split')}, checkpoint {meta.get('checkpoint_hash', '?')[:12]})"
-           + (f", repeated to {clips} clips under new ids" if len(base) < clips else ""))
+    how = (
+        f"{len(base)} real records read back from {mcap} (dataset {meta.get('dataset')}, split "
+        f"{meta.get('split')}, checkpoint {meta.get('checkpoint_hash', '?')[:12]})"
+        + (f", repeated to {clips} clips under new ids" if len(base) < clips else "")
+    )
     return repeat(base, clips), how
 
 
@@ -75,9 +79,15 @@ def images_of(rec: DiagnosticRecord) -> list[tuple[str, int, np.ndarray]]:
     out += [("/persistence/error", c + i, im) for i, im in enumerate(error_map(rec.persistence, rec.future))]
     for label, ro in rec.rollouts.items():
         p = ro.prediction
-        for leaf, arr in (("image", p.delivered), ("raw", p.raw), ("fixed_alpha", p.fixed_alpha),
-                          ("proposal", p.proposal), ("alpha", p.alpha), ("mask", p.mask),
-                          ("error", error_map(p.delivered, rec.future))):
+        for leaf, arr in (
+            ("image", p.delivered),
+            ("raw", p.raw),
+            ("fixed_alpha", p.fixed_alpha),
+            ("proposal", p.proposal),
+            ("alpha", p.alpha),
+            ("mask", p.mask),
+            ("error", error_map(p.delivered, rec.future)),
+        ):
             out += [(f"/prediction/{label}/{leaf}", c + i, im) for i, im in enumerate(arr)]
     return out
 
@@ -139,33 +149,45 @@ def main() -> None:
                 for r in records:
                     sink.write(r)
 
-        runs = {"bare_rr_log": lambda: bare_loop(tmp / "bare.rrd", images), "rerun_sink": rerun_sink,
-                "mcap_sink": mcap_sink}
+        runs = {
+            "bare_rr_log": lambda: bare_loop(tmp / "bare.rrd", images),
+            "rerun_sink": rerun_sink,
+            "mcap_sink": mcap_sink,
+        }
         res: dict[str, Any] = {}
         files = {"bare_rr_log": "bare.rrd", "rerun_sink": "s.rrd", "mcap_sink": "s.mcap"}
         for name, fn in runs.items():
             wall = _best(fn, args.repeats)
-            res[name] = {"wall_s": round(wall, 3), "images_per_s": round(n_images / wall, 1),
-                         "clips_per_s": round(len(records) / wall, 2),
-                         "file_mb": round((tmp / files[name]).stat().st_size / 1e6, 1)}
+            res[name] = {
+                "wall_s": round(wall, 3),
+                "images_per_s": round(n_images / wall, 1),
+                "clips_per_s": round(len(records) / wall, 2),
+                "file_mb": round((tmp / files[name]).stat().st_size / 1e6, 1),
+            }
         res["rerun_sink"]["of_which_merge_at_close_s"] = round(min(close_s), 3)
         res["rerun_sink"]["rrd_verify"] = verify_rrd(tmp / "s.rrd")[1]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     out = {
-        "source": source, "clips": len(records), "images": n_images,
+        "source": source,
+        "clips": len(records),
+        "images": n_images,
         "images_per_clip": round(n_images / len(records), 1),
         "image_size": list(records[0].frames.shape[1:3]),
         "what": "rerun_sink: every entity (images via send_columns, particles, trajectories, scalars, text, "
-                "properties) into per-clip recordings, merged into one .rrd at close; mcap_sink: Foxglove "
-                "protobuf images/annotations/logs + JSON channels, zstd chunks; bare_rr_log: one rr.log per "
-                "image (the same images, error maps precomputed), nothing else",
+        "properties) into per-clip recordings, merged into one .rrd at close; mcap_sink: Foxglove "
+        "protobuf images/annotations/logs + JSON channels, zstd chunks; bare_rr_log: one rr.log per "
+        "image (the same images, error maps precomputed), nothing else",
         **res,
         "ratio_rerun_sink_to_bare": round(res["rerun_sink"]["wall_s"] / res["bare_rr_log"]["wall_s"], 2),
         "ratio_mcap_sink_to_bare": round(res["mcap_sink"]["wall_s"] / res["bare_rr_log"]["wall_s"], 2),
         "statistic": f"min wall seconds over {args.repeats} repeats (records already in memory)",
-        "machine": {"cpus": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
-                    "python": platform.python_version(), "rerun_sdk": rr.__version__},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "load_avg_1m": round(os.getloadavg()[0], 2),
+            "python": platform.python_version(),
+            "rerun_sdk": rr.__version__,
+        },
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1) + "\n")

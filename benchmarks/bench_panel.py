@@ -139,8 +139,8 @@ def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, default=Path("data/simvrs-small"))
-    ap.add_argument("--checkpoint", type=Path, default=Path("runs/tiny/checkpoint"))
+    ap.add_argument("--data", type=Path, default=Path("data/simvrs-default"))
+    ap.add_argument("--checkpoint", type=Path, default=Path("checkpoints/simvrs-default"))
     ap.add_argument("--edits", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/panel.json"))

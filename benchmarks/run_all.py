@@ -25,7 +25,8 @@ SCRIPTS = (
     ["bench_metrics.py"],
     ["bench_inference.py", "--eval"],
     ["bench_logging.py"],
-    ["bench_panel.py"],
+    ["bench_panel.py", "--also-without-scene"],
+    ["bench_demo.py"],
 )
 
 
@@ -60,6 +61,8 @@ def summary() -> dict[str, Any]:
                 "dynamics_main_seconds",
                 "decoder_steps_per_s",
                 "decoder_seconds",
+                "proposals_steps_per_s",
+                "proposals_seconds",
             )
         },
         "dynamics_training_steps_per_s_batch64": _get(rollout, "by_text_dim", "384", "training_steps_per_s"),
@@ -69,7 +72,12 @@ def summary() -> dict[str, Any]:
         "logging": {
             k: logging.get(k) for k in ("bare_rr_log", "rerun_sink", "mcap_sink", "ratio") if k in logging
         },
-        "panel": {k: panel.get(k) for k in ("round_trip", "server_compute") if k in panel},
+        "panel": {
+            k: panel.get(k)
+            for k in ("round_trip", "server_compute", "without_3d_scene_updates")
+            if k in panel
+        },
+        "demo_seconds_to_panel": _load("demo.json").get("seconds_to_panel"),
         "metrics_500_frames_s": _get(_load("metrics.json"), "seconds"),
     }
 

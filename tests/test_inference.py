@@ -36,15 +36,17 @@ def _perturbed(clip: Clip) -> Clip:
     return other
 
 
+@pytest.mark.parametrize("particles", ["masks", "proposals"])
 def test_leakage_audit_future_inputs_do_not_change_predictions(
-    session: InferenceSession, simvrs_small: Path
+    session: InferenceSession, simvrs_small: Path, particles: str
 ) -> None:
     clip = open_dataset(simvrs_small).split("test")[0]
     texts = [clip.instruction, "move the gripper left"]
     session._contexts.clear()
-    a = session.encode(clip) and session.predict(texts)
+    a = session.encode(clip, particles) and session.predict(texts)
     session._contexts.clear()
-    session.encode(_perturbed(clip))
+    ctx = session.encode(_perturbed(clip), particles)
+    assert ctx.sourced is not None and ctx.sourced.source == particles
     b = session.predict(texts)
     for pa, pb in zip(a, b, strict=True):
         for name in (
@@ -77,7 +79,13 @@ def test_predict_shapes_and_batching(session: InferenceSession, simvrs_small: Pa
     np.testing.assert_allclose(single.geometry, p.geometry, atol=1e-5)
 
 
-def test_clip_without_masks_is_refused_clearly(session: InferenceSession, droid_dataset: Path) -> None:
+def test_clip_without_masks_uses_proposals(session: InferenceSession, droid_dataset: Path) -> None:
     clip = open_dataset(droid_dataset)[0]
     with pytest.raises(ValueError, match="no masks"):
-        session.encode(clip)
+        session.encode(clip, "masks")
+    ctx = session.encode(clip)  # auto: no masks → proposals, and it says so
+    assert ctx.sourced is not None and ctx.sourced.source == "proposals"
+    assert "proposals" in ctx.sourced.note
+    assert ctx.particles.geometry.shape == (1, 4, 3, 6)
+    (pred,) = session.predict(clip.instruction or "move the gripper left")
+    assert pred.delivered.shape == (5, 128, 128, 3) and np.isfinite(pred.geometry).all()

@@ -184,12 +184,44 @@ def test_compute_result_scores_and_caches(session: InferenceSession, catalog: Cl
 def test_clip_without_masks_has_frames_but_no_particles(session: InferenceSession, dataset: Dataset) -> None:
     clip = _without_masks(dataset.split("test")[0])
     catalog = ClipCatalog(Dataset(dataset.root, [clip, *dataset.split("test")], dataset.info))
-    st = PanelState(catalog)
-    assert st.clip_id == clip.clip_id and st.message == NO_PARTICLES
+    st = PanelState(catalog, particles="masks", has_proposal_encoder=True)
+    assert st.clip_id == clip.clip_id and st.message == NO_PARTICLES and st.source is None
     assert st.request() is None and st.message == NO_PARTICLES
+    st = PanelState(catalog)  # auto, but no proposal encoder to fall back on
+    assert st.source is None and st.message.startswith(NO_PARTICLES) and "proposal encoder" in st.message
     assert catalog.ground_truth(clip) is None
     strips = views.clip_strips(clip.frames, None)
     assert strips["ground_truth"].shape == strips["persistence"].shape == (128, 656, 3)
+
+
+def test_clip_without_masks_rolls_out_from_proposals(session: InferenceSession, dataset: Dataset) -> None:
+    assert session.model.proposals is not None, "the tiny pipeline trains a proposal encoder"
+    clip = _without_masks(dataset.split("test")[0])
+    catalog = ClipCatalog(Dataset(dataset.root, [clip, *dataset.split("test")], dataset.info))
+    st = PanelState(catalog, has_proposal_encoder=True)
+    assert st.source == "proposals" and "mask-free proposals" in st.message and "No masks" in st.message
+    req = st.request()
+    assert req is not None and req.particles == "proposals" and "No masks" in st.message
+    cache = PredictionCache()
+    res = compute_result(session, catalog, req, cache)
+    assert res.source == "proposals" and "No masks" in res.note and res.gt_geometry is None
+    assert set(res.predictions) == {"correct", "edited", "shuffled"}
+    assert not {"correct", "edited", "shuffled", "persistence"} & set(res.errors)  # no truth of its own
+    assert res.predictions["correct"].delivered.shape == (5, 128, 128, 3)
+    assert "No ground-truth particles" in views.metrics_markdown(req.texts, {}, None)
+    rec = to_record(res, clip)
+    assert rec.particle_source == "proposals" and res.note in rec.notes and not rec.has_masks
+    results = {}
+    for particles in ("masks", "proposals"):  # a clip with masks, both ways, through one cache
+        other = PanelState(catalog, particles=particles, has_proposal_encoder=True)
+        other.select(dataset.split("test")[0].clip_id)
+        oreq = other.request()
+        assert oreq is not None and oreq.particles == particles
+        results[particles] = compute_result(session, catalog, oreq, cache)
+    on_masks, on_proposals = results["masks"], results["proposals"]
+    assert on_masks.note == "" and on_proposals.source == "proposals" and "No masks" not in on_proposals.note
+    assert on_proposals.errors["correct"].shape == (5,)  # scored against the masks' particles
+    assert on_masks.predictions["correct"] is not on_proposals.predictions["correct"]
 
 
 def test_views_draw_particles_and_trajectories() -> None:

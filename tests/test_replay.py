@@ -55,6 +55,8 @@ def records() -> list[DiagnosticRecord]:
     recs = [synthetic_record(i) for i in range(3)] + [synthetic_record(3, masks=False)]
     recs[1] = synthetic_record(1, probes={"probe_1": "move the gripper left"})
     recs[2].notes.append("a note with unicode: α_t → m_t")
+    # The mask-free path: proposals, tracks and identity (with masks), and a DROID-like clip without.
+    recs += [synthetic_record(4, proposals=True), synthetic_record(5, masks=False, proposals=True)]
     return recs
 
 
@@ -72,14 +74,17 @@ def test_round_trip_is_bit_exact(archive: Path, records: list[DiagnosticRecord])
     back = list(read_records(archive, arc))
     assert not arc.truncated and arc.partial_clips == 0
     assert arc.metadata[n.SESSION_METADATA] == {"session_id": "rt", "config_hash": "abc"}
-    assert arc.metadata[n.SESSION_END_METADATA]["clips"] == "4"
+    assert arc.metadata[n.SESSION_END_METADATA]["clips"] == "6"
     assert len(back) == len(records)
     for a, b in zip(records, back, strict=True):
         assert_same(a, b)
+    assert back[4].has_proposals and isinstance(back[4].identity_switches, int)
+    assert back[5].has_proposals and back[5].identity_switches is None and not back[5].has_masks
 
 
-def test_replay_rebuilds_the_same_recording(archive: Path, records: list[DiagnosticRecord],
-                                             tmp_path: Path) -> None:
+def test_replay_rebuilds_the_same_recording(
+    archive: Path, records: list[DiagnosticRecord], tmp_path: Path
+) -> None:
     live = tmp_path / "live.rrd"
     with RerunSink(live, session_id="rt", provenance={"session_id": "rt"}) as sink:
         for r in records:
@@ -91,15 +96,23 @@ def test_replay_rebuilds_the_same_recording(archive: Path, records: list[Diagnos
     assert sorted(a) == sorted(b)  # same recording ids: the session id travels in the MCAP metadata
     for rid in a:
         assert sorted(a[rid]) == sorted(b[rid])
-        for path in (n.CONTEXT, n.prediction("correct", n.DELIVERED), n.prediction("correct", n.MASK)):
+        for path in (
+            n.CONTEXT,
+            n.prediction("correct", n.DELIVERED),
+            n.prediction("correct", n.MASK),
+            n.overlay(n.PROPOSALS_ALIGNED, n.BOXES),
+            n.track_confidence("gripper"),
+            n.IDENTITY_SWITCHES,
+        ):
             if path in a[rid]:
                 ba = [c.to_record_batch().column(-1) for c in a[rid][path]]
                 bb = [c.to_record_batch().column(-1) for c in b[rid][path]]
                 assert [x.to_pylist() for x in ba] == [x.to_pylist() for x in bb]
 
 
-def test_cut_off_archive_reads_up_to_the_cut(archive: Path, records: list[DiagnosticRecord],
-                                             tmp_path: Path) -> None:
+def test_cut_off_archive_reads_up_to_the_cut(
+    archive: Path, records: list[DiagnosticRecord], tmp_path: Path
+) -> None:
     data = archive.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
@@ -134,8 +147,12 @@ while True:
 
 
 def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> None:
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(tmp_path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     written: list[float] = []
     assert proc.stdout is not None
     deadline = time.monotonic() + 120
@@ -160,5 +177,7 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> No
     assert recover_rrd(tmp_path / "s.rrd") >= must_survive
     assert verify_rrd(tmp_path / "s.rrd")[0]
     assert len(read_rrd(tmp_path / "s.rrd")) >= must_survive
-    print(f"written {len(written)}, due {must_survive}, mcap {len(back)} (cut {arc.truncated}, "
-          f"partial {arc.partial_clips}), rrd {len(read_rrd(tmp_path / 's.rrd'))}")
+    print(
+        f"written {len(written)}, due {must_survive}, mcap {len(back)} (cut {arc.truncated}, "
+        f"partial {arc.partial_clips}), rrd {len(read_rrd(tmp_path / 's.rrd'))}"
+    )

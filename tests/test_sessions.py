@@ -35,14 +35,18 @@ def test_example_specs_parse() -> None:
     assert probe.labels == ["correct", "shuffled", "probe_1", "probe_2", "probe_3", "probe_4"]
 
 
-@pytest.mark.parametrize(("body", "message"), [
-    ('data = "d"\ncheckpoint = "c"\nsplit = "dev"\n', "split 'dev'"),
-    ('data = "d"\ncheckpoint = "c"\nclips = 0\n', "positive count"),
-    ('data = "d"\ncheckpoint = "c"\nclipz = 3\n', "unknown keys"),
-    ('checkpoint = "c"\n', "'data' must be a path"),
-    ('data = "d"\ncheckpoint = "c"\ninstructions = [""]\n', "non-empty strings"),
-    ('data = "d"\ncheckpoint = \n', "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ('data = "d"\ncheckpoint = "c"\nsplit = "dev"\n', "split 'dev'"),
+        ('data = "d"\ncheckpoint = "c"\nclips = 0\n', "positive count"),
+        ('data = "d"\ncheckpoint = "c"\nclipz = 3\n', "unknown keys"),
+        ('checkpoint = "c"\n', "'data' must be a path"),
+        ('data = "d"\ncheckpoint = "c"\ninstructions = [""]\n', "non-empty strings"),
+        ('data = "d"\ncheckpoint = \n', "not valid TOML"),
+        ('data = "d"\ncheckpoint = "c"\nparticles = "rgb"\n', "particles must be one of"),
+    ],
+)
 def test_bad_specs_fail_with_one_line(tmp_path: Path, body: str, message: str) -> None:
     with pytest.raises(SessionError, match=message) as err:
         load_spec(write_spec(tmp_path, body))
@@ -50,10 +54,17 @@ def test_bad_specs_fail_with_one_line(tmp_path: Path, body: str, message: str) -
 
 
 def test_config_hash_follows_the_spec() -> None:
-    def spec(clips: int) -> SessionSpec:
-        return SessionSpec(name="a", data=Path("d"), checkpoint=Path("c"), clips=clips)
+    def spec(clips: int, particles: str = "auto") -> SessionSpec:
+        return SessionSpec(name="a", data=Path("d"), checkpoint=Path("c"), clips=clips, particles=particles)
 
     assert spec(3).config_hash() == spec(3).config_hash() != spec(4).config_hash()
+    assert spec(3).config_hash() != spec(3, "proposals").config_hash()
+
+
+def test_particles_key_defaults_to_auto(tmp_path: Path) -> None:
+    assert load_spec(write_spec(tmp_path, 'data = "d"\ncheckpoint = "c"\n')).particles == "auto"
+    spec = load_spec(write_spec(tmp_path, 'data = "d"\ncheckpoint = "c"\nparticles = "proposals"\n'))
+    assert spec.particles == "proposals" and spec.config()["particles"] == "proposals"
 
 
 def test_manifest_writes_are_atomic(tmp_path: Path) -> None:
@@ -71,8 +82,14 @@ def test_run_session_writes_the_folder(tmp_path: Path) -> None:
     result = run_session(spec, records=iter(recs), progress=False)
     out = tmp_path / "demo"
     assert result.out == out
-    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "metrics.json", "report.md",
-                                                       "session.mcap", "session.rbl", "session.rrd"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "manifest.json",
+        "metrics.json",
+        "report.md",
+        "session.mcap",
+        "session.rbl",
+        "session.rrd",
+    ]
     m = json.loads((out / "manifest.json").read_text())
     assert m["status"] == "complete" and m["clips_logged"] == 3 and m["config_hash"] == spec.config_hash()
     assert m["libraries"]["rerun-sdk"].startswith("0.41") and m["start_time"] and m["end_time"]
@@ -90,12 +107,15 @@ def test_run_session_writes_the_folder(tmp_path: Path) -> None:
     assert "records were supplied" in report and m["evaluation"].startswith("logged records")
 
 
-def test_evaluation_protocol_writes_the_report_when_available(tmp_path: Path,
-                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+def test_evaluation_protocol_writes_the_report_when_available(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     calls = []
 
-    def fake_run_evaluation(data: Path, checkpoint: Path, out: Path, *, split: str, progress: bool) -> dict:
-        calls.append((data, checkpoint, out, split))
+    def fake_run_evaluation(
+        data: Path, checkpoint: Path, out: Path, *, split: str, particles: str, progress: bool
+    ) -> dict:
+        calls.append((data, checkpoint, out, split, particles))
         (out / "metrics.json").write_text("{}")
         (out / "report.md").write_text("# AcrossVAM evaluation\n")
         return {}
@@ -105,7 +125,7 @@ def test_evaluation_protocol_writes_the_report_when_available(tmp_path: Path,
     clips = [ClipSummary.of(synthetic_record(0))]
     manifest = {"session_id": "e-1", "config_hash": "0" * 64, "spec": spec.config(), "start_time": "now"}
     how = evaluate(tmp_path, clips, spec, info={}, manifest=manifest, model_run=True, progress=False)
-    assert calls == [(Path("d"), Path("c"), tmp_path, "test")] and how.startswith(PROTOCOL)
+    assert calls == [(Path("d"), Path("c"), tmp_path, "test", "auto")] and how.startswith(PROTOCOL)
     report = (tmp_path / "report.md").read_text()
     assert report.startswith("# AcrossVAM evaluation") and "## Logged clips (session e-1)" in report
     assert json.loads((tmp_path / "clips.json").read_text())["per_clip"][0]["clip_id"] == "synth-0-0000"
@@ -115,10 +135,13 @@ def test_evaluation_protocol_writes_the_report_when_available(tmp_path: Path,
 
 
 @pytest.mark.slow
-def test_cli_session_log_and_replay_on_real_data(simvrs_small: Path, tiny_checkpoint: Path,
-                                                 tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    body = (f'data = "{simvrs_small}"\ncheckpoint = "{tiny_checkpoint}"\nclips = 2\nlpips = false\n'
-            'instructions = ["move the gripper left"]\nevaluate = false\n')
+def test_cli_session_log_and_replay_on_real_data(
+    simvrs_small: Path, tiny_checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    body = (
+        f'data = "{simvrs_small}"\ncheckpoint = "{tiny_checkpoint}"\nclips = 2\nlpips = false\n'
+        'instructions = ["move the gripper left"]\nevaluate = false\n'
+    )
     spec = write_spec(tmp_path, body, "real.toml")
     assert main(["session", "run", str(spec)]) == 0
     out = tmp_path / "real"
@@ -126,8 +149,25 @@ def test_cli_session_log_and_replay_on_real_data(simvrs_small: Path, tiny_checkp
     assert m["status"] == "complete" and m["clips_logged"] == 2 and len(m["checkpoint_hash"]) == 64
     assert m["mcap_topics"][n.prediction("probe_1", n.DELIVERED)] == 10
     rrd, mcap = tmp_path / "log.rrd", tmp_path / "log.mcap"
-    assert main(["log", "--data", str(simvrs_small), "--checkpoint", str(tiny_checkpoint), "--clips", "1",
-                 "--no-lpips", "--rrd", str(rrd), "--mcap", str(mcap)]) == 0
+    assert (
+        main(
+            [
+                "log",
+                "--data",
+                str(simvrs_small),
+                "--checkpoint",
+                str(tiny_checkpoint),
+                "--clips",
+                "1",
+                "--no-lpips",
+                "--rrd",
+                str(rrd),
+                "--mcap",
+                str(mcap),
+            ]
+        )
+        == 0
+    )
     assert verify_rrd(rrd)[0]
     back = tmp_path / "back.rrd"
     assert main(["replay", str(mcap), "--rrd", str(back)]) == 0

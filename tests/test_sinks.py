@@ -18,8 +18,19 @@ from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir, read_rrd, rerun_cli, verify_rrd
 from acrossvam_viz.sinks.synthetic import synthetic_record
 
-PER_ROLLOUT = (n.DELIVERED, n.RAW, n.FIXED_ALPHA, n.PROPOSAL, n.ALPHA, n.MASK, n.ERROR, n.BOXES, n.POINTS,
-               n.TRAJECTORIES)
+OVERLAY_LEAVES = (n.BOXES, n.POINTS, n.TRAJECTORIES)
+PER_ROLLOUT = (
+    n.DELIVERED,
+    n.RAW,
+    n.FIXED_ALPHA,
+    n.PROPOSAL,
+    n.ALPHA,
+    n.MASK,
+    n.ERROR,
+    n.BOXES,
+    n.POINTS,
+    n.TRAJECTORIES,
+)
 
 
 def mcap_counts(path: Path) -> dict[str, int]:
@@ -40,8 +51,11 @@ def buffer_frames(chunks: list, shape: tuple[int, ...], dtype: str = "u1") -> tu
 
 @pytest.fixture(scope="module")
 def records() -> list:
-    return [synthetic_record(0), synthetic_record(1, probes={"probe_1": "lift the arm"}),
-            synthetic_record(2, masks=False)]
+    return [
+        synthetic_record(0),
+        synthetic_record(1, probes={"probe_1": "lift the arm"}),
+        synthetic_record(2, masks=False),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -70,8 +84,9 @@ def test_rerun_entity_paths(rrd: Path, records: list) -> None:
         for label in rec.rollouts:
             assert {n.prediction(label, leaf) for leaf in PER_ROLLOUT} <= paths
             assert {n.metric(m, label) for m in ("psnr", "ssim", "motion_psnr", "trajectory_error")} <= paths
-        assert (particles <= paths) == rec.has_particles
+        assert (particles <= paths) == rec.has_masks
         assert not any(p.startswith(n.PREDICTION) for p in paths) or rec.has_particles
+        assert not any(p.startswith((n.PROPOSALS_RAW, n.PROPOSALS_ALIGNED, n.TRACKS)) for p in paths)
     assert n.prediction("probe_1", n.DELIVERED) in content["t-00001"]
 
 
@@ -105,7 +120,7 @@ def test_mcap_counts_doctor_and_rerun_check(records: list, tmp_path: Path) -> No
         sink.write_event(SinkEvent("instruction_edit", "typed a new text", clip_id="synth-0-0000"))
     counts = mcap_counts(path)
     assert counts == sink.counts
-    clips, masked = len(records), sum(r.has_particles for r in records)
+    clips, masked = len(records), sum(r.has_masks for r in records)
     assert counts[n.CLIP] == counts[n.INSTRUCTIONS] == clips
     assert counts[n.CONTEXT] == 4 * clips and counts[n.GT_IMAGE] == counts[n.PERSISTENCE_IMAGE] == 5 * clips
     assert counts[n.METRICS] == 5 * clips
@@ -115,13 +130,18 @@ def test_mcap_counts_doctor_and_rerun_check(records: list, tmp_path: Path) -> No
     assert counts[n.prediction("probe_1", n.MASK)] == 5 and counts[n.prediction("probe_1", n.PARTICLES)] == 9
     assert counts[n.LOG] == 2  # the mask-free clip: "no particles" and its note
     assert counts[n.EVENTS] == 1
-    doctor = subprocess.run([str(Path(sys.executable).parent / "pymcap-cli"), "doctor", str(path), "--format",
-                             "jsonl"], capture_output=True, text=True, check=False)
+    doctor = subprocess.run(
+        [str(Path(sys.executable).parent / "pymcap-cli"), "doctor", str(path), "--format", "jsonl"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     summary = json.loads(doctor.stdout.strip().splitlines()[-1])
     assert doctor.returncode == 0 and summary["type"] == "summary", doctor.stdout[-2000:]
     assert summary["errors"] == summary["warnings"] == 0 and summary["complete"], summary
-    check = subprocess.run([str(rerun_cli()), "mcap", "check", str(path)], capture_output=True, text=True,
-                           check=False)
+    check = subprocess.run(
+        [str(rerun_cli()), "mcap", "check", str(path)], capture_output=True, text=True, check=False
+    )
     assert check.returncode == 0, check.stdout[-2000:] + check.stderr[-2000:]
 
 
@@ -139,11 +159,14 @@ def test_sinks_share_the_protocol_and_close_once(records: list, tmp_path: Path) 
     assert n.EVENTS in content["p-events"]
 
 
-def test_real_mask_free_droid_clip(droid_dataset: Path, tmp_path: Path) -> None:
+def test_real_mask_free_droid_clip_with_masks_only(droid_dataset: Path, tmp_path: Path) -> None:
     from acrossvam_core.data.dataset import open_dataset
 
     clip = open_dataset(droid_dataset)[0]
-    rec = build_record(None, clip, shuffled_instruction=None)  # type: ignore[arg-type]  # no masks: no model use
+    # --particles masks on a clip without masks: frames, persistence and the instruction only (no model use)
+    rec = build_record(None, clip, shuffled_instruction=None, particles="masks")  # type: ignore[arg-type]
+    assert rec.particle_source is None and not rec.has_particles and not rec.has_proposals
+    assert any("--particles masks" in note for note in rec.notes)
     with RerunSink(tmp_path / "d.rrd", session_id="d") as r, McapSink(tmp_path / "d.mcap") as m:
         r.write(rec)
         m.write(rec)
@@ -168,3 +191,46 @@ def test_serve_binds_loopback_only(records: list) -> None:
             rows = [line.split() for line in tcp.read_text().splitlines()[1:]]
             listening = [r[1] for r in rows if r[3] == "0A"]  # state 0A = LISTEN
             assert f"0100007F:{port:04X}" in listening and f"00000000:{port:04X}" not in listening
+
+
+def test_proposal_diagnostics_entities_and_topics(tmp_path: Path) -> None:
+    """The mask-free path's record (synthetic proposals, tracked by the real tracker): raw and aligned
+    proposals, named tracks, confidence per part and, with masks, identity switches in both sinks."""
+    with_masks, droid_like = (
+        synthetic_record(0, proposals=True),
+        synthetic_record(1, masks=False, proposals=True),
+    )
+    assert isinstance(with_masks.identity_switches, int) and droid_like.identity_switches is None
+    assert np.isnan(droid_like.rollouts["correct"].metrics["trajectory_error"]).all()
+    with RerunSink(tmp_path / "p.rrd", session_id="p") as r, McapSink(tmp_path / "p.mcap") as m:
+        for rec in (with_masks, droid_like):
+            r.write(rec)
+            m.write(rec)
+    content = read_rrd(tmp_path / "p.rrd")
+    for rid, rec in zip(("p-00000", "p-00001"), (with_masks, droid_like), strict=True):
+        paths = set(content[rid])
+        assert {n.overlay(n.PROPOSALS_RAW, leaf) for leaf in (n.BOXES, n.POINTS)} <= paths
+        assert {n.overlay(n.PROPOSALS_ALIGNED, leaf) for leaf in OVERLAY_LEAVES} <= paths
+        assert {n.overlay(n.TRACKS, leaf) for leaf in OVERLAY_LEAVES} <= paths
+        assert {n.track_confidence(part) for part in ("robot", "arm", "gripper")} <= paths
+        assert (n.IDENTITY_SWITCHES in paths) == rec.has_masks
+        assert n.prediction("correct", n.DELIVERED) in paths
+    chunk = next(c for c in content["p-00000"][n.overlay(n.PROPOSALS_RAW, n.BOXES)] if not c.is_static)
+    colors = chunk.to_record_batch().column("Boxes2D:colors").to_pylist()
+    assert len(colors) == 9 and len(colors[0]) == with_masks.proposal_geometry.shape[1]
+    doc = (
+        content["p-00001"][n.INSTRUCTIONS][0].to_record_batch().column("TextDocument:text").to_pylist()[0][0]
+    )
+    assert "mask-free proposals" in doc and "No particles" not in doc
+    counts = mcap_counts(tmp_path / "p.mcap")
+    for topic in (
+        n.overlay(n.PROPOSALS_RAW, n.PARTICLES),
+        n.overlay(n.PROPOSALS_RAW, n.GEOMETRY),
+        n.overlay(n.PROPOSALS_ALIGNED, n.PARTICLES),
+        n.overlay(n.TRACKS, n.PARTICLES),
+        n.overlay(n.TRACKS, n.GEOMETRY),
+        n.ALIGNMENT,
+    ):
+        assert counts[topic] == 2 * 9, topic
+    assert counts[n.IDENTITY] == 1  # only the clip with masks has identity scores
+    assert counts[n.overlay(n.GROUND_TRUTH, n.GEOMETRY)] == 9

@@ -17,12 +17,12 @@ from acrossvam_core.train.pipeline import parse_stages
 
 def test_tiny_pipeline_runs_every_stage_and_lowers_losses(tiny_run: Path) -> None:
     report = json.loads((tiny_run / "train_report.json").read_text())
-    assert report["stages_done"] == ["codec", "cache", "dynamics", "decoder", "mask"]
+    assert report["stages_done"] == ["codec", "cache", "dynamics", "decoder", "mask", "proposals"]
     hist = report["history"]
     for stage, key in (("codec", "loss"), ("dynamics_main", "loss")):
         first, last = hist[stage][0][key], hist[stage][-1][key]
         assert last < first, f"{stage} loss did not fall: {first} -> {last}"
-    assert set(report["history"]) >= {"mask_seed0", "mask_seed1", "mask_seed2"}
+    assert set(report["history"]) >= {"mask_seed0", "mask_seed1", "mask_seed2", "proposals"}
     m = report["metrics"]
     assert m["dynamics_main_val_traj_error"] > 0 and np.isfinite(m["codec_val_psnr"])
 
@@ -37,6 +37,9 @@ def test_checkpoint_round_trip_is_exact(tiny_checkpoint: Path, tmp_path: Path) -
         assert torch.equal(sa[k], sb[k]), k
     assert set(a.model.variants) == {"seed1", "seed2", "pseudo_text", "random_label"}
     assert set(a.model.masks) == {"seed0", "seed1", "seed2"}
+    assert a.model.proposals is not None and b.model.proposals is not None
+    assert torch.equal(a.model.proposals.prototypes, b.model.proposals.prototypes)
+    assert a.model.proposals.prototypes.abs().sum() > 0  # set from the training cache
     assert a.hash == b.hash
 
 
@@ -55,8 +58,26 @@ def test_particle_cache_is_keyed_by_codec(tiny_checkpoint: Path, simvrs_small: P
     assert model.codec_hash() != h, "a changed codec must not reuse the old cache"
 
 
+def test_decoder_stage_rebuilds_from_the_preset(tiny_run: Path, simvrs_small: Path, tmp_path: Path) -> None:
+    """Rerunning stage iv on a checkpoint retrains a fresh decoder of the preset's config."""
+    import shutil
+
+    from acrossvam_core.model.config import get_preset
+    from acrossvam_core.train.pipeline import run_training
+
+    shutil.copytree(tiny_run / "checkpoint", tmp_path / "checkpoint")
+    before = load_checkpoint(tmp_path / "checkpoint").model
+    run_training(simvrs_small, tmp_path, preset="tiny", stages=["decoder"], progress=False)
+    after = load_checkpoint(tmp_path / "checkpoint").model
+    assert after.config.decoder == get_preset("tiny").decoder
+    for k, v in before.dynamics.state_dict().items():
+        assert torch.equal(v, after.dynamics.state_dict()[k]), k
+    old = before.decoder.state_dict()
+    assert any(not torch.equal(v, old[k]) for k, v in after.decoder.state_dict().items())
+
+
 def test_stage_names() -> None:
-    assert parse_stages("all") == ["codec", "cache", "dynamics", "decoder", "mask"]
+    assert parse_stages("all") == ["codec", "cache", "dynamics", "decoder", "mask", "proposals"]
     assert parse_stages("dynamics,codec") == ["codec", "dynamics"]
     with pytest.raises(ValueError, match="unknown stage"):
         parse_stages("codec,warp")

@@ -30,8 +30,9 @@ from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
 from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
+from acrossvam_core.eval.proposal_path import evaluate_proposal_path
 from acrossvam_core.eval.trajectory import evaluate_trajectories, window_set
-from acrossvam_core.inference import decode_future, encode_context
+from acrossvam_core.inference import DecodeStack, decode_future, encode_context
 from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
 from acrossvam_core.train.cache import build_particle_cache
@@ -91,6 +92,7 @@ def evaluate_video(
 ) -> dict[str, Any]:
     """Every video row over ``clips``; also returns the arrays for predictions.npz."""
     lp = load_lpips("alex")
+    stack = DecodeStack.from_model(model)
     rows: dict[str, FrameScores] = {r: FrameScores() for r in ROWS if r != "learned_mask"}
     seeds = {s: FrameScores() for s in mask_seeds}
     arrays: dict[str, list[np.ndarray]] = {"gt": [], "delivered": [], "raw": [], "persistence": []}
@@ -100,6 +102,7 @@ def evaluate_video(
         region = motion_region(clip.masks[:, 0])  # type: ignore[index]
         ctx = encode_context(
             model,
+            stack,
             clip_id=clip.clip_id,
             frames=clip.frames[:C],
             geometry=torch.from_numpy(geometry_pred[i, :C])[None].float(),  # context rows: context masks only
@@ -107,7 +110,7 @@ def evaluate_video(
             background=torch.from_numpy(cache.background[rows_idx[i], :C])[None].float(),
         )
         out = decode_future(
-            model, ctx, torch.from_numpy(geometry_pred[i, C:])[None].float(), mask_seeds=mask_seeds
+            model, stack, ctx, torch.from_numpy(geometry_pred[i, C:])[None].float(), mask_seeds=mask_seeds
         )
         pers = np.repeat(clip.frames[C - 1 : C], len(gt), axis=0)
         raw = _u8(out["raw"])
@@ -117,7 +120,7 @@ def evaluate_video(
         for s in mask_seeds:
             seeds[s].add(_u8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
         oracle = decode_future(
-            model, ctx, torch.from_numpy(geometry_gt[i, C:])[None].float(), mask_seeds=mask_seeds[:1]
+            model, stack, ctx, torch.from_numpy(geometry_gt[i, C:])[None].float(), mask_seeds=mask_seeds[:1]
         )
         rows["particle_oracle"].add(_u8(oracle["delivered"]), gt, region, lp)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
@@ -157,12 +160,15 @@ def run_evaluation(
     split: str = "test",
     seeds: tuple[int, ...] = (0, 1, 2),
     protocol: str = "standard",
+    particles: str = "auto",
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on one split; writes metrics.json, report.md, plots and predictions.npz.
 
     The video rows use the clips of ``protocol`` (the paper's setting: ``standard``); trajectory
-    metrics and language controls are reported for every protocol.
+    metrics and language controls are reported for every protocol. The main table uses mask
+    particles; ``particles`` ``auto`` (with a proposal encoder in the checkpoint) or ``proposals``
+    adds the mask-free path with the masks withheld (``proposal_path``), ``masks`` leaves it out.
     """
     from acrossvam_core.eval.report import write_report
 
@@ -208,6 +214,14 @@ def run_evaluation(
         "particles_fields": list(PARTICLE_FIELDS),
     }
     metrics["leave_one_robot_out"] = _leave_one_robot_out(model, ws)
+    if particles == "proposals" and model.proposals is None:
+        raise ValueError(
+            f"checkpoint {checkpoint} has no proposal encoder (acrossvam train --stages proposals)"
+        )
+    if particles == "proposals" or (particles == "auto" and model.proposals is not None):
+        metrics["proposal_path"] = evaluate_proposal_path(
+            model, [ds[i] for i in ws.clip_ids], ws, progress=progress
+        )
     np.savez_compressed(
         out / "predictions.npz",
         clip_ids=np.array([c.clip_id for c in clips]),

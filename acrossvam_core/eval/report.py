@@ -119,6 +119,40 @@ def robot_table(m: dict[str, Any]) -> list[str]:
     return lines
 
 
+def proposal_table(m: dict[str, Any]) -> list[str]:
+    pp = m.get("proposal_path")
+    if not pp:
+        return []
+    ident = pp["identity"]
+    lines = [
+        "### Mask-free particles (proposal encoder + Hungarian tracking, masks withheld)",
+        "",
+        "| Protocol | windows | reduction, masks | reduction, proposals | context position error |",
+        "|---|---|---|---|---|",
+    ]
+    for proto, t in pp["trajectory"].items():
+        lines.append(
+            f"| {proto} | {t['windows']} | {m['trajectory'][proto]['reduction_pct']:+.1f}% | "
+            f"{t['reduction_pct']:+.1f}% | {t['context_error']:.4f} |"
+        )
+    lines += [
+        "",
+        f"Identity over {ident['clips']} clips of {ident['frames_per_clip']} frames: "
+        f"**{ident['switches_per_clip']:.3f} identity switches per clip** (target < 0.1; "
+        f"{ident['clips_with_switches']} clips with any), label accuracy {ident['label_accuracy']:.3f}, "
+        f"mean IoU with the true part masks {ident['mean_iou']:.3f}.",
+        "",
+        "| Robot | windows | reduction, proposals | switches per clip | label accuracy | mean IoU |",
+        "|---|---|---|---|---|---|",
+    ]
+    for robot, r in pp["per_robot"].items():
+        lines.append(
+            f"| {robot} | {r['windows']} | {r['reduction_pct']:+.1f}% | {r['switches_per_clip']:.3f} | "
+            f"{r['label_accuracy']:.3f} | {r['mean_iou']:.3f} |"
+        )
+    return lines
+
+
 def plots(m: dict[str, Any], out: Path) -> list[str]:
     names = []
     fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -175,7 +209,7 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
             "this is a re-run of the same frozen model, not a new selection.",
             "",
         ]
-    for table in (video_table, trajectory_table, language_table, robot_table):
+    for table in (video_table, trajectory_table, language_table, robot_table, proposal_table):
         lines += [*table(m), ""]
     lines += ["", "Definitions: docs/metrics.md. Oracles are upper bounds, not deployable methods.", ""]
     lines += [f"![{p}]({p})" for p in pics]

@@ -138,6 +138,13 @@ class ParticleCodec(nn.Module):
         """(N, C_b, g, g) → RGB (N, 3, H, W) in [0, 1]."""
         return torch.sigmoid(self.bg_dec(background))
 
+    def decode_glimpses(self, appearance: Tensor) -> Tensor:
+        """appearance (N, K, A) → per-particle RGBA logits (N, K, 4, g, g), before placement."""
+        n, k = appearance.shape[:2]
+        z = self.glimpse_fc(appearance + self.slot_embed).reshape(n * k, self.cfg.hidden, self._g0, self._g0)
+        rgba = self.glimpse_dec(z)
+        return rgba.reshape(n, k, *rgba.shape[1:])
+
     def render(
         self,
         geometry: Tensor,
@@ -145,18 +152,19 @@ class ParticleCodec(nn.Module):
         background: Tensor,
         *,
         background_rgb: Tensor | None = None,
+        glimpses: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Composite particles over the background.
 
         geometry (N, K, 6), appearance (N, K, A), background (N, C_b, g, g) →
         rgb ``r`` (N, 3, H, W), alpha ``α`` (N, 1, H, W), per-part alpha (N, K, H, W).
-        ``background_rgb`` (N, 3, H, W) is ``decode_background(background)`` when the caller has it
-        already (a clip's context background is the same for every future step).
+        ``background_rgb`` (N, 3, H, W) and ``glimpses`` (N, K, 4, g, g) are
+        ``decode_background(background)`` and ``decode_glimpses(appearance)`` when the caller has them
+        already (a clip's context appearance and background are the same for every future step).
         """
         n, k = geometry.shape[:2]
         s = self.cfg.image_size
-        z = self.glimpse_fc(appearance + self.slot_embed).reshape(n * k, self.cfg.hidden, self._g0, self._g0)
-        rgba = self.glimpse_dec(z)
+        rgba = (self.decode_glimpses(appearance) if glimpses is None else glimpses).flatten(0, 1)
         theta = box_theta(geometry.reshape(n * k, 6), self.cfg.glimpse_margin, self.cfg.min_box, crop=False)
         grid = F.affine_grid(theta.to(rgba.dtype), [n * k, 4, s, s], align_corners=False)
         placed = F.grid_sample(rgba, grid, align_corners=False, padding_mode="zeros")

@@ -14,6 +14,7 @@ from typing import Any
 from acrossvam_core.model.codec import CodecConfig
 from acrossvam_core.model.decoder import DecoderConfig
 from acrossvam_core.model.particles import GEOM_DIM, K
+from acrossvam_core.model.proposals import ProposalConfig
 
 # Output width of each frozen text tower (see ``acrossvam_core.model.text``); ``None`` = configurable.
 TEXT_TOWER_DIMS: dict[str, int | None] = {
@@ -113,6 +114,7 @@ class ModelConfig:
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     codec: CodecConfig = field(default_factory=CodecConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    proposals: ProposalConfig = field(default_factory=ProposalConfig)
     name: str = "custom"
 
     def __post_init__(self) -> None:
@@ -136,8 +138,13 @@ class ModelConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise :class:`ConfigError`."""
         if not isinstance(data, dict):
             raise ConfigError(f"model config must be a JSON object, got {type(data).__name__}")
-        sections = {"dynamics": DynamicsConfig, "alignment": AlignmentConfig, "codec": CodecConfig,
-                    "decoder": DecoderConfig}
+        sections = {
+            "dynamics": DynamicsConfig,
+            "alignment": AlignmentConfig,
+            "codec": CodecConfig,
+            "decoder": DecoderConfig,
+            "proposals": ProposalConfig,
+        }
         kwargs: dict[str, Any] = {}
         for key, value in data.items():
             if key in sections:
@@ -175,6 +182,7 @@ PRESETS: dict[str, ModelConfig] = {
         dynamics=DynamicsConfig(width=32, layers=1, heads=2, mlp_ratio=2.0),
         codec=CodecConfig(appearance_dim=8, hidden=16, glimpse_size=16),
         decoder=DecoderConfig(prior_width=16, prior_blocks=1, refiner_widths=(8, 16, 16), mask_width=8),
+        proposals=ProposalConfig(slots=4, widths=(8, 16, 16, 16), width=16, layers=1, heads=2),
         name="tiny",
     ),
 }

@@ -25,7 +25,8 @@ class DecoderConfig:
     code_size: int = 32
     prior_width: int = 64
     prior_blocks: int = 4
-    refiner_widths: tuple[int, int, int] = (32, 64, 128)
+    # 16 channels at full resolution: (32, 64, 128) decoded 5 frames in 36 ms here, this in 21 ms.
+    refiner_widths: tuple[int, int, int] = (16, 64, 128)
     mask_width: int = 24
     future: int = 5
     image_size: int = 128

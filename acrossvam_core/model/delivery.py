@@ -26,9 +26,18 @@ def deliver(mask: Tensor, generation: Tensor, persistence: Tensor) -> Tensor:
 def fixed_alpha_mask(alpha_t: Tensor, alpha_c: Tensor, dilation: int = FIXED_ALPHA_DILATION) -> Tensor:
     """(B, 1, H, W) alphas → (B, 1, H, W) mask = dilate(max(α_t, α_C))."""
     m = torch.maximum(alpha_t, alpha_c)
-    if dilation > 0:
-        m = F.max_pool2d(m, 2 * dilation + 1, stride=1, padding=dilation)
-    return m
+    return _max_filter(m, dilation) if dilation > 0 else m
+
+
+def _max_filter(x: Tensor, r: int) -> Tensor:
+    """(B, 1, H, W) → the max over each (2r + 1)² square; shifted maxima, one axis at a time: exactly
+    ``max_pool2d(x, 2r + 1, stride=1, padding=r)`` (zero padding is neutral for alphas ≥ 0), and
+    ~10x faster on the CPU."""
+    h, w = x.shape[-2:]
+    p = F.pad(x, (r, r, 0, 0))
+    x = torch.stack([p[..., i : i + w] for i in range(2 * r + 1)]).amax(0)
+    p = F.pad(x, (0, 0, r, r))
+    return torch.stack([p[..., i : i + h, :] for i in range(2 * r + 1)]).amax(0)
 
 
 def mask_features(g_t: Tensor, x_c: Tensor, r_t: Tensor, r_c: Tensor, a_t: Tensor, a_c: Tensor) -> Tensor:

@@ -26,10 +26,13 @@ NO_DEPTH_BASE = 2.0
 NO_DEPTH_SLOPE = 1.0
 
 
-def mask_geometry(masks: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray:
+def mask_geometry(
+    masks: np.ndarray, depth: np.ndarray | None = None, *, part_depth: np.ndarray | None = None
+) -> np.ndarray:
     """masks bool (T, K, H, W), depth float (T, H, W) or None → geometry float32 (T, K, 6).
 
-    Columns: ``[px, py, sx, sy, d, q]``.
+    Columns: ``[px, py, sx, sy, d, q]``. ``part_depth`` (T, K) gives ``d`` per part directly (the
+    proposal encoder predicts it); it takes precedence over ``depth``.
     """
     h, w = masks.shape[2:]
     m = masks.astype(np.float64)
@@ -44,7 +47,9 @@ def mask_geometry(masks: np.ndarray, depth: np.ndarray | None = None) -> np.ndar
     sx = np.clip(np.sqrt(12 * vx), MIN_SCALE, 1.0)
     sy = np.clip(np.sqrt(12 * vy), MIN_SCALE, 1.0)
     q = 1.0 - np.exp(-area / PRESENCE_AREA)
-    if depth is not None:
+    if part_depth is not None:
+        d = np.where(area > 0, np.asarray(part_depth, dtype=np.float64), np.nan)
+    elif depth is not None:
         d = _median_depth(masks, depth.astype(np.float32))
     else:
         d = NO_DEPTH_BASE - NO_DEPTH_SLOPE * cy

@@ -85,18 +85,27 @@ def model_summary(config: ModelConfig) -> dict[str, Any]:
     ``future_prediction_trainable`` is the paper's "trainable future-prediction stack" (dynamics,
     appearance encoder, residual prior, refiner and one blend mask).
     """
+    from acrossvam_core.model.proposals import ProposalEncoder
     from acrossvam_core.model.world_model import build_model
 
     model = build_model(config)
     model.codec.requires_grad_(False)
     d = model.decoder
-    modules: dict[str, nn.Module] = {"codec": model.codec, "dynamics": model.dynamics,
-                                     "decoder.app_encoder": d.app_encoder, "decoder.prior": d.prior,
-                                     "decoder.refiner": d.refiner, "mask": model.mask()}
+    modules: dict[str, nn.Module] = {
+        "codec": model.codec,
+        "dynamics": model.dynamics,
+        "decoder.app_encoder": d.app_encoder,
+        "decoder.prior": d.prior,
+        "decoder.refiner": d.refiner,
+        "mask": model.mask(),
+    }
     summary = parameter_summary(
         modules, {f"text_tower:{config.text_tower}": text_tower_parameter_count(config.text_tower)}
     )
     summary["future_prediction_trainable"] = summary["total_trainable"]
+    # The mask-free proposal encoder is not part of the paper's stack: counted on its own.
+    proposals = ProposalEncoder(config.proposals, config.codec.appearance_dim)
+    summary["proposal_encoder_trainable"] = sum(p.numel() for p in proposals.parameters())
     summary["preset"] = config.name
     summary["text_tower"] = config.text_tower
     summary["text_dim"] = config.dynamics.text_dim

@@ -19,6 +19,7 @@ from acrossvam_core.model.config import ModelConfig, get_preset
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask
 from acrossvam_core.model.dynamics import ParticleDynamics
+from acrossvam_core.model.proposals import ProposalEncoder
 
 
 class AcrossVAM(nn.Module):
@@ -27,6 +28,7 @@ class AcrossVAM(nn.Module):
     ``variants`` holds extra dynamics trained for the evaluation protocol under the same config:
     other seeds (``seed1``, ``seed2``) and the language controls (``pseudo_text``, ``random_label``).
     ``masks`` holds the learned blend masks by seed (``seed0`` is the one delivered by default).
+    ``proposals`` is the mask-free proposal encoder for clips without masks (None until trained).
     """
 
     def __init__(
@@ -38,6 +40,7 @@ class AcrossVAM(nn.Module):
         decoder: MotionAppearanceDecoder,
         masks: dict[str, BlendMask] | None = None,
         variants: dict[str, ParticleDynamics] | None = None,
+        proposals: ProposalEncoder | None = None,
     ) -> None:
         super().__init__()
         self.config = config
@@ -46,12 +49,15 @@ class AcrossVAM(nn.Module):
         self.decoder = decoder
         self.masks = nn.ModuleDict(masks or {"seed0": BlendMask(config.decoder.mask_width)})
         self.variants = nn.ModuleDict(variants or {})
+        self.proposals: ProposalEncoder | None = proposals
 
     def stage_modules(self) -> dict[str, nn.Module]:
         """The named stages as stored in a checkpoint."""
         out: dict[str, nn.Module] = {"codec": self.codec, "dynamics": self.dynamics, "decoder": self.decoder}
         out.update({f"mask@{k}": v for k, v in self.masks.items()})
         out.update({f"dynamics@{k}": v for k, v in self.variants.items()})
+        if self.proposals is not None:
+            out["proposals"] = self.proposals
         return out
 
     def mask(self, seed: str = "seed0") -> BlendMask:
@@ -107,6 +113,8 @@ def load_checkpoint(folder: str | Path) -> LoadedCheckpoint:
             model.variants[key.split("@", 1)[1]] = ParticleDynamics(config.dynamics)
         elif key.startswith("mask@"):
             model.masks[key.split("@", 1)[1]] = BlendMask(config.decoder.mask_width)
+        elif key == "proposals":
+            model.proposals = ProposalEncoder(config.proposals, config.codec.appearance_dim)
     for name, module in model.stage_modules().items():
         if name not in states:
             raise ckpt.CheckpointError(f"{folder}: no weights for stage {name!r}")

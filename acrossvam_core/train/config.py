@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-STAGES = ("codec", "cache", "dynamics", "decoder", "mask")
+STAGES = ("codec", "cache", "dynamics", "decoder", "mask", "proposals")
 
 
 @dataclass(frozen=True)
@@ -23,7 +23,8 @@ class StageSchedule:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Schedules for stages (i) codec, (iii) dynamics, (iv) decoder and (v) mask; (ii) has none.
+    """Schedules for stages (i) codec, (iii) dynamics, (iv) decoder, (v) mask and the mask-free
+    proposal encoder (not a stage of the paper: the path for clips without masks); (ii) has none.
 
     ``variant_steps`` is the schedule length of the extra dynamics (seeds, language controls).
     """
@@ -32,11 +33,13 @@ class TrainConfig:
     dynamics: StageSchedule
     decoder: StageSchedule
     mask: StageSchedule
+    proposals: StageSchedule
     variant_steps: int
     codec_frames_per_clip: int = 3
     mask_seeds: int = 3
     mask_train_clips: int = 400
     decoder_val_clips: int = 48
+    proposal_frames_per_clip: int = 3
     bf16: bool = True
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
@@ -51,6 +54,7 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         dynamics=StageSchedule(steps=80, batch=16, lr=3e-3, eval_every=40, warmup=5),
         decoder=StageSchedule(steps=8, batch=4, lr=2e-3, eval_every=4, warmup=2),
         mask=StageSchedule(steps=10, batch=8, lr=3e-3, eval_every=5, warmup=2),
+        proposals=StageSchedule(steps=12, batch=8, lr=3e-3, eval_every=6, warmup=2),
         variant_steps=30,
         codec_frames_per_clip=2,
         mask_seeds=3,
@@ -63,6 +67,7 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         dynamics=StageSchedule(steps=3000, batch=128, lr=1e-3, eval_every=250, warmup=100),
         decoder=StageSchedule(steps=1000, batch=16, lr=1e-3, eval_every=200, warmup=50),
         mask=StageSchedule(steps=400, batch=16, lr=2e-3, eval_every=100, warmup=20),
+        proposals=StageSchedule(steps=2000, batch=32, lr=1e-3, eval_every=250, warmup=100),
         variant_steps=1000,
         name="default",
     ),

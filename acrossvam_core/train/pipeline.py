@@ -23,13 +23,17 @@ from typing import Any
 import torch
 
 from acrossvam_core.data.dataset import Dataset, open_dataset
+from acrossvam_core.model.config import get_preset
+from acrossvam_core.model.decoder import MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask
 from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
+from acrossvam_core.model.proposals import ProposalEncoder
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
 from acrossvam_core.train import decoder_stages, text_sources
 from acrossvam_core.train.cache import ParticleCache, build_particle_cache
 from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
+from acrossvam_core.train.proposal_stage import appearance_prototypes, train_proposals
 from acrossvam_core.train.stages import (
     frame_bank,
     recon_psnr,
@@ -105,7 +109,7 @@ def run_training(
         _stage_codec(model, train, val, tcfg, seed, state if resume else None, progress, extra)
         _save(model, ckpt_dir, extra, "codec")
     cache: ParticleCache | None = None
-    if {"cache", "dynamics", "decoder", "mask"} & set(stages) or loro:
+    if {"cache", "dynamics", "decoder", "mask", "proposals"} & set(stages) or loro:
         t0 = time.perf_counter()
         # Train and val only: the test split is never read during training.
         seen = Dataset(ds.root, [c for c in ds if c.split in ("train", "val")], ds.info)
@@ -127,10 +131,20 @@ def run_training(
         save_model(model, ckpt_dir, extra)
     if "decoder" in stages or "mask" in stages:
         assert cache is not None
+        if "decoder" in stages:
+            # Stage iv starts from a fresh decoder of the preset's config, also when it continues from
+            # a checkpoint: a rerun retrains the decoder rather than fine-tuning the previous one.
+            model.config = dataclasses.replace(model.config, decoder=get_preset(preset).decoder)
+            torch.manual_seed(seed)
+            model.decoder = MotionAppearanceDecoder(model.config.decoder)
         _stage_decoder(model, train, val, cache, tcfg, seed, set(stages), progress, extra)
         for stage in ("decoder", "mask"):
             if stage in stages:
                 _save(model, ckpt_dir, extra, stage)
+    if "proposals" in stages:
+        assert cache is not None
+        _stage_proposals(model, train, val, cache, tcfg, seed, progress, extra)
+        _save(model, ckpt_dir, extra, "proposals")
     extra["metrics"]["train_seconds_this_run"] = round(time.perf_counter() - t_start, 1)
     save_model(model, ckpt_dir, extra)
     (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
@@ -313,6 +327,33 @@ def _stage_decoder(
             extra["metrics"][f"mask_seed{s}_val_ssim"] = round(res.best_score, 5)
             extra["metrics"][f"mask_seed{s}_best_step"] = res.best_step
             extra["history"][f"mask_seed{s}"] = res.history
+
+
+def _stage_proposals(
+    model: AcrossVAM,
+    train: Dataset,
+    val: Dataset,
+    cache: ParticleCache,
+    tcfg: TrainConfig,
+    seed: int,
+    progress: bool,
+    extra: dict[str, Any],
+) -> None:
+    """The mask-free proposal encoder on randomised train frames, selected by validation IoU."""
+    torch.manual_seed(seed)
+    encoder = ProposalEncoder(model.config.proposals, model.config.codec.appearance_dim)
+    tbank = frame_bank(train, tcfg.proposal_frames_per_clip, seed, progress=progress)
+    vbank = frame_bank(val, tcfg.proposal_frames_per_clip, seed + 1, progress=progress)
+    res = train_proposals(encoder, tbank, vbank, tcfg.proposals, seed=seed, bf16=tcfg.bf16, progress=progress)
+    encoder.prototypes.copy_(appearance_prototypes(cache))
+    model.proposals = encoder.requires_grad_(False).eval()
+    extra["metrics"].update(
+        proposals_val_named_iou=round(res.best_score, 4),
+        proposals_best_step=res.best_step,
+        proposals_seconds=round(res.seconds, 1),
+        proposals_steps_per_s=round(res.steps_per_s, 3),
+    )
+    extra["history"]["proposals"] = res.history
 
 
 def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str) -> None:

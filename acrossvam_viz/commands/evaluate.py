@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from acrossvam_core.sources import PARTICLE_SOURCES
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev = sub.add_parser("eval", help="the paper's evaluation protocol on one split")
@@ -20,7 +22,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=("standard", "counterfactual"),
         help="clips for the video rows (trajectory metrics cover every protocol)",
     )
+    ev.add_argument(
+        "--particles",
+        default="auto",
+        choices=PARTICLE_SOURCES,
+        help="auto/proposals: also score the mask-free proposal path with masks withheld; masks: only masks",
+    )
     ev.set_defaults(func=_eval)
+
+    dr = sub.add_parser(
+        "eval-droid", help="does the mask-free gripper track follow DROID's end effector? (Spearman rho)"
+    )
+    dr.add_argument("--checkpoint", required=True, type=Path)
+    dr.add_argument("--src", required=True, type=Path, help="DROID-style folder (annotation/, videos/)")
+    dr.add_argument("--out", required=True, type=Path, help="folder for droid_tracking.json and .png")
+    dr.add_argument("--view", type=int, default=0, help="camera view (default 0)")
+    dr.set_defaults(func=_eval_droid)
 
     pr = sub.add_parser("predict", help="predict one clip's future frames, masks and particles")
     pr.add_argument("--checkpoint", required=True, type=Path)
@@ -28,6 +45,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     pr.add_argument("--clip", required=True)
     pr.add_argument("--out", required=True, type=Path)
     pr.add_argument("--instruction", default=None, help="instead of the clip's own instruction")
+    pr.add_argument(
+        "--particles",
+        default="auto",
+        choices=PARTICLE_SOURCES,
+        help="particle source: auto (masks when the clip has them, else proposals), masks, proposals",
+    )
     pr.set_defaults(func=_predict)
 
 
@@ -36,7 +59,13 @@ def _eval(args: argparse.Namespace) -> int:
 
     seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
     m = run_evaluation(
-        args.data, args.checkpoint, args.out, split=args.split, seeds=seeds, protocol=args.protocol
+        args.data,
+        args.checkpoint,
+        args.out,
+        split=args.split,
+        seeds=seeds,
+        protocol=args.protocol,
+        particles=args.particles,
     )
     rows = m["rows"]
     print(f"evaluated {m['n_clips']} windows of {args.data} ({args.split}) in {m['seconds']} s -> {args.out}")
@@ -52,7 +81,29 @@ def _eval(args: argparse.Namespace) -> int:
             f"  trajectory {proto:14s} reduction {t['reduction_pct']:+.1f}%  "
             f"shuffled-text gap {m['language'][proto]['shuffled']['gap_pct']:+.1f}%"
         )
+    if "proposal_path" in m:
+        pp = m["proposal_path"]
+        for proto, t in pp["trajectory"].items():
+            print(f"  proposals  {proto:14s} reduction {t['reduction_pct']:+.1f}% (masks withheld)")
+        print(f"  proposals  identity switches per clip {pp['identity']['switches_per_clip']:.3f}")
     print(f"  report: {args.out / 'report.md'}")
+    return 0
+
+
+def _eval_droid(args: argparse.Namespace) -> int:
+    from acrossvam_core.eval.real_tracking import gripper_speed_correlation, write_tracking_report
+    from acrossvam_core.model.world_model import load_checkpoint
+
+    result = gripper_speed_correlation(load_checkpoint(args.checkpoint).model, args.src, view=args.view)
+    path = write_tracking_report(result, args.out)
+    for name, e in result["episodes"].items():
+        print(f"  {name:12s} {e['frames']:4d} frames  Spearman rho {e['spearman_rho']:+.3f}")
+    print(
+        f"  pooled rho {result['pooled_spearman_rho']:+.3f}  (within-episode ranks "
+        f"{result['pooled_within_episode_rank_rho']:+.3f}; "
+        f"median episode {result['median_episode_rho']:+.3f})"
+    )
+    print(f"  wrote {path} and {path.with_suffix('.png')}")
     return 0
 
 
@@ -69,7 +120,7 @@ def _predict(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"no clip {args.clip!r} in {args.data}")
     clip = ds[args.clip]
     session = InferenceSession(load_checkpoint(args.checkpoint).model)
-    session.encode(clip)
+    ctx = session.encode(clip, args.particles)
     text = clip.instruction if args.instruction is None else args.instruction
     p = session.predict(text)[0]
     args.out.mkdir(parents=True, exist_ok=True)
@@ -103,10 +154,13 @@ def _predict(args: argparse.Namespace) -> int:
                 "clip_id": clip.clip_id,
                 "instruction": text,
                 "rows": ["ground truth", "delivered", "raw", "mask"],
+                "particles": ctx.sourced.source if ctx.sourced else "masks",
             },
             indent=1,
         )
     )
+    if ctx.sourced is not None:
+        print(f"{clip.clip_id}: {ctx.sourced.note}")
     print(
         f"wrote {args.out / 'prediction.npz'} and {args.out / 'prediction.png'} for {clip.clip_id} ({text!r})"
     )

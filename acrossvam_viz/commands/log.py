@@ -6,6 +6,8 @@ import argparse
 import time
 from pathlib import Path
 
+from acrossvam_core.sources import PARTICLE_SOURCES
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     log = sub.add_parser("log", help="log diagnostic records of clips to .rrd / .mcap / a live viewer")
@@ -15,16 +17,39 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     pick = log.add_mutually_exclusive_group()
     pick.add_argument("--clips", type=int, default=None, help="the first N clips of the split (default all)")
     pick.add_argument("--clip-ids", default=None, help="comma-separated clip ids")
-    log.add_argument("--instruction", action="append", default=[], metavar="TEXT",
-                     help="extra instruction probed on every clip (repeatable)")
+    log.add_argument(
+        "--instruction",
+        action="append",
+        default=[],
+        metavar="TEXT",
+        help="extra instruction probed on every clip (repeatable)",
+    )
     log.add_argument("--seed", type=int, default=0, help="shuffled-text derangement seed")
     log.add_argument("--no-lpips", action="store_true", help="skip LPIPS (faster)")
+    log.add_argument(
+        "--particles",
+        default="auto",
+        choices=PARTICLE_SOURCES,
+        help="particle source: auto (masks when the clip has them, else mask-free proposals), masks, "
+        "proposals (also logs the proposals, their tracks and identity switches)",
+    )
     log.add_argument("--rrd", type=Path, default=None, help="Rerun file to write")
     log.add_argument("--mcap", type=Path, default=None, help="MCAP archive to write")
-    log.add_argument("--serve", nargs="?", const=9876, type=int, default=None, metavar="PORT",
-                     help="serve the recordings over gRPC on 127.0.0.1:PORT (default 9876) until Ctrl-C")
-    log.add_argument("--connect", default=None, metavar="URL",
-                     help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    log.add_argument(
+        "--serve",
+        nargs="?",
+        const=9876,
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the recordings over gRPC on 127.0.0.1:PORT (default 9876) until Ctrl-C",
+    )
+    log.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
     log.set_defaults(func=_log)
 
     rep = sub.add_parser("replay", help="rebuild the Rerun recording of a session from its MCAP archive")
@@ -47,9 +72,17 @@ def _log(args: argparse.Namespace) -> int:
         raise UsageError("nothing to write: give --rrd, --mcap, --serve or --connect")
     try:
         ids = tuple(c for c in args.clip_ids.split(",") if c) if args.clip_ids else None
-        spec = SessionSpec(name="log", data=args.data, checkpoint=args.checkpoint, split=args.split,
-                           clips=ids or args.clips, instructions=tuple(args.instruction), seed=args.seed,
-                           lpips=not args.no_lpips)
+        spec = SessionSpec(
+            name="log",
+            data=args.data,
+            checkpoint=args.checkpoint,
+            split=args.split,
+            clips=ids or args.clips,
+            instructions=tuple(args.instruction),
+            seed=args.seed,
+            lpips=not args.no_lpips,
+            particles=args.particles,
+        )
         inputs = open_inputs(spec)
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
@@ -57,14 +90,27 @@ def _log(args: argparse.Namespace) -> int:
     prov = make_provenance(spec, inputs.info, session_id)
     sinks: list[Sink] = []
     if args.rrd or args.serve or args.connect:
-        sinks.append(RerunSink(args.rrd, connect=args.connect, serve_port=args.serve, provenance=prov,
-                               session_id=session_id, labels=spec.labels))
+        sinks.append(
+            RerunSink(
+                args.rrd,
+                connect=args.connect,
+                serve_port=args.serve,
+                provenance=prov,
+                session_id=session_id,
+                labels=spec.labels,
+            )
+        )
     if args.mcap:
         sinks.append(McapSink(args.mcap, provenance=prov))
     if args.serve:
-        print(f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
-              f"rerun+http://127.0.0.1:{args.serve}/proxy)")
-    print(f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}")
+        print(
+            f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
+            f"rerun+http://127.0.0.1:{args.serve}/proxy)"
+        )
+    print(
+        f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}; "
+        f"particles {args.particles}"
+    )
     with MultiSink(*sinks) as sink:
         log_records(iter_records(inputs), sink, total=len(inputs.clips))
         if args.serve:

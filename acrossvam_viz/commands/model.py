@@ -56,4 +56,7 @@ def _summary(args: argparse.Namespace) -> int:
         print(f"  {name:36s} trainable {counts['trainable']:>12,d}  frozen {counts['frozen']:>12,d}")
     total, frozen = summary["total_trainable"], summary["total_frozen"]
     print(f"  {'total':36s} trainable {total:>12,d}  frozen {frozen:>12,d}")
+    stack, prop = summary["future_prediction_trainable"], summary["proposal_encoder_trainable"]
+    print(f"  future-prediction stack (the paper: ~9.5M + 0.28M): {stack:,d}")
+    print(f"  mask-free proposal encoder (separate, RGB → particles): {prop:,d}")
     return 0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from acrossvam_core.sources import PARTICLE_SOURCES
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     panel = sub.add_parser("panel", help="serve the interactive panel (edit instructions, watch rollouts)")
@@ -19,6 +21,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--threads", type=int, default=1, help="torch threads for inference (1 suits 2 shared cores)"
     )
     panel.add_argument("--record-dir", type=Path, default=Path("runs/panel"), help="where Record writes MCAP")
+    panel.add_argument(
+        "--particles",
+        default="auto",
+        choices=PARTICLE_SOURCES,
+        help="particle source: auto (masks where a clip has them, else proposals), masks, proposals",
+    )
     panel.set_defaults(func=_panel)
 
 
@@ -44,6 +52,10 @@ def _panel(args: argparse.Namespace) -> int:
         loaded = load_checkpoint(args.checkpoint)
     except CheckpointError as err:
         raise UsageError(str(err)) from None
+    if args.particles == "proposals" and loaded.model.proposals is None:
+        raise UsageError(
+            f"{args.checkpoint}: --particles proposals needs a proposal encoder, and the checkpoint has none"
+        )
     print(f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]})")
     try:
         app = PanelApp(
@@ -59,6 +71,7 @@ def _panel(args: argparse.Namespace) -> int:
                 "checkpoint_hash": loaded.hash,
             },
             threads=args.threads,
+            particles=args.particles,
         )
     except OSError as err:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None

@@ -7,7 +7,9 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("train", help="train the model stages (i codec, ii cache, iii dynamics)")
+    p = sub.add_parser(
+        "train", help="train the model stages (codec, cache, dynamics, decoder, mask, proposals)"
+    )
     p.add_argument("--data", required=True, type=Path, help="VRS dataset with train and val splits")
     p.add_argument(
         "--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint"
@@ -16,7 +18,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--stages",
         default="all",
-        help="comma list of codec,cache,dynamics,decoder,mask, or 'all'; '' with --loro adds only those",
+        help="comma list of codec,cache,dynamics,decoder,mask,proposals, or 'all'; "
+        "'' with --loro adds only those",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

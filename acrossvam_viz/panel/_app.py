@@ -24,6 +24,7 @@ import viser
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES, PROTOCOLS, SPLITS
 from acrossvam_core.inference import InferenceSession
+from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.panel import _views as views
 from acrossvam_viz.panel._recorder import PanelRecorder, open_mcap_sink
 from acrossvam_viz.panel._state import (
@@ -58,7 +59,11 @@ class ClientPanel:
         self.pushed_at = 0.0  # perf_counter when the last result's views were queued for the browser
         self.lines: views.Lines = {}
         st = self.state = PanelState(
-            app.catalog, client_id=client.client_id, filters=Filters(split=app.split)
+            app.catalog,
+            client_id=client.client_id,
+            filters=Filters(split=app.split),
+            particles=app.particles,
+            has_proposal_encoder=app.session.model.proposals is not None,
         )
         gui = client.gui
         gui.configure_theme(control_width="large", show_share_button=False)
@@ -196,15 +201,18 @@ class ClientPanel:
             self.sibling.options = (PICK, *(f"{c.clip_id}: {c.instruction}" for c in sibs))
             _put(self.sibling, PICK)
             group = f" · group `{clip.group}`" if clip.group else ""
-            self.info.content = f"**{clip.clip_id}** · {clip.robot} · {clip.split} · {clip.protocol}{group}"
+            source = f" · particles: {st.source}" if st.source else " · no particles"
+            self.info.content = (
+                f"**{clip.clip_id}** · {clip.robot} · {clip.split} · {clip.protocol}{group}{source}"
+            )
             gt = self.app.catalog.ground_truth(clip)
             for row, img in views.clip_strips(clip.frames, gt).items():
                 self.images[row].image = img
-            note = "rolling out..." if gt is not None else "no masks:\nno particles"
+            note = "rolling out..." if st.source is not None else "no masks:\nno particles"
             for row in ROWS[2:]:
                 self.images[row].image = views.message_strip(5, 128, note)
             views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines)
-            self.metrics.content = "" if gt is not None else f"**{st.message}**"
+            self.metrics.content = f"**{st.note}**" if st.note else ""
             for plot in self.plots:
                 plot.visible = False  # until this clip's first rollout
 
@@ -239,7 +247,7 @@ class ClientPanel:
                 self._show_3d(result)
                 self.metrics.content = views.metrics_markdown(
                     result.request.texts, result.errors, result.gap_percent, result.sibling
-                )
+                ) + (f"\n\n**{result.note}**" if result.note else "")
                 note = f" · {self.state.message}" if self.state.message else ""
                 self.status.content = f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
             self.pushed_at = time.perf_counter()
@@ -268,13 +276,20 @@ class PanelApp:
     """The panel server, ``PanelApp(session, dataset).serve_forever()``; binds 127.0.0.1 unless told.
 
     ``threads`` sets torch's intra-op threads while the app runs (1 is several times faster than 2 on
-    two shared cores); ``open_sink`` opens the Record toggle's sink (default: MCAP in ``record_dir``).
+    two shared cores); ``open_sink`` opens the Record toggle's sink (default: MCAP in ``record_dir``);
+    ``particles`` (``auto``, ``masks``, ``proposals``) is where every clip's particles come from.
     """
 
     def __init__(self, session: InferenceSession, dataset: Dataset, *, split: str | None = "test",
                  host: str = "127.0.0.1", port: int = 8080, record_dir: str | Path = "runs/panel",
                  open_sink: Callable[[], Sink] | None = None, provenance: Mapping[str, str] | None = None,
-                 threads: int | None = 1, verbose: bool = False) -> None:  # fmt: skip
+                 threads: int | None = 1, verbose: bool = False,
+                 particles: str = "auto") -> None:  # fmt: skip
+        if particles not in PARTICLE_SOURCES:
+            raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
+        if particles == "proposals" and session.model.proposals is None:
+            raise ValueError("particles 'proposals' needs a checkpoint with a proposal encoder")
+        self.particles = particles
         self._threads = torch.get_num_threads()
         if threads is not None:
             torch.set_num_threads(threads)

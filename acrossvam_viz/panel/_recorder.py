@@ -46,7 +46,10 @@ def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
         persistence=pers,
         persistence_metrics=frame_metrics(pers, future, region, None),
         notes=[f"panel rollout #{result.seq} (client {result.request.client_id}): {texts['edited']!r}"],
+        particle_source=result.source,
     )
+    if result.note:
+        rec.notes.append(result.note)
     if "persistence" in result.errors:
         rec.persistence_metrics["trajectory_error"] = result.errors["persistence"]
     for label, pred in result.predictions.items():

@@ -3,6 +3,8 @@
 Nothing here knows viser: a :class:`PanelState` is driven by plain method calls, and
 :func:`compute_result` turns a :class:`RolloutRequest` into a :class:`PanelResult` through the
 :class:`~acrossvam_core.inference.InferenceSession`, so the panel's logic is testable without a browser.
+Clips are encoded through ``session.encode(clip, particles)``: a clip without masks is rolled out from
+mask-free proposals (``auto`` or ``proposals``) with a note saying so, since it has no ground truth.
 """
 
 from __future__ import annotations
@@ -20,11 +22,29 @@ from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source
 from acrossvam_viz.record import trajectory_error
 
 MAX_INSTRUCTION_CHARS = 1000
 LABELS = ("correct", "edited", "shuffled")
 NO_PARTICLES = "This clip has no masks: mask-based particles do not exist for it, so nothing is rolled out."
+NO_PROPOSAL_ENCODER = "The checkpoint has no proposal encoder, so the mask-free path is not available."
+FROM_PROPOSALS = "Particles from mask-free proposals (RGB only)."
+NO_TRUTH = "No masks: no ground-truth particles, so no trajectory errors."
+
+
+def particle_source(clip: Clip, particles: str, has_proposal_encoder: bool) -> tuple[str | None, str]:
+    """Where the panel takes a clip's particles from (``masks``, ``proposals``, or None: nothing to
+    roll out) and the note shown with it; ``particles`` is one of ``auto``, ``masks``, ``proposals``."""
+    if particles not in PARTICLE_SOURCES:
+        raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
+    if particles == "auto":
+        particles = "masks" if clip.has_masks else "proposals"
+    if particles == "masks":
+        return ("masks", "") if clip.has_masks else (None, NO_PARTICLES)
+    if not has_proposal_encoder:
+        return None, (NO_PROPOSAL_ENCODER if clip.has_masks else f"{NO_PARTICLES} {NO_PROPOSAL_ENCODER}")
+    return "proposals", FROM_PROPOSALS if clip.has_masks else f"{FROM_PROPOSALS} {NO_TRUTH}"
 
 
 @dataclass(frozen=True)
@@ -106,12 +126,14 @@ class ClipCatalog:
 
 @dataclass(frozen=True)
 class RolloutRequest:
-    """One rollout to compute: the request number, the clip, the text per label, its creation time."""
+    """One rollout to compute: the request number, the clip, the text per label, the particle source
+    (``auto``, ``masks``, ``proposals``), its creation time."""
 
     seq: int
     clip_id: str
     texts: dict[str, str]
     client_id: int = 0
+    particles: str = "auto"
     created: float = field(default_factory=time.perf_counter, compare=False)
 
 
@@ -119,8 +141,9 @@ class RolloutRequest:
 class PanelResult:
     """A computed request: predictions and per-step trajectory errors (F,) by label (plus
     ``persistence``, and ``sibling``: the edited text against the future of the counterfactual sibling
-    whose instruction it is), the ground-truth particles (T, K, 6), the correct–shuffled gap in percent
-    and the server-side compute time."""
+    whose instruction it is), the ground-truth particles (T, K, 6), the correct–shuffled gap in percent,
+    the server-side compute time, where the particles came from (``masks`` or ``proposals``) and a
+    note saying so."""
 
     request: RolloutRequest
     predictions: dict[str, Prediction]
@@ -129,6 +152,8 @@ class PanelResult:
     gap_percent: float | None
     compute_ms: float
     sibling: str | None = None
+    source: str = "masks"
+    note: str = ""
 
     @property
     def seq(self) -> int:
@@ -139,20 +164,20 @@ class PanelResult:
 
 
 class PredictionCache:
-    """LRU of predictions by (clip id, text): an edit recomputes only the edited text."""
+    """LRU of predictions by (clip id, particle source, text): an edit recomputes only the edited text."""
 
     def __init__(self, capacity: int = 48) -> None:
         self.capacity = capacity
-        self._items: OrderedDict[tuple[str, str], Prediction] = OrderedDict()
+        self._items: OrderedDict[tuple[str, str, str], Prediction] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key: tuple[str, str]) -> Prediction | None:
+    def get(self, key: tuple[str, str, str]) -> Prediction | None:
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
             return self._items.get(key)
 
-    def put(self, key: tuple[str, str], value: Prediction) -> None:
+    def put(self, key: tuple[str, str, str], value: Prediction) -> None:
         with self._lock:
             self._items[key] = value
             self._items.move_to_end(key)
@@ -173,22 +198,28 @@ def compute_result(
     request: RolloutRequest,
     cache: PredictionCache | None = None,
 ) -> PanelResult:
-    """Encode the clip (cached), predict the texts not in ``cache`` in one batch, score each text."""
+    """Encode the clip through the request's particle source (cached), predict the texts not in
+    ``cache`` in one batch, score each text against the masks' particles where the clip has them."""
     t0 = time.perf_counter()
     clip = catalog.clip(request.clip_id)
-    if clip.masks is None:
+    if clip.masks is None and request.particles == "masks":
         raise ValueError(NO_PARTICLES)
-    session.encode(clip)
+    source = resolve_source(session.model, clip, request.particles)
+    ctx = session.encode(clip, source)
+    note = ""
+    if source == "proposals":
+        note = ctx.sourced.note if ctx.sourced is not None else FROM_PROPOSALS
+        note += "" if clip.has_masks else f". {NO_TRUTH}"
     preds: dict[str, Prediction] = {}
     for text in dict.fromkeys(request.texts.values()):
-        hit = cache.get((clip.clip_id, text)) if cache is not None else None
+        hit = cache.get((clip.clip_id, source, text)) if cache is not None else None
         if hit is not None:
             preds[text] = hit
     todo = [t for t in dict.fromkeys(request.texts.values()) if t not in preds]
     for text, pred in zip(todo, session.predict(todo) if todo else [], strict=True):
         preds[text] = pred
         if cache is not None:
-            cache.put((clip.clip_id, text), pred)
+            cache.put((clip.clip_id, source, text), pred)
     by_label = {label: preds[text] for label, text in request.texts.items()}
     gt = catalog.ground_truth(clip)
     errors = {} if gt is None else {k: trajectory_error(p.geometry, gt) for k, p in by_label.items()}
@@ -206,12 +237,17 @@ def compute_result(
     if sib is not None and sib_gt is not None:
         errors["sibling"] = trajectory_error(by_label["edited"].geometry, sib_gt)
     sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
-    return PanelResult(request, by_label, gt, errors, gap, (time.perf_counter() - t0) * 1e3, sib_id)
+    ms = (time.perf_counter() - t0) * 1e3
+    return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note)
 
 
 @dataclass
 class PanelState:
-    """One browser client's panel: filters, the current clip, the texts and the last shown result."""
+    """One browser client's panel: filters, the current clip, the texts and the last shown result.
+
+    ``particles`` (``auto``, ``masks``, ``proposals``) and ``has_proposal_encoder`` (the session's
+    checkpoint has one) decide each clip's ``source`` and its ``note`` (see :func:`particle_source`).
+    """
 
     catalog: ClipCatalog = field(repr=False)
     client_id: int = 0
@@ -225,6 +261,10 @@ class PanelState:
     result: PanelResult | None = field(default=None, repr=False)
     recording: bool = False
     rng: np.random.Generator = field(default_factory=np.random.default_rng, repr=False)
+    particles: str = "auto"
+    has_proposal_encoder: bool = False
+    source: str | None = None
+    note: str = ""
 
     def __post_init__(self) -> None:
         self.set_filters(self.filters)
@@ -248,7 +288,8 @@ class PanelState:
         self.clip_id, self.instruction = clip_id, clip.instruction
         self.shuffled = self.catalog.default_shuffled(clip)
         self.result = None
-        self.message = "" if clip.has_masks else NO_PARTICLES
+        self.source, self.note = particle_source(clip, self.particles, self.has_proposal_encoder)
+        self.message = self.note
         return clip
 
     def step(self, delta: int) -> Clip | None:
@@ -282,18 +323,18 @@ class PanelState:
         if clip is None:
             self.message = "No clip matches these filters." if not self.clip_ids else "No clip selected."
             return None
-        if not clip.has_masks:
-            self.message = NO_PARTICLES
+        if self.source is None:
+            self.message = self.note
             return None
         check = check_instruction(self.instruction)
-        self.message = check.message
+        self.message = " ".join(m for m in (check.message, self.note) if m)
         if check.text is None:
             return None
         texts = {"correct": clip.instruction, "edited": check.text}
         if self.shuffled is not None:
             texts["shuffled"] = self.shuffled
         self.seq += 1
-        return RolloutRequest(self.seq, clip.clip_id, texts, self.client_id)
+        return RolloutRequest(self.seq, clip.clip_id, texts, self.client_id, self.source)
 
     def accept(self, result: PanelResult) -> bool:
         """Keep a result only if it is for the current clip and newer than the one shown."""

@@ -5,6 +5,12 @@ particles are ``foxglove.ImageAnnotations`` for display plus exact JSON geometry
 instructions and events are JSON-schema channels; notes are ``foxglove.Log``. Chunks are zstd.
 Topic strings equal the Rerun entity paths (see :mod:`acrossvam_viz.names`).
 
+A clip on the mask-free path adds, per frame, the raw proposals (``/proposals/raw``: annotations by
+proposal index and JSON geometry and label probabilities), the same proposals after alignment
+(``/proposals/aligned/particles``, by track), the named tracks (``/tracks``: annotations and JSON
+geometry) and ``/tracks/alignment`` (permutation, named tracks, confidence, matched truth part and
+identity switches so far); ``/tracks/identity`` once per clip where the clip has masks.
+
 Each clip gets its own stretch of the message clock: frame ``f`` of a clip starting at ``start_ns``
 is logged at ``start_ns + round(f / fps · 1e9)``; clips follow one another with a one-second gap, from
 the session's start time, and messages are written in log-time order. ``flush()`` closes the open
@@ -16,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -36,7 +42,13 @@ from mcap_protobuf.schema import register_schema
 
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_viz import names as n
-from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.record import (
+    LABEL_NAMES,
+    DiagnosticRecord,
+    proposal_caption,
+    switches_so_far,
+    track_caption,
+)
 from acrossvam_viz.sinks.base import SinkBase, SinkEvent
 
 CLIP_GAP_NS = 1_000_000_000
@@ -44,26 +56,118 @@ FRAME_ID = "camera"
 _OBJ = {"type": "object"}
 _NUM_OR_NULL = {"type": ["number", "null"]}
 JSON_SCHEMAS: dict[str, dict[str, Any]] = {
-    "ClipInfo": {"properties": {
-        "clip_id": {"type": "string"}, "index": {"type": "integer"}, "robot": {"type": "string"},
-        "split": {"type": "string"}, "protocol": {"type": "string"}, "group": {"type": ["string", "null"]},
-        "fps": {"type": "number"}, "num_frames": {"type": "integer"}, "start_ns": {"type": "integer"},
-        "has_particles": {"type": "boolean"}, "lpips_backbone": {"type": ["string", "null"]},
-        "notes": {"type": "array", "items": {"type": "string"}}}},
-    "Instructions": {"properties": {
-        "clip_id": {"type": "string"}, "instruction": {"type": "string"},
-        "shuffled_instruction": {"type": ["string", "null"]},
-        "rollouts": {"type": "object", "additionalProperties": {"type": "string"}}}},
-    "Particles": {"properties": {
-        "clip_id": {"type": "string"}, "frame": {"type": "integer"}, "parts": {"type": "array"},
-        "geometry": {"type": "array", "description": "(K, 6) rows [px, py, sx, sy, d, q], image fractions",
-                     "items": {"type": "array", "items": {"type": "number"}}}}},
-    "Metrics": {"properties": {
-        "clip_id": {"type": "string"}, "frame": {"type": "integer"}, "step": {"type": "integer"},
-        "series": {"type": "object", "description": "series -> metric -> value (null = not applicable)",
-                   "additionalProperties": {"type": "object", "additionalProperties": _NUM_OR_NULL}}}},
-    "Event": {"properties": {"kind": {"type": "string"}, "message": {"type": "string"},
-                             "clip_id": {"type": ["string", "null"]}, "data": _OBJ}},
+    "ClipInfo": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "index": {"type": "integer"},
+            "robot": {"type": "string"},
+            "split": {"type": "string"},
+            "protocol": {"type": "string"},
+            "group": {"type": ["string", "null"]},
+            "fps": {"type": "number"},
+            "num_frames": {"type": "integer"},
+            "start_ns": {"type": "integer"},
+            "has_particles": {"type": "boolean"},
+            "has_masks": {"type": "boolean"},
+            "particle_source": {"type": ["string", "null"], "description": "masks, proposals or null"},
+            "has_proposals": {"type": "boolean"},
+            "lpips_backbone": {"type": ["string", "null"]},
+            "notes": {"type": "array", "items": {"type": "string"}},
+        }
+    },
+    "Instructions": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "instruction": {"type": "string"},
+            "shuffled_instruction": {"type": ["string", "null"]},
+            "rollouts": {"type": "object", "additionalProperties": {"type": "string"}},
+        }
+    },
+    "Particles": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "frame": {"type": "integer"},
+            "parts": {"type": "array"},
+            "geometry": {
+                "type": "array",
+                "description": "(K, 6) rows [px, py, sx, sy, d, q], image fractions",
+                "items": {"type": "array", "items": {"type": "number"}},
+            },
+        }
+    },
+    "Proposals": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "frame": {"type": "integer"},
+            "geometry": {
+                "type": "array",
+                "description": "(P, 6) rows [px, py, sx, sy, d, q] of the raw (unaligned) proposals",
+                "items": {"type": "array", "items": {"type": "number"}},
+            },
+            "label_names": {"type": "array", "items": {"type": "string"}},
+            "labels": {
+                "type": "array",
+                "description": "(P, K + 1) label probabilities, columns in label_names order",
+                "items": {"type": "array", "items": {"type": "number"}},
+            },
+        }
+    },
+    "TrackAlignment": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "frame": {"type": "integer"},
+            "perm": {
+                "type": "array",
+                "description": "(P,) the raw proposal index of track i at this frame",
+                "items": {"type": "integer"},
+            },
+            "parts": {"type": "array", "items": {"type": "string"}},
+            "part_tracks": {
+                "type": "array",
+                "description": "(K,) the track named robot, arm, gripper",
+                "items": {"type": "integer"},
+            },
+            "confidence": {
+                "type": "array",
+                "description": "(K,) each named track's probability of its part",
+                "items": {"type": "number"},
+            },
+            "matched": {
+                "type": ["array", "null"],
+                "description": "(K,) the true part matched to each named track, -1 none; null without masks",
+                "items": {"type": "integer"},
+            },
+            "identity_switches": {"type": ["integer", "null"], "description": "switches up to this frame"},
+        }
+    },
+    "Identity": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "switches": {"type": "integer"},
+            "label_accuracy": {"type": "number"},
+            "mean_iou": {"type": "number"},
+        }
+    },
+    "Metrics": {
+        "properties": {
+            "clip_id": {"type": "string"},
+            "frame": {"type": "integer"},
+            "step": {"type": "integer"},
+            "series": {
+                "type": "object",
+                "description": "series -> metric -> value (null = not applicable)",
+                "additionalProperties": {"type": "object", "additionalProperties": _NUM_OR_NULL},
+            },
+        }
+    },
+    "Event": {
+        "properties": {
+            "kind": {"type": "string"},
+            "message": {"type": "string"},
+            "clip_id": {"type": ["string", "null"]},
+            "data": _OBJ,
+        }
+    },
 }
 JSON_TOPICS = {n.CLIP: "ClipInfo", n.INSTRUCTIONS: "Instructions", n.METRICS: "Metrics", n.EVENTS: "Event"}
 
@@ -92,39 +196,84 @@ def raw_image(img: np.ndarray, ns: int) -> RawImage:
         enc, step, img = "32FC1", w * 4, img.astype("<f4", copy=False)
     else:
         raise ValueError(f"no RawImage encoding for {img.dtype} {img.shape}")
-    return RawImage(timestamp=_stamp(ns), frame_id=FRAME_ID, width=w, height=h, encoding=enc, step=step,
-                    data=np.ascontiguousarray(img).tobytes())
+    return RawImage(
+        timestamp=_stamp(ns),
+        frame_id=FRAME_ID,
+        width=w,
+        height=h,
+        encoding=enc,
+        step=step,
+        data=np.ascontiguousarray(img).tobytes(),
+    )
 
 
-def image_annotations(geom: np.ndarray, size: tuple[int, int], ns: int) -> ImageAnnotations:
-    """(K, 6) geometry → box outlines, centre circles and part labels in pixel coordinates."""
+def image_annotations(
+    geom: np.ndarray,
+    size: tuple[int, int],
+    ns: int,
+    *,
+    colors: Sequence[tuple[int, int, int]] | None = None,
+    texts: Sequence[str] | None = None,
+) -> ImageAnnotations:
+    """(N, 6) geometry → box outlines, centre circles and labels in pixel coordinates; by default
+    rows are the parts (part colours and names), else ``colors`` and ``texts`` give one per row."""
     w, h = size
     ann = ImageAnnotations()
     for k, row in enumerate(geom):
         cx, cy, hx, hy = row[0] * w, row[1] * h, row[2] * w / 2, row[3] * h / 2
-        col = _color(n.PART_COLORS[k % len(n.PART_COLORS)])
+        col = _color(colors[k] if colors is not None else n.PART_COLORS[k % len(n.PART_COLORS)])
         corners = [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)]
-        ann.points.append(PointsAnnotation(timestamp=_stamp(ns), type=PointsAnnotation.LINE_LOOP, thickness=1,
-                                           points=[Point2(x=x, y=y) for x, y in corners], outline_color=col))
-        ann.circles.append(CircleAnnotation(timestamp=_stamp(ns), position=Point2(x=cx, y=cy), diameter=3,
-                                            thickness=1, fill_color=col, outline_color=col))
-        ann.texts.append(TextAnnotation(timestamp=_stamp(ns), position=Point2(x=cx - hx, y=cy - hy),
-                                        text=PART_NAMES[k], font_size=9, text_color=col,
-                                        background_color=_color((0, 0, 0), 0.5)))
+        ann.points.append(
+            PointsAnnotation(
+                timestamp=_stamp(ns),
+                type=PointsAnnotation.LINE_LOOP,
+                thickness=1,
+                points=[Point2(x=x, y=y) for x, y in corners],
+                outline_color=col,
+            )
+        )
+        ann.circles.append(
+            CircleAnnotation(
+                timestamp=_stamp(ns),
+                position=Point2(x=cx, y=cy),
+                diameter=3,
+                thickness=1,
+                fill_color=col,
+                outline_color=col,
+            )
+        )
+        ann.texts.append(
+            TextAnnotation(
+                timestamp=_stamp(ns),
+                position=Point2(x=cx - hx, y=cy - hy),
+                text=texts[k] if texts is not None else PART_NAMES[k],
+                font_size=9,
+                text_color=col,
+                background_color=_color((0, 0, 0), 0.5),
+            )
+        )
     return ann
 
 
 class McapSink(SinkBase):
     """Write records to one MCAP file; ``provenance`` becomes the ``acrossvam.session`` metadata record."""
 
-    def __init__(self, path: str | Path, *, provenance: Mapping[str, str] | None = None,
-                 start_ns: int | None = None, flush_interval: float = 1.0, chunk_size: int = 1 << 20) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        provenance: Mapping[str, str] | None = None,
+        start_ns: int | None = None,
+        flush_interval: float = 1.0,
+        chunk_size: int = 1 << 20,
+    ) -> None:
         super().__init__(flush_interval=flush_interval)
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
-                         use_summary_offsets=False)  # summary offsets make pymcap-cli doctor complain
+        self._w = Writer(
+            self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD, use_summary_offsets=False
+        )  # summary offsets make pymcap-cli doctor complain
         self._w.start(profile="", library="acrossvam")
         self.provenance = {k: str(v) for k, v in (provenance or {}).items()}
         self._w.add_metadata(n.SESSION_METADATA, self.provenance)
@@ -170,34 +319,87 @@ class McapSink(SinkBase):
         start = self._clock
         times = [start + round(f * 1e9 / r.fps) for f in range(t)]
         size = (r.frames.shape[2], r.frames.shape[1])
-        self._json(n.CLIP, "ClipInfo", {
-            "clip_id": r.clip_id, "index": self.count, "robot": r.robot, "split": r.split,
-            "protocol": r.protocol, "group": r.group, "fps": r.fps, "num_frames": t, "start_ns": start,
-            "has_particles": r.has_particles, "lpips_backbone": r.lpips_backbone, "notes": r.notes}, start)
-        self._json(n.INSTRUCTIONS, "Instructions", {
-            "clip_id": r.clip_id, "instruction": r.instruction,
-            "shuffled_instruction": r.shuffled_instruction,
-            "rollouts": {lab: ro.prediction.instruction for lab, ro in r.rollouts.items()}}, start)
+        self._json(
+            n.CLIP,
+            "ClipInfo",
+            {
+                "clip_id": r.clip_id,
+                "index": self.count,
+                "robot": r.robot,
+                "split": r.split,
+                "protocol": r.protocol,
+                "group": r.group,
+                "fps": r.fps,
+                "num_frames": t,
+                "start_ns": start,
+                "has_particles": r.has_particles,
+                "has_masks": r.has_masks,
+                "particle_source": r.particle_source,
+                "has_proposals": r.has_proposals,
+                "lpips_backbone": r.lpips_backbone,
+                "notes": r.notes,
+            },
+            start,
+        )
+        self._json(
+            n.INSTRUCTIONS,
+            "Instructions",
+            {
+                "clip_id": r.clip_id,
+                "instruction": r.instruction,
+                "shuffled_instruction": r.shuffled_instruction,
+                "rollouts": {lab: ro.prediction.instruction for lab, ro in r.rollouts.items()},
+            },
+            start,
+        )
         if not r.has_particles:
-            self._log(Log.WARNING, f"{r.clip_id}: no particles (no masks): frames, persistence and "
-                      "instruction only", start)
+            self._log(
+                Log.WARNING,
+                f"{r.clip_id}: no particles (no masks): frames, persistence and instruction only",
+                start,
+            )
         for note in r.notes:
             self._log(Log.INFO, f"{r.clip_id}: {note}", start)
+        if r.identity_switches is not None:
+            self._json(
+                n.IDENTITY,
+                "Identity",
+                {
+                    "clip_id": r.clip_id,
+                    "switches": r.identity_switches,
+                    "label_accuracy": r.identity_label_accuracy,
+                    "mean_iou": r.identity_mean_iou,
+                },
+                start,
+            )
         owners: list[tuple[str, np.ndarray]] = []
         if r.gt_geometry is not None:
             owners.append((n.GROUND_TRUTH, r.gt_geometry))
         owners += [(f"{n.PREDICTION}/{lab}", ro.prediction.geometry) for lab, ro in r.rollouts.items()]
+        if r.observed_geometry is not None:
+            owners.append((n.TRACKS, r.observed_geometry))
+        so_far = switches_so_far(r.identity_matched) if r.identity_matched is not None else None
         for f in range(t):
             ns = times[f]
             if f < c:
                 self._pb(n.CONTEXT, raw_image(r.frames[f], ns), ns)
             else:
                 self._future_frame(r, f, ns)
+            if r.has_proposals:
+                self._proposal_frame(r, f, ns, size, so_far)
             for owner, geom in owners:
                 self._pb(n.overlay(owner, n.PARTICLES), image_annotations(geom[f], size, ns), ns)
-                self._json(n.overlay(owner, n.GEOMETRY), "Particles", {
-                    "clip_id": r.clip_id, "frame": f, "parts": list(PART_NAMES[: geom.shape[1]]),
-                    "geometry": geom[f].astype(np.float64).tolist()}, ns)
+                self._json(
+                    n.overlay(owner, n.GEOMETRY),
+                    "Particles",
+                    {
+                        "clip_id": r.clip_id,
+                        "frame": f,
+                        "parts": list(PART_NAMES[: geom.shape[1]]),
+                        "geometry": geom[f].astype(np.float64).tolist(),
+                    },
+                    ns,
+                )
         self._clock = times[-1] + CLIP_GAP_NS
         self.count += 1
         if self.flush_due():
@@ -209,13 +411,72 @@ class McapSink(SinkBase):
         self._pb(n.PERSISTENCE_IMAGE, raw_image(r.persistence[i], ns), ns)
         for lab, ro in r.rollouts.items():
             p = ro.prediction
-            for leaf, arr in ((n.DELIVERED, p.delivered), (n.RAW, p.raw), (n.FIXED_ALPHA, p.fixed_alpha),
-                              (n.PROPOSAL, p.proposal), (n.ALPHA, p.alpha), (n.MASK, p.mask)):
+            for leaf, arr in (
+                (n.DELIVERED, p.delivered),
+                (n.RAW, p.raw),
+                (n.FIXED_ALPHA, p.fixed_alpha),
+                (n.PROPOSAL, p.proposal),
+                (n.ALPHA, p.alpha),
+                (n.MASK, p.mask),
+            ):
                 self._pb(n.prediction(lab, leaf), raw_image(arr[i], ns), ns)
         series = {n.PERSISTENCE_SERIES: r.persistence_metrics}
         series |= {lab: ro.metrics for lab, ro in r.rollouts.items()}
-        self._json(n.METRICS, "Metrics", {"clip_id": r.clip_id, "frame": f, "step": i, "series": {
-            s: {m: num(v[i]) for m, v in vals.items()} for s, vals in series.items()}}, ns)
+        self._json(
+            n.METRICS,
+            "Metrics",
+            {
+                "clip_id": r.clip_id,
+                "frame": f,
+                "step": i,
+                "series": {s: {m: num(v[i]) for m, v in vals.items()} for s, vals in series.items()},
+            },
+            ns,
+        )
+
+    def _proposal_frame(
+        self, r: DiagnosticRecord, f: int, ns: int, size: tuple[int, int], so_far: np.ndarray | None
+    ) -> None:
+        """Frame ``f`` of the mask-free path: raw proposals, aligned proposals, the tracks' alignment."""
+        geom, probs, perms, parts = r.proposal_geometry, r.proposal_labels, r.track_perms, r.track_parts
+        assert geom is not None and probs is not None and perms is not None and parts is not None
+        assert r.track_confidence is not None
+        p = geom.shape[1]
+        colors = [n.PROPOSAL_COLORS[j % len(n.PROPOSAL_COLORS)] for j in range(p)]
+        raw_texts = [proposal_caption(probs[f, j], j) for j in range(p)]
+        ann = image_annotations(geom[f], size, ns, colors=colors, texts=raw_texts)
+        self._pb(n.overlay(n.PROPOSALS_RAW, n.PARTICLES), ann, ns)
+        self._json(
+            n.overlay(n.PROPOSALS_RAW, n.GEOMETRY),
+            "Proposals",
+            {
+                "clip_id": r.clip_id,
+                "frame": f,
+                "geometry": geom[f].astype(np.float64).tolist(),
+                "label_names": list(LABEL_NAMES),
+                "labels": probs[f].astype(np.float64).tolist(),
+            },
+            ns,
+        )
+        perm = perms[f]
+        track_texts = [track_caption(i, int(perm[i]), parts) for i in range(p)]
+        ann = image_annotations(geom[f][perm], size, ns, colors=colors, texts=track_texts)
+        self._pb(n.overlay(n.PROPOSALS_ALIGNED, n.PARTICLES), ann, ns)
+        self._json(
+            n.ALIGNMENT,
+            "TrackAlignment",
+            {
+                "clip_id": r.clip_id,
+                "frame": f,
+                "perm": perm.tolist(),
+                "parts": list(PART_NAMES),
+                "part_tracks": parts.tolist(),
+                "confidence": r.track_confidence[f].astype(np.float64).tolist(),
+                "matched": r.identity_matched[f].tolist() if r.identity_matched is not None else None,
+                "identity_switches": int(so_far[f]) if so_far is not None else None,
+            },
+            ns,
+        )
 
     def _log(self, level: int, message: str, ns: int) -> None:
         self._pb(n.LOG, Log(timestamp=_stamp(ns), level=level, message=message, name="acrossvam"), ns)  # type: ignore[arg-type]
@@ -223,8 +484,12 @@ class McapSink(SinkBase):
     def write_event(self, event: SinkEvent) -> None:
         self._check_open()
         ns = self._clock
-        self._json(n.EVENTS, "Event", {"kind": event.kind, "message": event.message, "clip_id": event.clip_id,
-                                       "data": event.data}, ns)
+        self._json(
+            n.EVENTS,
+            "Event",
+            {"kind": event.kind, "message": event.message, "clip_id": event.clip_id, "data": event.data},
+            ns,
+        )
         self._clock += 1_000_000  # keep log times strictly increasing
         if self.flush_due():
             self._w.flush()
@@ -233,8 +498,13 @@ class McapSink(SinkBase):
         if self.closed:
             return
         super().close()
-        self._w.add_metadata(n.SESSION_END_METADATA, {
-            "clips": str(self.count), "end_time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "topics": json.dumps(self.counts, sort_keys=True)})
+        self._w.add_metadata(
+            n.SESSION_END_METADATA,
+            {
+                "clips": str(self.count),
+                "end_time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "topics": json.dumps(self.counts, sort_keys=True),
+            },
+        )
         self._w.finish()
         self._file.close()

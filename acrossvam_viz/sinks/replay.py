@@ -4,7 +4,8 @@ The reader streams records front to back without the summary section, so a file 
 (no footer, half a chunk) still gives every clip whose messages were flushed; a clip that is only
 partly there is dropped and counted. Replay rebuilds the Rerun recording from the decoded records
 (error maps are derived, so they are recomputed), bit-exact with what the live sink logged.
-A prediction's ``persistence`` is the last context frame by definition, so it is not archived twice.
+A prediction's ``persistence`` is the last context frame by definition, so it is not archived twice;
+the aligned proposals are the raw ones permuted, so only the permutations are read back.
 """
 
 from __future__ import annotations
@@ -30,8 +31,14 @@ from acrossvam_viz.record import DiagnosticRecord, Rollout
 from acrossvam_viz.sinks.rerun_sink import RerunSink
 
 CUT_OFF = (McapError, zlib.error, zstandard.ZstdError, ValueError, EOFError)
-_PRED_FIELDS = {n.DELIVERED: "delivered", n.RAW: "raw", n.FIXED_ALPHA: "fixed_alpha", n.PROPOSAL: "proposal",
-                n.ALPHA: "alpha", n.MASK: "mask"}
+_PRED_FIELDS = {
+    n.DELIVERED: "delivered",
+    n.RAW: "raw",
+    n.FIXED_ALPHA: "fixed_alpha",
+    n.PROPOSAL: "proposal",
+    n.ALPHA: "alpha",
+    n.MASK: "mask",
+}
 
 
 @dataclass
@@ -54,8 +61,9 @@ def decode_image(msg: RawImage) -> np.ndarray:
     raise ValueError(f"unexpected RawImage encoding {msg.encoding!r}")
 
 
-def iter_messages(path: str | Path, archive: Archive | None = None,
-                  recover: bool = True) -> Iterator[tuple[str, str, Any]]:
+def iter_messages(
+    path: str | Path, archive: Archive | None = None, recover: bool = True
+) -> Iterator[tuple[str, str, Any]]:
     """(topic, schema name, decoded payload) in file order; stops quietly at a cut-off end if ``recover``.
 
     JSON channels decode to dicts, ``foxglove.RawImage`` to arrays; other protobuf payloads stay bytes.
@@ -106,12 +114,21 @@ class _ClipBuilder:
         self.images: dict[str, list[np.ndarray]] = {}
         self.geometry: dict[str, list[list[list[float]]]] = {}
         self.metrics: list[dict[str, Any]] = []
+        self.proposals: list[dict[str, Any]] = []
+        self.alignment: list[dict[str, Any]] = []
+        self.identity: dict[str, Any] | None = None
 
     def add(self, topic: str, payload: Any) -> None:
         if topic == n.INSTRUCTIONS:
             self.instr = payload
         elif topic == n.METRICS:
             self.metrics.append(payload)
+        elif topic == n.overlay(n.PROPOSALS_RAW, n.GEOMETRY):
+            self.proposals.append(payload)
+        elif topic == n.ALIGNMENT:
+            self.alignment.append(payload)
+        elif topic == n.IDENTITY:
+            self.identity = payload
         elif topic.endswith("/" + n.GEOMETRY):
             self.geometry.setdefault(topic.rsplit("/", 1)[0], []).append(payload["geometry"])
         elif isinstance(payload, np.ndarray):
@@ -136,17 +153,31 @@ class _ClipBuilder:
                     series.setdefault(s, {}).setdefault(name, []).append(_nan(v))
         metrics = {s: {k: np.asarray(v, np.float64) for k, v in d.items()} for s, d in series.items()}
         gt_geom = self._geometry(n.GROUND_TRUTH, t)
-        if info["has_particles"] and gt_geom is None:
+        if info.get("has_masks", info["has_particles"]) and gt_geom is None:  # older archives: no has_masks
             return None
         rec = DiagnosticRecord(
-            clip_id=info["clip_id"], robot=info["robot"], split=info["split"], protocol=info["protocol"],
-            group=info["group"], instruction=self.instr["instruction"],
-            shuffled_instruction=self.instr["shuffled_instruction"], fps=float(info["fps"]), frames=frames,
-            gt_geometry=gt_geom, persistence=pers, persistence_metrics=metrics.pop(n.PERSISTENCE_SERIES, {}),
-            lpips_backbone=info["lpips_backbone"], notes=list(info["notes"]))
+            clip_id=info["clip_id"],
+            robot=info["robot"],
+            split=info["split"],
+            protocol=info["protocol"],
+            group=info["group"],
+            instruction=self.instr["instruction"],
+            shuffled_instruction=self.instr["shuffled_instruction"],
+            fps=float(info["fps"]),
+            frames=frames,
+            gt_geometry=gt_geom,
+            persistence=pers,
+            persistence_metrics=metrics.pop(n.PERSISTENCE_SERIES, {}),
+            lpips_backbone=info["lpips_backbone"],
+            notes=list(info["notes"]),
+            particle_source=info.get("particle_source"),
+        )
+        if info.get("has_proposals") and not self._proposals(rec, t):
+            return None
         for label, text in self.instr["rollouts"].items():
-            arrays = {attr: self._stack(n.prediction(label, leaf), t - c)
-                      for leaf, attr in _PRED_FIELDS.items()}
+            arrays = {
+                attr: self._stack(n.prediction(label, leaf), t - c) for leaf, attr in _PRED_FIELDS.items()
+            }
             geom = self._geometry(f"{n.PREDICTION}/{label}", t)
             if geom is None or any(a is None for a in arrays.values()):
                 return None
@@ -154,13 +185,37 @@ class _ClipBuilder:
             rec.rollouts[label] = Rollout(label, pred, metrics.get(label, {}))
         return rec
 
+    def _proposals(self, rec: DiagnosticRecord, t: int) -> bool:
+        """Fill the proposal diagnostics of ``rec``; False if any frame of them is missing."""
+        tracks = self._geometry(n.TRACKS, t)
+        raw = sorted(self.proposals, key=lambda d: d["frame"])
+        align = sorted(self.alignment, key=lambda d: d["frame"])
+        if tracks is None or len(raw) != t or len(align) != t:
+            return False
+        rec.proposal_geometry = np.asarray([d["geometry"] for d in raw], np.float32)
+        rec.proposal_labels = np.asarray([d["labels"] for d in raw], np.float32)
+        rec.track_perms = np.asarray([d["perm"] for d in align], np.int64)
+        rec.track_parts = np.asarray(align[0]["part_tracks"], np.int64)
+        rec.observed_geometry = tracks
+        rec.track_confidence = np.asarray([d["confidence"] for d in align], np.float32)
+        if align[0]["matched"] is None:
+            return True
+        if self.identity is None:
+            return False
+        rec.identity_matched = np.asarray([d["matched"] for d in align], np.int64)
+        rec.identity_switches = int(self.identity["switches"])
+        rec.identity_label_accuracy = float(self.identity["label_accuracy"])
+        rec.identity_mean_iou = float(self.identity["mean_iou"])
+        return True
+
     def _geometry(self, owner: str, t: int) -> np.ndarray | None:
         rows = self.geometry.get(owner, [])
         return np.asarray(rows, np.float32) if len(rows) == t else None
 
 
-def read_records(path: str | Path, archive: Archive | None = None,
-                 recover: bool = True) -> Iterator[DiagnosticRecord]:
+def read_records(
+    path: str | Path, archive: Archive | None = None, recover: bool = True
+) -> Iterator[DiagnosticRecord]:
     """Every complete clip of an archive, in order (see :class:`Archive` for what was left out)."""
     arc = archive if archive is not None else Archive()
     current: _ClipBuilder | None = None
@@ -190,8 +245,12 @@ def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True)
     first = next(records, None)
     meta = arc.metadata.get(n.SESSION_METADATA, {})
     labels = list(first.rollouts) if first is not None and first.rollouts else ["correct", "shuffled"]
-    with RerunSink(rrd_path, provenance=meta | {"replayed_from": str(mcap_path)},
-                   session_id=meta.get("session_id"), labels=labels) as sink:
+    with RerunSink(
+        rrd_path,
+        provenance=meta | {"replayed_from": str(mcap_path)},
+        session_id=meta.get("session_id"),
+        labels=labels,
+    ) as sink:
         if first is not None:
             sink.write(first)
         for rec in records:

@@ -15,25 +15,62 @@ import rerun.blueprint as rrb
 
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_viz import names as n
-from acrossvam_viz.record import METRIC_NAMES, DiagnosticRecord
+from acrossvam_viz.record import (
+    METRIC_NAMES,
+    DiagnosticRecord,
+    proposal_caption,
+    switches_so_far,
+    track_caption,
+)
 
 OVERLAYS = (n.BOXES, n.POINTS, n.TRAJECTORIES)
 CMAP = rr.components.Colormap
 ERROR_RANGE = (0.0, 0.3)  # |pred − gt| mean over RGB, in [0, 1]; 0.3 saturates the colour map
-METRIC_TITLES = {"psnr": "PSNR (dB) ↑", "ssim": "SSIM ↑", "lpips": "LPIPS ↓",
-                 "motion_psnr": "motion PSNR (dB) ↑", "trajectory_error": "trajectory error ↓"}
+METRIC_TITLES = {
+    "psnr": "PSNR (dB) ↑",
+    "ssim": "SSIM ↑",
+    "lpips": "LPIPS ↓",
+    "motion_psnr": "motion PSNR (dB) ↑",
+    "trajectory_error": "trajectory error ↓",
+}
 SWATCHES = ("(orange)", "(blue)", "(green)")  # n.PART_COLORS in words, for the text beside the frames
 SERIES_COLORS = {"correct": (0, 114, 178), "shuffled": (213, 94, 0), n.PERSISTENCE_SERIES: (120, 120, 120)}
 PROBE_COLORS = ((0, 158, 115), (204, 121, 167), (240, 228, 66), (86, 180, 233), (230, 159, 0))
+SWITCH_COLOR = (90, 90, 90)
+GT_DRAW_ORDER = -9.0  # above the context image (Rerun's default for images is -10), for shared views
 
 
 def _view(name: str, origin: str, leaves: Sequence[str]) -> rrb.Spatial2DView:
     return rrb.Spatial2DView(name=name, origin=origin, contents=[f"$origin/{leaf}" for leaf in leaves])
 
 
+def _frames_view(name: str, owner: str, leaves: Sequence[str]) -> rrb.Spatial2DView:
+    """Overlays of all T frames on the frame itself: the context image, then the ground truth."""
+    contents = [n.CONTEXT, n.GT_IMAGE, *(n.overlay(owner, leaf) for leaf in leaves)]
+    return rrb.Spatial2DView(name=name, origin="/", contents=contents)
+
+
+def proposal_views() -> tuple[rrb.Tabs, rrb.Tabs]:
+    """The mask-free path, as two tab groups: the proposals before and after alignment and the named
+    tracks over the frames; the tracks' confidence and identity switches against the masks."""
+    spatial = rrb.Tabs(
+        _frames_view("proposals before alignment (by proposal)", n.PROPOSALS_RAW, (n.BOXES, n.POINTS)),
+        _frames_view("proposals after alignment (by track)", n.PROPOSALS_ALIGNED, OVERLAYS),
+        _frames_view("named tracks (observed particles)", n.TRACKS, OVERLAYS),
+        name="particle proposals",
+    )
+    plots = rrb.Tabs(
+        rrb.TimeSeriesView(name="track confidence p(part)", origin=n.TRACK_CONFIDENCE),
+        rrb.TimeSeriesView(name="identity switches (vs masks)", origin=n.IDENTITY_SWITCHES),
+        name="tracks",
+    )
+    return spatial, plots
+
+
 def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
     """Top: context | ground truth | prediction | persistence | mask | instructions; middle: the other
-    rollouts and the decoder's intermediates; bottom: one plot per metric and the notes."""
+    rollouts, the decoder's intermediates and the particle proposals (mask-free clips); bottom: one
+    plot per metric, the proposal tracks' confidence and identity switches, and the notes."""
     main = labels[0] if labels else "correct"
     pred = f"{n.PREDICTION}/{main}"
     top = rrb.Horizontal(
@@ -44,22 +81,31 @@ def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
         _view("blend mask m_t", pred, [n.MASK]),
         rrb.TextDocumentView(name="instructions", origin=n.INSTRUCTIONS),
     )
-    others: list[Any] = [_view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS])
-                         for lab in labels[1:]]
+    others: list[Any] = [
+        _view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS])
+        for lab in labels[1:]
+    ]
     if len(others) > 1:  # shuffled and probe texts share one slot, as tabs
         others = [rrb.Tabs(*others, name="other texts")]
+    proposals, tracks = proposal_views()
     middle = rrb.Horizontal(
         *others,
+        proposals,
         _view("raw generation g_t", pred, [n.RAW]),
         _view("proposal r_t", pred, [n.PROPOSAL]),
         _view("alpha α_t", pred, [n.ALPHA]),
         _view(f"|error| {main} (0–{ERROR_RANGE[1]})", pred, [n.ERROR]),
         _view(f"|error| persistence (0–{ERROR_RANGE[1]})", n.PERSISTENCE, [n.ERROR]),
     )
-    plots = [rrb.TimeSeriesView(name=METRIC_TITLES.get(m, m), origin=f"{n.METRICS}/{m}",
-                                plot_legend=rrb.PlotLegend("LeftBottom", visible=i == 0))
-             for i, m in enumerate(METRIC_NAMES)]  # one legend: the series colours are the same everywhere
-    bottom = rrb.Horizontal(*plots, rrb.TextLogView(name="notes", origin=n.LOG))
+    plots = [
+        rrb.TimeSeriesView(
+            name=METRIC_TITLES.get(m, m),
+            origin=f"{n.METRICS}/{m}",
+            plot_legend=rrb.PlotLegend("LeftBottom", visible=i == 0),
+        )
+        for i, m in enumerate(METRIC_NAMES)
+    ]  # one legend: the series colours are the same everywhere
+    bottom = rrb.Horizontal(*plots, tracks, rrb.TextLogView(name="notes", origin=n.LOG))
     return rrb.Blueprint(
         rrb.Vertical(top, middle, bottom, row_shares=[3, 3, 2]),
         rrb.TimePanel(state="collapsed", timeline=n.FRAME),
@@ -77,24 +123,39 @@ def mcap_blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Bluep
     others = [_view(f"prediction ({lab} text)", f"{n.PREDICTION}/{lab}", [n.DELIVERED]) for lab in labels[1:]]
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Horizontal(_view("context", "/context", ["image"]),
-                           _view("ground truth", n.GROUND_TRUTH, ["image"]),
-                           _view(f"prediction ({main} text)", pred, [n.DELIVERED]),
-                           _view("persistence", n.PERSISTENCE, ["image"]),
-                           _view("blend mask m_t", pred, [n.MASK])),
-            rrb.Horizontal(*others[:1], _view("raw generation g_t", pred, [n.RAW]),
-                           _view("proposal r_t", pred, [n.PROPOSAL]), _view("alpha α_t", pred, [n.ALPHA]),
-                           _view("fixed-alpha delivery", pred, [n.FIXED_ALPHA])),
-            rrb.Horizontal(rrb.TextLogView(name="notes", origin=n.LOG),
-                           rrb.DataframeView(name="metrics (JSON messages)", origin=n.METRICS)),
-            row_shares=[3, 3, 2]),
-        rrb.TimePanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+            rrb.Horizontal(
+                _view("context", "/context", ["image"]),
+                _view("ground truth", n.GROUND_TRUTH, ["image"]),
+                _view(f"prediction ({main} text)", pred, [n.DELIVERED]),
+                _view("persistence", n.PERSISTENCE, ["image"]),
+                _view("blend mask m_t", pred, [n.MASK]),
+            ),
+            rrb.Horizontal(
+                *others[:1],
+                _view("raw generation g_t", pred, [n.RAW]),
+                _view("proposal r_t", pred, [n.PROPOSAL]),
+                _view("alpha α_t", pred, [n.ALPHA]),
+                _view("fixed-alpha delivery", pred, [n.FIXED_ALPHA]),
+            ),
+            rrb.Horizontal(
+                rrb.TextLogView(name="notes", origin=n.LOG),
+                rrb.DataframeView(name="metrics (JSON messages)", origin=n.METRICS),
+            ),
+            row_shares=[3, 3, 2],
+        ),
+        rrb.TimePanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
 
 
 def annotation_context() -> rr.AnnotationContext:
     """Class ids → part names and colours for every particle overlay (logged once, at the root)."""
-    return rr.AnnotationContext([(cid, name, color) for cid, name, color
-                                 in zip(n.PART_CLASS_IDS, PART_NAMES, n.PART_COLORS, strict=True)])
+    return rr.AnnotationContext(
+        [
+            (cid, name, color)
+            for cid, name, color in zip(n.PART_CLASS_IDS, PART_NAMES, n.PART_COLORS, strict=True)
+        ]
+    )
 
 
 def error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -104,15 +165,29 @@ def error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 
 def instructions_markdown(record: DiagnosticRecord) -> str:
     """The text shown beside the frames: which clip, and every instruction its rollouts were given."""
-    paras = [f"### {record.clip_id}", f"{record.robot} · {record.split} · {record.protocol}",
-             f"**instruction:** {record.instruction or '(empty)'}"]
+    paras = [
+        f"### {record.clip_id}",
+        f"{record.robot} · {record.split} · {record.protocol}",
+        f"**instruction:** {record.instruction or '(empty)'}",
+    ]
     if record.shuffled_instruction is not None:
         paras.append(f"**shuffled:** {record.shuffled_instruction}")
-    paras += [f"**{label}:** {ro.prediction.instruction}" for label, ro in record.rollouts.items()
-              if label not in ("correct", "shuffled")]
+    paras += [
+        f"**{label}:** {ro.prediction.instruction}"
+        for label, ro in record.rollouts.items()
+        if label not in ("correct", "shuffled")
+    ]
     if record.has_particles:
         parts = zip(PART_NAMES, SWATCHES, strict=True)
         paras.append("particles: " + " · ".join(f"{name} {sw}" for name, sw in parts))
+        if record.particle_source == "proposals":
+            truth = "" if record.has_masks else "; no masks, so no ground truth (trajectory error n/a)"
+            paras.append(f"**Particles from mask-free proposals** (RGB only){truth}.")
+        if record.identity_switches is not None:
+            paras.append(
+                f"**identity switches:** {record.identity_switches} (label accuracy "
+                f"{record.identity_label_accuracy:.2f}, mean IoU {record.identity_mean_iou:.2f})"
+            )
     else:
         paras.append("**No particles:** this clip has no masks, so it has no particles and no predictions.")
     text = "\n\n".join(paras)
@@ -131,43 +206,127 @@ class ClipLogger:
     def _times(self, frames: np.ndarray) -> list[rr.TimeColumn]:
         return [rr.TimeColumn(n.FRAME, sequence=frames), rr.TimeColumn(n.TIME, duration=frames / self.r.fps)]
 
-    def rgb(self, path: str, images: np.ndarray, first: int) -> None:
+    def rgb(self, path: str, images: np.ndarray, first: int, draw_order: float | None = None) -> None:
         """uint8 (N, H, W, 3) at frames first..first+N-1."""
         num, h, w = images.shape[:3]
         fmt = rr.components.ImageFormat(width=w, height=h, color_model="RGB", channel_datatype="U8")
-        self.s.log(path, rr.Image.from_fields(format=fmt), static=True)
-        self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)),
-                            columns=rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1)))
+        self.s.log(path, rr.Image.from_fields(format=fmt, draw_order=draw_order), static=True)
+        self.s.send_columns(
+            path,
+            indexes=self._times(np.arange(first, first + num)),
+            columns=rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1)),
+        )
 
-    def scalar_image(self, path: str, images: np.ndarray, first: int, colormap: rr.components.Colormap,
-                     depth_range: tuple[float, float] = (0.0, 1.0)) -> None:
+    def scalar_image(
+        self,
+        path: str,
+        images: np.ndarray,
+        first: int,
+        colormap: rr.components.Colormap,
+        depth_range: tuple[float, float] = (0.0, 1.0),
+    ) -> None:
         """float32 (N, H, W) shown through a colour map over ``depth_range``."""
         num, h, w = images.shape
         fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="F32")
-        self.s.log(path, rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range),
-                   static=True)
+        self.s.log(
+            path,
+            rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range),
+            static=True,
+        )
         buf = np.ascontiguousarray(images, np.float32).reshape(num, -1).view(np.uint8)
-        self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)),
-                            columns=rr.DepthImage.columns(buffer=buf))
+        self.s.send_columns(
+            path,
+            indexes=self._times(np.arange(first, first + num)),
+            columns=rr.DepthImage.columns(buffer=buf),
+        )
 
     def particles(self, owner: str, geometry: np.ndarray) -> None:
         """(T, K, 6) geometry → boxes, centre points and growing trajectories at every frame."""
         t, k = geometry.shape[:2]
+        labels = [f"{PART_NAMES[j]} q={geometry[i, j, 5]:.2f}" for i in range(t) for j in range(k)]
+        self.overlays(owner, geometry, labels, class_ids=np.tile(np.array(n.PART_CLASS_IDS[:k]), t))
+
+    def overlays(
+        self,
+        owner: str,
+        geometry: np.ndarray,
+        labels: list[str],
+        *,
+        trajectories: bool = True,
+        class_ids: np.ndarray | None = None,
+        colors: np.ndarray | None = None,
+    ) -> None:
+        """(T, N, 6) geometry → boxes, centre points and (growing) trajectories under ``owner``, one
+        label per row of ``geometry`` flattened, coloured by ``class_ids`` (T · N,) or ``colors``
+        (T · N, 3)."""
+        t, k = geometry.shape[:2]
         centers = (geometry[..., :2] * self.size).reshape(t * k, 2)
         half = (geometry[..., 2:4] * self.size / 2).reshape(t * k, 2)
-        cids = np.tile(np.array(n.PART_CLASS_IDS[:k]), t)
-        labels = [f"{PART_NAMES[j]} q={geometry[i, j, 5]:.2f}" for i in range(t) for j in range(k)]
         times = self._times(np.arange(t))
-        self.s.send_columns(n.overlay(owner, n.BOXES), indexes=times, columns=rr.Boxes2D.columns(
-            centers=centers, half_sizes=half, class_ids=cids, labels=labels,
-            show_labels=[False] * (t * k)).partition([k] * t))  # labels on hover: they overlap on screen
-        self.s.send_columns(n.overlay(owner, n.POINTS), indexes=times, columns=rr.Points2D.columns(
-            positions=centers, class_ids=cids, labels=labels, radii=np.full(t * k, 1.5, np.float32),
-            show_labels=[False] * (t * k)).partition([k] * t))
+        self.s.send_columns(
+            n.overlay(owner, n.BOXES),
+            indexes=times,
+            columns=rr.Boxes2D.columns(
+                centers=centers,
+                half_sizes=half,
+                labels=labels,
+                show_labels=[False] * (t * k),
+                class_ids=class_ids,
+                colors=colors,
+            ).partition([k] * t),
+        )  # labels on hover: they overlap on screen
+        self.s.send_columns(
+            n.overlay(owner, n.POINTS),
+            indexes=times,
+            columns=rr.Points2D.columns(
+                positions=centers,
+                labels=labels,
+                radii=np.full(t * k, 1.5, np.float32),
+                show_labels=[False] * (t * k),
+                class_ids=class_ids,
+                colors=colors,
+            ).partition([k] * t),
+        )
+        if not trajectories:
+            return
         xy = geometry[..., :2] * self.size
         strips = [xy[: i + 1, j] for i in range(t) for j in range(k)]
-        self.s.send_columns(n.overlay(owner, n.TRAJECTORIES), indexes=times, columns=rr.LineStrips2D.columns(
-            strips=strips, class_ids=cids).partition([k] * t))
+        self.s.send_columns(
+            n.overlay(owner, n.TRAJECTORIES),
+            indexes=times,
+            columns=rr.LineStrips2D.columns(strips=strips, class_ids=class_ids, colors=colors).partition(
+                [k] * t
+            ),
+        )
+
+    def proposals(self) -> None:
+        """The mask-free path's diagnostics over all T frames: raw proposals coloured by their index
+        (before alignment), the same proposals coloured by track (after), the named tracks, each
+        named track's confidence and, against the masks, identity switches so far."""
+        r = self.r
+        geom, probs, perms, parts = r.proposal_geometry, r.proposal_labels, r.track_perms, r.track_parts
+        assert geom is not None and probs is not None and perms is not None and parts is not None
+        assert r.observed_geometry is not None and r.track_confidence is not None
+        t, p = geom.shape[:2]
+        palette = np.array(n.PROPOSAL_COLORS, np.uint8)
+        colors = palette[np.tile(np.arange(p), t) % len(palette)]
+        raw = [proposal_caption(probs[i, j], j) for i in range(t) for j in range(p)]
+        self.overlays(n.PROPOSALS_RAW, geom, raw, trajectories=False, colors=colors)
+        aligned = np.take_along_axis(geom, perms[..., None], axis=1)
+        caps = [track_caption(j, int(perms[i, j]), parts) for i in range(t) for j in range(p)]
+        self.overlays(n.PROPOSALS_ALIGNED, aligned, caps, colors=colors)
+        self.particles(n.TRACKS, r.observed_geometry)
+        times = self._times(np.arange(t))
+        for k, part in enumerate(PART_NAMES):
+            path = n.track_confidence(part)
+            self.s.log(path, rr.SeriesLines(names=part, colors=[n.PART_COLORS[k]]), static=True)
+            values = np.asarray(r.track_confidence[:, k], np.float64)
+            self.s.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
+        if r.identity_matched is not None:
+            path = n.IDENTITY_SWITCHES
+            self.s.log(path, rr.SeriesLines(names="identity switches", colors=[SWITCH_COLOR]), static=True)
+            so_far = switches_so_far(r.identity_matched).astype(np.float64)
+            self.s.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=so_far))
 
     def metrics(self, series: str, values: dict[str, np.ndarray]) -> None:
         """Per-future-step scalars; NaN (not applicable) steps are left out rather than plotted."""
@@ -178,36 +337,48 @@ class ClipLogger:
             color = SERIES_COLORS.get(series) or PROBE_COLORS[sum(map(ord, series)) % len(PROBE_COLORS)]
             self.s.log(path, rr.SeriesLines(names=series, colors=[color]), static=True)
             if ok.any():
-                self.s.send_columns(path, indexes=self._times(frames[ok]),
-                                    columns=rr.Scalars.columns(scalars=np.asarray(arr, np.float64)[ok]))
+                self.s.send_columns(
+                    path,
+                    indexes=self._times(frames[ok]),
+                    columns=rr.Scalars.columns(scalars=np.asarray(arr, np.float64)[ok]),
+                )
 
     def log_all(self) -> None:
         r, c = self.r, CONTEXT_FRAMES
         self.s.log("/", annotation_context(), static=True)
-        self.s.log(n.INSTRUCTIONS, rr.TextDocument(instructions_markdown(r), media_type="text/markdown"),
-                   static=True)
+        self.s.log(
+            n.INSTRUCTIONS, rr.TextDocument(instructions_markdown(r), media_type="text/markdown"), static=True
+        )
         self.s.set_time(n.FRAME, sequence=0)
         self.s.set_time(n.TIME, duration=0.0)
         if not r.has_particles:
-            self.s.log(n.LOG, rr.TextLog(f"{r.clip_id}: no particles (no masks): frames, persistence and "
-                                         "instruction only", level=rr.TextLogLevel.WARN))
+            self.s.log(
+                n.LOG,
+                rr.TextLog(
+                    f"{r.clip_id}: no particles (no masks): frames, persistence and instruction only",
+                    level=rr.TextLogLevel.WARN,
+                ),
+            )
         for note in r.notes:
             self.s.log(n.LOG, rr.TextLog(note, level=rr.TextLogLevel.INFO))
         self.rgb(n.CONTEXT, r.context, 0)
-        self.rgb(n.GT_IMAGE, r.future, c)
+        self.rgb(n.GT_IMAGE, r.future, c, draw_order=GT_DRAW_ORDER)
         self.rgb(n.PERSISTENCE_IMAGE, r.persistence, c)
         pers_error = error_map(r.persistence, r.future)
         self.scalar_image(n.PERSISTENCE_ERROR, pers_error, c, CMAP.Inferno, ERROR_RANGE)
         self.metrics(n.PERSISTENCE_SERIES, r.persistence_metrics)
         if r.gt_geometry is not None:
             self.particles(n.GROUND_TRUTH, r.gt_geometry)
+        if r.has_proposals:
+            self.proposals()
         for label, ro in r.rollouts.items():
             p = ro.prediction
             for leaf in n.RGB_LEAVES:
                 self.rgb(n.prediction(label, leaf), getattr(p, {n.DELIVERED: "delivered"}.get(leaf, leaf)), c)
             self.scalar_image(n.prediction(label, n.ALPHA), p.alpha, c, CMAP.Grayscale)
             self.scalar_image(n.prediction(label, n.MASK), p.mask, c, CMAP.Viridis)
-            self.scalar_image(n.prediction(label, n.ERROR), error_map(p.delivered, r.future), c, CMAP.Inferno,
-                              ERROR_RANGE)
+            self.scalar_image(
+                n.prediction(label, n.ERROR), error_map(p.delivered, r.future), c, CMAP.Inferno, ERROR_RANGE
+            )
             self.particles(f"{n.PREDICTION}/{label}", p.geometry)
             self.metrics(label, ro.metrics)

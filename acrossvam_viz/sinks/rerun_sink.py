@@ -49,8 +49,12 @@ def merge_rrd(parts: Sequence[Path], out: Path, *, continue_on_error: bool = Fal
     """
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
     flags = ["--continue-on-error"] if continue_on_error else []
-    proc = subprocess.run([str(rerun_cli()), "rrd", "merge", *flags, "-o", str(tmp), *map(str, parts)],
-                          capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [str(rerun_cli()), "rrd", "merge", *flags, "-o", str(tmp), *map(str, parts)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if proc.returncode != 0:
         tmp.unlink(missing_ok=True)
         tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
@@ -97,10 +101,18 @@ class RerunSink(SinkBase):
     ``provenance`` is attached to every recording as the ``session`` property.
     """
 
-    def __init__(self, path: str | Path | None = None, *, connect: str | None = None,
-                 serve_port: int | None = None, provenance: Mapping[str, str] | None = None,
-                 session_id: str | None = None, labels: Sequence[str] = ("correct", "shuffled"),
-                 flush_interval: float = 1.0, keep_parts: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | Path | None = None,
+        *,
+        connect: str | None = None,
+        serve_port: int | None = None,
+        provenance: Mapping[str, str] | None = None,
+        session_id: str | None = None,
+        labels: Sequence[str] = ("correct", "shuffled"),
+        flush_interval: float = 1.0,
+        keep_parts: bool = False,
+    ) -> None:
         super().__init__(flush_interval=flush_interval)
         if path is None and connect is None and serve_port is None:
             raise ValueError("RerunSink needs a file path, a viewer URL to connect to, or a port to serve on")
@@ -144,13 +156,27 @@ class RerunSink(SinkBase):
         for label in record.rollouts:
             n.check_label(label)
         i = self.count
-        stream = self._stream(f"{self.session_id}-{i:05d}", f"{i:05d}.rrd", f"{i:03d} · {record.clip_id} · "
-                              f"{record.robot}")
-        stream.send_property("clip", rr.AnyValues(
-            clip_id=record.clip_id, robot=record.robot, split=record.split, protocol=record.protocol,
-            group=record.group, instruction=record.instruction,
-            shuffled_instruction=record.shuffled_instruction,
-            fps=record.fps, has_particles=record.has_particles, rollouts=list(record.rollouts) or None))
+        stream = self._stream(
+            f"{self.session_id}-{i:05d}", f"{i:05d}.rrd", f"{i:03d} · {record.clip_id} · {record.robot}"
+        )
+        stream.send_property(
+            "clip",
+            rr.AnyValues(
+                clip_id=record.clip_id,
+                robot=record.robot,
+                split=record.split,
+                protocol=record.protocol,
+                group=record.group,
+                instruction=record.instruction,
+                shuffled_instruction=record.shuffled_instruction,
+                fps=record.fps,
+                has_particles=record.has_particles,
+                has_masks=record.has_masks,
+                particle_source=record.particle_source,
+                identity_switches=record.identity_switches,
+                rollouts=list(record.rollouts) or None,
+            ),
+        )
         means = clip_means(record)
         if means:
             stream.send_property("metrics", any_values(means))
@@ -210,7 +236,8 @@ def read_rrd(path: str | Path) -> dict[str, dict[str, list[Any]]]:
 
 def verify_rrd(path: str | Path) -> tuple[bool, str]:
     """``rerun rrd verify PATH`` (footers included): (passed, last output line)."""
-    proc = subprocess.run([str(rerun_cli()), "rrd", "verify", str(path)], capture_output=True, text=True,
-                          check=False)
+    proc = subprocess.run(
+        [str(rerun_cli()), "rrd", "verify", str(path)], capture_output=True, text=True, check=False
+    )
     lines = (proc.stdout + proc.stderr).strip().splitlines()
     return proc.returncode == 0, lines[-1] if lines else ""

@@ -2,7 +2,9 @@
 
 A record is built from three moving discs (robot, arm, gripper) on a textured background; masks give
 the ground-truth geometry exactly as for real data; "predictions" are perturbed copies, scored with
-the real metric functions. Same ``seed`` and ``index``, same bytes.
+the real metric functions. Same ``seed`` and ``index``, same bytes. With ``proposals``, the part masks
+plus two distractor blobs become unordered proposals (shuffled per frame, noisy labels), tracked by the
+real :func:`~acrossvam_core.model.tracking.track`, as the mask-free path would.
 """
 
 from __future__ import annotations
@@ -13,11 +15,26 @@ from acrossvam_core.data.format import CONTEXT_FRAMES, WINDOW
 from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr
 from acrossvam_core.inference import Prediction
 from acrossvam_core.model.geometry import mask_geometry
-from acrossvam_viz.record import DiagnosticRecord, Rollout, frame_metrics, trajectory_error
+from acrossvam_core.model.tracking import Proposals, proposal_geometry, track
+from acrossvam_viz.record import (
+    NO_MASKS,
+    NO_TRUTH,
+    DiagnosticRecord,
+    Rollout,
+    add_proposal_diagnostics,
+    frame_metrics,
+    trajectory_error,
+)
 
 SIZE = 128
-INSTRUCTIONS = ("move the gripper left", "move the gripper right", "lift the arm", "push the block forward",
-                "close the gripper", "wave the arm")
+INSTRUCTIONS = (
+    "move the gripper left",
+    "move the gripper right",
+    "lift the arm",
+    "push the block forward",
+    "close the gripper",
+    "wave the arm",
+)
 
 
 def _scene(rng: np.random.Generator, t: int, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -43,8 +60,30 @@ def _scene(rng: np.random.Generator, t: int, size: int) -> tuple[np.ndarray, np.
     return frames, masks
 
 
-def _prediction(rng: np.random.Generator, text: str, frames: np.ndarray, geom: np.ndarray,
-                noise: float) -> Prediction:
+def _proposals(rng: np.random.Generator, masks: np.ndarray) -> Proposals:
+    """Unordered proposals (T, K + 2, ...) of a scene: its part masks and two drifting distractor blobs,
+    in a random order per frame, with noisy label probabilities."""
+    t, k, h, w = masks.shape
+    blobs = np.zeros((t, 2, h, w), np.float32)
+    for j in range(2):
+        y, x = rng.integers(8, h - 24, 2)
+        for i in range(t):
+            blobs[i, j, y : y + 10, x + i : x + i + 10] = 1.0
+    soft = np.concatenate([masks.astype(np.float32), blobs], 1)
+    labels = rng.uniform(0.02, 0.2, (t, k + 2, k + 1)).astype(np.float32)
+    labels[:, np.arange(k), np.arange(k)] += rng.uniform(0.5, 0.9, (t, k)).astype(np.float32)
+    labels[:, k:, k] += 0.9
+    labels /= labels.sum(-1, keepdims=True)
+    depth = rng.uniform(0.8, 1.6, (t, k + 2)).astype(np.float32)
+    order = np.stack([rng.permutation(k + 2) for _ in range(t)])
+    frames = np.arange(t)[:, None]
+    soft, labels, depth = soft[frames, order], labels[frames, order], depth[frames, order]
+    return Proposals(soft, labels, depth, proposal_geometry(soft, depth))
+
+
+def _prediction(
+    rng: np.random.Generator, text: str, frames: np.ndarray, geom: np.ndarray, noise: float
+) -> Prediction:
     future = frames[CONTEXT_FRAMES:]
 
     def rgb(scale: float) -> np.ndarray:
@@ -58,8 +97,17 @@ def _prediction(rng: np.random.Generator, text: str, frames: np.ndarray, geom: n
     mask = np.clip(alpha * rng.uniform(0.6, 1.0, alpha.shape), 0, 1).astype(np.float32)
     g = geom.copy()
     g[CONTEXT_FRAMES:, :, :2] += rng.normal(0, noise, g[CONTEXT_FRAMES:, :, :2].shape).astype(np.float32)
-    return Prediction(instruction=text, geometry=g, delivered=rgb(6), raw=rgb(12), fixed_alpha=rgb(8),
-                      proposal=rgb(20), mask=mask, alpha=alpha, persistence=frames[CONTEXT_FRAMES - 1].copy())
+    return Prediction(
+        instruction=text,
+        geometry=g,
+        delivered=rgb(6),
+        raw=rgb(12),
+        fixed_alpha=rgb(8),
+        proposal=rgb(20),
+        mask=mask,
+        alpha=alpha,
+        persistence=frames[CONTEXT_FRAMES - 1].copy(),
+    )
 
 
 def _cheap_metrics(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -72,10 +120,20 @@ def _cheap_metrics(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None) 
     return out
 
 
-def synthetic_record(index: int = 0, *, seed: int = 0, masks: bool = True, size: int = SIZE,
-                     probes: dict[str, str] | None = None, real_metrics: bool = False) -> DiagnosticRecord:
+def synthetic_record(
+    index: int = 0,
+    *,
+    seed: int = 0,
+    masks: bool = True,
+    size: int = SIZE,
+    probes: dict[str, str] | None = None,
+    real_metrics: bool = False,
+    proposals: bool = False,
+) -> DiagnosticRecord:
     """One clip's record; ``masks=False`` gives a DROID-like clip (frames, persistence, instruction only).
 
+    ``proposals`` takes the particles from the mask-free path instead (with proposal diagnostics and,
+    with masks, identity scores); ``masks=False, proposals=True`` is a DROID clip on that path.
     ``real_metrics`` scores with :func:`~acrossvam_viz.record.frame_metrics` (real SSIM, slower).
     """
     score = (lambda p, g, r: frame_metrics(p, g, r, None)) if real_metrics else _cheap_metrics
@@ -83,25 +141,47 @@ def synthetic_record(index: int = 0, *, seed: int = 0, masks: bool = True, size:
     frames, m = _scene(rng, WINDOW, size)
     c = CONTEXT_FRAMES
     future = frames[c:]
-    pers = np.repeat(frames[c - 1:c], len(future), axis=0)
+    pers = np.repeat(frames[c - 1 : c], len(future), axis=0)
     text = INSTRUCTIONS[index % len(INSTRUCTIONS)]
     rec = DiagnosticRecord(
-        clip_id=f"synth-{seed}-{index:04d}", robot=("panda", "ur5e", "xarm7")[index % 3], split="test",
-        protocol="standard", group=None, instruction=text,
-        shuffled_instruction=INSTRUCTIONS[(index + 1) % len(INSTRUCTIONS)] if masks else None,
-        fps=20.0 / 3, frames=frames, gt_geometry=None, persistence=pers)
+        clip_id=f"synth-{seed}-{index:04d}",
+        robot=("panda", "ur5e", "xarm7")[index % 3],
+        split="test",
+        protocol="standard",
+        group=None,
+        instruction=text,
+        shuffled_instruction=INSTRUCTIONS[(index + 1) % len(INSTRUCTIONS)] if masks or proposals else None,
+        fps=20.0 / 3,
+        frames=frames,
+        gt_geometry=None,
+        persistence=pers,
+    )
     rec.persistence_metrics = score(pers, future, None)
-    if not masks:
-        rec.notes.append("no masks: mask-based particles and predictions do not exist for this clip")
+    if not masks and not proposals:
+        rec.notes.append(NO_MASKS)
         return rec
-    rec.gt_geometry = mask_geometry(m)
-    region = motion_region(m[:, 0])
-    rec.persistence_metrics = score(pers, future, region)
-    still = np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1:c], len(future), 0)])
-    rec.persistence_metrics["trajectory_error"] = trajectory_error(still, rec.gt_geometry)
+    region = None
+    if masks:
+        rec.gt_geometry = mask_geometry(m)
+        region = motion_region(m[:, 0])
+        rec.persistence_metrics = score(pers, future, region)
+        still = np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1 : c], len(future), 0)])
+        rec.persistence_metrics["trajectory_error"] = trajectory_error(still, rec.gt_geometry)
+    else:
+        rec.persistence_metrics["trajectory_error"] = np.full(len(future), np.nan)
+    rec.particle_source = "proposals" if proposals else "masks"
+    base = rec.gt_geometry
+    if proposals:
+        props = _proposals(np.random.default_rng([seed, index, 1]), m)
+        tracks = track(props)
+        add_proposal_diagnostics(rec, props, tracks, m if masks else None)
+        base = rec.observed_geometry
+        if not masks:
+            rec.notes.append(NO_TRUTH)
+    assert base is not None
     texts = {"correct": text, "shuffled": rec.shuffled_instruction or text, **(probes or {})}
     for i, (label, t) in enumerate(texts.items()):
-        pred = _prediction(rng, t, frames, rec.gt_geometry, 0.01 * (i + 1))
+        pred = _prediction(rng, t, frames, base, 0.01 * (i + 1))
         metrics = score(pred.delivered, future, region)
         metrics["trajectory_error"] = trajectory_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, metrics)
