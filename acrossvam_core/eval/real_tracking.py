@@ -87,7 +87,7 @@ def gripper_speed_correlation(
 
 
 def write_tracking_report(result: dict[str, Any], out: str | Path) -> Path:
-    """``droid_tracking.json`` and ``droid_tracking.png`` (both speeds per episode, each scaled to its maximum)."""
+    """``droid_tracking.json`` and ``droid_tracking.png`` (both speeds per episode, max-scaled)."""
     import matplotlib
 
     matplotlib.use("Agg")
