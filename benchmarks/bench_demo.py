@@ -1,10 +1,10 @@
 """The main job's start-up: ``acrossvam demo`` from launch until its panel answers on 127.0.0.1.
 
 Runs the demo as a new process (as a user would, `.venv` present), into a temporary session folder,
-and polls the panel's address until it serves the page; then stops the demo. The first run on a
-machine also renders the demo's SimVRS clips (``--fresh-data`` forces that; by default a data folder
-that exists is reused, as the demo itself does). Writes ``benchmarks/results/demo.json``; the target
-is at most 3 minutes on 2 cores.
+and polls the panel's address until it serves the page; then stops the demo. Where
+``data/simvrs-demo`` does not exist yet the demo renders its clips first, as on a fresh clone
+(``--fresh-data`` always renders them, into a temporary folder); the JSON says which. Writes
+``benchmarks/results/demo.json``; the target is at most 3 minutes on 2 cores.
 
     .venv/bin/python benchmarks/bench_demo.py [--fresh-data]
 """
@@ -44,6 +44,7 @@ def main() -> None:
     exe = Path(sys.executable).parent / "acrossvam"
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "simvrs-demo" if args.fresh_data else ROOT / "data" / "simvrs-demo"
+        rendered = not (data / "dataset.json").is_file()
         cmd = [
             str(exe),
             "demo",
@@ -80,6 +81,7 @@ def main() -> None:
         "machine": f"{os.uname().machine}, {os.cpu_count()} cores",
         "command": "acrossvam demo (panel on 127.0.0.1)",
         "fresh_data": args.fresh_data,
+        "rendered_clips_first": rendered,
         "seconds_to_panel": round(ready, 1) if ready is not None else None,
         "session_line": session_line,
         "target_seconds": 180,

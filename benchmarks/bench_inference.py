@@ -6,7 +6,10 @@ Writes ``benchmarks/results/inference.json``:
   the context encoded and the text embedding cached (rollout + render + prior/refiner + blend mask):
   p50 / p95 ms over ``--runs``;
 * ``rollout_5_steps``: the particle rollout alone, same conditions;
-* ``evaluation``: ``run_evaluation`` on the dataset's test split with 3 mask seeds (``--eval``).
+* ``evaluation``: ``run_evaluation`` on the dataset's test split with 3 mask seeds (``--eval``), with
+  the headline metrics it computed;
+* ``droid_tracking``: the mask-free gripper track against DROID's end effector (``--droid SRC``);
+* ``parameters``: trainable parameters of the future-prediction stack and the proposal encoder.
 
     .venv/bin/python benchmarks/bench_inference.py --checkpoint checkpoints/simvrs-default \
         --data data/simvrs-default [--runs 100] [--eval]
@@ -48,6 +51,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=Path("data/simvrs-default"))
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--eval", action="store_true", help="also time the full test-split evaluation")
+    ap.add_argument("--droid", type=Path, default=None, help="also time and score the DROID tracking check")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     ds = open_dataset(args.data)
@@ -73,7 +77,40 @@ def main() -> None:
                 "windows": m["n_clips"],
                 "video_clips": m["video_clips"],
                 "mask_seeds": 3,
+                # The headline figures the README quotes, as this run computed them.
+                "video": {
+                    r: {k: m["rows"][r][k] for k in ("psnr", "ssim", "lpips", "motion_psnr")}
+                    for r in ("persistence", "raw_generation", "learned_mask")
+                },
+                "trajectory_reduction_pct": {p: t["reduction_pct"] for p, t in m["trajectory"].items()},
+                "shuffled_gap_pct": {p: g["shuffled"]["gap_pct"] for p, g in m["language"].items()},
+                "proposal_path": {
+                    "trajectory_reduction_pct": {
+                        p: t["reduction_pct"] for p, t in m["proposal_path"]["trajectory"].items()
+                    },
+                    "identity": m["proposal_path"]["identity"],
+                }
+                if "proposal_path" in m
+                else None,
             }
+    if args.droid is not None and args.droid.is_dir():
+        from acrossvam_core.eval.real_tracking import gripper_speed_correlation
+
+        t = time.perf_counter()
+        d = gripper_speed_correlation(session.model, args.droid, progress=False)
+        result["droid_tracking"] = {
+            "seconds": round(time.perf_counter() - t, 1),
+            "episode_rho": {k: e["spearman_rho"] for k, e in d["episodes"].items()},
+            "pooled_rho": d["pooled_spearman_rho"],
+            "pooled_within_episode_rank_rho": d["pooled_within_episode_rank_rho"],
+        }
+    from acrossvam_core.model.summary import model_summary
+
+    summ = model_summary(session.model.config)
+    result["parameters"] = {
+        "future_prediction_trainable": summ["future_prediction_trainable"],
+        "proposal_encoder_trainable": summ["proposal_encoder_trainable"],
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1))

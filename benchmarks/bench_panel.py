@@ -40,13 +40,15 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
 # One edit, measured inside the page: set the Instruction box's value as typing does (React's input
-# event), then resolve once the status names the new rollout, the images of the views that depend on
-# the edited text (its prediction and blend-mask strips, rows 4 and 6) have new, decoded sources, and
-# two animation frames have passed (so the plots and the 3D scene, same message batch, are painted).
+# event), then resolve once the status names the new rollout, the edited text's prediction strip (row
+# 4) has a new, decoded source, and two animation frames have passed (so the plots, the blend-mask
+# strip and the 3D scene, same message batch, are painted). The blend-mask strip is not awaited on its
+# own: viser re-sends an image only when its bytes change, and a saturated mask (all 1, as in the
+# committed checkpoint) gives the same strip for every text.
 EDIT_JS = """async ([xpath, text, seq]) => {
   const input = document.evaluate(xpath, document, null, XPathResult.FIRST_ORDERED_NODE_TYPE, null)
     .singleNodeValue;
-  const imgs = () => { const a = document.querySelectorAll('img[src^="blob:"]'); return [a[3], a[5]]; };
+  const imgs = () => { const a = document.querySelectorAll('img[src^="blob:"]'); return [a[3]]; };
   const before = imgs().map(i => i.src);
   const status = () => Array.from(document.querySelectorAll('p'))
     .some(p => p.textContent.startsWith(`Rollout #${seq} ·`));

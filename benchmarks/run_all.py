@@ -23,10 +23,10 @@ SCRIPTS = (
     ["bench_datagen.py"],
     ["bench_rollout.py"],
     ["bench_metrics.py"],
-    ["bench_inference.py", "--eval"],
+    ["bench_inference.py", "--eval", "--droid", "../shared/real/droid_subset"],
     ["bench_logging.py"],
     ["bench_panel.py", "--also-without-scene"],
-    ["bench_demo.py"],
+    ["bench_demo.py", "--fresh-data"],
 )
 
 
@@ -65,10 +65,12 @@ def summary() -> dict[str, Any]:
                 "proposals_seconds",
             )
         },
-        "dynamics_training_steps_per_s_batch64": _get(rollout, "by_text_dim", "384", "training_steps_per_s"),
+        "dynamics_training_batch64": _get(rollout, "by_text_dim", "384", "training_batch_64"),
         "rollout_5_steps_batch1_ms": _get(inference, "rollout_5_steps"),
         "predict_5_frames_batch1_ms": _get(inference, "predict_5_frames"),
         "evaluation": _get(inference, "evaluation"),
+        "droid_tracking": _get(inference, "droid_tracking"),
+        "parameters": _get(inference, "parameters"),
         "logging": {
             k: logging.get(k) for k in ("bare_rr_log", "rerun_sink", "mcap_sink", "ratio") if k in logging
         },

@@ -89,3 +89,21 @@ def test_set_loss_is_invariant_to_proposal_order(clip) -> None:  # type: ignore[
     assert loss.item() == pytest.approx(loss2.item(), rel=1e-5)
     loss.backward()
     assert all(p.grad is not None for p in (enc.queries, enc.l1[0].weight))
+
+
+def test_committed_encoder_names_parts_like_the_masks(simvrs_small: Path) -> None:
+    """The committed checkpoint's proposal encoder on easy SimVRS clips (the small preset's test split,
+    single-arm robots): both paths give the same robot/arm/gripper labels, with no identity switch."""
+    from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_core.sources import source_particles
+
+    model = load_checkpoint(Path(__file__).parents[1] / "checkpoints" / "simvrs-default").model
+    clips = [c for c in open_dataset(simvrs_small).split("test") if c.robot != "aloha"]
+    assert clips
+    for clip in clips:
+        sourced = source_particles(model, clip, clip.frames.shape[0], "proposals")
+        assert sourced.source == "proposals" and sourced.tracks is not None
+        scores = identity_scores(sourced.masks, clip.masks)
+        assert scores.switches == 0, clip.clip_id
+        assert scores.label_accuracy >= 0.9, (clip.clip_id, scores.label_accuracy)
+        assert scores.mean_iou >= 0.4, (clip.clip_id, scores.mean_iou)
