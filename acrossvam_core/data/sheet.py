@@ -69,7 +69,7 @@ def contact_sheet(clip: Clip, scale: int = 2) -> Image.Image:
             else:
                 img = (frames[i] * 0.35).astype(np.uint8)
             draw.rectangle([x - 2, y - 2, x + cell + 1, y + cell + 1], outline=border, width=2)
-            sheet.paste(Image.fromarray(img).resize((cell, cell), Image.NEAREST), (x, y))
+            sheet.paste(Image.fromarray(img).resize((cell, cell), Image.Resampling.NEAREST), (x, y))
             if r == 1 and masks is None:
                 draw.text((x + 6, y + cell // 2 - 6), "no masks", fill=(255, 255, 255), font=font)
     return sheet

@@ -89,14 +89,14 @@ class DensePrior(nn.Module):
         self.blocks = nn.ModuleList(_ResBlock(w, 32) for _ in range(cfg.prior_blocks))
         self.out = nn.Conv2d(w, cfg.code_channels, 3, padding=1)
         nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
+        nn.init.zeros_(self.out.bias)  # type: ignore[arg-type]
 
     def forward(
         self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor
     ) -> Tensor:
         """h_c (B, 4, 32, 32); r (B, 3, H, W); α (B, 1, H, W); step (B,) in 1..future → ĥ_t (B, 4, 32, 32)."""
         size = h_c.shape[-2:]
-        ctx = F.adaptive_avg_pool2d(torch.cat([r_c, a_c, r_t, a_t], 1), size)
+        ctx = F.adaptive_avg_pool2d(torch.cat([r_c, a_c, r_t, a_t], 1), (size[0], size[1]))
         x = self.inp(torch.cat([h_c, ctx], 1))
         cond = self.step_embed(step)
         for blk in self.blocks:
@@ -117,7 +117,7 @@ class Refiner(nn.Module):
         self.d1 = nn.Sequential(_conv(b + a, a), _conv(a, a))
         self.out = nn.Conv2d(a, 3, 3, padding=1)
         nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
+        nn.init.zeros_(self.out.bias)  # type: ignore[arg-type]
         self.code_size = cfg.code_size
 
     def forward(self, r_t: Tensor, a_t: Tensor, h_t: Tensor, x_c: Tensor) -> Tensor:

@@ -70,7 +70,7 @@ class BlendMask(nn.Module):
             nn.SiLU(),
         )
         self.out = nn.Conv2d(2 * width, 1, 3, padding=1)
-        nn.init.constant_(self.out.bias, -2.0)  # start close to persistence
+        nn.init.constant_(self.out.bias, -2.0)  # type: ignore[arg-type]  # start close to persistence
 
     def forward(self, features: Tensor) -> Tensor:
         h = self.local(features)

@@ -68,7 +68,9 @@ def _block(cin: int, cout: int) -> nn.Sequential:
     )
 
 
-def _coords(n: int, h: int, w: int, like: Tensor) -> Tensor:
+def _coords_like(like: Tensor) -> Tensor:
+    """(N, 2, H, W) x and y coordinates in [−1, 1] for a (N, C, H, W) feature map."""
+    n, _, h, w = like.shape
     ys = torch.linspace(-1, 1, h, dtype=like.dtype, device=like.device)
     xs = torch.linspace(-1, 1, w, dtype=like.dtype, device=like.device)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
@@ -142,16 +144,16 @@ class ProposalEncoder(nn.Module):
 
     def forward(self, frames: Tensor) -> ProposalOutput:
         n = frames.shape[0]
-        x = torch.cat([frames * 2 - 1, _coords(n, *frames.shape[-2:], frames)], 1)
+        x = torch.cat([frames * 2 - 1, _coords_like(frames)], 1)
         f1 = self.l1(x)
         f2 = self.l2(f1)  # 32²
         f3 = self.l3(f2)  # 16²
         f4 = self.l4(f3)  # 8²
-        t16 = self.tok16(torch.cat([f3, _coords(n, *f3.shape[-2:], f3)], 1))
-        t8 = self.tok8(torch.cat([f4, _coords(n, *f4.shape[-2:], f4)], 1))
+        t16 = self.tok16(torch.cat([f3, _coords_like(f3)], 1))
+        t8 = self.tok8(torch.cat([f4, _coords_like(f4)], 1))
         tokens = torch.cat([t16.flatten(2), t8.flatten(2)], 2).transpose(1, 2)  # (N, 320, d)
         up = F.interpolate(t16, size=f2.shape[-2:], mode="bilinear", align_corners=False)
-        pix = self.pix(torch.cat([f2, up, _coords(n, *f2.shape[-2:], f2)], 1))  # (N, d, 32, 32)
+        pix = self.pix(torch.cat([f2, up, _coords_like(f2)], 1))  # (N, d, 32, 32)
         q = self.queries[None].expand(n, -1, -1).to(tokens.dtype)
         for layer in self.layers:
             q = layer(q, tokens)

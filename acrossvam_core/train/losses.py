@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -34,7 +35,7 @@ def ssim_map(x: Tensor, y: Tensor) -> Tensor:
     return ((2 * mx * my + c1) * (2 * cov + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
 
 
-def lpips_loss(model: nn.Module, x: Tensor, y: Tensor) -> Tensor:
+def lpips_loss(model: Any, x: Tensor, y: Tensor) -> Tensor:  # model: an ``lpips.LPIPS`` (untyped)
     """LPIPS v0.1 (spatial average) of images in [-1, 1] with a gradient-safe feature normalisation.
 
     ``lpips.normalize_tensor`` divides by ``sqrt(Σ f²)``, whose gradient is NaN where a feature vector is
