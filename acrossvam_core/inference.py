@@ -1,7 +1,9 @@
 """The inference session: encode a clip's context once, then roll out many instructions fast.
 
-Only context quantities enter: geometry from the context frames' masks, appearance and background
-from the context frames. Future frames, masks and particles are never read here (the leakage audit).
+Only context quantities enter: geometry from the context frames' masks (or, for clips without masks,
+from the mask-free proposals of the context frames; :mod:`acrossvam_core.sources`), appearance and
+background from the context frames. Future frames, masks and particles are never read here (the
+leakage audit, on both paths).
 """
 
 from __future__ import annotations
