@@ -100,7 +100,7 @@ def episode_clips(
     ep: DroidEpisode, *, view: int, split: str | None, max_windows: int | None
 ) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
     """Cut one episode into 9-frame windows with their records."""
-    ann = _read_annotation(ep.annotation)
+    ann = read_annotation(ep.annotation)
     frames, fps = read_video(ep.video)
     states = np.asarray(ann["states"], np.float32)
     joints = np.asarray(ann["joints"], np.float32) if ann.get("joints") else None
@@ -198,7 +198,8 @@ def import_droid(
     return ImportReport(episodes=len(episodes), clips=n_clips, empty_instructions=empty)
 
 
-def _read_annotation(path: Path) -> dict[str, Any]:
+def read_annotation(path: Path) -> dict[str, Any]:
+    """An episode annotation, checked: valid JSON with ``states`` rows of 7 numbers."""
     try:
         ann = json.loads(path.read_text())
     except json.JSONDecodeError as err:

@@ -21,17 +21,19 @@ from tqdm import tqdm
 
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.eval.trajectory import WindowSet, per_window_error, persistence, rollout_all
+from acrossvam_core.eval.trajectory import (
+    WindowSet,
+    _reduction,
+    per_window_error,
+    persistence,
+    rollout_all,
+)
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.tracking import identity_scores, track
 from acrossvam_core.model.world_model import AcrossVAM
 
 C = CONTEXT_FRAMES
-
-
-def _reduction(model: float, persist: float) -> float:
-    return 100.0 * (1.0 - model / persist) if persist > 0 else float("nan")
 
 
 def evaluate_proposal_path(

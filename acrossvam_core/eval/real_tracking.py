@@ -18,7 +18,7 @@ import numpy as np
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from acrossvam_core.data.droid import find_episodes, read_video, square_resize
+from acrossvam_core.data.droid import find_episodes, read_annotation, read_video, square_resize
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.tracking import track
 from acrossvam_core.model.world_model import AcrossVAM
@@ -44,7 +44,7 @@ def gripper_speed_correlation(
     for ep in tqdm(
         find_episodes(Path(src), view), desc="DROID tracking", unit="episode", disable=not progress
     ):
-        ann = json.loads(ep.annotation.read_text())
+        ann = read_annotation(ep.annotation)
         frames, fps = read_video(ep.video)
         states = np.asarray(ann["states"], np.float64)
         n = min(len(frames), len(states))

@@ -25,7 +25,7 @@ class DecoderConfig:
     code_size: int = 32
     prior_width: int = 64
     prior_blocks: int = 4
-    # 16 channels at full resolution: (32, 64, 128) decoded 5 frames in 36 ms here, this in 21 ms.
+    # 16 channels at full resolution: the (32, 64, 128) refiner took 36 ms for 5 frames here, this 21 ms.
     refiner_widths: tuple[int, int, int] = (16, 64, 128)
     mask_width: int = 24
     future: int = 5

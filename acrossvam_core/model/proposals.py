@@ -177,7 +177,7 @@ def _pair_costs(out: ProposalOutput, target: Tensor, present: Tensor) -> Tensor:
     tgt = target.flatten(2)  # (N, K, M)
     m = logits.shape[-1]
     # BCE(x, y) averaged over pixels, for every (proposal, part) pair at once.
-    bce = (F.softplus(logits) @ torch.ones_like(tgt).transpose(1, 2) - logits @ tgt.transpose(1, 2)) / m
+    bce = (F.softplus(logits).sum(-1)[..., None] - logits @ tgt.transpose(1, 2)) / m
     prob = torch.sigmoid(logits)
     inter = prob @ tgt.transpose(1, 2)
     dice = 1 - (2 * inter + 1) / (prob.sum(-1)[..., None] + tgt.sum(-1)[:, None, :] + 1)

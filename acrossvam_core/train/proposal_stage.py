@@ -160,7 +160,9 @@ def train_proposals(
         frames, masks, _ = train.batch(idx)
         with torch.autocast("cpu", enabled=False):
             frames, masks = randomise(frames.float().contiguous(), masks, gen)
-        out = encoder(frames.contiguous())  # bf16 conv backward is ~4x slower here in channels_last
+        out = encoder(
+            frames.contiguous()
+        )  # contiguous: a bf16 step measured several times slower in channels_last
         with torch.autocast("cpu", enabled=False):
             return proposal_loss(out, masks, part_depth(train, idx))
 
@@ -178,5 +180,4 @@ def train_proposals(
         cfg,
         desc="proposals",
         progress=progress,
-        state_path=None,
     )
