@@ -9,7 +9,9 @@ leakage audit, on both paths).
 from __future__ import annotations
 
 import copy
+import itertools
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,14 +101,32 @@ def _u8(x: torch.Tensor) -> np.ndarray:
 
 
 class InferenceSession:
-    """Holds the model, a text-embedding cache and the current clip's encoded context."""
+    """Holds the model, a text-embedding cache and the current clip's encoded context.
 
-    def __init__(self, model: AcrossVAM, text: TextEmbeddingCache | None = None) -> None:
+    ``decode_workers`` > 1 decodes a prediction's future frames in that many contiguous parts on as
+    many threads (see :func:`decode_future_parts`): meant for a process running torch on one
+    intra-op thread (the panel), where it uses the other core without OpenMP's barriers, which stall
+    whenever a browser on the same cores preempts one thread of a team. The frames are identical.
+    """
+
+    def __init__(
+        self, model: AcrossVAM, text: TextEmbeddingCache | None = None, *, decode_workers: int = 1
+    ) -> None:
+        if decode_workers < 1:
+            raise ValueError(f"decode_workers must be at least 1, got {decode_workers}")
         self.model = model.eval()
         self.stack = DecodeStack.from_model(model)
         self.text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
         self.context: EncodedContext | None = None
         self._contexts: dict[str, EncodedContext] = {}
+        self.decode_workers = decode_workers
+        self._pool: ThreadPoolExecutor | None = None
+
+    def close(self) -> None:
+        """Stop the decode threads (a later predict starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     @torch.inference_mode()
     def encode(self, clip: Clip, particles: str = "auto") -> EncodedContext:
@@ -154,20 +174,34 @@ class InferenceSession:
     def predict(self, instructions: str | Sequence[str], *, mask_seed: str = "seed0") -> list[Prediction]:
         """Roll out each instruction and decode its 5 future frames (one batch for all of them)."""
         texts = [instructions] if isinstance(instructions, str) else list(instructions)
+        return self.decode(texts, self.rollout(texts), mask_seed=mask_seed)
+
+    @torch.inference_mode()
+    def decode(
+        self, instructions: Sequence[str], geometry: torch.Tensor, *, mask_seed: str = "seed0"
+    ) -> list[Prediction]:
+        """Decode rolled-out geometry (N, C + F, K, 6) of the current context, one row per instruction:
+        :meth:`predict` in two steps, for a caller that uses the geometry before the frames exist."""
         ctx = self.context
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")
-        geom = self.rollout(texts)  # (N, T, K, 6)
         c = CONTEXT_FRAMES
-        f = geom.shape[1] - c
-        out = decode_future(self.model, self.stack, ctx, geom[:, c:], mask_seeds=(mask_seed,))
+        f = geometry.shape[1] - c
+        if self.decode_workers > 1 and f > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.decode_workers, thread_name_prefix="acrossvam-decode")
+            out = decode_future_parts(
+                self.model, self.stack, ctx, geometry[:, c:], self._pool, self.decode_workers, (mask_seed,)
+            )
+        else:
+            out = decode_future(self.model, self.stack, ctx, geometry[:, c:], mask_seeds=(mask_seed,))
         preds = []
-        for i, text in enumerate(texts):
+        for i, text in enumerate(instructions):
             sl = slice(i * f, (i + 1) * f)
             preds.append(
                 Prediction(
                     instruction=text,
-                    geometry=geom[i].numpy(),
+                    geometry=geometry[i].numpy(),
                     delivered=_u8(out["delivered"][sl]),
                     raw=_u8(out["raw"][sl]),
                     fixed_alpha=_u8(out["fixed_alpha"][sl]),
@@ -229,9 +263,11 @@ def decode_future(
     future: torch.Tensor,
     *,
     mask_seeds: Sequence[str] = ("seed0",),
+    first_step: int = 1,
 ) -> dict[str, Any]:
     """Decode future geometry (N, F, K, 6) of one context into (N·F, ·, H, W) fp32 images and masks;
-    ``masks`` holds one blend mask per seed, and ``mask``/``delivered`` use the first.
+    ``masks`` holds one blend mask per seed, and ``mask``/``delivered`` use the first. The frames are
+    future steps ``first_step … first_step + F − 1`` (the prior is conditioned on the step).
 
     The renderer runs in fp32 from the context's decoded background and glimpses; the prior, refiner
     and masks run in the stack's bf16, in the evaluation exactly as in the panel.
@@ -250,7 +286,7 @@ def decode_future(
         glimpses=ctx.glimpses.expand(n * f, -1, -1, -1, -1),
     )
     x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
-    step = torch.arange(1, f + 1).repeat(n)
+    step = torch.arange(first_step, first_step + f).repeat(n)
     lx_c, lr_c, la_c, lr_t, la_t = (stack.image(t) for t in (x_c, r_c, a_c, r_t, a_t))
     g_low, _ = stack.decoder(lx_c, lr_c, la_c, lr_t, la_t, step, h_c=h_c)
     feats = mask_features(g_low, lx_c, lr_t, lr_c, la_t, la_c)
@@ -268,3 +304,35 @@ def decode_future(
         "alpha": a_t,
         "x_c": x_c,
     }
+
+
+def decode_future_parts(
+    model: AcrossVAM,
+    stack: DecodeStack,
+    ctx: EncodedContext,
+    future: torch.Tensor,
+    pool: ThreadPoolExecutor,
+    parts: int,
+    mask_seeds: Sequence[str] = ("seed0",),
+) -> dict[str, Any]:
+    """:func:`decode_future` of (N, F, K, 6) as up to ``parts`` contiguous runs of future steps, each
+    decoded by a job in ``pool``, reassembled in the (N·F) order of a single call. Every frame is
+    decoded independently of the others, so the result equals the single call's (checked in
+    ``tests/test_inference.py``)."""
+    n, f = future.shape[:2]
+    bounds = [round(i * f / parts) for i in range(min(parts, f) + 1)]
+    jobs = [
+        pool.submit(
+            decode_future, model, stack, ctx, future[:, lo:hi], mask_seeds=mask_seeds, first_step=lo + 1
+        )
+        for lo, hi in itertools.pairwise(bounds)
+    ]
+    outs = [job.result() for job in jobs]
+
+    def join(values: list[Any]) -> Any:
+        if isinstance(values[0], dict):
+            return {k: join([v[k] for v in values]) for k in values[0]}
+        runs = [v.unflatten(0, (n, -1)) for v in values]  # (N, F_part, ...) per part
+        return torch.cat(runs, dim=1).flatten(0, 1)
+
+    return join(outs)

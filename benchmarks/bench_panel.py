@@ -5,14 +5,19 @@ Serves the panel in-process on 127.0.0.1, opens it in headless Chromium (Playwri
 update rolls it out). Per edit it records the server-side compute (encode cache hit, text embedding,
 prediction, scores, view composition; timed in the worker) and the browser round trip, timed inside
 the page: from the input event until the status names the new rollout, the edited text's prediction
-and blend-mask images have new decoded sources, and two frames have been painted (plots, 3D scene).
-The correct and shuffled rows do not depend on an edit (cached). The round trip is also split into
-its legs (input → server request, request → views queued, queued → shown). Writes
-``benchmarks/results/panel.json``; the target is a p50 round trip ≤ 150 ms on this machine.
+and blend-mask images have new decoded sources, and two frames have been painted (the plots and,
+when they came in the same batch, the 3D trajectories). The correct and shuffled rows do not depend
+on an edit (cached). The round trip is also split into its legs (input → server request, request →
+views queued, queued → shown). Writes ``benchmarks/results/panel.json``; the target is a p50 round
+trip ≤ 150 ms on this machine.
 
-``--also-without-scene`` adds a pass with the panel's "3D follows edits" toggle off: on this machine
-the headless browser renders WebGL in software on the same two cores as the server, and viser renders
-continuously for 250 ms after each scene change, which slows both the page and the next compute.
+With the panel's defaults, typing redraws the 2-D views and the 3D scene catches up after a typing
+pause (``PAUSE_3D_S``): the pass also measures that catch-up, from the pause's end to the scene
+painted. ``--also-3d-every-keystroke`` adds a pass with "3D follows typing" on, where every edit also
+redraws the 3D scene in the same frame: on this machine the headless browser renders WebGL in
+software on the same two cores as the server, ~40 ms a frame, and viser renders continuously for
+250 ms after each scene change. ``--also-idle-server`` adds a pass whose edits alternate between
+two cached texts: the browser's share of the round trip with ~no server work.
 
     .venv/bin/python benchmarks/bench_panel.py [--edits 50] [--screenshot docs/images/panel.png]
 """
@@ -35,6 +40,7 @@ from acrossvam_core.data import open_dataset
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
 from acrossvam_viz.panel import PanelApp
+from acrossvam_viz.panel._app import PAUSE_3D_S
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
@@ -68,6 +74,8 @@ VERBS = ("move", "push", "slide", "lift", "lower", "shift", "reach", "nudge")
 WHERE = ("left", "right", "up", "down", "forward", "backward", "toward the cube", "away from the robot")
 TARGET_P50_MS = 150.0
 TIMINGS = ("round_trip", "server_compute", "input_to_request", "request_to_push", "push_to_shown")
+PAINTED_JS = """() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(
+  () => r(performance.timeOrigin + performance.now()))))"""
 
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
@@ -95,6 +103,20 @@ def _edit(page: Any, app: PanelApp, cid: int, text: str) -> dict[str, float]:
             "request_to_push": pushed - created, "push_to_shown": t1 - pushed}  # fmt: skip
 
 
+def _catch_up(page: Any, app: PanelApp, cid: int, text: str) -> float:
+    """One edit, then the pause: ms from the pause's end (last views queued + ``PAUSE_3D_S``) until
+    the 3D scene holds the edit's trajectories and two frames have been painted."""
+    _edit(page, app, cid, text)
+    panel = app.panels[cid]
+    deadline = time.monotonic() + 10
+    while panel.scene_at <= panel.pushed_at:
+        assert time.monotonic() < deadline, "the 3D scene did not catch up"
+        time.sleep(0.002)
+    painted = page.evaluate(PAINTED_JS)
+    epoch = time.time() - time.perf_counter()
+    return float(painted - (panel.pushed_at + PAUSE_3D_S + epoch) * 1e3)
+
+
 def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
     """The panel after one realistic edit, with viser's software-WebGL notice dismissed."""
     _edit(page, app, cid, "move the gripper to the left")
@@ -106,14 +128,20 @@ def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
     page.screenshot(path=str(path))
 
 
-def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None = None) -> dict[str, Any]:
-    """One panel, one page, ``--warmup`` + ``--edits`` edits → percentiles per timing."""
+def measure(
+    args: argparse.Namespace, *, follow_typing: bool = False, cached: bool = False,
+    screenshot_to: Path | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """One panel, one page, ``--warmup`` + ``--edits`` edits → percentiles per timing; with the
+    default 3D setting also the 3D scene's catch-up after a typing pause; ``cached`` alternates two
+    texts, so every edit after the first two is a prediction-cache hit."""
     from playwright.sync_api import sync_playwright
 
     session = InferenceSession(load_checkpoint(args.checkpoint).model)
     app = PanelApp(
-        session, open_dataset(args.data), port=_free_port(), open_sink=lambda: None, threads=args.threads
-    )  # type: ignore[arg-type, return-value]
+        session, open_dataset(args.data), port=_free_port(), open_sink=lambda: None, threads=args.threads,
+        decode_workers=args.decode_workers,
+    )  # type: ignore[arg-type, return-value]  # fmt: skip
     load0 = os.getloadavg()
     try:
         with sync_playwright() as p:
@@ -123,12 +151,17 @@ def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None
             page.locator(INSTRUCTION).wait_for(timeout=60_000)
             page.get_by_text("Rollout #1 ·").first.wait_for(timeout=120_000)
             (cid,) = app.panels
-            app.panels[cid].live3d.value = scene  # the "3D follows edits" toggle
+            app.panels[cid].live3d.value = follow_typing  # the "3D follows typing" toggle
             texts = [f"{VERBS[i % len(VERBS)]} the gripper {WHERE[(i // len(VERBS)) % len(WHERE)]} ({i})"
                      for i in range(args.warmup + args.edits)]  # fmt: skip
+            if cached:
+                texts = [texts[i % 2] for i in range(len(texts))]
             for t in texts[: args.warmup]:
                 _edit(page, app, cid, t)
             runs = [_edit(page, app, cid, t) for t in texts[args.warmup :]]
+            catch_up = [] if follow_typing or cached else [
+                _catch_up(page, app, cid, f"reach toward the cube, pause {i}") for i in range(args.pauses)
+            ]  # fmt: skip
             if screenshot_to is not None:
                 screenshot(page, app, cid, screenshot_to)
             browser.close()
@@ -136,6 +169,8 @@ def measure(args: argparse.Namespace, *, scene: bool, screenshot_to: Path | None
         app.close()
     out: dict[str, Any] = {"loadavg_start": load0, "loadavg_end": os.getloadavg()}
     out |= {k: _percentiles([r[k] for r in runs]) for k in runs[0]}
+    if catch_up:
+        out["scene_catch_up_after_pause"] = {"pause_s": PAUSE_3D_S, **_percentiles(catch_up)}
     return out
 
 
@@ -149,13 +184,18 @@ def main() -> None:
     ap.add_argument("--screenshot", type=Path, default=None, help="also save a screenshot (PNG) here")
     ap.add_argument("--chromium", default="/usr/bin/chromium")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the panel (default 1)")
-    ap.add_argument("--also-without-scene", action="store_true",
-                    help="a second pass with 3D updates off")  # fmt: skip
+    ap.add_argument("--decode-workers", type=int, default=2, help="the panel's decode threads (default 2)")
+    ap.add_argument("--pauses", type=int, default=8, help="typing pauses for the 3D catch-up timing")
+    ap.add_argument(
+        "--also-3d-every-keystroke", action="store_true", help='a pass with "3D follows typing" on'
+    )
+    ap.add_argument("--also-idle-server", action="store_true",
+                    help="a pass of cached edits: the browser's share")  # fmt: skip
     args = ap.parse_args()
-    full = measure(args, scene=True, screenshot_to=args.screenshot)
+    full = measure(args, screenshot_to=args.screenshot)
     out: dict[str, Any] = {
         "machine": {"cpu": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                    "torch_threads_in_panel": args.threads},
+                    "torch_threads_in_panel": args.threads, "decode_workers": args.decode_workers},
         "setup": {"data": str(args.data), "checkpoint": str(args.checkpoint), "edits": args.edits,
                   "browser": "headless Chromium (Playwright), software WebGL, same 2 cores as the server",
                   "edit": "new text in the Instruction box"},
@@ -163,13 +203,21 @@ def main() -> None:
         "target_p50_round_trip_ms": TARGET_P50_MS,
         "meets_target": full["round_trip"]["p50_ms"] <= TARGET_P50_MS,
     }  # fmt: skip
-    if args.also_without_scene:
-        out["without_3d_scene_updates"] = measure(args, scene=False)
+    if args.also_3d_every_keystroke:
+        out["3d_follows_typing"] = measure(args, follow_typing=True)
+    if args.also_idle_server:
+        out["cached_edits"] = measure(args, cached=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
-    for name, res in [("full panel", full), ("without 3D", out.get("without_3d_scene_updates"))]:
-        for k in TIMINGS if res else ():
-            print(f"{name:11s} {k:17s} p50 {res[k]['p50_ms']:7.1f} ms  p95 {res[k]['p95_ms']:7.1f} ms")
+    passes = [
+        ("default", full),
+        ("3D typing", out.get("3d_follows_typing")),
+        ("cached", out.get("cached_edits")),
+    ]
+    for name, res in passes:
+        for k in (*TIMINGS, "scene_catch_up_after_pause") if res else ():
+            if k in res:
+                print(f"{name:10s} {k:27s} p50 {res[k]['p50_ms']:7.1f} ms  p95 {res[k]['p95_ms']:7.1f} ms")
     print(f"target p50 round trip <= {TARGET_P50_MS:.0f} ms: {'met' if out['meets_target'] else 'NOT met'}")
 
 

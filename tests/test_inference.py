@@ -89,3 +89,38 @@ def test_clip_without_masks_uses_proposals(session: InferenceSession, droid_data
     assert ctx.particles.geometry.shape == (1, 4, 3, 6)
     (pred,) = session.predict(clip.instruction or "move the gripper left")
     assert pred.delivered.shape == (5, 128, 128, 3) and np.isfinite(pred.geometry).all()
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_decode_in_parts_equals_one_call(tiny_checkpoint: Path, simvrs_small: Path, workers: int) -> None:
+    """Frames decoded in parts on threads (with their step offsets) are the single call's frames."""
+    model = load_checkpoint(tiny_checkpoint).model
+    serial, parallel = InferenceSession(model), InferenceSession(model, decode_workers=workers)
+    try:
+        clip = open_dataset(simvrs_small).split("test")[0]
+        texts = [clip.instruction, "move the gripper left"]
+        serial.encode(clip)
+        parallel.encode(clip)
+        for a, b in zip(serial.predict(texts), parallel.predict(texts), strict=True):
+            for name in ("geometry", "delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert parallel._pool is not None  # the parts really went through the pool
+    finally:
+        parallel.close()
+    with pytest.raises(ValueError, match="decode_workers"):
+        InferenceSession(model, decode_workers=0)
+
+
+def test_step_offset_changes_the_decode(session: InferenceSession, simvrs_small: Path) -> None:
+    """The prior is conditioned on the future step: a part must pass its own first step."""
+    import torch
+
+    from acrossvam_core.inference import decode_future
+
+    ctx = session.encode(open_dataset(simvrs_small).split("test")[0])
+    future = session.rollout("move left")[:, 4:]
+    whole = decode_future(session.model, session.stack, ctx, future)["raw"]
+    tail = decode_future(session.model, session.stack, ctx, future[:, 3:], first_step=4)["raw"]
+    wrong = decode_future(session.model, session.stack, ctx, future[:, 3:])["raw"]
+    assert torch.equal(tail, whole[3:])
+    assert not torch.equal(wrong, whole[3:])

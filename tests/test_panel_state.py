@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import socket
 import threading
+import time
 import types
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,6 +33,7 @@ from acrossvam_viz.panel import (
     open_mcap_sink,
     to_record,
 )
+from acrossvam_viz.panel import _app as panel_app
 from acrossvam_viz.panel import _views as views
 from acrossvam_viz.panel._state import NO_PARTICLES, gap_percent
 
@@ -248,9 +250,13 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_gui_wiring_from_python(session: InferenceSession, dataset: Dataset) -> None:
+def test_gui_wiring_from_python(
+    session: InferenceSession, dataset: Dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The client GUI built on the server-wide API (no browser): setting a handle's value fires its
     callback, as a user's edit would; bad input gives a message, never an exception."""
+    pause = 1.5  # longer than the default, so a slow test machine cannot miss the window
+    monkeypatch.setattr(panel_app, "PAUSE_3D_S", pause)
     app = PanelApp(session, dataset, port=_free_port())
     try:
         fake = types.SimpleNamespace(
@@ -270,15 +276,26 @@ def test_gui_wiring_from_python(session: InferenceSession, dataset: Dataset) -> 
         res = app.states[7].result
         assert res is not None and res.seq > first.seq and res.request.texts["edited"] == "lift the arm 🤖"
         assert not np.array_equal(panel.images["edited"].image, views.message_strip(5, 128, "rolling out…"))
-        assert panel.lines["edited"][0] is res.predictions["edited"].geometry  # the 3D scene follows edits
-        panel.live3d.value = False
+        # Typing leaves the 3D scene to catch up after a pause; the 2-D views are already there.
+        assert panel.lines["edited"][0] is first.predictions["edited"].geometry
+        deadline = time.monotonic() + 10
+        while panel.lines["edited"][0] is not res.predictions["edited"].geometry:
+            assert time.monotonic() < deadline, "the 3D scene never caught up"
+            time.sleep(0.05)
+        assert panel.scene_at - panel.pushed_at >= pause * 0.9
+        panel.live3d.value = True  # "3D follows typing": the next keystroke redraws it in the same batch
         panel.text.value = "lift the arm slowly"
         assert app.worker.wait_idle(60)
         res2 = app.states[7].result
-        assert res2 is not None and panel.lines["edited"][0] is res.predictions["edited"].geometry
-        panel.live3d.value = True  # catches up at once
-        assert panel.lines["edited"][0] is res2.predictions["edited"].geometry
-        res = res2
+        assert res2 is not None and panel.lines["edited"][0] is res2.predictions["edited"].geometry
+        panel.live3d.value = False
+        panel.text.value = "lift the arm slower"
+        panel.text.value = "lift the arm slowest"  # a burst: only the last text reaches the scene
+        assert app.worker.wait_idle(60)
+        res = app.states[7].result
+        assert res is not None and res.request.texts["edited"] == "lift the arm slowest"
+        time.sleep(pause * 2)
+        assert panel.lines["edited"][0] is res.predictions["edited"].geometry
         panel.text.value = "   "
         assert "empty" in panel.status.content and app.states[7].result is res
         panel.robot.value = dataset[0].robot

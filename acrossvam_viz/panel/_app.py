@@ -2,12 +2,19 @@
 
 Callbacks run in viser's thread pool and touch only their own client's state (serialised per client
 by a lock); rollouts go through the single :class:`InferenceWorker`, which also composes the view
-strips: one edit is one job on the server and, on the wire, only the views that changed.
+strips: one edit is one job on the server and, on the wire, only the views that changed (a row whose
+prediction came from the cache keeps its strip: no composing or PNG encoding for it).
+
+While the user types, a result's 2-D views (strips, plots, numbers) go out as one GUI-only message
+batch, which the browser applies at once, and the 3-D scene catches up :data:`PAUSE_3D_S` after the
+typing pauses: in a browser without a GPU every scene change costs a burst of software-rendered
+WebGL frames (~40 ms each on this machine's 2 cores), which would otherwise double every keystroke's
+round trip. Every other action (clip, Roll out, Shuffle, sibling, Reset) redraws the 3-D scene with
+the 2-D views, and the "3D follows typing" toggle makes typing do so too.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import threading
 import time
@@ -24,6 +31,7 @@ import viser
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES, PROTOCOLS, SPLITS
 from acrossvam_core.inference import InferenceSession
+from acrossvam_core.runtime import keep_freed_memory
 from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.panel import _views as views
 from acrossvam_viz.panel._recorder import PanelRecorder, open_mcap_sink
@@ -43,7 +51,8 @@ ANY = "all"
 PICK = "(pick a sibling: same context, other text)"
 ROWS = ("ground_truth", "persistence", "correct", "edited", "shuffled", "mask")
 Z_SCALE = 0.02  # scene height per frame of the (x, y, t) trajectories
-Update = tuple[PanelResult, dict[str, np.ndarray]]
+PAUSE_3D_S = 0.4  # a typing pause this long brings the 3D scene up to the last typed text
+Kind = Literal["clip", "text", "edit", "typing", "view"]
 
 
 def _put(handle: Any, value: object) -> None:
@@ -57,7 +66,10 @@ class ClientPanel:
     def __init__(self, app: PanelApp, client: viser.ClientHandle) -> None:
         self.app, self.client, self.lock, self.quiet = app, client, threading.RLock(), False
         self.pushed_at = 0.0  # perf_counter when the last result's views were queued for the browser
+        self.scene_at = 0.0  # perf_counter when the 3D trajectories were last queued
+        self._catch_up: threading.Timer | None = None
         self.lines: views.Lines = {}
+        self.shown: dict[str, object] = {}  # view row -> the prediction its strip shows
         st = self.state = PanelState(
             app.catalog,
             client_id=client.client_id,
@@ -85,7 +97,10 @@ class ClientPanel:
         with gui.add_folder("Trajectories"):
             self.slot = gui.add_dropdown("Slot", PART_NAMES, initial_value="gripper")
             self.live3d = gui.add_checkbox(
-                "3D follows edits", True, hint="off: cheaper on a browser without a GPU"
+                "3D follows typing",
+                False,
+                hint=f"on: the 3D trajectories redraw on every keystroke; off: {PAUSE_3D_S:g} s after "
+                "typing pauses (a browser without a GPU spends ~40 ms on every 3D frame)",
             )
             zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCE_COLORS}, 0, 0)
             kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.2}
@@ -112,7 +127,7 @@ class ClientPanel:
         )
         self._bind(self.reset, "clip", st.reset)
         self._bind(self.roll, "text", self._edit)
-        self._bind(self.text, "edit", self._edit)
+        self._bind(self.text, "typing", self._edit)
         self._bind(self.sibling, "edit", self._pick_sibling)
         self._bind(self.shuffle, "edit", self._shuffle)
         self._bind(self.record, "view", self._toggle_record)
@@ -122,12 +137,11 @@ class ClientPanel:
             self._show_clip()
             self._submit()
 
-    def _bind(
-        self, handle: Any, kind: Literal["clip", "text", "edit", "view"], action: Callable[[], bool]
-    ) -> None:
+    def _bind(self, handle: Any, kind: Kind, action: Callable[[], bool]) -> None:
         """Run ``action`` on a user's update or click (serialised per client; echoes of the panel's own
         writes ignored). If it returns True: ``clip`` redraws the clip's views and rolls out, ``text``
-        rolls out, ``edit`` records the edit (when recording) and rolls out, ``view`` does no more."""
+        rolls out, ``edit`` records the edit (when recording) and rolls out, ``typing`` does the same
+        with the 3D scene left to catch up after a pause, ``view`` does no more."""
 
         def callback(_: Any) -> None:
             with self.lock:
@@ -137,7 +151,7 @@ class ClientPanel:
                     if action() and kind != "view":
                         if kind == "clip":
                             self._show_clip()
-                        self._submit(edit=kind == "edit")
+                        self._submit(edit=kind in ("edit", "typing"), typed=kind == "typing")
                 except Exception as err:  # a bad input must never freeze or kill the panel
                     self.status.content = f"**Error:** {type(err).__name__}: {err}"
 
@@ -206,17 +220,19 @@ class ClientPanel:
                 f"**{clip.clip_id}** · {clip.robot} · {clip.split} · {clip.protocol}{group}{source}"
             )
             gt = self.app.catalog.ground_truth(clip)
+            self.shown.clear()
             for row, img in views.clip_strips(clip.frames, gt).items():
                 self.images[row].image = img
             note = "rolling out..." if st.source is not None else "no masks:\nno particles"
             for row in ROWS[2:]:
                 self.images[row].image = views.message_strip(5, 128, note)
+            self.cancel_catch_up()
             views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines)
             self.metrics.content = f"**{st.note}**" if st.note else ""
             for plot in self.plots:
                 plot.visible = False  # until this clip's first rollout
 
-    def _submit(self, edit: bool = False) -> None:
+    def _submit(self, edit: bool = False, typed: bool = False) -> None:
         st = self.state
         if edit and st.recording and st.clip_id is not None:
             self.app.recorder.event("edit", "instruction edit", st.clip_id, client=st.client_id,
@@ -225,32 +241,40 @@ class ClientPanel:
         if req is None:
             self.status.content = f"**{st.message}**"
             return
-        self.status.content = f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
+        if not typed or st.message:  # while typing the result follows within ~0.1 s: no extra message
+            self.status.content = f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
         fut = self.app.worker.submit(st.client_id, functools.partial(self.app.compute, req))
-        fut.add_done_callback(self._deliver)
+        fut.add_done_callback(functools.partial(self._deliver, typed=typed))
 
-    def _deliver(self, fut: Future[Update]) -> None:
-        """Done-callback in the worker thread: push a result's views unless a newer one is on its way."""
+    def _deliver(self, fut: Future[PanelResult], typed: bool = False) -> None:
+        """Done-callback in the worker thread: push a result's views unless a newer one is on its way;
+        a ``typed`` result leaves the 3D scene to :meth:`_schedule_catch_up` (unless it follows typing)."""
         if fut.cancelled():
             return
         with self.lock:
             if (err := fut.exception()) is not None:
                 self.status.content = f"**Rollout failed:** {type(err).__name__}: {err}"
                 return
-            result, strips = fut.result()
+            result = fut.result()
             if result.seq < self.state.seq or not self.state.accept(result):
                 return
-            with self.client.atomic():
+            scene = not typed or bool(self.live3d.value)
+            new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
+            strips = views.prediction_strips(new, result.gt_geometry)  # the mask row with "edited"
+            with self.client.atomic():  # one batch: GUI-only, or with the scene, shown in one frame
                 for row, img in strips.items():
                     self.images[row].image = img
+                    self.shown[row] = result.predictions["edited" if row == "mask" else row]
                 self._show_plots(result)
-                self._show_3d(result)
                 self.metrics.content = views.metrics_markdown(
                     result.request.texts, result.errors, result.gap_percent, result.sibling
                 ) + (f"\n\n**{result.note}**" if result.note else "")
+                if scene:
+                    self._show_3d(result)
                 note = f" · {self.state.message}" if self.state.message else ""
                 self.status.content = f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
             self.pushed_at = time.perf_counter()
+            self._schedule_catch_up(None if scene else result)
             recording = self.state.recording
         if recording:
             self.app.recorder.rollout(result, self.state)
@@ -260,9 +284,28 @@ class ClientPanel:
         return gt | {k: p.geometry for k, p in result.predictions.items()}
 
     def _show_3d(self, result: PanelResult) -> bool:
-        if self.live3d.value:
-            views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
+        views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
+        self.scene_at = time.perf_counter()
         return False
+
+    def _schedule_catch_up(self, result: PanelResult | None) -> None:
+        """(Re)start the pause timer that draws ``result``'s trajectories in 3D; None: nothing due."""
+        self.cancel_catch_up()
+        if result is not None:
+            self._catch_up = threading.Timer(PAUSE_3D_S, self._catch_up_3d, (result,))
+            self._catch_up.daemon = True
+            self._catch_up.start()
+
+    def _catch_up_3d(self, result: PanelResult) -> None:
+        with self.lock:
+            if self.state.result is result:  # still the one shown: nothing newer arrived meanwhile
+                with self.client.atomic():
+                    self._show_3d(result)
+
+    def cancel_catch_up(self) -> None:
+        if self._catch_up is not None:
+            self._catch_up.cancel()
+            self._catch_up = None
 
     def _show_plots(self, result: PanelResult) -> bool:
         slot = PART_NAMES.index(self.slot.value)
@@ -275,24 +318,30 @@ class ClientPanel:
 class PanelApp:
     """The panel server, ``PanelApp(session, dataset).serve_forever()``; binds 127.0.0.1 unless told.
 
-    ``threads`` sets torch's intra-op threads while the app runs (1 is several times faster than 2 on
-    two shared cores); ``open_sink`` opens the Record toggle's sink (default: MCAP in ``record_dir``);
-    ``particles`` (``auto``, ``masks``, ``proposals``) is where every clip's particles come from.
+    ``threads`` sets torch's intra-op threads while the app runs and ``decode_workers`` the session's
+    decode threads (:class:`~acrossvam_core.inference.InferenceSession`): one intra-op thread with two
+    decode threads suits two cores shared with a browser, where OpenMP's barriers stall whenever the
+    browser preempts a thread of a team. The app also keeps freed memory in the heap
+    (:func:`~acrossvam_core.runtime.keep_freed_memory`: no page faults per rollout).
+    ``open_sink`` opens the Record toggle's sink (default: MCAP in ``record_dir``); ``particles``
+    (``auto``, ``masks``, ``proposals``) is where every clip's particles come from.
     """
 
     def __init__(self, session: InferenceSession, dataset: Dataset, *, split: str | None = "test",
                  host: str = "127.0.0.1", port: int = 8080, record_dir: str | Path = "runs/panel",
                  open_sink: Callable[[], Sink] | None = None, provenance: Mapping[str, str] | None = None,
-                 threads: int | None = 1, verbose: bool = False,
+                 threads: int | None = 1, decode_workers: int = 2, verbose: bool = False,
                  particles: str = "auto") -> None:  # fmt: skip
         if particles not in PARTICLE_SOURCES:
             raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
         if particles == "proposals" and session.model.proposals is None:
             raise ValueError("particles 'proposals' needs a checkpoint with a proposal encoder")
         self.particles = particles
-        self._threads = torch.get_num_threads()
+        self._threads, self._decode_workers = torch.get_num_threads(), session.decode_workers
         if threads is not None:
             torch.set_num_threads(threads)
+        session.decode_workers = decode_workers
+        keep_freed_memory()
         self.session, self.catalog, self.split = session, ClipCatalog(dataset), split
         self.worker, self.cache = InferenceWorker(), PredictionCache()
         prov = {"source": "acrossvam panel", **(provenance or {})}
@@ -311,12 +360,9 @@ class PanelApp:
         """Per-client panel state by viser client id."""
         return {cid: p.state for cid, p in list(self.panels.items())}
 
-    def compute(self, request: RolloutRequest) -> Update:
-        """The worker's job: the rollout result and its view strips (compose time included)."""
-        t0 = time.perf_counter()
-        result = compute_result(self.session, self.catalog, request, self.cache)
-        strips = views.prediction_strips(result.predictions, result.gt_geometry)
-        return dataclasses.replace(result, compute_ms=(time.perf_counter() - t0) * 1e3), strips
+    def compute(self, request: RolloutRequest) -> PanelResult:
+        """The worker's job: the rollout result (its strips are composed on delivery, per client)."""
+        return compute_result(self.session, self.catalog, request, self.cache)
 
     def serve_forever(self) -> None:
         try:
@@ -327,13 +373,19 @@ class PanelApp:
 
     def close(self) -> None:
         self.worker.close()
+        for panel in list(self.panels.values()):
+            panel.cancel_catch_up()
         self.recorder.close()
         self.server.stop()
         torch.set_num_threads(self._threads)
+        self.session.decode_workers = self._decode_workers
+        self.session.close()
 
     def _connect(self, client: viser.ClientHandle) -> None:
         self.panels[client.client_id] = ClientPanel(self, client)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         self.worker.discard(client.client_id)
-        self.panels.pop(client.client_id, None)
+        panel = self.panels.pop(client.client_id, None)
+        if panel is not None:
+            panel.cancel_catch_up()
