@@ -9,9 +9,8 @@ leakage audit, on both paths).
 from __future__ import annotations
 
 import copy
-import itertools
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -103,17 +102,17 @@ def _u8(x: torch.Tensor) -> np.ndarray:
 class InferenceSession:
     """Holds the model, a text-embedding cache and the current clip's encoded context.
 
-    ``decode_workers`` > 1 decodes a prediction's future frames in that many contiguous parts on as
-    many threads (see :func:`decode_future_parts`): meant for a process running torch on one
-    intra-op thread (the panel), where it uses the other core without OpenMP's barriers, which stall
-    whenever a browser on the same cores preempts one thread of a team. The frames are identical.
+    ``decode_workers=2`` decodes a prediction's future frames on two threads (see
+    :func:`decode_future_pipelined`): meant for a process running torch on one intra-op thread (the
+    panel), where it uses the other core without OpenMP's barriers, which stall whenever a browser on
+    the same cores preempts one thread of a team. The frames are identical.
     """
 
     def __init__(
         self, model: AcrossVAM, text: TextEmbeddingCache | None = None, *, decode_workers: int = 1
     ) -> None:
-        if decode_workers < 1:
-            raise ValueError(f"decode_workers must be at least 1, got {decode_workers}")
+        if decode_workers not in (1, 2):
+            raise ValueError(f"decode_workers must be 1 or 2, got {decode_workers}")
         self.model = model.eval()
         self.stack = DecodeStack.from_model(model)
         self.text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
@@ -187,11 +186,11 @@ class InferenceSession:
             raise RuntimeError("encode a clip before predicting")
         c = CONTEXT_FRAMES
         f = geometry.shape[1] - c
-        if self.decode_workers > 1 and f > 1:
+        if self.decode_workers == 2 and f > 1:
             if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.decode_workers, thread_name_prefix="acrossvam-decode")
-            out = decode_future_parts(
-                self.model, self.stack, ctx, geometry[:, c:], self._pool, self.decode_workers, (mask_seed,)
+                self._pool = ThreadPoolExecutor(2, thread_name_prefix="acrossvam-decode")
+            out = decode_future_pipelined(
+                self.model, self.stack, ctx, geometry[:, c:], self._pool, (mask_seed,)
             )
         else:
             out = decode_future(self.model, self.stack, ctx, geometry[:, c:], mask_seeds=(mask_seed,))
@@ -272,16 +271,22 @@ def decode_future(
     The renderer runs in fp32 from the context's decoded background and glimpses; the prior, refiner
     and masks run in the stack's bf16, in the evaluation exactly as in the panel.
     """
+    return _deliver(stack, _generate(model, stack, ctx, future, first_step), mask_seeds)
+
+
+@torch.inference_mode()
+def _generate(
+    model: AcrossVAM, stack: DecodeStack, ctx: EncodedContext, future: torch.Tensor, first_step: int
+) -> dict[str, torch.Tensor]:
+    """The first stage of :func:`decode_future`: render the particles, run the decoder (g_t)."""
     n, f = future.shape[:2]
     c = CONTEXT_FRAMES
-    codec = model.codec
     rep = (n * f, -1, -1, -1)
     app = ctx.particles.appearance[:, c - 1].expand(n * f, -1, -1)  # type: ignore[index]
-    bg = ctx.background[:, c - 1].expand(*rep)
-    r_t, a_t, _ = codec.render(
+    r_t, a_t, _ = model.codec.render(
         future.flatten(0, 1),
         app,
-        bg,
+        ctx.background[:, c - 1].expand(*rep),
         background_rgb=ctx.background_rgb.expand(*rep),
         glimpses=ctx.glimpses.expand(n * f, -1, -1, -1, -1),
     )
@@ -289,50 +294,85 @@ def decode_future(
     step = torch.arange(first_step, first_step + f).repeat(n)
     lx_c, lr_c, la_c, lr_t, la_t = (stack.image(t) for t in (x_c, r_c, a_c, r_t, a_t))
     g_low, _ = stack.decoder(lx_c, lr_c, la_c, lr_t, la_t, step, h_c=h_c)
-    feats = mask_features(g_low, lx_c, lr_t, lr_c, la_t, la_c)
+    return {"g_low": g_low, "x_c": x_c, "r_t": r_t, "a_t": a_t, "a_c": a_c,
+            "lx_c": lx_c, "lr_c": lr_c, "la_c": la_c, "lr_t": lr_t, "la_t": la_t}  # fmt: skip
+
+
+@torch.inference_mode()
+def _deliver(stack: DecodeStack, gen: dict[str, torch.Tensor], mask_seeds: Sequence[str]) -> dict[str, Any]:
+    """The second stage of :func:`decode_future`: blend masks and delivery."""
+    g_low, x_c, a_t = gen["g_low"], gen["x_c"], gen["a_t"]
+    feats = mask_features(g_low, gen["lx_c"], gen["lr_t"], gen["lr_c"], gen["la_t"], gen["la_c"])
     masks = {s: stack.mask(s)(feats).float() for s in mask_seeds}
     g = g_low.float()
     mask = masks[mask_seeds[0]]
-    fixed = fixed_alpha_mask(a_t, a_c)
+    fixed = fixed_alpha_mask(a_t, gen["a_c"])
     return {
         "raw": g,
         "mask": mask,
         "masks": masks,
         "delivered": deliver(mask, g, x_c),
         "fixed_alpha": deliver(fixed, g, x_c),
-        "proposal": r_t,
+        "proposal": gen["r_t"],
         "alpha": a_t,
         "x_c": x_c,
     }
 
 
-def decode_future_parts(
+def decode_future_pipelined(
     model: AcrossVAM,
     stack: DecodeStack,
     ctx: EncodedContext,
     future: torch.Tensor,
     pool: ThreadPoolExecutor,
-    parts: int,
     mask_seeds: Sequence[str] = ("seed0",),
 ) -> dict[str, Any]:
-    """:func:`decode_future` of (N, F, K, 6) as up to ``parts`` contiguous runs of future steps, each
-    decoded by a job in ``pool``, reassembled in the (N·F) order of a single call. Every frame is
-    decoded independently of the others, so the result equals the single call's (checked in
+    """:func:`decode_future` of (N, F, K, 6) on the two threads of ``pool``, reassembled in the (N·F)
+    order of a single call. Thread A generates the first ⌈F/2⌉ steps in two runs (all but the last
+    step, then the last); thread B generates the rest, then computes every run's masks and delivery
+    as the runs become available: A's first run, its own, A's second. For F = 5 that is 2 + 1 and
+    2 steps generated, and a critical path of 3 generations + 1 delivery instead of 3 + 3 for a
+    plain 3 + 2 split. Measured here, a 5-frame decode alternating the two (median of 20–40 each, three
+    runs): 58.3 → 56.6, 64.9 → 57.6 and 54.3 → 51.9 ms; one thread 77–86 ms. Two threads reach ~1.4x,
+    not 2x: the decode's elementwise work is bound by memory bandwidth, which the cores share. Every
+    frame is decoded independently of the others, so the result equals the single call's (checked in
     ``tests/test_inference.py``)."""
     n, f = future.shape[:2]
-    bounds = [round(i * f / parts) for i in range(min(parts, f) + 1)]
-    jobs = [
-        pool.submit(
-            decode_future, model, stack, ctx, future[:, lo:hi], mask_seeds=mask_seeds, first_step=lo + 1
-        )
-        for lo, hi in itertools.pairwise(bounds)
-    ]
-    outs = [job.result() for job in jobs]
+    if f < 2:
+        return decode_future(model, stack, ctx, future, mask_seeds=mask_seeds)
+    b = (f + 1) // 2
+    runs = [(0, b - 1), (b - 1, b)] if b > 1 else [(0, b)]
+    runs.append((b, f))
+    generated: list[Future[dict[str, torch.Tensor]]] = [Future() for _ in runs[:-1]]
+
+    def part(lo: int, hi: int) -> dict[str, torch.Tensor]:
+        return _generate(model, stack, ctx, future[:, lo:hi], lo + 1)
+
+    def thread_a() -> None:
+        for (lo, hi), out in zip(runs[:-1], generated, strict=True):
+            try:
+                out.set_result(part(lo, hi))
+            except BaseException as err:  # B waits on these: fail them rather than hang
+                for rest in generated:
+                    if not rest.done():
+                        rest.set_exception(err)
+                raise
+
+    def thread_b() -> list[dict[str, Any]]:
+        own = part(*runs[-1])
+        first = _deliver(stack, generated[0].result(), mask_seeds)  # ready about when ``own`` is
+        mine = _deliver(stack, own, mask_seeds)
+        later = [_deliver(stack, g.result(), mask_seeds) for g in generated[1:]]
+        return [first, *later, mine]  # in step order
+
+    a = pool.submit(thread_a)
+    outs = pool.submit(thread_b).result()
+    a.result()
 
     def join(values: list[Any]) -> Any:
         if isinstance(values[0], dict):
             return {k: join([v[k] for v in values]) for k in values[0]}
-        runs = [v.unflatten(0, (n, -1)) for v in values]  # (N, F_part, ...) per part
-        return torch.cat(runs, dim=1).flatten(0, 1)
+        runs_ = [v.unflatten(0, (n, -1)) for v in values]  # (N, F_run, ...) per run
+        return torch.cat(runs_, dim=1).flatten(0, 1)
 
     return join(outs)

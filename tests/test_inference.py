@@ -91,24 +91,26 @@ def test_clip_without_masks_uses_proposals(session: InferenceSession, droid_data
     assert pred.delivered.shape == (5, 128, 128, 3) and np.isfinite(pred.geometry).all()
 
 
-@pytest.mark.parametrize("workers", [2, 3])
-def test_decode_in_parts_equals_one_call(tiny_checkpoint: Path, simvrs_small: Path, workers: int) -> None:
-    """Frames decoded in parts on threads (with their step offsets) are the single call's frames."""
+def test_decode_on_two_threads_equals_one_call(tiny_checkpoint: Path, simvrs_small: Path) -> None:
+    """Frames generated in runs on two threads (with their step offsets), masks computed as the runs
+    arrive, are the single call's frames, for one text and a batch."""
     model = load_checkpoint(tiny_checkpoint).model
-    serial, parallel = InferenceSession(model), InferenceSession(model, decode_workers=workers)
+    serial, parallel = InferenceSession(model), InferenceSession(model, decode_workers=2)
     try:
         clip = open_dataset(simvrs_small).split("test")[0]
         texts = [clip.instruction, "move the gripper left"]
         serial.encode(clip)
         parallel.encode(clip)
-        for a, b in zip(serial.predict(texts), parallel.predict(texts), strict=True):
+        pairs = [*zip(serial.predict(texts), parallel.predict(texts), strict=True)]
+        pairs += [*zip(serial.predict("lift it"), parallel.predict("lift it"), strict=True)]
+        for a, b in pairs:
             for name in ("geometry", "delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha"):
                 np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
         assert parallel._pool is not None  # the parts really went through the pool
     finally:
         parallel.close()
     with pytest.raises(ValueError, match="decode_workers"):
-        InferenceSession(model, decode_workers=0)
+        InferenceSession(model, decode_workers=3)
 
 
 def test_step_offset_changes_the_decode(session: InferenceSession, simvrs_small: Path) -> None:
@@ -124,3 +126,42 @@ def test_step_offset_changes_the_decode(session: InferenceSession, simvrs_small:
     wrong = decode_future(session.model, session.stack, ctx, future[:, 3:])["raw"]
     assert torch.equal(tail, whole[3:])
     assert not torch.equal(wrong, whole[3:])
+
+
+@pytest.mark.parametrize("steps", [2, 3, 5])
+def test_pipelined_decode_any_length(session: InferenceSession, simvrs_small: Path, steps: int) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
+
+    from acrossvam_core.inference import decode_future, decode_future_pipelined
+
+    ctx = session.encode(open_dataset(simvrs_small).split("test")[0])
+    future = session.rollout(["move left", "lift"])[:, 4 : 4 + steps]
+    with ThreadPoolExecutor(2) as pool:
+        two = decode_future_pipelined(session.model, session.stack, ctx, future, pool)
+    one = decode_future(session.model, session.stack, ctx, future)
+    for key in ("raw", "mask", "delivered", "fixed_alpha", "proposal", "alpha"):
+        assert torch.equal(two[key], one[key]), key
+
+
+def test_pipelined_decode_reports_a_failure_instead_of_hanging(
+    session: InferenceSession, simvrs_small: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from acrossvam_core import inference
+
+    ctx = session.encode(open_dataset(simvrs_small).split("test")[0])
+    future = session.rollout("move left")[:, 4:]
+    real, calls = inference._generate, []
+
+    def flaky(*args: object) -> object:
+        calls.append(args)
+        if len(calls) == 2:  # one of thread A's runs
+            raise RuntimeError("boom")
+        return real(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(inference, "_generate", flaky)
+    with ThreadPoolExecutor(2) as pool, pytest.raises(RuntimeError, match="boom"):
+        inference.decode_future_pipelined(session.model, session.stack, ctx, future, pool)

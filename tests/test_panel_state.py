@@ -179,8 +179,11 @@ def test_compute_result_scores_and_caches(session: InferenceSession, catalog: Cl
     strips = views.prediction_strips(res2.predictions, res2.gt_geometry)
     assert set(strips) == {"correct", "edited", "shuffled", "mask"}
     assert all(s.shape == (128, 5 * 128 + 4 * views.GAP, 3) and s.dtype == np.uint8 for s in strips.values())
-    md = views.metrics_markdown(res2.request.texts, res2.errors, res2.gap_percent)
-    assert "Correct–shuffled gap" in md and "edited" in md
+    table = views.metrics_html(
+        {**res2.request.texts, "edited": "<b>move</b> & lift"}, res2.errors, res2.gap_percent
+    )
+    assert "Correct–shuffled gap" in table and table.count("<tr>") == 5  # header, 3 texts, persistence
+    assert "&lt;b&gt;move&lt;/b&gt; &amp; lift" in table  # typed text is escaped, never markup
 
 
 def test_clip_without_masks_has_frames_but_no_particles(session: InferenceSession, dataset: Dataset) -> None:
@@ -210,7 +213,7 @@ def test_clip_without_masks_rolls_out_from_proposals(session: InferenceSession, 
     assert set(res.predictions) == {"correct", "edited", "shuffled"}
     assert not {"correct", "edited", "shuffled", "persistence"} & set(res.errors)  # no truth of its own
     assert res.predictions["correct"].delivered.shape == (5, 128, 128, 3)
-    assert "No ground-truth particles" in views.metrics_markdown(req.texts, {}, None)
+    assert "No ground-truth particles" in views.metrics_html(req.texts, {}, None)
     rec = to_record(res, clip)
     assert rec.particle_source == "proposals" and res.note in rec.notes and not rec.has_masks
     results = {}

@@ -93,7 +93,8 @@ class ClientPanel:
             self.shuffled = gui.add_text("Shuffled text", st.shuffled or "", disabled=True)
             self.roll, self.shuffle = gui.add_button("Roll out"), gui.add_button("Shuffle")
             self.reset, self.record = gui.add_button("Reset"), gui.add_checkbox("Record", False)
-            self.status, self.metrics = gui.add_markdown(""), gui.add_markdown("")
+            # HTML, not markdown: both change on every edit, and the browser sets HTML as is.
+            self.status, self.metrics = gui.add_html(""), gui.add_html("")
         with gui.add_folder("Trajectories"):
             self.slot = gui.add_dropdown("Slot", PART_NAMES, initial_value="gripper")
             self.live3d = gui.add_checkbox(
@@ -153,7 +154,7 @@ class ClientPanel:
                             self._show_clip()
                         self._submit(edit=kind in ("edit", "typing"), typed=kind == "typing")
                 except Exception as err:  # a bad input must never freeze or kill the panel
-                    self.status.content = f"**Error:** {type(err).__name__}: {err}"
+                    self.status.content = views.paragraph(f"Error: {type(err).__name__}: {err}", True)
 
         (handle.on_click if isinstance(handle, viser.GuiButtonHandle | viser.GuiButtonGroupHandle)
          else handle.on_update)(callback)  # fmt: skip
@@ -228,7 +229,7 @@ class ClientPanel:
                 self.images[row].image = views.message_strip(5, 128, note)
             self.cancel_catch_up()
             views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines)
-            self.metrics.content = f"**{st.note}**" if st.note else ""
+            self.metrics.content = views.paragraph(st.note, True) if st.note else ""
             for plot in self.plots:
                 plot.visible = False  # until this clip's first rollout
 
@@ -239,10 +240,12 @@ class ClientPanel:
                                     instruction=st.instruction, shuffled=st.shuffled)  # fmt: skip
         req = st.request()
         if req is None:
-            self.status.content = f"**{st.message}**"
+            self.status.content = views.paragraph(st.message, True)
             return
         if not typed or st.message:  # while typing the result follows within ~0.1 s: no extra message
-            self.status.content = f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
+            self.status.content = views.paragraph(
+                f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
+            )
         fut = self.app.worker.submit(st.client_id, functools.partial(self.app.compute, req))
         fut.add_done_callback(functools.partial(self._deliver, typed=typed))
 
@@ -253,7 +256,7 @@ class ClientPanel:
             return
         with self.lock:
             if (err := fut.exception()) is not None:
-                self.status.content = f"**Rollout failed:** {type(err).__name__}: {err}"
+                self.status.content = views.paragraph(f"Rollout failed: {type(err).__name__}: {err}", True)
                 return
             result = fut.result()
             if result.seq < self.state.seq or not self.state.accept(result):
@@ -266,13 +269,15 @@ class ClientPanel:
                     self.images[row].image = img
                     self.shown[row] = result.predictions["edited" if row == "mask" else row]
                 self._show_plots(result)
-                self.metrics.content = views.metrics_markdown(
+                self.metrics.content = views.metrics_html(
                     result.request.texts, result.errors, result.gap_percent, result.sibling
-                ) + (f"\n\n**{result.note}**" if result.note else "")
+                ) + (views.paragraph(result.note, True) if result.note else "")
                 if scene:
                     self._show_3d(result)
                 note = f" · {self.state.message}" if self.state.message else ""
-                self.status.content = f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
+                self.status.content = views.paragraph(
+                    f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
+                )
             self.pushed_at = time.perf_counter()
             self._schedule_catch_up(None if scene else result)
             recording = self.state.recording

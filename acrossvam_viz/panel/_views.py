@@ -6,6 +6,7 @@ type (5 future steps side by side) and the browser receives six small images, no
 
 from __future__ import annotations
 
+import html
 from collections.abc import Mapping
 
 import cv2
@@ -188,34 +189,46 @@ def trajectory_segments(geometry: np.ndarray, z_scale: float) -> np.ndarray:
 
 
 def _short(text: str, n: int = 48) -> str:
-    text = text.replace("|", "/").replace("`", "'")
     return text if len(text) <= n else text[: n - 1] + "…"
 
 
-def metrics_markdown(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
-                     sibling: str | None = None) -> str:  # fmt: skip
-    """The numbers of one rollout: mean trajectory error over the 5 future steps per text (and
-    persistence) with the change against the correct text, then the correct–shuffled gap."""
+_TABLE = 'style="width:100%;border-collapse:collapse;font-size:0.85em"'
+_CELL = 'style="padding:2px 4px;border-bottom:1px solid #dee2e6;text-align:{}"'
+
+
+def paragraph(text: str, strong: bool = False) -> str:
+    """One escaped HTML paragraph (the panel's status line and notes)."""
+    body = html.escape(text)
+    return f'<p style="margin:0.3em 0">{f"<b>{body}</b>" if strong else body}</p>'
+
+
+def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
+                 sibling: str | None = None) -> str:  # fmt: skip
+    """The numbers of one rollout as HTML: mean trajectory error over the 5 future steps per text
+    (and persistence) with the change against the correct text, then the correct–shuffled gap.
+    HTML rather than markdown: the browser sets it as is, with no markdown pipeline per edit."""
     if not errors:
-        return "No ground-truth particles: trajectory errors do not exist for this clip."
+        return paragraph("No ground-truth particles: trajectory errors do not exist for this clip.")
     ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
-    lines = ["| text | trajectory error ↓ | vs correct |", "|---|---|---|"]
+    left, right = _CELL.format("left"), _CELL.format("right")
+    rows = [f"<tr><th {left}>text</th><th {right}>trajectory error ↓</th><th {right}>vs correct</th></tr>"]
     for label in ("correct", "edited", "shuffled", "persistence", "sibling"):
         if label not in errors:
             continue
         e = float(np.mean(errors[label]))
         rel = f"{(e - ref) / ref * 100:+.1f} %" if label != "correct" and ref > 0 else "—"
-        shown = f" “{_short(texts[label])}”" if label in texts else ""
+        shown = f" “{html.escape(_short(texts[label]))}”" if label in texts else ""
         if label == "sibling":
-            label, shown = "edited", f" vs the future of sibling `{sibling}`"
-        lines.append(f"| **{label}**{shown} | {e:.4f} | {rel} |")
+            label, shown = "edited", f" vs the future of sibling <code>{html.escape(sibling or '')}</code>"
+        rows.append(
+            f"<tr><td {left}><b>{label}</b>{shown}</td><td {right}>{e:.4f}</td><td {right}>{rel}</td></tr>"
+        )
     gap_text = "n/a" if gap is None else f"{gap:+.1f} %"
-    lines.append("")
-    lines.append(
-        f"**Correct–shuffled gap: {gap_text}** (relative trajectory-error increase under the "
-        "shuffled text, this clip; positive = the model uses the text)"
+    return (
+        f"<table {_TABLE}>{''.join(rows)}</table>"
+        f'<p style="margin:0.5em 0"><b>Correct–shuffled gap: {gap_text}</b> (relative trajectory-error '
+        "increase under the shuffled text, this clip; positive = the model uses the text)</p>"
     )
-    return "\n".join(lines)
 
 
 Lines = dict[str, tuple[np.ndarray, viser.LineSegmentsHandle]]  # source -> (geometry shown, handle)
