@@ -41,6 +41,7 @@ from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
 from acrossvam_viz.panel import PanelApp
 from acrossvam_viz.panel._app import PAUSE_3D_S
+from acrossvam_viz.panel._state import PanelState
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
@@ -128,6 +129,19 @@ def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
     page.screenshot(path=str(path))
 
 
+def _alone(app: PanelApp, edits: int = 12) -> dict[str, float]:
+    """The server compute of ``edits`` new texts through the worker, no browser: this machine's
+    speed at the time of the run (it drifts by ~20 % over hours here), for reading the rest."""
+    st = PanelState(app.catalog)
+    ms = []
+    for i in range(edits + 2):
+        st.set_instruction(f"lift the arm, reference edit {i}")
+        req = st.request()
+        assert req is not None
+        ms.append(app.worker.submit("reference", lambda r=req: app.compute(r)).result().compute_ms)
+    return _percentiles(ms[2:])
+
+
 def measure(
     args: argparse.Namespace, *, follow_typing: bool = False, cached: bool = False,
     screenshot_to: Path | None = None,
@@ -144,6 +158,7 @@ def measure(
     )  # type: ignore[arg-type, return-value]  # fmt: skip
     load0 = os.getloadavg()
     try:
+        alone = _alone(app)
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=args.chromium, args=ARGS)
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
@@ -167,7 +182,8 @@ def measure(
             browser.close()
     finally:
         app.close()
-    out: dict[str, Any] = {"loadavg_start": load0, "loadavg_end": os.getloadavg()}
+    out: dict[str, Any] = {"loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                           "server_compute_without_browser": alone}  # fmt: skip
     out |= {k: _percentiles([r[k] for r in runs]) for k in runs[0]}
     if catch_up:
         out["scene_catch_up_after_pause"] = {"pause_s": PAUSE_3D_S, **_percentiles(catch_up)}
@@ -215,7 +231,7 @@ def main() -> None:
         ("cached", out.get("cached_edits")),
     ]
     for name, res in passes:
-        for k in (*TIMINGS, "scene_catch_up_after_pause") if res else ():
+        for k in (*TIMINGS, "scene_catch_up_after_pause", "server_compute_without_browser") if res else ():
             if k in res:
                 print(f"{name:10s} {k:27s} p50 {res[k]['p50_ms']:7.1f} ms  p95 {res[k]['p95_ms']:7.1f} ms")
     print(f"target p50 round trip <= {TARGET_P50_MS:.0f} ms: {'met' if out['meets_target'] else 'NOT met'}")

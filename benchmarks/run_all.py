@@ -25,7 +25,7 @@ SCRIPTS = (
     ["bench_metrics.py"],
     ["bench_inference.py", "--eval", "--droid", "../shared/real/droid_subset"],
     ["bench_logging.py"],
-    ["bench_panel.py", "--also-without-scene"],
+    ["bench_panel.py", "--also-3d-every-keystroke", "--also-idle-server"],
     ["bench_demo.py", "--fresh-data"],
 )
 
@@ -76,7 +76,14 @@ def summary() -> dict[str, Any]:
         },
         "panel": {
             k: panel.get(k)
-            for k in ("round_trip", "server_compute", "without_3d_scene_updates")
+            for k in (
+                "round_trip",
+                "server_compute",
+                "server_compute_without_browser",
+                "scene_catch_up_after_pause",
+                "3d_follows_typing",
+                "cached_edits",
+            )
             if k in panel
         },
         "demo_seconds_to_panel": _load("demo.json").get("seconds_to_panel"),

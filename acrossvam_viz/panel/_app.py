@@ -5,12 +5,13 @@ by a lock); rollouts go through the single :class:`InferenceWorker`, which also 
 strips: one edit is one job on the server and, on the wire, only the views that changed (a row whose
 prediction came from the cache keeps its strip: no composing or PNG encoding for it).
 
-While the user types, a result's 2-D views (strips, plots, numbers) go out as one GUI-only message
-batch, which the browser applies at once, and the 3-D scene catches up :data:`PAUSE_3D_S` after the
-typing pauses: in a browser without a GPU every scene change costs a burst of software-rendered
-WebGL frames (~40 ms each on this machine's 2 cores), which would otherwise double every keystroke's
-round trip. Every other action (clip, Roll out, Shuffle, sibling, Reset) redraws the 3-D scene with
-the 2-D views, and the "3D follows typing" toggle makes typing do so too.
+While the user types, a result's 2-D views go out as GUI-only message batches (the strips, then the
+plots and numbers), which the browser applies at once, and the 3-D scene catches up
+:data:`PAUSE_3D_S` after the typing pauses: in a browser without a GPU every scene change costs a
+burst of software-rendered WebGL frames (~40 ms each on this machine's 2 cores), which would
+otherwise double every keystroke's round trip. Every other action (clip, Roll out, Shuffle, sibling,
+Reset) redraws the 3-D scene with the 2-D views, and the "3D follows typing" toggle makes typing do
+so too.
 """
 
 from __future__ import annotations
@@ -264,10 +265,17 @@ class ClientPanel:
             scene = not typed or bool(self.live3d.value)
             new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
             strips = views.prediction_strips(new, result.gt_geometry)  # the mask row with "edited"
-            with self.client.atomic():  # one batch: GUI-only, or with the scene, shown in one frame
+            # Two batches: the strips first, so the browser fetches and decodes the new images while
+            # it applies the second (numbers, plots, status; the 3D scene when it follows). Measured
+            # here, alternating per edit: round trip p50 163 → 145 ms. sleep(0) hands viser's send
+            # loop the GIL to take the first batch before the second opens (else ~1 in 3 merge).
+            with self.client.atomic():
                 for row, img in strips.items():
                     self.images[row].image = img
                     self.shown[row] = result.predictions["edited" if row == "mask" else row]
+            self.client.flush()
+            time.sleep(0)
+            with self.client.atomic():  # GUI-only, or with the scene: then shown in one frame
                 self._show_plots(result)
                 self.metrics.content = views.metrics_html(
                     result.request.texts, result.errors, result.gap_percent, result.sibling
