@@ -88,7 +88,8 @@ def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
     deadline = time.monotonic() + 60
     while app.states[cid].seq < seq0 + 2 and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert app.states[cid].seq == seq0 + 2 and app.worker.wait_idle(120)
+    assert app.states[cid].seq == seq0 + 2, (seq0, {c: st.seq for c, st in app.states.items()}, text)
+    assert app.worker.wait_idle(120)
     seq = app.states[cid].result.seq  # type: ignore[union-attr]
     assert seq == seq0 + 2
     page.get_by_text(re.compile(rf"Rollout #{seq} ·")).first.wait_for(timeout=60_000)

@@ -152,6 +152,22 @@ def test_worker_keeps_only_the_latest_request_per_client() -> None:
         assert worker.submit("a", lambda: "alive").result(5) == "alive"  # an error never kills the thread
 
 
+def test_worker_runs_on_done_before_it_reports_idle() -> None:
+    """A job that finishes at once still has its callback run in the worker thread, before idle."""
+    seen: list[str] = []
+
+    def slow_callback(_: object) -> None:
+        time.sleep(0.2)
+        seen.append(threading.current_thread().name)
+
+    with InferenceWorker(name="the-worker") as worker:
+        for _ in range(3):
+            worker.submit("a", lambda: None, slow_callback)
+            assert worker.wait_idle(10)
+            assert seen and seen[-1] == "the-worker"
+            seen.clear()
+
+
 def test_compute_result_scores_and_caches(session: InferenceSession, catalog: ClipCatalog) -> None:
     st = PanelState(catalog)
     cache = PredictionCache()
@@ -266,6 +282,7 @@ def test_gui_wiring_from_python(
             gui=app.server.gui,
             scene=app.server.scene,
             atomic=app.server.atomic,
+            flush=app.server.flush,
             camera=types.SimpleNamespace(),
             client_id=7,
         )

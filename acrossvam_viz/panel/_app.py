@@ -247,8 +247,8 @@ class ClientPanel:
             self.status.content = views.paragraph(
                 f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
             )
-        fut = self.app.worker.submit(st.client_id, functools.partial(self.app.compute, req))
-        fut.add_done_callback(functools.partial(self._deliver, typed=typed))
+        job, done = functools.partial(self.app.compute, req), functools.partial(self._deliver, typed=typed)
+        self.app.worker.submit(st.client_id, job, done)
 
     def _deliver(self, fut: Future[PanelResult], typed: bool = False) -> None:
         """Done-callback in the worker thread: push a result's views unless a newer one is on its way;

@@ -31,9 +31,16 @@ class InferenceWorker:
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def submit(self, key: Hashable, job: Callable[[], T]) -> Future[T]:
-        """Queue ``job`` for ``key``; a still-pending job of the same key is cancelled and dropped."""
+    def submit(
+        self, key: Hashable, job: Callable[[], T], on_done: Callable[[Future[T]], object] | None = None
+    ) -> Future[T]:
+        """Queue ``job`` for ``key``; a still-pending job of the same key is cancelled and dropped.
+        ``on_done`` is attached before the job can start, so it runs in the worker thread before the
+        worker reports idle (attached afterwards, a fast job could finish first and the callback would
+        run later in the caller's thread)."""
         fut: Future[T] = Future()
+        if on_done is not None:
+            fut.add_done_callback(on_done)
         with self._cond:
             if self._closed:
                 raise RuntimeError("the inference worker is closed")
