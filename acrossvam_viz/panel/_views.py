@@ -192,14 +192,15 @@ def _short(text: str, n: int = 48) -> str:
     return text if len(text) <= n else text[: n - 1] + "…"
 
 
-_TABLE = 'style="width:100%;border-collapse:collapse;font-size:0.85em"'
+_BLOCK = "padding:0 0.75em;font-size:0.875em"  # the inset and type size of viser's markdown blocks
+_TABLE = 'style="width:100%;border-collapse:collapse"'
 _CELL = 'style="padding:2px 4px;border-bottom:1px solid #dee2e6;text-align:{}"'
 
 
 def paragraph(text: str, strong: bool = False) -> str:
     """One escaped HTML paragraph (the panel's status line and notes)."""
     body = html.escape(text)
-    return f'<p style="margin:0.3em 0">{f"<b>{body}</b>" if strong else body}</p>'
+    return f'<p style="margin:0.3em 0;{_BLOCK}">{f"<b>{body}</b>" if strong else body}</p>'
 
 
 def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
@@ -210,7 +211,7 @@ def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap
     if not errors:
         return paragraph("No ground-truth particles: trajectory errors do not exist for this clip.")
     ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
-    left, right = _CELL.format("left"), _CELL.format("right")
+    left, right = _CELL.format("left"), _CELL.format("right;white-space:nowrap")
     rows = [f"<tr><th {left}>text</th><th {right}>trajectory error ↓</th><th {right}>vs correct</th></tr>"]
     for label in ("correct", "edited", "shuffled", "persistence", "sibling"):
         if label not in errors:
@@ -225,9 +226,9 @@ def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap
         )
     gap_text = "n/a" if gap is None else f"{gap:+.1f} %"
     return (
-        f"<table {_TABLE}>{''.join(rows)}</table>"
+        f'<div style="{_BLOCK}"><table {_TABLE}>{"".join(rows)}</table>'
         f'<p style="margin:0.5em 0"><b>Correct–shuffled gap: {gap_text}</b> (relative trajectory-error '
-        "increase under the shuffled text, this clip; positive = the model uses the text)</p>"
+        "increase under the shuffled text, this clip; positive = the model uses the text)</p></div>"
     )
 
 
