@@ -179,8 +179,8 @@ class InferenceSession:
     def decode(
         self, instructions: Sequence[str], geometry: torch.Tensor, *, mask_seed: str = "seed0"
     ) -> list[Prediction]:
-        """Decode rolled-out geometry (N, C + F, K, 6) of the current context, one row per instruction:
-        :meth:`predict` in two steps, for a caller that uses the geometry before the frames exist."""
+        """Decode rolled-out geometry (N, C + F, K, 6) of the current context, one row per instruction
+        (:meth:`predict` is :meth:`rollout`, then this)."""
         ctx = self.context
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")
@@ -271,7 +271,7 @@ def decode_future(
     The renderer runs in fp32 from the context's decoded background and glimpses; the prior, refiner
     and masks run in the stack's bf16, in the evaluation exactly as in the panel.
     """
-    return _deliver(stack, _generate(model, stack, ctx, future, first_step), mask_seeds)
+    return _blend_and_deliver(stack, _generate(model, stack, ctx, future, first_step), mask_seeds)
 
 
 @torch.inference_mode()
@@ -299,7 +299,9 @@ def _generate(
 
 
 @torch.inference_mode()
-def _deliver(stack: DecodeStack, gen: dict[str, torch.Tensor], mask_seeds: Sequence[str]) -> dict[str, Any]:
+def _blend_and_deliver(
+    stack: DecodeStack, gen: dict[str, torch.Tensor], mask_seeds: Sequence[str]
+) -> dict[str, Any]:
     """The second stage of :func:`decode_future`: blend masks and delivery."""
     g_low, x_c, a_t = gen["g_low"], gen["x_c"], gen["a_t"]
     feats = mask_features(g_low, gen["lx_c"], gen["lr_t"], gen["lr_c"], gen["la_t"], gen["la_c"])
@@ -360,9 +362,9 @@ def decode_future_pipelined(
 
     def thread_b() -> list[dict[str, Any]]:
         own = part(*runs[-1])
-        first = _deliver(stack, generated[0].result(), mask_seeds)  # ready about when ``own`` is
-        mine = _deliver(stack, own, mask_seeds)
-        later = [_deliver(stack, g.result(), mask_seeds) for g in generated[1:]]
+        first = _blend_and_deliver(stack, generated[0].result(), mask_seeds)  # ready about when ``own`` is
+        mine = _blend_and_deliver(stack, own, mask_seeds)
+        later = [_blend_and_deliver(stack, g.result(), mask_seeds) for g in generated[1:]]
         return [first, *later, mine]  # in step order
 
     a = pool.submit(thread_a)

@@ -268,7 +268,7 @@ class ClientPanel:
             # Two batches: the strips first, so the browser fetches and decodes the new images while
             # it applies the second (numbers, plots, status; the 3D scene when it follows). Measured
             # here, alternating per edit: round trip p50 163 → 145 ms. sleep(0) hands viser's send
-            # loop the GIL to take the first batch before the second opens (else ~1 in 3 merge).
+            # loop the GIL to take the first batch before the second opens (without it 20–80 % merged).
             with self.client.atomic():
                 for row, img in strips.items():
                     self.images[row].image = img
