@@ -86,7 +86,12 @@ def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
     page.locator(INSTRUCTION).fill(text)  # the live edit: one request
     page.get_by_role("button", name="Roll out").click()  # and one more
     deadline = time.monotonic() + 60
-    while app.states[cid].seq < seq0 + 2 and time.monotonic() < deadline:
+
+    def latest_shown() -> bool:  # the newest request's result, not only its number (set before submit)
+        st = app.states[cid]
+        return st.seq >= seq0 + 2 and st.result is not None and st.result.seq == st.seq
+
+    while not latest_shown() and time.monotonic() < deadline:
         time.sleep(0.02)
     assert app.states[cid].seq == seq0 + 2, (seq0, {c: st.seq for c, st in app.states.items()}, text)
     assert app.worker.wait_idle(120)

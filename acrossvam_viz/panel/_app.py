@@ -243,12 +243,12 @@ class ClientPanel:
         if req is None:
             self.status.content = views.paragraph(st.message, True)
             return
+        job, done = functools.partial(self.app.compute, req), functools.partial(self._deliver, typed=typed)
+        self.app.worker.submit(st.client_id, job, done)  # first: the worker starts while we write
         if not typed or st.message:  # while typing the result follows within ~0.1 s: no extra message
             self.status.content = views.paragraph(
                 f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
             )
-        job, done = functools.partial(self.app.compute, req), functools.partial(self._deliver, typed=typed)
-        self.app.worker.submit(st.client_id, job, done)
 
     def _deliver(self, fut: Future[PanelResult], typed: bool = False) -> None:
         """Done-callback in the worker thread: push a result's views unless a newer one is on its way;
