@@ -131,7 +131,7 @@ def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
 
 def _alone(app: PanelApp, edits: int = 12) -> dict[str, float]:
     """The server compute of ``edits`` new texts through the worker, no browser: this machine's
-    speed at the time of the run (it drifts by ~20 % over hours here), for reading the rest."""
+    speed at the time of the run (it drifted by ~25 % within one session here), for reading the rest."""
     st = PanelState(app.catalog)
     ms = []
     for i in range(edits + 2):
