@@ -14,7 +14,7 @@ import sys
 
 _M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
 _M_MMAP_THRESHOLD = -3
-MMAP_THRESHOLD = 32 << 20  # glibc's ceiling on 64-bit; the panel's largest activation is ~13 MB
+MMAP_THRESHOLD = 32 << 20  # glibc's ceiling on 64-bit; a typed edit's largest activation is ~13 MB
 TRIM_THRESHOLD = 1 << 30
 
 

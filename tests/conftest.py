@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -47,3 +48,11 @@ def tiny_run(simvrs_small: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_run: Path) -> Path:
     return tiny_run / "checkpoint"
+
+
+def mcap_counts(path: Path) -> dict[str, int]:
+    """Messages per topic from an MCAP file's summary statistics."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    return {summary.channels[c].topic: k for c, k in summary.statistics.channel_message_counts.items()}

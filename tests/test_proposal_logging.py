@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
 from acrossvam_core.data import open_dataset
 from acrossvam_core.data.format import PART_NAMES
@@ -19,6 +18,7 @@ from acrossvam_viz.record import build_record, switches_so_far
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.replay import read_records
 from acrossvam_viz.sinks.rerun_sink import RerunSink, read_rrd, verify_rrd
+from tests.conftest import mcap_counts
 
 PROPOSAL_FIELDS = (
     "proposal_geometry",
@@ -40,13 +40,6 @@ PROPOSAL_TOPICS = (
     n.overlay(n.TRACKS, n.GEOMETRY),
     n.ALIGNMENT,
 )
-
-
-def mcap_counts(path: Path) -> dict[str, int]:
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None and summary.statistics is not None
-    return {summary.channels[c].topic: k for c, k in summary.statistics.channel_message_counts.items()}
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
 from acrossvam_viz import names as n
 from acrossvam_viz.record import build_record
@@ -17,6 +16,7 @@ from acrossvam_viz.sinks import MultiSink, Sink, SinkEvent
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir, read_rrd, rerun_cli, verify_rrd
 from acrossvam_viz.sinks.synthetic import synthetic_record
+from tests.conftest import mcap_counts
 
 OVERLAY_LEAVES = (n.BOXES, n.POINTS, n.TRAJECTORIES)
 PER_ROLLOUT = (
@@ -31,14 +31,6 @@ PER_ROLLOUT = (
     n.POINTS,
     n.TRAJECTORIES,
 )
-
-
-def mcap_counts(path: Path) -> dict[str, int]:
-    """Messages per topic from the file's summary statistics."""
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    assert summary is not None and summary.statistics is not None
-    return {summary.channels[c].topic: k for c, k in summary.statistics.channel_message_counts.items()}
 
 
 def buffer_frames(chunks: list, shape: tuple[int, ...], dtype: str = "u1") -> tuple[np.ndarray, np.ndarray]:

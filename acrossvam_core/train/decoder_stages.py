@@ -151,9 +151,7 @@ def train_decoder(
             scores.append(psnr(_to_u8(g), _to_u8(inp["x_t"])))
         return float(np.mean(np.concatenate(scores)))
 
-    cfg = LoopConfig(
-        steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16, seed=seed
-    )
+    cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
     res = fit(decoder, step, validate, cfg, desc="stage iv: prior+refiner", progress=progress)
     return res, loss_fn.has_lpips
 
@@ -209,12 +207,5 @@ def train_mask(
             out.append(ssim(_to_u8(pred), _to_u8(target)))
         return float(np.mean(np.concatenate(out)))
 
-    cfg = LoopConfig(
-        steps=sched.steps,
-        lr=sched.lr,
-        warmup=sched.warmup,
-        eval_every=sched.eval_every,
-        bf16=False,
-        seed=seed,
-    )
+    cfg = LoopConfig.from_schedule(sched, bf16=False, seed=seed)
     return fit(mask, step, validate, cfg, desc=f"stage v: mask seed {seed}", progress=progress)

@@ -19,6 +19,8 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from acrossvam_core.train.config import StageSchedule
+
 
 @dataclass(frozen=True)
 class LoopConfig:
@@ -30,6 +32,12 @@ class LoopConfig:
     bf16: bool = True
     grad_clip: float = 1.0
     seed: int = 0
+
+    @classmethod
+    def from_schedule(cls, schedule: StageSchedule, *, bf16: bool, seed: int = 0) -> LoopConfig:
+        """A stage's loop from its schedule (steps, lr, warmup, evaluation interval)."""
+        return cls(steps=schedule.steps, lr=schedule.lr, warmup=schedule.warmup,
+                   eval_every=schedule.eval_every, bf16=bf16, seed=seed)  # fmt: skip
 
 
 @dataclass

@@ -166,13 +166,7 @@ def train_proposals(
         with torch.autocast("cpu", enabled=False):
             return proposal_loss(out, masks, part_depth(train, idx))
 
-    cfg = LoopConfig(
-        steps=schedule.steps,
-        lr=schedule.lr,
-        warmup=schedule.warmup,
-        eval_every=schedule.eval_every,
-        bf16=bf16,
-    )
+    cfg = LoopConfig.from_schedule(schedule, bf16=bf16)
     return fit(
         encoder,
         step,

@@ -84,9 +84,7 @@ def train_codec(
         frames, masks, geom = train.batch(rng.integers(0, len(train.frames), sched.batch))
         return codec_loss(codec, frames, masks, geom)
 
-    cfg = LoopConfig(
-        steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16, seed=seed
-    )
+    cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
     return fit(
         codec,
         step,
@@ -151,9 +149,7 @@ def train_dynamics(
         loss, parts = dynamics_loss(model, train.y[idx], train.e[idx], return_parts=True)  # type: ignore[misc]
         return loss, parts
 
-    cfg = LoopConfig(
-        steps=sched.steps, lr=sched.lr, warmup=sched.warmup, eval_every=sched.eval_every, bf16=bf16, seed=seed
-    )
+    cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
     return fit(
         model,
         step,

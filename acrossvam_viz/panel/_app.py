@@ -7,8 +7,8 @@ prediction came from the cache keeps its strip: no composing or PNG encoding for
 
 While the user types, a result's 2-D views go out as GUI-only message batches (the strips, then the
 plots and numbers), which the browser applies at once, and the 3-D scene catches up
-:data:`PAUSE_3D_S` after the typing pauses: in a browser without a GPU every scene change costs a
-burst of software-rendered WebGL frames (~40 ms each on this machine's 2 cores), which would
+:data:`PAUSE_3D_S` after the typing pauses: in a browser that renders WebGL in software every scene
+change costs a burst of frames (~40 ms each in headless Chromium on this machine's 2 cores), which would
 otherwise double every keystroke's round trip. Every other action (clip, Roll out, Shuffle, sibling,
 Reset) redraws the 3-D scene with the 2-D views, and the "3D follows typing" toggle makes typing do
 so too.
@@ -102,7 +102,7 @@ class ClientPanel:
                 "3D follows typing",
                 False,
                 hint=f"on: the 3D trajectories redraw on every keystroke; off: {PAUSE_3D_S:g} s after "
-                "typing pauses (a browser without a GPU spends ~40 ms on every 3D frame)",
+                "typing pauses (a browser rendering WebGL in software spends ~40 ms on every 3D frame)",
             )
             zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCE_COLORS}, 0, 0)
             kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.2}
