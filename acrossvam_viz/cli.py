@@ -7,15 +7,11 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from acrossvam_core.data.format import DataError
+from acrossvam_core.errors import AcrossVAMError
 
 # Modules under acrossvam_viz.commands, each with ``register(subparsers)``; a handler is stored as
 # ``func`` on its parser and gets the parsed namespace.
 COMMAND_MODULES = ("data", "model", "train", "evaluate", "demo", "panel", "log", "session")
-
-
-class UsageError(Exception):
-    """An expected user error: printed as one line, exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,12 +26,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (DataError, UsageError, FileNotFoundError) as err:
-        print(f"acrossvam: error: {err}", file=sys.stderr)
-        return 2
+    except AcrossVAMError as err:
+        return _fail(str(err))
+    except UnicodeDecodeError as err:  # a text file that is not UTF-8, wherever it was read
+        return _fail(f"a file is not valid UTF-8 text ({err.reason} at byte {err.start})")
+    except OSError as err:  # a missing input, a read-only or full output folder
+        where = f"{err.filename}: " if err.filename else ""
+        return _fail(f"{where}{err.strerror or err}")
     except KeyboardInterrupt:
         print("acrossvam: interrupted", file=sys.stderr)
         return 130
+
+
+def _fail(message: str) -> int:
+    """The one error path: one line on stderr, exit status 2."""
+    line = " ".join(message.split())  # one line, whatever the message held
+    print(f"acrossvam: error: {line}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from acrossvam_core.data.format import SPLITS
+from acrossvam_core.errors import SessionError
 from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.names import APPLICATION_ID, PERSISTENCE_SERIES, check_label
 from acrossvam_viz.record import DiagnosticRecord
@@ -68,10 +69,6 @@ SPEC_KEYS = {
     "evaluate",
     "particles",
 }
-
-
-class SessionError(ValueError):
-    """A bad session spec or input; ``str(err)`` is one line naming the file."""
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from acrossvam_core.errors import DataError
+
 FORMAT_NAME = "vrs"
 FORMAT_VERSION = 1
 IMAGE_SIZE = 128
@@ -47,10 +49,6 @@ MANIFEST = "manifest.jsonl"
 DATASET_JSON = "dataset.json"
 CLIPS_DIR = "clips"
 ARRAY_FILES = ("frames", "masks", "depth", "ee", "gripper", "joints")
-
-
-class DataError(ValueError):
-    """An expected problem with a dataset file; ``str(err)`` is one line naming the file."""
 
 
 @dataclass(frozen=True)

@@ -25,15 +25,12 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
-from acrossvam_core.model.config import ConfigError, ModelConfig
+from acrossvam_core.errors import CheckpointError, ConfigError
+from acrossvam_core.model.config import ModelConfig
 
 SCHEMA_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
-
-
-class CheckpointError(ValueError):
-    """A missing, malformed or incompatible checkpoint; ``str(err)`` is one line naming the file."""
 
 
 class LoadedCheckpoint(NamedTuple):

@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from acrossvam_core.errors import ConfigError
 from acrossvam_core.model.codec import CodecConfig
 from acrossvam_core.model.decoder import DecoderConfig
 from acrossvam_core.model.particles import GEOM_DIM, K
@@ -22,10 +23,6 @@ TEXT_TOWER_DIMS: dict[str, int | None] = {
     "openclip-convnext_large_d_320": 768,
     "random-label": None,
 }
-
-
-class ConfigError(ValueError):
-    """An invalid configuration value; ``str(err)`` is one line."""
 
 
 def _check(cond: bool, msg: str) -> None:

@@ -28,6 +28,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from acrossvam_core.errors import TextTowerUnavailable
+
 OPENCLIP_MODEL = "convnext_large_d_320"
 OPENCLIP_TAGS = ("laion2b_s29b_b131k_ft_soup", "laion2b_s29b_b131k_ft")
 OPENCLIP_ENV = "ACROSSVAM_OPENCLIP_WEIGHTS"
@@ -36,10 +38,6 @@ _HOW_TO = (
     f"pass weights=PATH to {_OPENCLIP_FILES[1]} or {_OPENCLIP_FILES[0]} from "
     f"hf.co/laion/CLIP-convnext_large_d_320.laion2B-s29B-b131K-ft-soup (or set ${OPENCLIP_ENV})"
 )
-
-
-class TextTowerUnavailable(RuntimeError):
-    """A text tower cannot be built here (e.g. missing weights); ``str(err)`` says how to fix it."""
 
 
 @runtime_checkable

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _demo(args: argparse.Namespace) -> int:
     from acrossvam_core.data.simvrs import generate
-    from acrossvam_viz.cli import UsageError
+    from acrossvam_core.errors import UsageError
     from acrossvam_viz.commands.data import print_generate_report
     from acrossvam_viz.sessions import SessionSpec, run_session
 

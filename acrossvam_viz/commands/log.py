@@ -60,8 +60,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _log(args: argparse.Namespace) -> int:
+    from acrossvam_core.errors import UsageError
     from acrossvam_core.model.checkpoint import CheckpointError
-    from acrossvam_viz.cli import UsageError
     from acrossvam_viz.sessions import SessionError, SessionSpec, iter_records, log_records, open_inputs
     from acrossvam_viz.sessions import provenance as make_provenance
     from acrossvam_viz.sinks.base import MultiSink, Sink
@@ -129,7 +129,7 @@ def _log(args: argparse.Namespace) -> int:
 def _replay(args: argparse.Namespace) -> int:
     from mcap.exceptions import McapError
 
-    from acrossvam_viz.cli import UsageError
+    from acrossvam_core.errors import UsageError
     from acrossvam_viz.sinks.replay import replay
 
     if not args.mcap.is_file():

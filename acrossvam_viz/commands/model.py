@@ -35,9 +35,9 @@ def _tower_for_dim(dim: int) -> str:
 
 
 def _summary(args: argparse.Namespace) -> int:
+    from acrossvam_core.errors import UsageError
     from acrossvam_core.model.config import ConfigError, get_preset
     from acrossvam_core.model.summary import model_summary
-    from acrossvam_viz.cli import UsageError
 
     config = get_preset(args.preset)
     if args.text_dim is not None and args.text_dim <= 0:

@@ -33,10 +33,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def _panel(args: argparse.Namespace) -> int:
     from acrossvam_core.data.dataset import open_dataset
     from acrossvam_core.data.format import SPLITS
+    from acrossvam_core.errors import UsageError
     from acrossvam_core.inference import InferenceSession
     from acrossvam_core.model.checkpoint import CheckpointError
     from acrossvam_core.model.world_model import load_checkpoint
-    from acrossvam_viz.cli import UsageError
     from acrossvam_viz.panel import PanelApp
 
     if args.split not in (*SPLITS, "all"):

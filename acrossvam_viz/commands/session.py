@@ -16,8 +16,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from acrossvam_core.errors import UsageError
     from acrossvam_core.model.checkpoint import CheckpointError
-    from acrossvam_viz.cli import UsageError
     from acrossvam_viz.sessions import SessionError, load_spec, run_session
 
     try:
