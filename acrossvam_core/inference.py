@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from acrossvam_core.common.windows import frames_tensor, to_uint8
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
@@ -25,7 +26,6 @@ from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
 from acrossvam_core.sources import SourcedParticles, resolve_source, source_particles
-from acrossvam_core.train.cache import frames_tensor
 
 
 @dataclass(frozen=True)
@@ -92,11 +92,6 @@ class Prediction:
     mask: np.ndarray
     alpha: np.ndarray
     persistence: np.ndarray
-
-
-def _u8(x: torch.Tensor) -> np.ndarray:
-    """(N, 3, H, W) in [0, 1] → (N, H, W, 3) uint8."""
-    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 class InferenceSession:
@@ -201,10 +196,10 @@ class InferenceSession:
                 Prediction(
                     instruction=text,
                     geometry=geometry[i].numpy(),
-                    delivered=_u8(out["delivered"][sl]),
-                    raw=_u8(out["raw"][sl]),
-                    fixed_alpha=_u8(out["fixed_alpha"][sl]),
-                    proposal=_u8(out["proposal"][sl]),
+                    delivered=to_uint8(out["delivered"][sl]),
+                    raw=to_uint8(out["raw"][sl]),
+                    fixed_alpha=to_uint8(out["fixed_alpha"][sl]),
+                    proposal=to_uint8(out["proposal"][sl]),
                     mask=out["mask"][sl, 0].float().numpy(),
                     alpha=out["alpha"][sl, 0].float().numpy(),
                     persistence=ctx.last_frame,

@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from acrossvam_core.common.lpips import LPIPSMetric
+from acrossvam_core.common.metrics import frame_scores, motion_region
+from acrossvam_core.common.windows import per_step_error, persistence, persistence_frames
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
-from acrossvam_core.eval.lpips import LPIPSMetric
-from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.model.tracking import Proposals, Tracks, identity_scores
@@ -114,25 +115,6 @@ class DiagnosticRecord:
         return self.proposal_geometry is not None
 
 
-def frame_metrics(
-    pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None, lpips: LPIPSMetric | None
-) -> dict[str, np.ndarray]:
-    """Per-frame PSNR, SSIM, LPIPS (NaN without real weights) and motion PSNR (NaN on a static clip)."""
-    out = {"psnr": np.asarray(psnr(pred, gt), np.float64), "ssim": np.asarray(ssim(pred, gt), np.float64)}
-    out["lpips"] = lpips(pred, gt) if lpips is not None else np.full(len(pred), np.nan)
-    mp = motion_psnr(pred, gt, region) if region is not None and region.any() else None
-    out["motion_psnr"] = np.asarray(mp, np.float64) if mp is not None else np.full(len(pred), np.nan)
-    return out
-
-
-def trajectory_error(pred_geometry: np.ndarray, gt_geometry: np.ndarray | None) -> np.ndarray:
-    """(T, K, 6) each → (F,) mean position error over slots per future step; NaN without truth."""
-    c = CONTEXT_FRAMES
-    if gt_geometry is None:
-        return np.full(pred_geometry.shape[0] - c, np.nan)
-    return np.linalg.norm(pred_geometry[c:, :, :2] - gt_geometry[c:, :, :2], axis=-1).mean(axis=1)
-
-
 def switches_so_far(matched: np.ndarray) -> np.ndarray:
     """``identity_matched`` (T, K) → (T,) int64: identity switches up to each frame; the last entry is
     :attr:`IdentityScores.switches` (a track's matched part changing between frames where it is matched)."""
@@ -215,7 +197,7 @@ def build_record(
     c = CONTEXT_FRAMES
     frames = clip.frames
     future = frames[c:]
-    pers = np.repeat(frames[c - 1 : c], len(future), axis=0)
+    pers = persistence_frames(frames)
     rec = DiagnosticRecord(
         clip_id=clip.clip_id,
         robot=clip.robot,
@@ -233,7 +215,7 @@ def build_record(
     if not clip.instruction.strip():
         rec.notes.append("empty instruction (kept as recorded)")
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None
-    rec.persistence_metrics = frame_metrics(pers, future, region, lpips)
+    rec.persistence_metrics = frame_scores(pers, future, region, lpips)
     source = record_source(session, clip, particles)
     if source is None:
         why = (
@@ -246,12 +228,10 @@ def build_record(
     rec.particle_source = source
     if clip.masks is not None:
         rec.gt_geometry = mask_geometry(clip.masks, clip.depth)
-        rec.persistence_metrics["trajectory_error"] = trajectory_error(
-            np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1 : c], len(future), 0)]),
-            rec.gt_geometry,
-        )
-    else:
-        rec.persistence_metrics["trajectory_error"] = np.full(len(future), np.nan)
+    gt = rec.gt_geometry
+    rec.persistence_metrics["trajectory_error"] = (
+        per_step_error(persistence(gt), gt) if gt is not None else np.full(len(future), np.nan)
+    )
     ctx = session.encode(clip, source)
     if source == "proposals":
         rec.notes.append(ctx.sourced.note if ctx.sourced is not None else "particles from proposals")
@@ -263,8 +243,8 @@ def build_record(
     texts.update(extra_texts or {})
     preds = session.predict(list(texts.values()))
     for (label, _), pred in zip(texts.items(), preds, strict=True):
-        m = frame_metrics(pred.delivered, future, region, lpips)
-        m["trajectory_error"] = trajectory_error(pred.geometry, rec.gt_geometry)
+        m = frame_scores(pred.delivered, future, region, lpips)
+        m["trajectory_error"] = per_step_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, m)
     if source == "proposals":  # after prediction: every frame may be read now
         with torch.inference_mode():

@@ -14,15 +14,29 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from acrossvam_viz.names import PERSISTENCE_SERIES
 from acrossvam_viz.record import METRIC_NAMES, DiagnosticRecord
 
-if TYPE_CHECKING:
-    from acrossvam_viz.sessions import SessionSpec
+
+class SessionSpec(Protocol):
+    """What a report reads of a session spec (:class:`acrossvam_viz.sessions.SessionSpec`); a
+    protocol, so this module needs nothing from ``sessions`` (which imports it)."""
+
+    @property
+    def data(self) -> Path: ...
+    @property
+    def checkpoint(self) -> Path: ...
+    @property
+    def split(self) -> str: ...
+    @property
+    def particles(self) -> str: ...
+    @property
+    def evaluate(self) -> bool: ...
+
 
 PROTOCOL = "acrossvam_core.eval.protocol.run_evaluation"
 SUMMARY_NOTE = (

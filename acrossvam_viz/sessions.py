@@ -216,11 +216,11 @@ class Inputs:
 
 def open_inputs(spec: SessionSpec) -> Inputs:
     """Open the dataset split, select the clips, load the checkpoint and LPIPS (one clear error each)."""
+    from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
+    from acrossvam_core.common.text_sources import shuffled
     from acrossvam_core.data.dataset import open_dataset
-    from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
     from acrossvam_core.inference import InferenceSession
     from acrossvam_core.model.world_model import load_checkpoint
-    from acrossvam_core.train.text_sources import shuffled
 
     split = open_dataset(spec.data).split(spec.split)
     if not len(split):

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
-from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
+from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
+from acrossvam_core.common.metrics import motion_psnr, motion_region, psnr, ssim
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "metrics.json"
 

@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from acrossvam_core.eval.trajectory import WindowSet, evaluate_trajectories
+from acrossvam_core.common import text_sources
+from acrossvam_core.common.windows import WindowSet
+from acrossvam_core.eval.trajectory import evaluate_trajectories
 from acrossvam_core.model.dynamics import ParticleDynamics
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import build_model
-from acrossvam_core.train import text_sources
 from acrossvam_core.train.config import StageSchedule
 from acrossvam_core.train.stages import TrajectoryBank, train_dynamics
 

@@ -1,4 +1,4 @@
-"""Tests for acrossvam_core.eval.metrics and acrossvam_core.eval.lpips."""
+"""Tests for acrossvam_core.common.metrics and acrossvam_core.common.lpips."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acrossvam_core.eval import lpips as lp
-from acrossvam_core.eval.metrics import (
+from acrossvam_core.common import lpips as lp
+from acrossvam_core.common.metrics import (
     PSNR_CAP_DB,
     clip_metrics,
     disk,

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from acrossvam_core.common.cache import build_particle_cache, cache_path
 from acrossvam_core.data import open_dataset
 from acrossvam_core.model.world_model import load_checkpoint, save_model
-from acrossvam_core.train.cache import build_particle_cache, cache_path
 from acrossvam_core.train.pipeline import parse_stages
 
 

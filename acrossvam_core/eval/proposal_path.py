@@ -19,15 +19,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from acrossvam_core.common.windows import WindowSet, per_window_error, persistence, rollout_all
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.eval.trajectory import (
-    WindowSet,
-    _reduction,
-    per_window_error,
-    persistence,
-    rollout_all,
-)
+from acrossvam_core.eval.trajectory import _reduction
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.tracking import identity_scores, track

@@ -26,16 +26,24 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from acrossvam_core.common.cache import build_particle_cache
+from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
+from acrossvam_core.common.metrics import frame_scores, motion_region
+from acrossvam_core.common.windows import (
+    per_window_error,
+    persistence,
+    persistence_frames,
+    rollout_all,
+    to_uint8,
+    window_set,
+)
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
-from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
-from acrossvam_core.eval.trajectory import evaluate_trajectories, window_set
+from acrossvam_core.eval.trajectory import evaluate_trajectories
 from acrossvam_core.inference import DecodeStack, decode_future, encode_context
 from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
-from acrossvam_core.train.cache import build_particle_cache
 
 C = CONTEXT_FRAMES
 ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
@@ -53,11 +61,8 @@ class FrameScores:
     motion_psnr: list[np.ndarray] = field(default_factory=list)
 
     def add(self, pred: np.ndarray, gt: np.ndarray, region: np.ndarray, lpips: Any) -> None:
-        self.psnr.append(np.asarray(psnr(pred, gt)))
-        self.ssim.append(np.asarray(ssim(pred, gt)))
-        self.lpips.append(lpips(pred, gt) if lpips is not None else np.full(len(pred), np.nan))
-        mp = motion_psnr(pred, gt, region) if region.any() else None
-        self.motion_psnr.append(np.asarray(mp) if mp is not None else np.full(len(pred), np.nan))
+        for k, v in frame_scores(pred, gt, region, lpips).items():
+            getattr(self, k).append(v)
 
     def summary(self, lpips_available: bool) -> dict[str, Any]:
         per_clip = {k: np.stack(getattr(self, k)) for k in ("psnr", "ssim", "lpips", "motion_psnr")}
@@ -74,10 +79,6 @@ class FrameScores:
         out["motion_psnr_clips"] = int(np.isfinite(per_clip["motion_psnr"]).any(axis=1).sum())
         out["psnr_per_step"] = [float(x) for x in per_clip["psnr"].mean(axis=0)]
         return out
-
-
-def _u8(x: torch.Tensor) -> np.ndarray:
-    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 def evaluate_video(
@@ -112,20 +113,25 @@ def evaluate_video(
         out = decode_future(
             model, stack, ctx, torch.from_numpy(geometry_pred[i, C:])[None].float(), mask_seeds=mask_seeds
         )
-        pers = np.repeat(clip.frames[C - 1 : C], len(gt), axis=0)
-        raw = _u8(out["raw"])
+        pers = persistence_frames(clip.frames)
+        raw = to_uint8(out["raw"])
         rows["persistence"].add(pers, gt, region, lp)
         rows["raw_generation"].add(raw, gt, region, lp)
-        rows["fixed_alpha"].add(_u8(out["fixed_alpha"]), gt, region, lp)
+        rows["fixed_alpha"].add(to_uint8(out["fixed_alpha"]), gt, region, lp)
         for s in mask_seeds:
-            seeds[s].add(_u8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
+            seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
         oracle = decode_future(
             model, stack, ctx, torch.from_numpy(geometry_gt[i, C:])[None].float(), mask_seeds=mask_seeds[:1]
         )
-        rows["particle_oracle"].add(_u8(oracle["delivered"]), gt, region, lp)
+        rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
         rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp)
-        for k, v in (("gt", gt), ("delivered", _u8(out["delivered"])), ("raw", raw), ("persistence", pers)):
+        for k, v in (
+            ("gt", gt),
+            ("delivered", to_uint8(out["delivered"])),
+            ("raw", raw),
+            ("persistence", pers),
+        ):
             arrays[k].append(v)
     available = lp is not None
     summary = {name: sc.summary(available) for name, sc in rows.items()}
@@ -239,7 +245,6 @@ def run_evaluation(
 def _leave_one_robot_out(model: AcrossVAM, ws: Any) -> dict[str, Any]:
     """Held-out-robot dynamics variants (``loro_<robot>``, trained without that robot) scored on that
     robot's windows, beside the main dynamics (which saw the robot in training) on the same windows."""
-    from acrossvam_core.eval.trajectory import per_window_error, persistence, rollout_all
     from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 
     out: dict[str, Any] = {}

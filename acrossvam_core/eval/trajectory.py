@@ -9,66 +9,15 @@ the same split: ``100 · (err_shuffled / err_correct − 1)``.
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
-from acrossvam_core.data.dataset import Dataset
-from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.common import text_sources
+from acrossvam_core.common.windows import WindowSet, per_window_error, persistence, rollout_all
 from acrossvam_core.model.dynamics import ParticleDynamics
-from acrossvam_core.model.geometry import context_geometry
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
-from acrossvam_core.train import text_sources
-from acrossvam_core.train.cache import ParticleCache
-
-
-@dataclass(frozen=True)
-class WindowSet:
-    """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions."""
-
-    clip_ids: list[str]
-    robots: list[str]
-    protocols: list[str]
-    y: np.ndarray
-    instructions: list[str]
-
-
-def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
-    """Ground-truth geometry from the cache; its context rows are recomputed from the context masks
-    alone, so a part hidden in the context is never filled in from a future frame (leakage audit)."""
-    clips = [c for c in ds if c.has_masks]
-    ids = [c.clip_id for c in clips]
-    y = cache.geometry[cache.index(ids)].copy()
-    for i, clip in enumerate(clips):
-        y[i, :CONTEXT_FRAMES] = context_geometry(clip.masks, clip.depth, CONTEXT_FRAMES)  # type: ignore[arg-type]
-    return WindowSet(
-        ids, [c.robot for c in clips], [c.protocol for c in clips], y, [c.instruction for c in clips]
-    )
-
-
-def per_window_error(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(N, T, K, 6) prediction and truth → (N,) mean future position error."""
-    c = CONTEXT_FRAMES
-    return np.linalg.norm(pred[:, c:, :, :2] - y[:, c:, :, :2], axis=-1).mean(axis=(1, 2))
-
-
-def persistence(y: np.ndarray) -> np.ndarray:
-    c = CONTEXT_FRAMES
-    return np.concatenate([y[:, :c], np.repeat(y[:, c - 1 : c], y.shape[1] - c, axis=1)], axis=1)
-
-
-@torch.inference_mode()
-def rollout_all(net: ParticleDynamics, y: np.ndarray, e: np.ndarray, batch: int = 512) -> np.ndarray:
-    c = CONTEXT_FRAMES
-    out = []
-    for i in range(0, len(y), batch):
-        yy = torch.from_numpy(y[i : i + batch, :c]).float()
-        ee = torch.from_numpy(e[i : i + batch]).float()
-        out.append(net.rollout(yy, ee, steps=y.shape[1] - c).numpy())
-    return np.concatenate(out)
 
 
 def _gap(err_shuffled: float, err_correct: float) -> float:

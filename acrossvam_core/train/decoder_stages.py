@@ -15,16 +15,16 @@ import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
+from acrossvam_core.common.cache import ParticleCache
+from acrossvam_core.common.metrics import psnr, ssim
+from acrossvam_core.common.windows import frames_tensor, rollout_all, to_uint8
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.eval.metrics import psnr, ssim
-from acrossvam_core.eval.trajectory import rollout_all
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask, deliver, mask_features
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.model.world_model import AcrossVAM
-from acrossvam_core.train.cache import ParticleCache, frames_tensor
 from acrossvam_core.train.config import StageSchedule
 from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
 from acrossvam_core.train.losses import AppearanceLoss
@@ -109,10 +109,6 @@ def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
     return idx, t
 
 
-def _to_u8(x: Tensor) -> np.ndarray:
-    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
-
-
 def generate(decoder: MotionAppearanceDecoder, inp: dict[str, Tensor]) -> Tensor:
     g, _ = decoder(inp["x_c"], inp["r_c"], inp["a_c"], inp["r_t"], inp["a_t"], inp["step"])
     return g
@@ -148,7 +144,7 @@ def train_decoder(
             inp = renders(model.codec, val, vi[s : s + 64], vt[s : s + 64])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 g = generate(decoder, inp)
-            scores.append(psnr(_to_u8(g), _to_u8(inp["x_t"])))
+            scores.append(psnr(to_uint8(g), to_uint8(inp["x_t"])))
         return float(np.mean(np.concatenate(scores)))
 
     cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
@@ -204,7 +200,7 @@ def train_mask(
         out = []
         for s in range(0, len(val.g), 128):
             pred, target = _delivered(mask, val, torch.arange(s, min(s + 128, len(val.g))))
-            out.append(ssim(_to_u8(pred), _to_u8(target)))
+            out.append(ssim(to_uint8(pred), to_uint8(target)))
         return float(np.mean(np.concatenate(out)))
 
     cfg = LoopConfig.from_schedule(sched, bf16=False, seed=seed)

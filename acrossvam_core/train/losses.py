@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from acrossvam_core.eval.lpips import load_lpips
+from acrossvam_core.common.lpips import load_lpips
 
 
 @lru_cache(maxsize=4)

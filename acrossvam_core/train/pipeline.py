@@ -22,6 +22,8 @@ from typing import Any
 
 import torch
 
+from acrossvam_core.common import text_sources
+from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.data.dataset import Dataset, open_dataset
 from acrossvam_core.model.config import get_preset
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
@@ -30,8 +32,7 @@ from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
 from acrossvam_core.model.proposals import ProposalEncoder
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
-from acrossvam_core.train import decoder_stages, text_sources
-from acrossvam_core.train.cache import ParticleCache, build_particle_cache
+from acrossvam_core.train import decoder_stages
 from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
 from acrossvam_core.train.proposal_stage import appearance_prototypes, train_proposals
 from acrossvam_core.train.stages import (

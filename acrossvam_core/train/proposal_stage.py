@@ -26,9 +26,9 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
+from acrossvam_core.common.cache import ParticleCache
 from acrossvam_core.model.particles import K
 from acrossvam_core.model.proposals import ProposalEncoder, proposal_loss
-from acrossvam_core.train.cache import ParticleCache
 from acrossvam_core.train.config import StageSchedule
 from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
 from acrossvam_core.train.stages import FrameBank

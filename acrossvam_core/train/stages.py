@@ -12,11 +12,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from acrossvam_core.common.cache import ParticleCache, clip_geometry
+from acrossvam_core.common.windows import frames_tensor
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
 from acrossvam_core.model.text import TextEmbeddingCache
-from acrossvam_core.train.cache import ParticleCache, clip_geometry, frames_tensor
 from acrossvam_core.train.config import StageSchedule
 from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
 

@@ -14,13 +14,12 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from acrossvam_core.common.metrics import frame_scores, motion_region
+from acrossvam_core.common.windows import persistence_frames
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.eval.metrics import motion_region
 from acrossvam_viz.panel._state import PanelResult, PanelState
-from acrossvam_viz.record import DiagnosticRecord, Rollout, frame_metrics
+from acrossvam_viz.record import DiagnosticRecord, Rollout
 from acrossvam_viz.sinks.base import Sink, SinkEvent
 
 
@@ -30,7 +29,7 @@ def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
     c = CONTEXT_FRAMES
     frames, future = clip.frames, clip.frames[c:]
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None
-    pers = np.repeat(frames[c - 1 : c], len(future), axis=0)
+    pers = persistence_frames(frames)
     texts = result.request.texts
     rec = DiagnosticRecord(
         clip_id=clip.clip_id,
@@ -44,7 +43,7 @@ def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
         frames=frames,
         gt_geometry=result.gt_geometry,
         persistence=pers,
-        persistence_metrics=frame_metrics(pers, future, region, None),
+        persistence_metrics=frame_scores(pers, future, region, None),
         notes=[f"panel rollout #{result.seq} (client {result.request.client_id}): {texts['edited']!r}"],
         particle_source=result.source,
     )
@@ -53,7 +52,7 @@ def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
     if "persistence" in result.errors:
         rec.persistence_metrics["trajectory_error"] = result.errors["persistence"]
     for label, pred in result.predictions.items():
-        metrics = frame_metrics(pred.delivered, future, region, None)
+        metrics = frame_scores(pred.delivered, future, region, None)
         if label in result.errors:
             metrics["trajectory_error"] = result.errors[label]
         rec.rollouts[label] = Rollout(label, pred, metrics)

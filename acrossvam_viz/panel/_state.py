@@ -18,12 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from acrossvam_core.common.windows import per_step_error, persistence
 from acrossvam_core.data.dataset import Clip, Dataset
-from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source
-from acrossvam_viz.record import trajectory_error
 
 MAX_INSTRUCTION_CHARS = 1000
 LABELS = ("correct", "edited", "shuffled")
@@ -222,12 +221,9 @@ def compute_result(
             cache.put((clip.clip_id, source, text), pred)
     by_label = {label: preds[text] for label, text in request.texts.items()}
     gt = catalog.ground_truth(clip)
-    errors = {} if gt is None else {k: trajectory_error(p.geometry, gt) for k, p in by_label.items()}
+    errors = {} if gt is None else {k: per_step_error(p.geometry, gt) for k, p in by_label.items()}
     if gt is not None:
-        c = CONTEXT_FRAMES
-        errors["persistence"] = trajectory_error(
-            np.concatenate([gt[:c], np.repeat(gt[c - 1 : c], len(gt) - c, 0)]), gt
-        )
+        errors["persistence"] = per_step_error(persistence(gt), gt)
     gap = None
     if "correct" in errors and "shuffled" in errors:
         gap = gap_percent(float(errors["correct"].mean()), float(errors["shuffled"].mean()))
@@ -235,7 +231,7 @@ def compute_result(
     sib = next((c for c in catalog.siblings(clip) if c.instruction == request.texts.get("edited")), None)
     sib_gt = catalog.ground_truth(sib) if sib is not None else None
     if sib is not None and sib_gt is not None:
-        errors["sibling"] = trajectory_error(by_label["edited"].geometry, sib_gt)
+        errors["sibling"] = per_step_error(by_label["edited"].geometry, sib_gt)
     sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
     ms = (time.perf_counter() - t0) * 1e3
     return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note)

@@ -14,6 +14,7 @@ import numpy as np
 import viser
 from viser import uplot
 
+from acrossvam_core.common.windows import persistence, persistence_frames
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
 
@@ -121,20 +122,15 @@ def future_geometry(geometry: np.ndarray) -> np.ndarray:
     return geometry[CONTEXT_FRAMES:]
 
 
-def persisted_geometry(geometry: np.ndarray, steps: int) -> np.ndarray:
-    """Persistence of the particles: the last context row repeated ``steps`` times → (F, K, 6)."""
-    return np.repeat(geometry[CONTEXT_FRAMES - 1 : CONTEXT_FRAMES], steps, axis=0)
-
-
 def clip_strips(frames: np.ndarray, gt_geometry: np.ndarray | None) -> dict[str, np.ndarray]:
     """Ground-truth future and persistence strips of a clip (T, H, W, 3), with particles where known."""
-    future, steps = frames[CONTEXT_FRAMES:], len(frames) - CONTEXT_FRAMES
-    pers = np.repeat(frames[CONTEXT_FRAMES - 1 : CONTEXT_FRAMES], steps, axis=0)
+    future = frames[CONTEXT_FRAMES:]
+    pers = persistence_frames(frames)
     if gt_geometry is None:
         return {"ground_truth": strip(future), "persistence": strip(pers)}
     return {
         "ground_truth": strip(future, future_geometry(gt_geometry)),
-        "persistence": strip(pers, persisted_geometry(gt_geometry, steps), future_geometry(gt_geometry)),
+        "persistence": strip(pers, future_geometry(persistence(gt_geometry)), future_geometry(gt_geometry)),
     }
 
 

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from acrossvam_core.common.metrics import frame_scores, motion_psnr, motion_region, psnr
+from acrossvam_core.common.windows import per_step_error, persistence, persistence_frames
 from acrossvam_core.data.format import CONTEXT_FRAMES, WINDOW
-from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr
 from acrossvam_core.inference import Prediction
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.model.tracking import Proposals, proposal_geometry, track
@@ -22,8 +23,6 @@ from acrossvam_viz.record import (
     DiagnosticRecord,
     Rollout,
     add_proposal_diagnostics,
-    frame_metrics,
-    trajectory_error,
 )
 
 SIZE = 128
@@ -134,14 +133,14 @@ def synthetic_record(
 
     ``proposals`` takes the particles from the mask-free path instead (with proposal diagnostics and,
     with masks, identity scores); ``masks=False, proposals=True`` is a DROID clip on that path.
-    ``real_metrics`` scores with :func:`~acrossvam_viz.record.frame_metrics` (real SSIM, slower).
+    ``real_metrics`` scores with :func:`~acrossvam_core.common.metrics.frame_scores` (real SSIM, slower).
     """
-    score = (lambda p, g, r: frame_metrics(p, g, r, None)) if real_metrics else _cheap_metrics
+    score = (lambda p, g, r: frame_scores(p, g, r, None)) if real_metrics else _cheap_metrics
     rng = np.random.default_rng([seed, index])
     frames, m = _scene(rng, WINDOW, size)
     c = CONTEXT_FRAMES
     future = frames[c:]
-    pers = np.repeat(frames[c - 1 : c], len(future), axis=0)
+    pers = persistence_frames(frames)
     text = INSTRUCTIONS[index % len(INSTRUCTIONS)]
     rec = DiagnosticRecord(
         clip_id=f"synth-{seed}-{index:04d}",
@@ -165,8 +164,9 @@ def synthetic_record(
         rec.gt_geometry = mask_geometry(m)
         region = motion_region(m[:, 0])
         rec.persistence_metrics = score(pers, future, region)
-        still = np.concatenate([rec.gt_geometry[:c], np.repeat(rec.gt_geometry[c - 1 : c], len(future), 0)])
-        rec.persistence_metrics["trajectory_error"] = trajectory_error(still, rec.gt_geometry)
+        rec.persistence_metrics["trajectory_error"] = per_step_error(
+            persistence(rec.gt_geometry), rec.gt_geometry
+        )
     else:
         rec.persistence_metrics["trajectory_error"] = np.full(len(future), np.nan)
     rec.particle_source = "proposals" if proposals else "masks"
@@ -183,6 +183,6 @@ def synthetic_record(
     for i, (label, t) in enumerate(texts.items()):
         pred = _prediction(rng, t, frames, base, 0.01 * (i + 1))
         metrics = score(pred.delivered, future, region)
-        metrics["trajectory_error"] = trajectory_error(pred.geometry, rec.gt_geometry)
+        metrics["trajectory_error"] = per_step_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, metrics)
     return rec

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from acrossvam_core.common.windows import frames_tensor
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.geometry import mask_geometry
@@ -37,12 +38,6 @@ class ParticleCache:
     def index(self, clip_ids: list[str]) -> np.ndarray:
         pos = {c: i for i, c in enumerate(self.clip_ids)}
         return np.array([pos[c] for c in clip_ids], dtype=np.int64)
-
-
-def frames_tensor(frames: np.ndarray) -> torch.Tensor:
-    """uint8 (..., H, W, 3) → float (..., 3, H, W) in [0, 1]."""
-    t = torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255)
-    return t.movedim(-1, -3)
 
 
 def clip_geometry(clip: Clip) -> np.ndarray:

@@ -27,6 +27,7 @@ __all__ = [
     "clip_metrics",
     "disk",
     "frame_metrics",
+    "frame_scores",
     "mean_over_clips",
     "motion_psnr",
     "motion_region",
@@ -293,6 +294,18 @@ def frame_metrics(
     if lpips_fn is not None:
         out["lpips"] = np.asarray(lpips_fn(p, g), dtype=np.float64)
     return out
+
+
+def frame_scores(
+    pred: ArrayLike, gt: ArrayLike, region: ArrayLike | None, lpips_fn: LPIPSFn | None
+) -> dict[str, FloatArray]:
+    """:func:`frame_metrics` with NaN (F,) rows where a metric is undefined (no LPIPS weights, no or an
+    empty motion region): the fixed-shape form that per-step tables and recordings store."""
+    r = None if region is None or not np.asarray(region).any() else region
+    n = len(np.asarray(pred))
+    return {
+        k: np.full(n, np.nan) if v is None else v for k, v in frame_metrics(pred, gt, r, lpips_fn).items()
+    }
 
 
 def clip_metrics(

@@ -1,0 +1,100 @@
+"""Windows and the trivial baselines every figure stands beside: persistence, trajectory error.
+
+A window is ``CONTEXT_FRAMES`` observed frames followed by ``FUTURE_FRAMES`` predicted ones; particle
+geometry is ``(..., T, K, 6)`` with positions in the first two columns (image units, [0, 1]).
+Persistence copies the last context frame (or particle state) into every future step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.model.geometry import context_geometry
+
+if TYPE_CHECKING:
+    from acrossvam_core.common.cache import ParticleCache
+    from acrossvam_core.data.dataset import Dataset
+    from acrossvam_core.model.dynamics import ParticleDynamics
+
+
+def frames_tensor(frames: np.ndarray) -> torch.Tensor:
+    """uint8 (..., H, W, 3) → float (..., 3, H, W) in [0, 1]."""
+    t = torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255)
+    return t.movedim(-1, -3)
+
+
+def to_uint8(x: torch.Tensor) -> np.ndarray:
+    """float (N, 3, H, W) in [0, 1] → uint8 (N, H, W, 3), rounded to nearest."""
+    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def persistence_frames(frames: np.ndarray) -> np.ndarray:
+    """A window's frames uint8 (T, H, W, 3) → persistence (T − C, H, W, 3): x_C in every future step."""
+    c = CONTEXT_FRAMES
+    return np.repeat(frames[c - 1 : c], frames.shape[0] - c, axis=0)
+
+
+def persistence(y: np.ndarray) -> np.ndarray:
+    """Geometry (..., T, K, 6) → the same with every future row a copy of the last context row."""
+    c = CONTEXT_FRAMES
+    t = y.shape[-3]
+    return np.concatenate([y[..., :c, :, :], np.repeat(y[..., c - 1 : c, :, :], t - c, axis=-3)], axis=-3)
+
+
+def position_distances(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Geometry (..., T, K, 6) pair → (..., T − C, K) L2 distance of each future position."""
+    c = CONTEXT_FRAMES
+    return np.linalg.norm(pred[..., c:, :, :2] - y[..., c:, :, :2], axis=-1)
+
+
+def per_window_error(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, T, K, 6) prediction and truth → (N,) mean future position error (over steps and slots)."""
+    return position_distances(pred, y).mean(axis=(1, 2))
+
+
+def per_step_error(pred: np.ndarray, y: np.ndarray | None) -> np.ndarray:
+    """(T, K, 6) each → (T − C,) mean position error over slots per future step; NaN without truth."""
+    if y is None:
+        return np.full(pred.shape[0] - CONTEXT_FRAMES, np.nan)
+    return position_distances(pred, y).mean(axis=1)
+
+
+@dataclass(frozen=True)
+class WindowSet:
+    """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions."""
+
+    clip_ids: list[str]
+    robots: list[str]
+    protocols: list[str]
+    y: np.ndarray
+    instructions: list[str]
+
+
+def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
+    """Ground-truth geometry from the cache; its context rows are recomputed from the context masks
+    alone, so a part hidden in the context is never filled in from a future frame (leakage audit)."""
+    clips = [c for c in ds if c.has_masks]
+    ids = [c.clip_id for c in clips]
+    y = cache.geometry[cache.index(ids)].copy()
+    for i, clip in enumerate(clips):
+        y[i, :CONTEXT_FRAMES] = context_geometry(clip.masks, clip.depth, CONTEXT_FRAMES)  # type: ignore[arg-type]
+    return WindowSet(
+        ids, [c.robot for c in clips], [c.protocol for c in clips], y, [c.instruction for c in clips]
+    )
+
+
+@torch.inference_mode()
+def rollout_all(net: ParticleDynamics, y: np.ndarray, e: np.ndarray, batch: int = 512) -> np.ndarray:
+    """Roll ``net`` out from the context rows of y (N, T, K, 6) under text embeddings e (N, D)."""
+    c = CONTEXT_FRAMES
+    out = []
+    for i in range(0, len(y), batch):
+        yy = torch.from_numpy(y[i : i + batch, :c]).float()
+        ee = torch.from_numpy(e[i : i + batch]).float()
+        out.append(net.rollout(yy, ee, steps=y.shape[1] - c).numpy())
+    return np.concatenate(out)
