@@ -28,6 +28,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from acrossvam_core.data.format import SPLITS
 from acrossvam_core.data.simvrs import ROBOTS, generate
+from acrossvam_core.data.simvrs.plan import plan_split
+from acrossvam_core.data.simvrs.simulate import simulate_unit
 
 gen = importlib.import_module("acrossvam_core.data.simvrs.generate")
 RESULTS = Path(__file__).parent / "results" / "datagen.json"
@@ -35,7 +37,7 @@ RESULTS = Path(__file__).parent / "results" / "datagen.json"
 
 def bench_robots(units: int) -> dict[str, dict[str, float]]:
     """Build time and seconds per clip per robot, in this process."""
-    plan = gen.plan_split("default", 0, "train")
+    plan = plan_split("default", 0, "train")
     out: dict[str, dict[str, float]] = {}
     for robot in ROBOTS:
         t = time.perf_counter()
@@ -43,7 +45,7 @@ def bench_robots(units: int) -> dict[str, dict[str, float]]:
         build = time.perf_counter() - t
         mine = [u for u in plan if u.robot == robot][:units]
         t = time.perf_counter()
-        n = sum(len(gen.simulate_unit(world, u, 0, "default")) for u in mine)
+        n = sum(len(simulate_unit(world, u, 0, "default")) for u in mine)
         secs = time.perf_counter() - t
         out[robot] = {"build_s": build, "s_per_clip": secs / n, "clips": n}
         world.close()
@@ -78,7 +80,7 @@ def estimate(
     multiplied by the slow-down seen in the parallel sample (shared cores, llvmpipe threads)."""
     counts: dict[str, int] = {}
     for split in SPLITS:
-        for u in gen.plan_split("default", 0, split):
+        for u in plan_split("default", 0, split):
             counts[u.robot] = counts.get(u.robot, 0) + u.size
     serial = sum(n * per_robot[r]["s_per_clip"] for r, n in counts.items())
     builds = sum(v["build_s"] for v in per_robot.values())

@@ -7,7 +7,6 @@ bytes, independent of worker count and of which splits are generated) and resume
 
 from __future__ import annotations
 
-import importlib
 import json
 import shutil
 from itertools import combinations
@@ -20,8 +19,8 @@ from acrossvam_core.data.dataset import Dataset, open_dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES, IMAGE_SIZE, SPLITS, WINDOW, DataError
 from acrossvam_core.data.simvrs import PRESETS, ROBOTS, GenerateReport, generate
 from acrossvam_core.data.simvrs.instructions import paraphrases
+from acrossvam_core.data.simvrs.plan import plan_split
 
-gen_mod = importlib.import_module("acrossvam_core.data.simvrs.generate")
 DIRS = {
     "left": (0, 1, 0),
     "right": (0, -1, 0),
@@ -188,7 +187,7 @@ def test_refuses_to_mix_seeds(small: tuple[Path, GenerateReport]) -> None:
 
 
 def test_plan_holdout_caps_and_ratio() -> None:
-    plan = gen_mod.plan_split
+    plan = plan_split
     for split in ("train", "val"):
         assert "jaco" not in {u.robot for u in plan("default", 0, split, holdout_robot="jaco")}
     assert "jaco" in {u.robot for u in plan("default", 0, "test", holdout_robot="jaco")}

@@ -10,11 +10,9 @@ future frames, so a clip whose motion was blocked (joint limits, a collision) is
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 

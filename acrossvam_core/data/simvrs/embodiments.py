@@ -15,7 +15,6 @@ import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 

@@ -9,11 +9,9 @@ multisampling off (otherwise a 128x128 frame costs ~0.8 s on CPU instead of a fe
 
 from __future__ import annotations
 
-import os
 from dataclasses import asdict, dataclass
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
