@@ -8,13 +8,13 @@ generate``. Presets live in :mod:`.presets`, the plan in :mod:`.plan`, one unit'
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -26,6 +26,7 @@ from .plan import Unit, plan_split
 from .presets import get_preset
 from .simulate import GENERATOR, VERSION, simulate_unit
 
+Job = tuple[str, Unit, int, str]  # (out folder, unit, seed, preset): what a worker is sent
 _WORLDS: dict[str, C.World] = {}  # per process: the compiled scene of the robot in use
 
 
@@ -48,7 +49,7 @@ class UnitResult:
     seconds: float
 
 
-def _run_unit(job: tuple[str, Unit, int, str]) -> UnitResult:
+def _run_unit(job: Job) -> UnitResult:
     """Worker entry: simulate a unit unless all its clips exist; write only the missing ones."""
     out, unit, seed, preset = job
     todo = [not fmt.clip_done(out, cid) for cid in unit.clip_ids()]
@@ -98,23 +99,25 @@ def _check_target(out: Path, preset: str, seed: int, holdout: str | None) -> Non
         )
 
 
-def _execute(jobs: list[tuple[str, Unit, int, str]], workers: int, progress: bool) -> list[UnitResult]:
-    bar = tqdm(total=sum(j[1].size for j in jobs), desc="simvrs", unit="clip", disable=not progress)
+@contextlib.contextmanager
+def _unit_results(jobs: list[Job], workers: int) -> Iterator[Iterable[UnitResult]]:
+    """The jobs' results as they finish: run in this process, or in a spawn-context pool of
+    ``workers`` (terminated on exit)."""
+    if workers <= 1:
+        yield map(_run_unit, jobs)
+        return
+    with mp.get_context("spawn").Pool(workers, initializer=_gl.use_default_gl) as pool:
+        yield pool.imap_unordered(_run_unit, jobs, chunksize=1)
+
+
+def _execute(jobs: list[Job], workers: int, progress: bool) -> list[UnitResult]:
+    """Run every job with a progress bar; results in completion order."""
     results: list[UnitResult] = []
-    try:
-        if workers <= 1:
-            it: Any = map(_run_unit, jobs)
-            for r in it:
-                results.append(r)
-                bar.update(r.written + r.skipped)
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_gl.use_default_gl) as pool:
-                for r in pool.imap_unordered(_run_unit, jobs, chunksize=1):
-                    results.append(r)
-                    bar.update(r.written + r.skipped)
-    finally:
-        bar.close()
+    bar = tqdm(total=sum(j[1].size for j in jobs), desc="simvrs", unit="clip", disable=not progress)
+    with bar, _unit_results(jobs, workers) as done:
+        for r in done:
+            results.append(r)
+            bar.update(r.written + r.skipped)
     return results
 
 
