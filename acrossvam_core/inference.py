@@ -20,7 +20,7 @@ import torch
 from acrossvam_core.common.windows import frames_tensor, to_uint8
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
-from acrossvam_core.model.decoder import MotionAppearanceDecoder
+from acrossvam_core.model.decoder import DecoderInputs, MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask, deliver, fixed_alpha_mask, mask_features
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
@@ -269,10 +269,20 @@ def decode_future(
     return _blend_and_deliver(stack, _generate(model, stack, ctx, future, first_step), mask_seeds)
 
 
+@dataclass(frozen=True)
+class Generated:
+    """The first stage's output: the raw generation ``g_low`` in the stack's dtype, the fp32 decoder
+    inputs (delivery blends in fp32) and the stack-dtype copy the decoder and the masks saw."""
+
+    g_low: torch.Tensor
+    inputs: DecoderInputs
+    low: DecoderInputs
+
+
 @torch.inference_mode()
 def _generate(
     model: AcrossVAM, stack: DecodeStack, ctx: EncodedContext, future: torch.Tensor, first_step: int
-) -> dict[str, torch.Tensor]:
+) -> Generated:
     """The first stage of :func:`decode_future`: render the particles, run the decoder (g_t)."""
     n, f = future.shape[:2]
     c = CONTEXT_FRAMES
@@ -287,30 +297,28 @@ def _generate(
     )
     x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
     step = torch.arange(first_step, first_step + f).repeat(n)
-    lx_c, lr_c, la_c, lr_t, la_t = (stack.image(t) for t in (x_c, r_c, a_c, r_t, a_t))
-    g_low, _ = stack.decoder(lx_c, lr_c, la_c, lr_t, la_t, step, h_c=h_c)
-    return {"g_low": g_low, "x_c": x_c, "r_t": r_t, "a_t": a_t, "a_c": a_c,
-            "lx_c": lx_c, "lr_c": lr_c, "la_c": la_c, "lr_t": lr_t, "la_t": la_t}  # fmt: skip
+    inputs = DecoderInputs(x_c=x_c, r_c=r_c, a_c=a_c, r_t=r_t, a_t=a_t, step=step, h_c=h_c)
+    low = inputs.images(stack.image)
+    g_low, _ = stack.decoder(low)
+    return Generated(g_low, inputs, low)
 
 
 @torch.inference_mode()
-def _blend_and_deliver(
-    stack: DecodeStack, gen: dict[str, torch.Tensor], mask_seeds: Sequence[str]
-) -> dict[str, Any]:
+def _blend_and_deliver(stack: DecodeStack, gen: Generated, mask_seeds: Sequence[str]) -> dict[str, Any]:
     """The second stage of :func:`decode_future`: blend masks and delivery."""
-    g_low, x_c, a_t = gen["g_low"], gen["x_c"], gen["a_t"]
-    feats = mask_features(g_low, gen["lx_c"], gen["lr_t"], gen["lr_c"], gen["la_t"], gen["la_c"])
+    x_c, a_t = gen.inputs.x_c, gen.inputs.a_t
+    feats = mask_features(gen.g_low, gen.low)
     masks = {s: stack.mask(s)(feats).float() for s in mask_seeds}
-    g = g_low.float()
+    g = gen.g_low.float()
     mask = masks[mask_seeds[0]]
-    fixed = fixed_alpha_mask(a_t, gen["a_c"])
+    fixed = fixed_alpha_mask(a_t, gen.inputs.a_c)
     return {
         "raw": g,
         "mask": mask,
         "masks": masks,
         "delivered": deliver(mask, g, x_c),
         "fixed_alpha": deliver(fixed, g, x_c),
-        "proposal": gen["r_t"],
+        "proposal": gen.inputs.r_t,
         "alpha": a_t,
         "x_c": x_c,
     }
@@ -340,9 +348,9 @@ def decode_future_pipelined(
     b = (f + 1) // 2
     runs = [(0, b - 1), (b - 1, b)] if b > 1 else [(0, b)]
     runs.append((b, f))
-    generated: list[Future[dict[str, torch.Tensor]]] = [Future() for _ in runs[:-1]]
+    generated: list[Future[Generated]] = [Future() for _ in runs[:-1]]
 
-    def part(lo: int, hi: int) -> dict[str, torch.Tensor]:
+    def part(lo: int, hi: int) -> Generated:
         return _generate(model, stack, ctx, future[:, lo:hi], lo + 1)
 
     def thread_a() -> None:

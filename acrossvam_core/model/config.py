@@ -16,13 +16,7 @@ from acrossvam_core.model.codec import CodecConfig
 from acrossvam_core.model.decoder import DecoderConfig
 from acrossvam_core.model.particles import GEOM_DIM, K
 from acrossvam_core.model.proposals import ProposalConfig
-
-# Output width of each frozen text tower (see ``acrossvam_core.model.text``); ``None`` = configurable.
-TEXT_TOWER_DIMS: dict[str, int | None] = {
-    "minilm": 384,
-    "openclip-convnext_large_d_320": 768,
-    "random-label": None,
-}
+from acrossvam_core.model.registry import PRESET_NAMES, TEXT_TOWER_DIMS
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -183,6 +177,9 @@ PRESETS: dict[str, ModelConfig] = {
         name="tiny",
     ),
 }
+_check(
+    tuple(PRESETS) == PRESET_NAMES, f"model.registry.PRESET_NAMES {PRESET_NAMES} != presets {tuple(PRESETS)}"
+)
 
 
 def get_preset(name: str) -> ModelConfig:

@@ -12,7 +12,8 @@ here sees a future frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -34,6 +35,33 @@ class DecoderConfig:
     def __post_init__(self) -> None:
         if self.image_size % self.code_size:
             raise ValueError("decoder.image_size must be a multiple of code_size")
+
+
+@dataclass(frozen=True)
+class DecoderInputs:
+    """What the decoder sees of one batch of B future frames — inference-time quantities only.
+
+    ``x_c`` the last context frame (B, 3, H, W); ``r_c``, ``a_c`` the render (B, 3, H, W) and alpha
+    (B, 1, H, W) of the context particles; ``r_t``, ``a_t`` those of the predicted particles;
+    ``step`` (B,) int64 = t − C ∈ 1..5; ``h_c`` the context's residual code (B, 4, 32, 32) when it was
+    computed once per clip (the inference session does), else the decoder computes it from ``x_c``.
+    Images are in [0, 1].
+    """
+
+    x_c: Tensor
+    r_c: Tensor
+    a_c: Tensor
+    r_t: Tensor
+    a_t: Tensor
+    step: Tensor
+    h_c: Tensor | None = None
+
+    def images(self, fn: Callable[[Tensor], Tensor]) -> DecoderInputs:
+        """The same inputs with ``fn`` applied to the five images (a dtype or memory-format cast);
+        ``step`` and ``h_c`` stay as they are."""
+        return replace(
+            self, x_c=fn(self.x_c), r_c=fn(self.r_c), a_c=fn(self.a_c), r_t=fn(self.r_t), a_t=fn(self.a_t)
+        )
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -142,21 +170,10 @@ class MotionAppearanceDecoder(nn.Module):
         self.prior = DensePrior(cfg)
         self.refiner = Refiner(cfg)
 
-    def forward(
-        self,
-        x_c: Tensor,
-        r_c: Tensor,
-        a_c: Tensor,
-        r_t: Tensor,
-        a_t: Tensor,
-        step: Tensor,
-        h_c: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """All images (B, ·, H, W) in [0, 1]; step (B,) = t − C ∈ 1..5 → (g_t, ĥ_t).
-
-        ``h_c`` may be passed when it was computed once for a clip (the inference session does).
-        """
-        if h_c is None:
-            h_c = self.app_encoder(x_c)
-        h_t = self.prior(h_c, r_c, a_c, r_t, a_t, step)
-        return self.refiner(r_t, a_t, h_t, x_c), h_t
+    def forward(self, inputs: DecoderInputs) -> tuple[Tensor, Tensor]:
+        """One batch of inputs → (g_t (B, 3, H, W) in [0, 1], ĥ_t (B, 4, 32, 32)): the one decode
+        entry point, for training and inference alike."""
+        x = inputs
+        h_c = self.app_encoder(x.x_c) if x.h_c is None else x.h_c
+        h_t = self.prior(h_c, x.r_c, x.a_c, x.r_t, x.a_t, x.step)
+        return self.refiner(x.r_t, x.a_t, h_t, x.x_c), h_t

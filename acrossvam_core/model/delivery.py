@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from acrossvam_core.model.decoder import DecoderInputs
+
 FIXED_ALPHA_DILATION = 2  # pixels
 
 
@@ -40,8 +42,10 @@ def _max_filter(x: Tensor, r: int) -> Tensor:
     return torch.stack([p[..., i : i + h, :] for i in range(2 * r + 1)]).amax(0)
 
 
-def mask_features(g_t: Tensor, x_c: Tensor, r_t: Tensor, r_c: Tensor, a_t: Tensor, a_c: Tensor) -> Tensor:
-    """The six inference-time feature maps (B, 6, H, W) the learned mask sees."""
+def mask_features(g_t: Tensor, inputs: DecoderInputs) -> Tensor:
+    """The six inference-time feature maps (B, 6, H, W) the learned mask sees: the raw generation
+    g_t (B, 3, H, W) beside the decoder inputs it came from."""
+    x_c, r_t, r_c, a_t, a_c = inputs.x_c, inputs.r_t, inputs.r_c, inputs.a_t, inputs.a_c
     return torch.cat(
         [
             a_t,

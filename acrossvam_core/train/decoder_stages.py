@@ -21,7 +21,7 @@ from acrossvam_core.common.windows import frames_tensor, rollout_all, to_uint8
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.model.codec import ParticleCodec
-from acrossvam_core.model.decoder import MotionAppearanceDecoder
+from acrossvam_core.model.decoder import DecoderInputs
 from acrossvam_core.model.delivery import BlendMask, deliver, mask_features
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.model.world_model import AcrossVAM
@@ -79,8 +79,18 @@ def render_bank(
     )
 
 
+@dataclass(frozen=True)
+class DecoderBatch:
+    """A training batch: the decoder's inputs, the target frames x_t (B, 3, H, W) and the motion
+    region (B, 1, H, W), which only weights the loss."""
+
+    inputs: DecoderInputs
+    x_t: Tensor
+    region: Tensor
+
+
 @torch.no_grad()
-def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray) -> dict[str, Tensor]:
+def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray) -> DecoderBatch:
     """Decoder inputs and targets for clips ``idx`` at frame indices ``t`` (C ≤ t < T)."""
     i = torch.from_numpy(idx)
     app, bg = bank.app_c[i], bank.bg_c[i]
@@ -90,16 +100,15 @@ def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarr
     x_t = frames_tensor(bank.frames[idx, t])
     region = torch.from_numpy(bank.robot[idx, C - 1] | bank.robot[idx, t]).float()[:, None]
     region = F.max_pool2d(region, 2 * MOTION_DILATION + 1, stride=1, padding=MOTION_DILATION)
-    return {
-        "x_c": x_c,
-        "x_t": x_t,
-        "r_c": r_c.float(),
-        "a_c": a_c.float(),
-        "r_t": r_t.float(),
-        "a_t": a_t.float(),
-        "step": torch.from_numpy(t - (C - 1)).long(),
-        "region": region,
-    }
+    inputs = DecoderInputs(
+        x_c=x_c,
+        r_c=r_c.float(),
+        a_c=a_c.float(),
+        r_t=r_t.float(),
+        a_t=a_t.float(),
+        step=torch.from_numpy(t - (C - 1)).long(),
+    )
+    return DecoderBatch(inputs, x_t, region)
 
 
 def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
@@ -107,11 +116,6 @@ def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
     idx = np.repeat(np.arange(n), 5)
     t = np.tile(np.arange(C, C + 5), n)
     return idx, t
-
-
-def generate(decoder: MotionAppearanceDecoder, inp: dict[str, Tensor]) -> Tensor:
-    g, _ = decoder(inp["x_c"], inp["r_c"], inp["a_c"], inp["r_t"], inp["a_t"], inp["step"])
-    return g
 
 
 def train_decoder(
@@ -134,17 +138,17 @@ def train_decoder(
     def step(_: int) -> tuple[Tensor, dict[str, float]]:
         idx = rng.integers(0, len(train), sched.batch)
         t = rng.integers(C, C + 5, sched.batch)
-        inp = renders(model.codec, train, idx, t)
-        g = generate(decoder, inp)
-        return loss_fn(g, inp["x_t"], inp["region"])
+        batch = renders(model.codec, train, idx, t)
+        g, _ = decoder(batch.inputs)
+        return loss_fn(g, batch.x_t, batch.region)
 
     def validate() -> float:
         scores = []
         for s in range(0, len(vi), 64):
-            inp = renders(model.codec, val, vi[s : s + 64], vt[s : s + 64])
+            batch = renders(model.codec, val, vi[s : s + 64], vt[s : s + 64])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                g = generate(decoder, inp)
-            scores.append(psnr(to_uint8(g), to_uint8(inp["x_t"])))
+                g, _ = decoder(batch.inputs)
+            scores.append(psnr(to_uint8(g), to_uint8(batch.x_t)))
         return float(np.mean(np.concatenate(scores)))
 
     cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
@@ -167,13 +171,13 @@ def mask_bank(model: AcrossVAM, bank: RenderBank, *, bf16: bool, progress: bool 
     idx, t = _val_index(bank)
     feats, gs, xcs, xts = [], [], [], []
     for s in tqdm(range(0, len(idx), 64), desc="mask candidates", unit="batch", disable=not progress):
-        inp = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64])
+        batch = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64])
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            g = generate(model.decoder, inp).float()
-        feats.append(mask_features(g, inp["x_c"], inp["r_t"], inp["r_c"], inp["a_t"], inp["a_c"]).half())
+            g = model.decoder(batch.inputs)[0].float()
+        feats.append(mask_features(g, batch.inputs).half())
         gs.append((g * 255 + 0.5).to(torch.uint8))
-        xcs.append((inp["x_c"] * 255 + 0.5).to(torch.uint8))
-        xts.append((inp["x_t"] * 255 + 0.5).to(torch.uint8))
+        xcs.append((batch.inputs.x_c * 255 + 0.5).to(torch.uint8))
+        xts.append((batch.x_t * 255 + 0.5).to(torch.uint8))
     return MaskBank(torch.cat(feats), torch.cat(gs), torch.cat(xcs), torch.cat(xts))
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from acrossvam_core.model.config import PRESETS, TEXT_TOWER_DIMS
+from acrossvam_core.model.registry import PRESET_NAMES, TEXT_TOWER_DIMS
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -13,7 +13,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     msub = model.add_subparsers(dest="model_command", required=True, metavar="ACTION")
 
     summ = msub.add_parser("summary", help="trainable and frozen parameter counts of a preset")
-    summ.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    summ.add_argument("--preset", default="default", choices=PRESET_NAMES)
     summ.add_argument(
         "--text-dim",
         type=int,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from acrossvam_core.model.registry import PRESET_NAMES
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
@@ -14,7 +16,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint"
     )
-    p.add_argument("--preset", default="default", choices=("tiny", "default"))
+    p.add_argument("--preset", default="default", choices=PRESET_NAMES)
     p.add_argument(
         "--stages",
         default="all",
