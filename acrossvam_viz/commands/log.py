@@ -1,16 +1,46 @@
-"""``acrossvam log``: log clips to Rerun and/or MCAP; ``acrossvam replay``: rebuild an .rrd from an MCAP."""
+"""``acrossvam log``: log clips to Rerun and/or MCAP; ``acrossvam replay``: rebuild an .rrd from an MCAP.
+
+Both write each output under a temporary name and rename it into place when it is complete, so a
+failed or killed run never replaces an earlier file; they refuse an existing output unless ``--force``.
+An interrupted ``log`` leaves ``OUT.mcap.partial`` and ``OUT.rrd.parts/``; ``log --resume`` with the
+same options keeps the clips they hold and logs only the rest.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
+
+if TYPE_CHECKING:
+    from acrossvam_viz.record import DiagnosticRecord
+    from acrossvam_viz.sessions import Inputs
+
+LOG_EPILOG = """outputs: each file is written as a temporary file and renamed into place only when the run
+succeeds; a failed run leaves an existing OUT.rrd / OUT.mcap untouched. An existing output is
+refused unless --force is given.
+
+after a crash, Ctrl-C or error: the clips logged so far stay in OUT.mcap.partial (an MCAP archive,
+readable by 'acrossvam replay') and OUT.rrd.parts/ (one .rrd per clip). Run the same command again
+with --resume to keep those clips and log only the remaining ones: with --mcap the kept clips are
+read back from OUT.mcap.partial (and the .rrd rebuilt from them), with only --rrd the complete part
+files are kept. --force discards the leftovers and starts over.
+"""
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    log = sub.add_parser("log", help="log diagnostic records of clips to .rrd / .mcap / a live viewer")
+    log = sub.add_parser(
+        "log",
+        help="log diagnostic records of clips to .rrd / .mcap / a live viewer",
+        epilog=LOG_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     log.add_argument("--data", required=True, type=Path, help="VRS dataset folder")
     log.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder")
     log.add_argument("--split", default="test")
@@ -35,6 +65,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     log.add_argument("--rrd", type=Path, default=None, help="Rerun file to write")
     log.add_argument("--mcap", type=Path, default=None, help="MCAP archive to write")
+    redo = log.add_mutually_exclusive_group()
+    redo.add_argument("--force", action="store_true", help="replace existing outputs and discard leftovers")
+    redo.add_argument(
+        "--resume",
+        action="store_true",
+        help="finish an interrupted run of the same command: keep its logged clips, log the rest",
+    )
     log.add_argument(
         "--serve",
         nargs="?",
@@ -53,23 +90,29 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     log.set_defaults(func=_log)
 
     rep = sub.add_parser("replay", help="rebuild the Rerun recording of a session from its MCAP archive")
-    rep.add_argument("mcap", type=Path, help="SESSION.mcap (a crashed, cut-off file reads up to the cut)")
+    rep.add_argument(
+        "mcap",
+        type=Path,
+        help="SESSION.mcap, or the OUT.mcap.partial of an interrupted log (read up to the cut or damage)",
+    )
     rep.add_argument("--rrd", required=True, type=Path, help="Rerun file to write")
-    rep.add_argument("--strict", action="store_true", help="fail on a cut-off archive instead of recovering")
+    rep.add_argument("--force", action="store_true", help="replace an existing --rrd file")
+    rep.add_argument(
+        "--strict", action="store_true", help="fail on a cut-off or damaged archive instead of recovering"
+    )
     rep.set_defaults(func=_replay)
 
 
 def _log(args: argparse.Namespace) -> int:
-    from acrossvam_core.errors import UsageError
     from acrossvam_core.model.checkpoint import CheckpointError
-    from acrossvam_viz.sessions import SessionError, SessionSpec, iter_records, log_records, open_inputs
+    from acrossvam_viz.sessions import SessionError, SessionSpec, open_inputs
     from acrossvam_viz.sessions import provenance as make_provenance
-    from acrossvam_viz.sinks.base import MultiSink, Sink
-    from acrossvam_viz.sinks.mcap_sink import McapSink
-    from acrossvam_viz.sinks.rerun_sink import RerunSink
 
     if not (args.rrd or args.mcap or args.serve or args.connect):
         raise UsageError("nothing to write: give --rrd, --mcap, --serve or --connect")
+    if args.rrd and args.mcap and args.rrd.resolve() == args.mcap.resolve():
+        raise UsageError(f"{args.rrd}: --rrd and --mcap name the same file")
+    _check_outputs(args)
     try:
         ids = tuple(c for c in args.clip_ids.split(",") if c) if args.clip_ids else None
         spec = SessionSpec(
@@ -87,7 +130,128 @@ def _log(args: argparse.Namespace) -> int:
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     session_id = f"log-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+    kept: Iterator[DiagnosticRecord] = iter(())
+    resume_parts = 0
+    if args.resume:
+        session_id, kept, resume_parts = _leftovers(args, spec.config_hash(), session_id)
     prov = make_provenance(spec, inputs.info, session_id)
+    print(
+        f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}; "
+        f"particles {args.particles}"
+    )
+    total = len(inputs.clips)
+    _write(args, _resumed(inputs, kept, resume_parts), prov, session_id, spec.labels, resume_parts, total)
+    for path in (args.rrd, args.mcap):
+        if path:
+            print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    if args.resume and args.mcap:
+        _old_partial(args.mcap).unlink(missing_ok=True)
+    return 0
+
+
+def _leftovers_of(path: Path) -> Path | None:
+    """The leftover of an interrupted run writing ``path``: ``PATH.partial`` or ``PATH.parts/``."""
+    from acrossvam_viz.sinks.base import partial_path
+    from acrossvam_viz.sinks.rerun_sink import parts_dir
+
+    for left in (partial_path(path), _old_partial(path), parts_dir(path)):
+        if left.is_file() or (left.is_dir() and any(left.iterdir())):
+            return left
+    return None
+
+
+def _old_partial(mcap: Path) -> Path:
+    """Where ``--resume`` moves the interrupted run's ``PATH.partial`` while it reads it back."""
+    from acrossvam_viz.sinks.base import partial_path
+
+    return partial_path(mcap).with_name(f"{mcap.name}.partial.resuming")
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse to overwrite an output or its leftovers unless told to; ``--resume`` needs leftovers."""
+    paths = [p for p in (args.rrd, args.mcap) if p]
+    left = {p: _leftovers_of(p) for p in paths}
+    if args.resume:
+        if not any(left.values()):
+            raise UsageError(f"{', '.join(map(str, paths)) or 'no output'}: no interrupted run to resume")
+        return
+    for p in paths:
+        if args.force:
+            if p == args.mcap:
+                _old_partial(p).unlink(missing_ok=True)
+            continue
+        if left[p] is not None:
+            raise UsageError(
+                f"{left[p]}: an interrupted run left clips here; give --resume to finish that run, or "
+                "--force to discard them"
+            )
+        if p.exists():
+            raise UsageError(f"{p} exists; give --force to replace it")
+
+
+def _leftovers(args: argparse.Namespace, config_hash: str, session_id: str) -> tuple[str, Iterator, int]:
+    """(session id, the interrupted run's complete clips to re-log, rrd parts to keep) for ``--resume``.
+
+    With an MCAP its partial archive is the record of what was done (the .rrd is rebuilt from it);
+    with only an .rrd, the complete leading part files are kept.
+    """
+    from acrossvam_viz import names as n
+    from acrossvam_viz.sinks.base import partial_path
+    from acrossvam_viz.sinks.replay import Archive, iter_messages, read_records
+    from acrossvam_viz.sinks.rerun_sink import leftover_parts
+
+    if not args.mcap:
+        sid, count = leftover_parts(args.rrd)
+        return sid or session_id, iter(()), count
+    src = _old_partial(args.mcap)
+    if not src.is_file():  # a resume that was itself interrupted keeps reading the first run's leftover
+        if not partial_path(args.mcap).is_file():
+            raise UsageError(f"{partial_path(args.mcap)}: no archive of the interrupted run to resume from")
+        partial_path(args.mcap).rename(src)
+    arc = Archive()
+    next(iter_messages(src, arc), None)  # the session metadata comes before the first message
+    meta = arc.metadata.get(n.SESSION_METADATA, {})
+    if meta.get("config_hash") != config_hash:
+        raise UsageError(
+            f"{src}: the interrupted run used other options (its config hash differs); give the same "
+            "options to resume it, or --force to start over"
+        )
+    return meta.get("session_id") or session_id, read_records(src), 0
+
+
+def _resumed(inputs: Inputs, kept: Iterator[DiagnosticRecord], skip: int) -> Iterator[DiagnosticRecord]:
+    """The kept clips (checked against this run's clip order), then the remaining clips, computed."""
+    from acrossvam_viz.sessions import iter_records
+
+    done = skip
+    for rec in kept:
+        if done >= len(inputs.clips) or rec.clip_id != inputs.clips[done].clip_id:
+            raise UsageError(
+                f"kept clip {rec.clip_id!r} is not clip {done + 1} of this run: resume with the same clips"
+            )
+        yield rec
+        done += 1
+    if done:
+        print(f"  resumed after {done} clips already logged", flush=True)
+    inputs.clips = inputs.clips[done:]
+    yield from iter_records(inputs)
+
+
+def _write(
+    args: argparse.Namespace,
+    records: Iterator[DiagnosticRecord],
+    prov: dict[str, str],
+    session_id: str,
+    labels: list[str],
+    resume_parts: int,
+    total: int,
+) -> None:
+    """Log to every requested sink; on a failure say where the clips logged so far were kept."""
+    from acrossvam_viz.sessions import log_records
+    from acrossvam_viz.sinks.base import MultiSink, Sink
+    from acrossvam_viz.sinks.mcap_sink import McapSink
+    from acrossvam_viz.sinks.rerun_sink import RerunSink
+
     sinks: list[Sink] = []
     if args.rrd or args.serve or args.connect:
         sinks.append(
@@ -97,7 +261,8 @@ def _log(args: argparse.Namespace) -> int:
                 serve_port=args.serve,
                 provenance=prov,
                 session_id=session_id,
-                labels=spec.labels,
+                labels=labels,
+                resume_parts=resume_parts if args.rrd else 0,
             )
         )
     if args.mcap:
@@ -107,39 +272,43 @@ def _log(args: argparse.Namespace) -> int:
             f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
             f"rerun+http://127.0.0.1:{args.serve}/proxy)"
         )
-    print(
-        f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}; "
-        f"particles {args.particles}"
-    )
-    with MultiSink(*sinks) as sink:
-        log_records(iter_records(inputs), sink, total=len(inputs.clips))
-        if args.serve:
-            print("logged; still serving, Ctrl-C to stop", flush=True)
-            try:
-                while True:
-                    time.sleep(1)
-            except KeyboardInterrupt:
-                print("stopped")
-    for path in (args.rrd, args.mcap):
-        if path:
-            print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
-    return 0
+    try:
+        with MultiSink(*sinks) as sink:
+            log_records(records, sink, total=total)
+            if args.serve:
+                _serve_until_interrupted()
+    except BaseException:
+        left = [str(p) for p in (args.rrd, args.mcap) if p and _leftovers_of(p)]
+        if left:
+            print(
+                f"acrossvam: the clips logged so far are kept next to {' and '.join(left)}; "
+                "run the same command with --resume to finish",
+                file=sys.stderr,
+            )
+        raise
+
+
+def _serve_until_interrupted() -> None:
+    print("logged; still serving, Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        print("stopped")
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from mcap.exceptions import McapError
-
-    from acrossvam_core.errors import UsageError
     from acrossvam_viz.sinks.replay import replay
 
     if not args.mcap.is_file():
         raise UsageError(f"{args.mcap}: no such MCAP file")
-    try:
-        arc = replay(args.mcap, args.rrd, recover=not args.strict)
-    except McapError as err:
-        raise UsageError(f"{args.mcap}: not a readable MCAP archive ({err})") from None
-    clips = arc.counts.get("/clip", 0) - arc.partial_clips
-    print(f"replayed {clips} clips from {args.mcap} into {args.rrd}")
-    if arc.truncated or arc.partial_clips:
-        print(f"  the archive was cut short (no summary); {arc.partial_clips} partial clip(s) left out")
+    if args.rrd.exists() and not args.force:
+        raise UsageError(f"{args.rrd} exists; give --force to replace it")
+    arc = replay(args.mcap, args.rrd, recover=not args.strict)
+    print(f"replayed {arc.clips} clips from {args.mcap} into {args.rrd}")
+    if arc.problem:
+        print(
+            f"acrossvam: warning: {args.mcap} is {arc.problem}; {arc.partial_clips} partial clip(s) left out",
+            file=sys.stderr,
+        )
     return 0

@@ -15,6 +15,12 @@ Each clip gets its own stretch of the message clock: frame ``f`` of a clip start
 is logged at ``start_ns + round(f / fps · 1e9)``; clips follow one another with a one-second gap, from
 the session's start time, and messages are written in log-time order. ``flush()`` closes the open
 chunk at least once per ``flush_interval`` seconds, so a SIGKILL loses at most the unflushed tail.
+
+The archive is built as ``PATH.partial`` and renamed onto ``PATH`` by ``close()``; ``abort()`` (an
+exception in the ``with`` block) finishes the partial file and leaves it there, and a SIGKILL leaves it
+cut short: either way the earlier ``PATH`` is untouched and the complete clips of the partial file can
+be read back (:func:`~acrossvam_viz.sinks.replay.read_records`). Chunk, data-section and summary CRCs
+are all written, so replay can tell a damaged archive from a good one.
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ from acrossvam_viz.record import (
     switches_so_far,
     track_caption,
 )
-from acrossvam_viz.sinks.base import SinkBase, SinkEvent
+from acrossvam_viz.sinks.base import AtomicOutput, SinkBase, SinkEvent, partial_path
 
 CLIP_GAP_NS = 1_000_000_000
 FRAME_ID = "camera"
@@ -269,11 +275,15 @@ class McapSink(SinkBase):
     ) -> None:
         super().__init__(flush_interval=flush_interval)
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._out = AtomicOutput(self.path, partial_path(self.path))
+        self._file: IO[bytes] = open(self._out.tmp, "wb")  # noqa: SIM115 (closed in close())
         self._w = Writer(
-            self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD, use_summary_offsets=False
-        )  # summary offsets make pymcap-cli doctor complain
+            self._file,
+            chunk_size=chunk_size,
+            compression=CompressionType.ZSTD,
+            use_summary_offsets=False,  # summary offsets make pymcap-cli doctor complain
+            enable_data_crcs=True,
+        )
         self._w.start(profile="", library="acrossvam")
         self.provenance = {k: str(v) for k, v in (provenance or {}).items()}
         self._w.add_metadata(n.SESSION_METADATA, self.provenance)
@@ -494,14 +504,31 @@ class McapSink(SinkBase):
         if self.flush_due():
             self._w.flush()
 
+    @property
+    def partial(self) -> Path:
+        """Where the archive is built until ``close()`` renames it onto :attr:`path`."""
+        return self._out.tmp
+
     def close(self) -> None:
         if self.closed:
             return
         super().close()
+        self._finish(complete=True)
+        self._out.commit()
+
+    def abort(self) -> None:
+        """Finish the partial archive (readable, every clip so far) but leave ``PATH`` as it was."""
+        if self.closed:
+            return
+        super().abort()
+        self._finish(complete=False)
+
+    def _finish(self, *, complete: bool) -> None:
         self._w.add_metadata(
             n.SESSION_END_METADATA,
             {
                 "clips": str(self.count),
+                "complete": str(complete).lower(),
                 "end_time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "topics": json.dumps(self.counts, sort_keys=True),
             },

@@ -1,9 +1,12 @@
 """Read an AcrossVAM MCAP archive back into :class:`DiagnosticRecord` values, and replay it to Rerun.
 
-The reader streams records front to back without the summary section, so a file cut short by a crash
-(no footer, half a chunk) still gives every clip whose messages were flushed; a clip that is only
-partly there is dropped and counted. Replay rebuilds the Rerun recording from the decoded records
-(error maps are derived, so they are recomputed), bit-exact with what the live sink logged.
+The reader streams records front to back without the summary section (:mod:`.mcap_reader`, which
+checks every chunk's CRC and the data-section and summary CRCs), so a file cut short by a crash (no
+footer, half a chunk) still gives every clip whose messages were flushed, and a damaged one every
+clip before the damage; a clip that is only partly there is dropped and counted. A file that is not
+an MCAP, or an MCAP not written by AcrossVAM, is a :class:`~acrossvam_core.errors.DataError`.
+Replay rebuilds the Rerun recording from the decoded records (error maps are derived, so they are
+recomputed), bit-exact with what the live sink logged.
 A prediction's ``persistence`` is the last context frame by definition, so it is not archived twice;
 the aligned proposals are the raw ones permuted, so only the permutations are read back.
 """
@@ -11,26 +14,26 @@ the aligned proposals are the raw ones permuted, so only the permutations are re
 from __future__ import annotations
 
 import json
-import zlib
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zstandard
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from mcap.exceptions import McapError
+from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 
 from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.errors import DataError
 from acrossvam_core.inference import Prediction
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord, Rollout
-from acrossvam_viz.sinks.rerun_sink import RerunSink
+from acrossvam_viz.sinks.mcap_reader import Scan, scan_records
+from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir
 
-CUT_OFF = (McapError, zlib.error, zstandard.ZstdError, ValueError, EOFError)
+LIBRARY = "acrossvam"  # the MCAP header's library field of every archive McapSink writes
 _PRED_FIELDS = {
     n.DELIVERED: "delivered",
     n.RAW: "raw",
@@ -43,13 +46,26 @@ _PRED_FIELDS = {
 
 @dataclass
 class Archive:
-    """What a (possibly truncated) archive holds: metadata records by name, messages per topic, and
-    whether the file ended early (``truncated``) and how many partial clips were dropped."""
+    """What a (possibly truncated or damaged) archive holds: metadata records by name, messages per
+    topic, how many complete ``clips`` were read and partial clips dropped, and the walk's
+    :class:`~.mcap_reader.Scan` (where the file was cut short or damaged)."""
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
-    truncated: bool = False
+    clips: int = 0
     partial_clips: int = 0
+    scan: Scan = field(default_factory=Scan)
+
+    @property
+    def truncated(self) -> bool:
+        return self.scan.truncated is not None
+
+    @property
+    def problem(self) -> str | None:
+        """One line: what cut the archive short or damaged it; None for a whole, clean file."""
+        if self.scan.corrupt:
+            return f"damaged: {self.scan.corrupt}"
+        return f"cut short: {self.scan.truncated}" if self.scan.truncated else None
 
 
 def decode_image(msg: RawImage) -> np.ndarray:
@@ -64,41 +80,45 @@ def decode_image(msg: RawImage) -> np.ndarray:
 def iter_messages(
     path: str | Path, archive: Archive | None = None, recover: bool = True
 ) -> Iterator[tuple[str, str, Any]]:
-    """(topic, schema name, decoded payload) in file order; stops quietly at a cut-off end if ``recover``.
+    """(topic, schema name, decoded payload) in file order, up to a cut-off end or damage.
 
     JSON channels decode to dicts, ``foxglove.RawImage`` to arrays; other protobuf payloads stay bytes.
+    Without ``recover`` a cut-off or damaged file raises :class:`DataError` where it ends.
     """
     arc = archive if archive is not None else Archive()
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    with open(path, "rb") as f:
-        records = StreamReader(f, record_size_limit=1 << 30).records
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                return
-            except CUT_OFF:  # the file ends inside a record: a crash before the last flush
-                if not recover:
-                    raise
-                arc.truncated = True
-                return
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Metadata):
-                arc.metadata[rec.name] = dict(rec.metadata)
-            elif isinstance(rec, Message):
-                ch = channels[rec.channel_id]
-                schema = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
-                arc.counts[ch.topic] = arc.counts.get(ch.topic, 0) + 1
-                if ch.message_encoding == "json":
-                    yield ch.topic, schema, json.loads(rec.data)
-                elif schema == "foxglove.RawImage":
-                    yield ch.topic, schema, decode_image(RawImage.FromString(rec.data))
-                else:
-                    yield ch.topic, schema, rec.data
+    for rec in scan_records(path, arc.scan):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Metadata):
+            arc.metadata[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Message):
+            ch = channels.get(rec.channel_id)
+            if ch is None:
+                arc.scan.corrupt = f"message {rec.sequence} names channel {rec.channel_id}, never defined"
+                break
+            schema = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+            arc.counts[ch.topic] = arc.counts.get(ch.topic, 0) + 1
+            yield ch.topic, schema, _decode(path, ch, schema, rec.data)
+    if arc.problem and not recover:
+        raise DataError(f"{path}: {arc.problem}")
+
+
+def _decode(path: str | Path, ch: Channel, schema: str, data: bytes) -> Any:
+    """A message's payload by its channel's encoding; one-line error if it does not decode."""
+    try:
+        if ch.message_encoding == "json":
+            return json.loads(data)
+        if schema == "foxglove.RawImage":
+            return decode_image(RawImage.FromString(data))
+    except (ValueError, DecodeError) as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise DataError(
+            f"{path}: a {ch.topic} message does not decode as {schema or 'JSON'} ({err})"
+        ) from None
+    return data
 
 
 def _nan(v: float | None) -> float:
@@ -216,43 +236,74 @@ class _ClipBuilder:
 def read_records(
     path: str | Path, archive: Archive | None = None, recover: bool = True
 ) -> Iterator[DiagnosticRecord]:
-    """Every complete clip of an archive, in order (see :class:`Archive` for what was left out)."""
+    """Every complete clip of an AcrossVAM archive, in order (see :class:`Archive` for what was left
+    out); :class:`DataError` for a file that is not one."""
     arc = archive if archive is not None else Archive()
     current: _ClipBuilder | None = None
     for topic, _schema, payload in iter_messages(path, arc, recover=recover):
+        _check_writer(path, arc)
         if topic == n.CLIP:
             if current is not None:
-                yield from _finish(current, arc)
+                yield from _finish(path, current, arc)
             current = _ClipBuilder(payload)
         elif current is not None and topic != n.EVENTS:
             current.add(topic, payload)
+    _check_writer(path, arc)
     if current is not None:
-        yield from _finish(current, arc)
+        yield from _finish(path, current, arc)
 
 
-def _finish(builder: _ClipBuilder, arc: Archive) -> Iterator[DiagnosticRecord]:
-    rec = builder.build()
+def _check_writer(path: str | Path, arc: Archive) -> None:
+    """A foreign MCAP (another library wrote its header) is named as such, not half-read."""
+    lib = arc.scan.library
+    if lib is not None and lib != LIBRARY:
+        raise DataError(
+            f"{path}: not an AcrossVAM archive (an MCAP file written by {lib or 'an unnamed library'!r})"
+        )
+
+
+def _finish(path: str | Path, builder: _ClipBuilder, arc: Archive) -> Iterator[DiagnosticRecord]:
+    try:
+        rec = builder.build()
+    except KeyError as err:
+        raise DataError(
+            f"{path}: a {n.CLIP} header has no {err} field (not written by this version of AcrossVAM)"
+        ) from None
+    except (TypeError, ValueError, AttributeError) as err:
+        raise DataError(
+            f"{path}: a clip's messages are malformed (not written by AcrossVAM?): {err}"
+        ) from None
     if rec is None:
         arc.partial_clips += 1
     else:
+        arc.clips += 1
         yield rec
 
 
 def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True) -> Archive:
-    """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive."""
+    """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive.
+
+    ``rrd_path`` is written only if at least one complete clip is recovered (else :class:`DataError`),
+    and only whole: a failure part-way leaves it as it was.
+    """
     arc = Archive()
     records = read_records(mcap_path, arc, recover=recover)
     first = next(records, None)
+    if first is None:
+        why = arc.problem or "it holds no clips"
+        raise DataError(f"{mcap_path}: no complete clip survived ({why}); nothing written")
     meta = arc.metadata.get(n.SESSION_METADATA, {})
-    labels = list(first.rollouts) if first is not None and first.rollouts else ["correct", "shuffled"]
-    with RerunSink(
+    sink = RerunSink(
         rrd_path,
         provenance=meta | {"replayed_from": str(mcap_path)},
         session_id=meta.get("session_id"),
-        labels=labels,
-    ) as sink:
-        if first is not None:
+        labels=list(first.rollouts) or ["correct", "shuffled"],
+    )
+    try:
+        with sink:
             sink.write(first)
-        for rec in records:
-            sink.write(rec)
+            for rec in records:
+                sink.write(rec)
+    finally:
+        shutil.rmtree(parts_dir(Path(rrd_path)), ignore_errors=True)  # a replay's parts are never leftovers
     return arc

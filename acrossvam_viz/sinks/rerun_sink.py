@@ -8,16 +8,18 @@ clip together, and the viewer's recording list becomes the clip browser (named "
 
 Crash safety: each clip is written to its own complete part file (``OUT.rrd.parts/00003.rrd``, flushed
 and closed right after the clip); ``close()`` merges the parts into ``OUT.rrd`` with ``rerun rrd merge``
-(footer included, so ``rerun rrd verify`` passes) and removes them. A SIGKILL loses at most the clip
-being written; :func:`recover_rrd` merges what is left.
+(footer included, so ``rerun rrd verify`` passes; written under a temporary name and renamed) and
+removes them. ``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as
+they were, losing at most the clip being written: :func:`recover_rrd` merges what is left, and
+:func:`leftover_parts` says how many clips a later run can keep (``resume_parts``).
 """
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import uuid
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +29,7 @@ import rerun as rr
 
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord
-from acrossvam_viz.sinks.base import SinkBase, SinkEvent
+from acrossvam_viz.sinks.base import AtomicOutput, SinkBase, SinkEvent
 from acrossvam_viz.sinks.rerun_layout import ClipLogger, blueprint
 
 
@@ -47,23 +49,41 @@ def merge_rrd(parts: Sequence[Path], out: Path, *, continue_on_error: bool = Fal
     The merged file's store order is not the input order (``rerun rrd merge`` does not keep it); the
     recording names carry the clip index, so the viewer's clip table sorts back into session order.
     """
-    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
     flags = ["--continue-on-error"] if continue_on_error else []
-    proc = subprocess.run(
-        [str(rerun_cli()), "rrd", "merge", *flags, "-o", str(tmp), *map(str, parts)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if proc.returncode != 0:
-        tmp.unlink(missing_ok=True)
-        tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
-        raise RuntimeError(f"rerun rrd merge failed for {out}: {tail[0]}")
-    os.replace(tmp, out)
+    with AtomicOutput(out) as tmp:
+        proc = subprocess.run(
+            [str(rerun_cli()), "rrd", "merge", *flags, "-o", str(tmp), *map(str, parts)],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if proc.returncode != 0:
+            tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
+            raise RuntimeError(f"rerun rrd merge failed for {out}: {tail[0]}")
 
 
 def parts_dir(path: Path) -> Path:
+    """Where the per-clip part files of ``path`` are written until ``close()`` merges them."""
     return path.with_name(f"{path.name}.parts")
+
+
+def _clip_parts(path: Path) -> list[Path]:
+    return sorted(p for p in parts_dir(path).glob("*.rrd") if p.stem.isdigit())
+
+
+def leftover_parts(path: str | Path) -> tuple[str | None, int]:
+    """After a crash: (session id, how many leading clip parts ``00000.rrd``, ``00001.rrd``, ... are
+    complete). Parts are numbered by clip; only the one being written at the crash can be cut off."""
+    parts = _clip_parts(Path(path))
+    count = next((i for i, p in enumerate(parts) if p.stem != f"{i:05d}"), len(parts))
+    if count and not verify_rrd(parts[count - 1])[0]:
+        count -= 1
+    if not count:
+        return None, 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rid = rr.chunk.RrdReader(str(parts[0])).recordings()[0].recording_id
+    return rid.removesuffix("-00000"), count
 
 
 def recover_rrd(path: str | Path) -> int:
@@ -98,7 +118,9 @@ class RerunSink(SinkBase):
     """Write records to an .rrd file and/or live: ``connect`` to a viewer URL, or ``serve_port`` (127.0.0.1).
 
     ``labels`` names the rollouts the default blueprint lays out (first = the main prediction);
-    ``provenance`` is attached to every recording as the ``session`` property.
+    ``provenance`` is attached to every recording as the ``session`` property. ``resume_parts`` keeps
+    that many leading clip parts of an interrupted run (same ``session_id``) and goes on after them;
+    any other leftover parts are removed.
     """
 
     def __init__(
@@ -112,6 +134,7 @@ class RerunSink(SinkBase):
         labels: Sequence[str] = ("correct", "shuffled"),
         flush_interval: float = 1.0,
         keep_parts: bool = False,
+        resume_parts: int = 0,
     ) -> None:
         super().__init__(flush_interval=flush_interval)
         if path is None and connect is None and serve_port is None:
@@ -121,7 +144,7 @@ class RerunSink(SinkBase):
         self.provenance = dict(provenance or {})
         self.blueprint = blueprint([n.check_label(lab) for lab in labels])
         self.keep_parts = keep_parts
-        self.count = 0
+        self.count = resume_parts
         self.urls = [connect] if connect else []
         self._server: rr.RecordingStream | None = None
         self._events: rr.RecordingStream | None = None
@@ -136,15 +159,20 @@ class RerunSink(SinkBase):
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             parts = parts_dir(self.path)
-            shutil.rmtree(parts, ignore_errors=True)  # leftovers of an earlier, crashed run of this output
-            parts.mkdir()
+            kept = {f"{i:05d}.rrd" for i in range(resume_parts)}
+            if resume_parts and len(kept & {p.name for p in _clip_parts(self.path)}) < resume_parts:
+                raise ValueError(f"{parts}: fewer than {resume_parts} clip parts to resume from")
+            for p in parts.glob("*") if parts.is_dir() else ():
+                if p.name not in kept:
+                    shutil.rmtree(p) if p.is_dir() else p.unlink()
+            parts.mkdir(exist_ok=True)
 
     def _stream(self, recording_id: str, part: str, name: str) -> rr.RecordingStream:
         stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id)
         sinks: list[Any] = [rr.GrpcSink(url) for url in self.urls]
         if self.path is not None:
             sinks.insert(0, rr.FileSink(str(parts_dir(self.path) / part)))
-        first = self.count == 0 and self._events is None
+        first = self.count == 0 and self._events is None  # a resumed run's part 00000 has the blueprint
         stream.set_sinks(*sinks, default_blueprint=self.blueprint if first else None)
         stream.send_recording_name(name)
         if self.provenance:
@@ -198,15 +226,25 @@ class RerunSink(SinkBase):
         if self.flush_due():
             self._events.flush()
 
-    def close(self) -> None:
-        if self.closed:
-            return
-        super().close()
+    def _disconnect(self) -> None:
         if self._events is not None:
             self._events.flush()
             self._events.disconnect()
         if self._server is not None:
             self._server.disconnect()
+
+    def abort(self) -> None:
+        """Close the streams; keep the part files (clips so far) and leave ``path`` as it was."""
+        if self.closed:
+            return
+        super().abort()
+        self._disconnect()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        super().close()
+        self._disconnect()
         if self.path is None:
             return
         parts = parts_dir(self.path)
