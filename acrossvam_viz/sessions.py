@@ -42,7 +42,7 @@ from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.names import APPLICATION_ID, PERSISTENCE_SERIES, check_label
 from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.session_report import ClipSummary, evaluate
-from acrossvam_viz.sinks.base import MultiSink, Sink
+from acrossvam_viz.sinks.base import AtomicOutput, MultiSink, Sink
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_layout import mcap_blueprint
 from acrossvam_viz.sinks.rerun_sink import RerunSink
@@ -57,18 +57,28 @@ LIBRARIES = (
     "foxglove-schemas-protobuf",
     "protobuf",
 )
-SPEC_KEYS = {
-    "name",
-    "data",
-    "checkpoint",
-    "split",
-    "clips",
-    "instructions",
-    "seed",
-    "lpips",
-    "evaluate",
-    "particles",
+# Each spec key and the TOML types it takes (bool is not an int here: ``seed = true`` is refused).
+SPEC_TYPES: dict[str, tuple[type, ...]] = {
+    "name": (str,),
+    "data": (str,),
+    "checkpoint": (str,),
+    "split": (str,),
+    "clips": (int, list),
+    "instructions": (list,),
+    "seed": (int,),
+    "lpips": (bool,),
+    "evaluate": (bool,),
+    "particles": (str,),
 }
+SPEC_KEYS = set(SPEC_TYPES)
+_TYPE_WORDS = {str: "a string", int: "an integer", list: "a list", bool: "true or false"}
+
+
+def check_name(name: str, what: str = "session name") -> str:
+    """A name that becomes one folder or file name: not empty, ``.``, ``..`` or holding a separator."""
+    if name in ("", ".", "..") or "/" in name or "\\" in name or "\0" in name:
+        raise SessionError(f"{what} {name!r} cannot be a folder name (empty, '.', '..' or with a separator)")
+    return name
 
 
 @dataclass(frozen=True)
@@ -102,6 +112,7 @@ class SessionSpec:
             raise SessionError(
                 f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {self.particles!r}"
             )
+        check_name(self.name)
         check_label(self.name.replace(".", "-"))
 
     @property
@@ -124,36 +135,33 @@ class SessionSpec:
     @property
     def out_dir(self) -> Path:
         base = self.source.parent if self.source is not None else Path("sessions")
-        return base / self.name
+        return base / check_name(self.name)
 
 
 def load_spec(path: str | Path) -> SessionSpec:
     """Read and check a TOML spec; relative paths are taken from the spec file's folder."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise SessionError(f"{path}: no such session spec") from None
+    except UnicodeDecodeError as err:
+        raise SessionError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start})") from None
     except tomllib.TOMLDecodeError as err:
         raise SessionError(f"{path}: not valid TOML ({err})") from None
-    unknown = set(raw) - SPEC_KEYS
-    if unknown:
-        raise SessionError(f"{path}: unknown keys {sorted(unknown)} (known: {sorted(SPEC_KEYS)})")
-    for key in ("data", "checkpoint"):
-        if not isinstance(raw.get(key), str):
-            raise SessionError(f"{path}: {key!r} must be a path string")
+    _check_types(path, raw)
     clips = raw.get("clips")
     try:
         return SessionSpec(
-            name=str(raw.get("name", path.stem)),
+            name=raw.get("name", path.stem),
             data=Path(os.path.normpath(path.parent / raw["data"])),
             checkpoint=Path(os.path.normpath(path.parent / raw["checkpoint"])),
             split=raw.get("split", "test"),
             clips=tuple(clips) if isinstance(clips, list) else clips,
             instructions=tuple(raw.get("instructions", ())),
-            seed=int(raw.get("seed", 0)),
-            lpips=bool(raw.get("lpips", True)),
-            evaluate=bool(raw.get("evaluate", True)),
+            seed=raw.get("seed", 0),
+            lpips=raw.get("lpips", True),
+            evaluate=raw.get("evaluate", True),
             particles=raw.get("particles", "auto"),
             source=path,
         )
@@ -161,15 +169,29 @@ def load_spec(path: str | Path) -> SessionSpec:
         raise SessionError(f"{path}: {err}") from None
 
 
+def _check_types(path: Path, raw: dict[str, Any]) -> None:
+    """Every key known and of its TOML type (one line naming the key and the file), lists of strings."""
+    unknown = set(raw) - SPEC_KEYS
+    if unknown:
+        raise SessionError(f"{path}: unknown keys {sorted(unknown)} (known: {sorted(SPEC_KEYS)})")
+    for key in ("data", "checkpoint"):
+        if key not in raw:
+            raise SessionError(f"{path}: {key!r} must be a path string (it is missing)")
+    for key, value in raw.items():
+        types = SPEC_TYPES[key]
+        ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+        if ok and isinstance(value, list):
+            ok = all(isinstance(v, str) for v in value)
+        if not ok:
+            want = " or ".join(_TYPE_WORDS[t] for t in types).replace("a list", "a list of strings")
+            raise SessionError(f"{path}: {key!r} must be {want}, got {type(value).__name__} {value!r}")
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write to a temporary file, fsync, then rename over ``path``: readers see old or new, never half."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w") as f:
+    with AtomicOutput(path) as tmp, open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=True, allow_nan=False)
         f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def library_versions() -> dict[str, str]:
@@ -328,13 +350,40 @@ def run_session(
     progress: bool = True,
     records: Iterable[DiagnosticRecord] | None = None,
 ) -> SessionResult:
-    """Run a spec into its output folder. ``records`` replaces model inference (tests, replays)."""
+    """Run a spec into its output folder. ``records`` replaces model inference (tests, replays).
+
+    The manifest says ``running`` while it runs, then ``complete``, or ``failed`` with the one-line
+    reason (the exception is raised on).
+    """
     out = Path(out) if out is not None else spec.out_dir
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
-    session_id = f"{spec.name}-{stamp}-{uuid.uuid4().hex[:4]}"
-    manifest: dict[str, Any] = {
+    manifest = _manifest(spec, f"{spec.name}-{stamp}-{uuid.uuid4().hex[:4]}")
+    write_json_atomic(out / "manifest.json", manifest)
+    try:
+        kept, counts = _log_session(spec, out, manifest, records, progress, started)
+    except BaseException as err:
+        reason = " ".join(str(err).split()) or type(err).__name__
+        manifest.update(
+            status="failed", error=reason, end_time=_now(), wall_s=round(time.time() - started, 2)
+        )
+        write_json_atomic(out / "manifest.json", manifest)
+        raise
+    manifest.update(
+        status="complete",
+        end_time=_now(),
+        wall_s=round(time.time() - started, 2),
+        clips_logged=len(kept),
+        mcap_topics=dict(sorted(counts.items())),
+    )
+    write_json_atomic(out / "manifest.json", manifest)
+    return SessionResult(out, manifest, kept)
+
+
+def _manifest(spec: SessionSpec, session_id: str) -> dict[str, Any]:
+    """The manifest as written at the start (status ``running``)."""
+    return {
         "session_id": session_id,
         "status": "running",
         "spec": spec.config(),
@@ -353,7 +402,17 @@ def run_session(
             "mcap_blueprint": "session.rbl",
         },
     }
-    write_json_atomic(out / "manifest.json", manifest)
+
+
+def _log_session(
+    spec: SessionSpec,
+    out: Path,
+    manifest: dict[str, Any],
+    records: Iterable[DiagnosticRecord] | None,
+    progress: bool,
+    started: float,
+) -> tuple[list[ClipSummary], dict[str, int]]:
+    """Open the inputs, log every record to the .rrd and .mcap, write the blueprint and the report."""
     info: dict[str, Any] = {"checkpoint_hash": "none (records given)"}
     model_run = records is None
     if records is None:
@@ -361,6 +420,7 @@ def run_session(
         info, records = inputs.info, iter_records(inputs)
     manifest.update(info)
     write_json_atomic(out / "manifest.json", manifest)
+    session_id = manifest["session_id"]
     prov = provenance(spec, info, session_id, git_commit=manifest["git_commit"])
     rerun = RerunSink(out / "session.rrd", provenance=prov, session_id=session_id, labels=spec.labels)
     mcap = McapSink(out / "session.mcap", provenance=prov, start_ns=int(started * 1e9))
@@ -370,12 +430,4 @@ def run_session(
     manifest["evaluation"] = evaluate(
         out, kept, spec, info=info, manifest=manifest, model_run=model_run, progress=progress
     )
-    manifest.update(
-        status="complete",
-        end_time=_now(),
-        wall_s=round(time.time() - started, 2),
-        clips_logged=len(kept),
-        mcap_topics=dict(sorted(mcap.counts.items())),
-    )
-    write_json_atomic(out / "manifest.json", manifest)
-    return SessionResult(out, manifest, kept)
+    return kept, mcap.counts

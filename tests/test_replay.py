@@ -15,6 +15,7 @@ import pytest
 
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.sinks.base import partial_path
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.replay import Archive, read_records, replay
 from acrossvam_viz.sinks.rerun_sink import RerunSink, read_rrd, recover_rrd, verify_rrd
@@ -127,6 +128,7 @@ def test_cut_off_archive_reads_up_to_the_cut(
 
 CHILD = """
 import dataclasses, sys, time
+from acrossvam_viz.sinks.base import partial_path
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_sink import RerunSink
 from acrossvam_viz.sinks.synthetic import synthetic_record
@@ -167,8 +169,9 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> No
     proc.wait(10)
     assert len(written) >= 12, "child did not log"
     must_survive = sum(t < killed - 1.0 for t in written)  # written more than ~1 s before the kill
+    assert not (tmp_path / "s.mcap").exists() and not (tmp_path / "s.rrd").exists()  # never half-written
     arc = Archive()
-    back = list(read_records(tmp_path / "s.mcap", arc))
+    back = list(read_records(partial_path(tmp_path / "s.mcap"), arc))
     assert n.SESSION_END_METADATA not in arc.metadata  # no clean close happened
     assert len(back) >= must_survive
     assert [r.clip_id for r in back] == [f"clip-{i:04d}" for i in range(len(back))]

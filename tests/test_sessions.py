@@ -180,3 +180,64 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["replay", str(tmp_path / "missing.mcap"), "--rrd", str(tmp_path / "x.rrd")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("acrossvam: error:") for line in err)
+
+
+@pytest.mark.parametrize("name", ["..", ".", "", "a/b", "..\\\\up"])
+def test_names_that_are_not_one_folder_are_refused(tmp_path: Path, name: str) -> None:
+    with pytest.raises(SessionError, match="cannot be a folder name") as err:
+        load_spec(write_spec(tmp_path, f'name = "{name}"\ndata = "d"\ncheckpoint = "c"\n'))
+    assert "s.toml" in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(SessionError, match="cannot be a folder name"):
+        SessionSpec(name=name.replace("\\\\", "\\"), data=Path("d"), checkpoint=Path("c"))
+
+
+@pytest.mark.parametrize(
+    ("line", "key"),
+    [
+        ('instructions = "lift"', "instructions"),
+        ('lpips = "no"', "lpips"),
+        ("evaluate = 1", "evaluate"),
+        ('seed = "1"', "seed"),
+        ("seed = true", "seed"),
+        ('clips = "3"', "clips"),
+        ("clips = [1, 2]", "clips"),
+        ("instructions = [1]", "instructions"),
+        ("name = 3", "name"),
+        ("split = 1", "split"),
+        ("particles = true", "particles"),
+    ],
+)
+def test_wrong_toml_types_are_refused(tmp_path: Path, line: str, key: str) -> None:
+    body = 'data = "d"\ncheckpoint = "c"\n' if not line.startswith(("data", "checkpoint")) else ""
+    with pytest.raises(SessionError, match=f"'{key}' must be") as err:
+        load_spec(write_spec(tmp_path, body + line + "\n"))
+    assert "s.toml" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_wrong_path_type_and_non_utf8(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SessionError, match="'data' must be a string"):
+        load_spec(write_spec(tmp_path, 'data = 3\ncheckpoint = "c"\n'))
+    spec = tmp_path / "latin.toml"
+    spec.write_bytes('name = "caf\xe9"\ndata = "d"\ncheckpoint = "c"\n'.encode("latin-1"))
+    with pytest.raises(SessionError, match="latin.toml: not UTF-8"):
+        load_spec(spec)
+    assert main(["session", "run", str(spec)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not UTF-8" in err[0]
+
+
+def test_failed_session_is_marked_failed(tmp_path: Path) -> None:
+    from acrossvam_core.errors import DataError
+
+    def records():
+        yield synthetic_record(0)
+        raise DataError("clip 2: frames.vrs is cut short")
+
+    spec = load_spec(write_spec(tmp_path, 'data = "d"\ncheckpoint = "c"\n', "bad.toml"))
+    good = tmp_path / "bad" / "session.mcap"
+    with pytest.raises(DataError):
+        run_session(spec, records=records(), progress=False)
+    m = json.loads((tmp_path / "bad" / "manifest.json").read_text())
+    assert m["status"] == "failed" and m["error"] == "clip 2: frames.vrs is cut short" and m["end_time"]
+    assert not good.exists()  # never a half archive under the final name; the clip so far is kept
+    assert [r.clip_id for r in read_records(good.with_name("session.mcap.partial"))] == ["synth-0-0000"]

@@ -46,6 +46,7 @@ from acrossvam_core.errors import DataError
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_HEADER = struct.Struct("<BQ")
+MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time; then the data
 FOOTER_SIZE = RECORD_HEADER.size + 20
 MAX_RECORD = 1 << 30  # no record of an AcrossVAM archive comes near this; a larger length is damage
 _KNOWN = {int(op) for op in Opcode}
@@ -125,8 +126,8 @@ def _walk(f: BinaryIO, scan: Scan, footer: Footer | None) -> Iterator[McapRecord
             yield from _chunk_records(rec, pos)
         elif isinstance(rec, (Header, Schema, Channel, Metadata, Message)):
             yield rec
-        elif isinstance(rec, Footer):  # a footer without a data end: no summary to check
-            return
+        elif isinstance(rec, Footer):
+            raise _Damage(f"byte {pos}: a footer before the data section's end record")
         pos += len(head) + length
 
 
@@ -141,14 +142,17 @@ def _ended(scan: Scan, footer: Footer | None, pos: int, where: str) -> None:
     scan.truncated = f"the file ends at byte {scan.size}, {where}"
 
 
-def _parse(opcode: int, body: bytes, pos: int) -> McapRecord | None:
+def _parse(opcode: int, body: bytes | memoryview, pos: int) -> McapRecord | None:
     """One record from its whole body; None for a record kind this reader does not need."""
-    stream = ReadDataStream(io.BytesIO(body))
     try:
-        if opcode == Opcode.MESSAGE:
-            return Message.read(stream, len(body))
+        if opcode == Opcode.MESSAGE:  # the bulk of every archive: unpacked directly, without a stream
+            channel, seq, log_time, publish_time = MESSAGE_HEAD.unpack_from(body)
+            data = bytes(body[MESSAGE_HEAD.size :])
+            return Message(
+                channel_id=channel, log_time=log_time, data=data, publish_time=publish_time, sequence=seq
+            )
         parser = _PARSERS.get(opcode)  # type: ignore[call-overload]
-        return parser(stream) if parser is not None else None
+        return parser(ReadDataStream(io.BytesIO(body))) if parser is not None else None
     except _PARSE_ERRORS as err:
         raise _Damage(f"byte {pos}: the {_name(opcode)} record is unreadable ({err})") from None
 
@@ -173,16 +177,18 @@ def _chunk_records(chunk: Chunk, pos: int) -> Iterator[McapRecord]:
         raise _Damage(f"{where} holds {len(data)} bytes, not the {chunk.uncompressed_size} it claims")
     if chunk.uncompressed_crc not in (0, zlib.crc32(data)):
         raise _Damage(f"{where} fails its CRC")
-    inner, at = io.BytesIO(data), 0
+    view, at = memoryview(data), 0
     while at < len(data):
-        head = inner.read(RECORD_HEADER.size)
-        opcode, length = RECORD_HEADER.unpack(head) if len(head) == RECORD_HEADER.size else (0, 0)
-        if len(head) < RECORD_HEADER.size or length > len(data) - at - len(head):
+        start = at + RECORD_HEADER.size
+        if start > len(data):
             raise _Damage(f"{where}: a record inside it runs past the chunk's end")
-        rec = _parse(opcode, inner.read(length), pos)
+        opcode, length = RECORD_HEADER.unpack_from(view, at)
+        if length > len(data) - start:
+            raise _Damage(f"{where}: a record inside it runs past the chunk's end")
+        rec = _parse(opcode, view[start : start + length], pos)
         if isinstance(rec, (Schema, Channel, Message)):
             yield rec
-        at += len(head) + length
+        at = start + length
 
 
 def _footer(f: BinaryIO, size: int) -> Footer | None:
