@@ -219,7 +219,7 @@ def test_wrong_path_type_and_non_utf8(tmp_path: Path, capsys: pytest.CaptureFixt
         load_spec(write_spec(tmp_path, 'data = 3\ncheckpoint = "c"\n'))
     spec = tmp_path / "latin.toml"
     spec.write_bytes('name = "caf\xe9"\ndata = "d"\ncheckpoint = "c"\n'.encode("latin-1"))
-    with pytest.raises(SessionError, match="latin.toml: not UTF-8"):
+    with pytest.raises(SessionError, match=r"latin\.toml: not UTF-8"):
         load_spec(spec)
     assert main(["session", "run", str(spec)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
