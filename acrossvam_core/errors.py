@@ -13,7 +13,7 @@ class AcrossVAMError(Exception):
     """An expected failure; ``str(err)`` is one line."""
 
 
-class UsageError(AcrossVAMError):
+class UsageError(AcrossVAMError, ValueError):
     """A request that cannot be carried out as asked (a bad option value, a missing input)."""
 
 

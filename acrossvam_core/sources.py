@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from acrossvam_core.errors import UsageError
+
 if TYPE_CHECKING:  # the CLI imports PARTICLE_SOURCES; torch loads only when particles are made
     from acrossvam_core.data.dataset import Clip
     from acrossvam_core.model.tracking import Proposals, Tracks
@@ -42,19 +44,34 @@ class SourcedParticles:
         return "particles from mask-free proposals (RGB only), tracked by Hungarian alignment"
 
 
+def require_proposal_encoder(model: AcrossVAM) -> None:
+    """The one check that the mask-free path can run: the checkpoint has a proposal encoder."""
+    if model.proposals is None:
+        raise UsageError(
+            "the checkpoint has no proposal encoder, so there are no mask-free particles "
+            "(train one with the `proposals` training stage)"
+        )
+
+
+def check_particles(model: AcrossVAM, particles: str) -> str:
+    """Validate a requested particle source once, before any work: a known name, and a proposal
+    encoder where ``proposals`` are asked for. Returns ``particles``."""
+    if particles not in PARTICLE_SOURCES:
+        raise UsageError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
+    if particles == "proposals":
+        require_proposal_encoder(model)
+    return particles
+
+
 def resolve_source(model: AcrossVAM, clip: Clip, particles: str = "auto") -> str:
     """``auto`` / ``masks`` / ``proposals`` → the source used for ``clip``; clear errors otherwise."""
-    if particles not in PARTICLE_SOURCES:
-        raise ValueError(f"--particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
+    check_particles(model, particles)
     if particles == "auto":
         particles = "masks" if clip.masks is not None else "proposals"
     if particles == "masks" and clip.masks is None:
-        raise ValueError(f"clip {clip.clip_id} has no masks: use --particles proposals (or auto)")
-    if particles == "proposals" and model.proposals is None:
-        raise ValueError(
-            f"clip {clip.clip_id}: the checkpoint has no proposal encoder "
-            "(train one with `acrossvam train --stages proposals`)"
-        )
+        raise UsageError(f"clip {clip.clip_id} has no masks: its particles can only come from proposals")
+    if particles == "proposals":
+        require_proposal_encoder(model)
     return particles
 
 

@@ -259,7 +259,7 @@ def open_inputs(spec: SessionSpec) -> Inputs:
     if spec.particles == "proposals" and ckpt.model.proposals is None:
         raise SessionError(
             f"{spec.checkpoint}: particles 'proposals' needs a proposal encoder, and the checkpoint has "
-            "none (acrossvam train --stages proposals)"
+            "none (train one with the `proposals` training stage)"
         )
     lpips = load_lpips() if spec.lpips else None
     info = {

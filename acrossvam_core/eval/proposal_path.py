@@ -27,6 +27,7 @@ from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.tracking import identity_scores, track
 from acrossvam_core.model.world_model import AcrossVAM
+from acrossvam_core.sources import require_proposal_encoder
 
 C = CONTEXT_FRAMES
 
@@ -40,8 +41,8 @@ def evaluate_proposal_path(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Proposal-path trajectory metrics per protocol and robot, and identity scores per clip."""
-    if model.proposals is None:
-        raise ValueError("the checkpoint has no proposal encoder (acrossvam train --stages proposals)")
+    require_proposal_encoder(model)
+    assert model.proposals is not None
     text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
     protos = model.proposals.prototypes.numpy()
     y_prop = ws.y.copy()

@@ -26,10 +26,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from acrossvam_core.common.cache import build_particle_cache
+from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
 from acrossvam_core.common.metrics import frame_scores, motion_region
 from acrossvam_core.common.windows import (
+    WindowSet,
     per_window_error,
     persistence,
     persistence_frames,
@@ -39,11 +40,13 @@ from acrossvam_core.common.windows import (
 )
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.errors import UsageError
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
 from acrossvam_core.eval.trajectory import evaluate_trajectories
 from acrossvam_core.inference import DecodeStack, decode_future, encode_context
 from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
+from acrossvam_core.sources import check_particles
 
 C = CONTEXT_FRAMES
 ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
@@ -179,29 +182,28 @@ def run_evaluation(
     from acrossvam_core.eval.report import write_report
 
     t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    # Every input is checked before anything is computed or written.
     full = open_dataset(data)
     ds: Dataset = full.split(split)
     loaded = load_checkpoint(checkpoint)
     model = loaded.model
     missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
     if missing:
-        raise ValueError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
+        raise UsageError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
+    check_particles(model, particles)
+    if not any(c.has_masks for c in ds):
+        raise UsageError(f"{data}: split {split!r} has no clips with masks to evaluate")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
     ws = window_set(ds, cache)
-    if not ws.clip_ids:
-        raise ValueError(f"{data}: split {split!r} has no clips with masks to evaluate")
     traj = evaluate_trajectories(model, ws)
     pred = traj.pop("predictions")
-    gt_geom = ws.y.copy()
-    gt_geom[:, :C] = cache.geometry[cache.index(ws.clip_ids)][:, :C]  # full-window truth for the npz
     sel = [i for i, p in enumerate(ws.protocols) if p == protocol] or list(range(len(ws.clip_ids)))
     clips = [ds[ws.clip_ids[i]] for i in sel]
     video = evaluate_video(
         model, clips, cache, pred[sel], ws.y[sel], [f"seed{s}" for s in seeds], progress=progress
     )
-    reason = lpips_unavailable_reason("alex")
     lp = load_lpips("alex")
     metrics: dict[str, Any] = {
         "schema_version": METRICS_SCHEMA_VERSION,
@@ -213,33 +215,39 @@ def run_evaluation(
         "checkpoint_path": str(checkpoint),
         "data": str(data),
         "lpips_backbone": lp.backbone if lp is not None else None,
-        "lpips_unavailable": reason,
+        "lpips_unavailable": lpips_unavailable_reason("alex"),
         "rows": video["rows"],
         **traj,
         "seconds": None,
         "particles_fields": list(PARTICLE_FIELDS),
     }
     metrics["leave_one_robot_out"] = _leave_one_robot_out(model, ws)
-    if particles == "proposals" and model.proposals is None:
-        raise ValueError(
-            f"checkpoint {checkpoint} has no proposal encoder (acrossvam train --stages proposals)"
-        )
     if particles == "proposals" or (particles == "auto" and model.proposals is not None):
         metrics["proposal_path"] = evaluate_proposal_path(
             model, [ds[i] for i in ws.clip_ids], ws, progress=progress
         )
-    np.savez_compressed(
-        out / "predictions.npz",
-        clip_ids=np.array([c.clip_id for c in clips]),
-        particles_pred=pred[sel].astype(np.float32),
-        particles_gt=gt_geom[sel].astype(np.float32),
-        **video["arrays"],
-    )
+    _save_predictions(out / "predictions.npz", cache, ws, pred, sel, video["arrays"])
     metrics["seconds"] = round(time.perf_counter() - t0, 1)
     _ledger(full.root, loaded.hash, split, metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
     write_report(metrics, out)
     return metrics
+
+
+def _save_predictions(
+    path: Path, cache: ParticleCache, ws: WindowSet, pred: np.ndarray, sel: list[int], arrays: dict[str, Any]
+) -> None:
+    """predictions.npz: the video clips' ids, predicted and true particles (every window frame; the
+    truth's context rows from the cache, so the file holds the full-window truth) and frames."""
+    gt_geom = ws.y.copy()
+    gt_geom[:, :C] = cache.geometry[cache.index(ws.clip_ids)][:, :C]
+    np.savez_compressed(
+        path,
+        clip_ids=np.array([ws.clip_ids[i] for i in sel]),
+        particles_pred=pred[sel].astype(np.float32),
+        particles_gt=gt_geom[sel].astype(np.float32),
+        **arrays,
+    )
 
 
 def _leave_one_robot_out(model: AcrossVAM, ws: Any) -> dict[str, Any]:

@@ -22,6 +22,7 @@ from acrossvam_core.data.droid import find_episodes, read_annotation, read_video
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.tracking import track
 from acrossvam_core.model.world_model import AcrossVAM
+from acrossvam_core.sources import require_proposal_encoder
 
 GRIPPER = 2
 
@@ -36,8 +37,8 @@ def gripper_speed_correlation(
     model: AcrossVAM, src: str | Path, *, view: int = 0, progress: bool = True
 ) -> dict[str, Any]:
     """Per-episode and pooled Spearman ρ between gripper-track image speed and end-effector speed."""
-    if model.proposals is None:
-        raise ValueError("the checkpoint has no proposal encoder (acrossvam train --stages proposals)")
+    require_proposal_encoder(model)
+    assert model.proposals is not None
     protos = model.proposals.prototypes.numpy()
     episodes: dict[str, Any] = {}
     pooled_track, pooled_ee = [], []

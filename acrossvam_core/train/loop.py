@@ -58,6 +58,46 @@ def autocast(enabled: bool) -> torch.autocast:
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
+def learning_rate(cfg: LoopConfig, i: int) -> float:
+    """Linear warm-up, then cosine decay to a tenth of ``cfg.lr`` at the last step."""
+    if i < cfg.warmup:
+        return cfg.lr * (i + 1) / cfg.warmup
+    frac = (i - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+@dataclass
+class _Progress:
+    """What a resumed loop needs: next step, best score and step, its weights, the history."""
+
+    best_state: dict[str, Tensor]
+    start: int = 0
+    best_score: float = -math.inf
+    best_step: int = -1
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    @classmethod
+    def load(cls, path: Path | None, model: nn.Module, opt: torch.optim.Optimizer) -> _Progress:
+        """The saved state at ``path`` (loaded into ``model`` and ``opt``), or a fresh start."""
+        if path is None or not path.is_file():
+            return cls(copy.deepcopy(model.state_dict()))
+        saved = torch.load(path, weights_only=True)
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        return cls(saved["best"], int(saved["step"]), float(saved["best_score"]), int(saved["best_step"]),
+                   json.loads(saved["history"]))  # fmt: skip
+
+    def save(self, path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int) -> None:
+        """Write the state after ``step`` steps atomically (a temporary file, then a rename)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        state = {"model": model.state_dict(), "opt": opt.state_dict(), "best": self.best_state, "step": step,
+                 "best_score": self.best_score, "best_step": self.best_step,
+                 "history": json.dumps(self.history)}  # fmt: skip
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+
 def fit(
     model: nn.Module,
     step: Callable[[int], tuple[Tensor, dict[str, float]]],
@@ -74,31 +114,15 @@ def fit(
     """
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-    def lr_at(i: int) -> float:
-        if i < cfg.warmup:
-            return cfg.lr * (i + 1) / cfg.warmup
-        frac = (i - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-        return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
-
-    start, best_score, best_step, history = 0, -math.inf, -1, []
-    best_state = copy.deepcopy(model.state_dict())
-    if state_path is not None and state_path.is_file():
-        saved = torch.load(state_path, weights_only=True)
-        model.load_state_dict(saved["model"])
-        opt.load_state_dict(saved["opt"])
-        best_state = saved["best"]
-        start, best_score, best_step = int(saved["step"]), float(saved["best_score"]), int(saved["best_step"])
-        history = json.loads(saved["history"])
-    t0, elapsed0 = time.perf_counter(), float(history[-1]["elapsed"]) if history else 0.0
-    bar = tqdm(
-        range(start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=start, total=cfg.steps
-    )
+    st = _Progress.load(state_path, model, opt)
+    t0, elapsed0 = time.perf_counter(), float(st.history[-1]["elapsed"]) if st.history else 0.0
+    bar = tqdm(range(st.start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=st.start,
+               total=cfg.steps)  # fmt: skip
     running: dict[str, float] = {}
     for i in bar:
         model.train()
         for g in opt.param_groups:
-            g["lr"] = lr_at(i)
+            g["lr"] = learning_rate(cfg, i)
         with autocast(cfg.bf16):
             loss, logs = step(i)
         opt.zero_grad(set_to_none=True)
@@ -113,32 +137,18 @@ def fit(
             model.eval()
             with torch.inference_mode():
                 score = validate()
-            elapsed = elapsed0 + time.perf_counter() - t0
-            history.append({"step": i + 1, "val": score, "elapsed": elapsed, **running})
-            if score > best_score:
-                best_score, best_step = score, i + 1
-                best_state = copy.deepcopy(model.state_dict())
-            bar.set_postfix({"val": f"{score:.4f}", "best": f"{best_score:.4f}@{best_step}"}, refresh=False)
+            st.history.append({"step": i + 1, "val": score, "elapsed": elapsed0 + time.perf_counter() - t0,
+                               **running})  # fmt: skip
+            if score > st.best_score:
+                st.best_score, st.best_step = score, i + 1
+                st.best_state = copy.deepcopy(model.state_dict())
+            bar.set_postfix(
+                {"val": f"{score:.4f}", "best": f"{st.best_score:.4f}@{st.best_step}"}, refresh=False
+            )
             if state_path is not None:
-                state_path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = state_path.with_suffix(".tmp")
-                torch.save(
-                    {
-                        "model": model.state_dict(),
-                        "opt": opt.state_dict(),
-                        "best": best_state,
-                        "step": i + 1,
-                        "best_score": best_score,
-                        "best_step": best_step,
-                        "history": json.dumps(history),
-                    },
-                    tmp,
-                )
-                tmp.replace(state_path)
+                st.save(state_path, model, opt, i + 1)
     bar.close()
-    model.load_state_dict(best_state)
+    model.load_state_dict(st.best_state)
     model.eval()
     seconds = elapsed0 + time.perf_counter() - t0
-    return LoopResult(
-        best_score=best_score, best_step=best_step, steps=cfg.steps, seconds=seconds, history=history
-    )
+    return LoopResult(st.best_score, st.best_step, cfg.steps, seconds, st.history)

@@ -25,6 +25,7 @@ import torch
 from acrossvam_core.common import text_sources
 from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.data.dataset import Dataset, open_dataset
+from acrossvam_core.errors import UsageError
 from acrossvam_core.model.config import get_preset
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask
@@ -64,7 +65,7 @@ def parse_stages(text: str) -> list[str]:
     names = list(STAGES) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
     unknown = [s for s in names if s not in STAGES]
     if unknown:
-        raise ValueError(f"unknown stage(s) {', '.join(unknown)}; known: {', '.join(STAGES)}, all")
+        raise UsageError(f"unknown training stage(s) {', '.join(unknown)}; known: {', '.join(STAGES)}, all")
     return [s for s in STAGES if s in names]
 
 
@@ -93,14 +94,7 @@ def run_training(
     if not resume and state.exists():
         for f in state.glob("*.pt"):
             f.unlink()
-    if "codec" in stages:
-        model = build_model(preset)
-        extra: dict[str, Any] = {"stages_done": [], "metrics": {}, "history": {}}
-    else:
-        if not (ckpt_dir / "config.json").is_file():
-            raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to continue from; run the codec stage first")
-        loaded = load_checkpoint(ckpt_dir)
-        model, extra = loaded.model, loaded.extra
+    model, extra = _initial_model(preset, ckpt_dir, fresh="codec" in stages)
     train, val = ds.split("train"), ds.split("val")
     if not len(train) or not len(val):
         raise ValueError(f"{data}: training needs clips in both the train and val splits")
@@ -111,13 +105,7 @@ def run_training(
         _save(model, ckpt_dir, extra, "codec")
     cache: ParticleCache | None = None
     if {"cache", "dynamics", "decoder", "mask", "proposals"} & set(stages) or loro:
-        t0 = time.perf_counter()
-        # Train and val only: the test split is never read during training.
-        seen = Dataset(ds.root, [c for c in ds if c.split in ("train", "val")], ds.info)
-        cache = build_particle_cache(
-            seen, model.codec, model.codec_hash(), data / ".cache", progress=progress
-        )
-        extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
+        cache = _seen_cache(ds, model, progress, extra)
         if "cache" in stages:
             _save(model, ckpt_dir, extra, "cache")
     if "dynamics" in stages:
@@ -150,6 +138,25 @@ def run_training(
     save_model(model, ckpt_dir, extra)
     (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
     return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
+
+
+def _initial_model(preset: str, ckpt_dir: Path, *, fresh: bool) -> tuple[AcrossVAM, dict[str, Any]]:
+    """A new model of the preset (training starts at the codec), else the checkpoint to continue."""
+    if fresh:
+        return build_model(preset), {"stages_done": [], "metrics": {}, "history": {}}
+    if not (ckpt_dir / "config.json").is_file():
+        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to continue from; run the codec stage first")
+    loaded = load_checkpoint(ckpt_dir)
+    return loaded.model, loaded.extra
+
+
+def _seen_cache(ds: Dataset, model: AcrossVAM, progress: bool, extra: dict[str, Any]) -> ParticleCache:
+    """The particle cache of the train and val clips only: the test split is never read in training."""
+    t0 = time.perf_counter()
+    seen = Dataset(ds.root, [c for c in ds if c.split in ("train", "val")], ds.info)
+    cache = build_particle_cache(seen, model.codec, model.codec_hash(), ds.root / ".cache", progress=progress)
+    extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
+    return cache
 
 
 def _stage_codec(
