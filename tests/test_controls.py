@@ -19,6 +19,7 @@ from acrossvam_core.model.dynamics import ParticleDynamics
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import build_model
 from acrossvam_core.train.config import StageSchedule
+from acrossvam_core.train.loop import StageRun
 from acrossvam_core.train.stages import TrajectoryBank, train_dynamics
 
 DIRS = {
@@ -46,7 +47,7 @@ def _train(net: ParticleDynamics, y: np.ndarray, e: np.ndarray, yv: np.ndarray, 
     sched = StageSchedule(steps=250, batch=32, lr=3e-3, eval_every=125, warmup=10)
     tb = TrajectoryBank([str(i) for i in range(len(y))], torch.from_numpy(y), torch.from_numpy(e).float())
     vb = TrajectoryBank([str(i) for i in range(len(yv))], torch.from_numpy(yv), torch.from_numpy(ev).float())
-    train_dynamics(net, tb, vb, sched, seed=0, bf16=False, state_path=None, progress=False)
+    train_dynamics(net, tb, vb, StageRun(sched, seed=0, bf16=False, progress=False))
 
 
 @pytest.fixture(scope="module")

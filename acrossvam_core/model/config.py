@@ -177,9 +177,7 @@ PRESETS: dict[str, ModelConfig] = {
         name="tiny",
     ),
 }
-_check(
-    tuple(PRESETS) == PRESET_NAMES, f"model.registry.PRESET_NAMES {PRESET_NAMES} != presets {tuple(PRESETS)}"
-)
+_check(set(PRESETS) == set(PRESET_NAMES), f"registry names {PRESET_NAMES} != presets {tuple(PRESETS)}")
 
 
 def get_preset(name: str) -> ModelConfig:

@@ -25,8 +25,7 @@ from acrossvam_core.model.decoder import DecoderInputs
 from acrossvam_core.model.delivery import BlendMask, deliver, mask_features
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.model.world_model import AcrossVAM
-from acrossvam_core.train.config import StageSchedule
-from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
+from acrossvam_core.train.loop import LoopResult, StageRun, fit
 from acrossvam_core.train.losses import AppearanceLoss
 
 C = CONTEXT_FRAMES
@@ -119,18 +118,12 @@ def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
 
 
 def train_decoder(
-    model: AcrossVAM,
-    train: RenderBank,
-    val: RenderBank,
-    sched: StageSchedule,
-    *,
-    seed: int,
-    bf16: bool,
-    progress: bool = True,
+    model: AcrossVAM, train: RenderBank, val: RenderBank, run: StageRun
 ) -> tuple[LoopResult, bool]:
     """Stage (iv): returns the loop result and whether LPIPS (real weights) was part of the loss."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    torch.manual_seed(run.seed)
+    rng = np.random.default_rng(run.seed)
+    sched, bf16 = run.schedule, run.bf16
     loss_fn = AppearanceLoss()
     decoder = model.decoder.to(memory_format=torch.channels_last)
     vi, vt = _val_index(val)
@@ -151,8 +144,7 @@ def train_decoder(
             scores.append(psnr(to_uint8(g), to_uint8(batch.x_t)))
         return float(np.mean(np.concatenate(scores)))
 
-    cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
-    res = fit(decoder, step, validate, cfg, desc="stage iv: prior+refiner", progress=progress)
+    res = fit(decoder, step, validate, run, desc="stage iv: prior+refiner")
     return res, loss_fn.has_lpips
 
 
@@ -186,12 +178,11 @@ def _delivered(mask: BlendMask, mb: MaskBank, i: Tensor) -> tuple[Tensor, Tensor
     return deliver(m, mb.g[i].float() / 255, mb.x_c[i].float() / 255), mb.x_t[i].float() / 255
 
 
-def train_mask(
-    mask: BlendMask, train: MaskBank, val: MaskBank, sched: StageSchedule, *, seed: int, progress: bool = True
-) -> LoopResult:
+def train_mask(mask: BlendMask, train: MaskBank, val: MaskBank, run: StageRun) -> LoopResult:
     """Stage (v): L1 + (1 − SSIM) of the delivered frame; selected by validation SSIM."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    torch.manual_seed(run.seed)
+    rng = np.random.default_rng(run.seed)
+    sched = run.schedule
     loss_fn = AppearanceLoss(lpips=0.0, motion_weight=0.0)
     n = len(train.g)
 
@@ -207,5 +198,4 @@ def train_mask(
             out.append(ssim(to_uint8(pred), to_uint8(target)))
         return float(np.mean(np.concatenate(out)))
 
-    cfg = LoopConfig.from_schedule(sched, bf16=False, seed=seed)
-    return fit(mask, step, validate, cfg, desc=f"stage v: mask seed {seed}", progress=progress)
+    return fit(mask, step, validate, run, desc=f"stage v: mask seed {run.seed}")

@@ -23,21 +23,17 @@ from acrossvam_core.train.config import StageSchedule
 
 
 @dataclass(frozen=True)
-class LoopConfig:
-    steps: int
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    warmup: int = 50
-    eval_every: int = 100
-    bf16: bool = True
-    grad_clip: float = 1.0
-    seed: int = 0
+class StageRun:
+    """How one stage runs: its schedule (steps, batch, lr, warm-up, evaluation interval), the seed of
+    its sampling, bf16 autocast, a state file to save and resume from, and a progress bar."""
 
-    @classmethod
-    def from_schedule(cls, schedule: StageSchedule, *, bf16: bool, seed: int = 0) -> LoopConfig:
-        """A stage's loop from its schedule (steps, lr, warmup, evaluation interval)."""
-        return cls(steps=schedule.steps, lr=schedule.lr, warmup=schedule.warmup,
-                   eval_every=schedule.eval_every, bf16=bf16, seed=seed)  # fmt: skip
+    schedule: StageSchedule
+    seed: int = 0
+    bf16: bool = True
+    state_path: Path | None = None
+    progress: bool = True
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
 
 
 @dataclass
@@ -58,7 +54,7 @@ def autocast(enabled: bool) -> torch.autocast:
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 
-def learning_rate(cfg: LoopConfig, i: int) -> float:
+def learning_rate(cfg: StageSchedule, i: int) -> float:
     """Linear warm-up, then cosine decay to a tenth of ``cfg.lr`` at the last step."""
     if i < cfg.warmup:
         return cfg.lr * (i + 1) / cfg.warmup
@@ -102,18 +98,17 @@ def fit(
     model: nn.Module,
     step: Callable[[int], tuple[Tensor, dict[str, float]]],
     validate: Callable[[], float],
-    cfg: LoopConfig,
+    run: StageRun,
     *,
     desc: str,
-    state_path: Path | None = None,
-    progress: bool = True,
 ) -> LoopResult:
-    """Train ``model`` for ``cfg.steps`` steps; on return it holds the best-on-validation weights.
+    """Train ``model`` for the schedule's steps; on return it holds the best-on-validation weights.
 
-    With ``state_path`` the loop saves its state at every evaluation and resumes from it.
+    With ``run.state_path`` the loop saves its state at every evaluation and resumes from it.
     """
+    cfg, state_path, progress = run.schedule, run.state_path, run.progress
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=run.weight_decay)
     st = _Progress.load(state_path, model, opt)
     t0, elapsed0 = time.perf_counter(), float(st.history[-1]["elapsed"]) if st.history else 0.0
     bar = tqdm(range(st.start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=st.start,
@@ -123,12 +118,12 @@ def fit(
         model.train()
         for g in opt.param_groups:
             g["lr"] = learning_rate(cfg, i)
-        with autocast(cfg.bf16):
+        with autocast(run.bf16):
             loss, logs = step(i)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        if cfg.grad_clip:
-            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        if run.grad_clip:
+            nn.utils.clip_grad_norm_(params, run.grad_clip)
         opt.step()
         for k, v in {"loss": loss.item(), **logs}.items():
             running[k] = 0.9 * running.get(k, v) + 0.1 * v

@@ -35,6 +35,7 @@ from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
 from acrossvam_core.train import decoder_stages
 from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
+from acrossvam_core.train.loop import StageRun
 from acrossvam_core.train.proposal_stage import appearance_prototypes, train_proposals
 from acrossvam_core.train.stages import (
     frame_bank,
@@ -171,16 +172,8 @@ def _stage_codec(
 ) -> None:
     bank = frame_bank(train, tcfg.codec_frames_per_clip, seed, progress=progress)
     vbank = frame_bank(val, 2, seed + 1, progress=progress)
-    res = train_codec(
-        model.codec,
-        bank,
-        vbank,
-        tcfg.codec,
-        seed=seed,
-        bf16=tcfg.bf16,
-        state_path=state / "codec.pt" if state else None,
-        progress=progress,
-    )
+    run = StageRun(tcfg.codec, seed, tcfg.bf16, state / "codec.pt" if state else None, progress)
+    res = train_codec(model.codec, bank, vbank, run)
     model.codec.requires_grad_(False)
     with torch.inference_mode():
         extra["metrics"]["codec_val_psnr"] = round(recon_psnr(model.codec, vbank), 3)
@@ -242,16 +235,9 @@ def _stage_dynamics(
             )
         )
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
-        res = train_dynamics(
-            net,
-            tbank,
-            vbank,
-            sched,
-            seed=s,
-            bf16=False,
-            state_path=state / f"dynamics-{name}.pt" if state else None,
-            progress=progress,
-        )
+        run = StageRun(sched, s, bf16=False, state_path=state / f"dynamics-{name}.pt" if state else None,
+                       progress=progress)  # fmt: skip
+        res = train_dynamics(net, tbank, vbank, run)
         if name != "main":
             model.variants[name] = net
         extra["metrics"][f"dynamics_{name}_val_traj_error"] = round(-res.best_score, 5)
@@ -284,7 +270,7 @@ def _stage_loro(
     sched = dataclasses.replace(
         tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps)
     )
-    res = train_dynamics(net, tr, va, sched, seed=seed, bf16=False, state_path=None, progress=progress)
+    res = train_dynamics(net, tr, va, StageRun(sched, seed, bf16=False, progress=progress))
     model.variants[f"loro_{robot}"] = net
     extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)
     extra["history"][f"dynamics_loro_{robot}"] = res.history
@@ -308,9 +294,8 @@ def _stage_decoder(
     )
     if "decoder" in stages:
         tbank = decoder_stages.render_bank(model, train, cache, text, progress=progress)
-        res, has_lpips = decoder_stages.train_decoder(
-            model, tbank, vbank, tcfg.decoder, seed=seed, bf16=tcfg.bf16, progress=progress
-        )
+        run = StageRun(tcfg.decoder, seed, tcfg.bf16, progress=progress)
+        res, has_lpips = decoder_stages.train_decoder(model, tbank, vbank, run)
         model.decoder.requires_grad_(False)
         extra["metrics"].update(
             decoder_val_raw_psnr=round(res.best_score, 3),
@@ -330,7 +315,8 @@ def _stage_decoder(
         for s in range(tcfg.mask_seeds):
             torch.manual_seed(seed + s)
             mask = BlendMask(model.config.decoder.mask_width)
-            res = decoder_stages.train_mask(mask, mtrain, mval, tcfg.mask, seed=seed + s, progress=progress)
+            run = StageRun(tcfg.mask, seed + s, bf16=False, progress=progress)
+            res = decoder_stages.train_mask(mask, mtrain, mval, run)
             model.masks[f"seed{s}"] = mask.requires_grad_(False)
             extra["metrics"][f"mask_seed{s}_val_ssim"] = round(res.best_score, 5)
             extra["metrics"][f"mask_seed{s}_best_step"] = res.best_step
@@ -352,7 +338,7 @@ def _stage_proposals(
     encoder = ProposalEncoder(model.config.proposals, model.config.codec.appearance_dim)
     tbank = frame_bank(train, tcfg.proposal_frames_per_clip, seed, progress=progress)
     vbank = frame_bank(val, tcfg.proposal_frames_per_clip, seed + 1, progress=progress)
-    res = train_proposals(encoder, tbank, vbank, tcfg.proposals, seed=seed, bf16=tcfg.bf16, progress=progress)
+    res = train_proposals(encoder, tbank, vbank, StageRun(tcfg.proposals, seed, tcfg.bf16, progress=progress))
     encoder.prototypes.copy_(appearance_prototypes(cache))
     model.proposals = encoder.requires_grad_(False).eval()
     extra["metrics"].update(

@@ -29,8 +29,7 @@ from torch import Tensor
 from acrossvam_core.common.cache import ParticleCache
 from acrossvam_core.model.particles import K
 from acrossvam_core.model.proposals import ProposalEncoder, proposal_loss
-from acrossvam_core.train.config import StageSchedule
-from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
+from acrossvam_core.train.loop import LoopResult, StageRun, fit
 from acrossvam_core.train.stages import FrameBank
 
 
@@ -141,19 +140,11 @@ def appearance_prototypes(cache: ParticleCache) -> Tensor:
     return (app * q).sum((0, 1)) / q.sum((0, 1)).clamp_min(1e-6)
 
 
-def train_proposals(
-    encoder: ProposalEncoder,
-    train: FrameBank,
-    val: FrameBank,
-    schedule: StageSchedule,
-    *,
-    seed: int,
-    bf16: bool,
-    progress: bool = True,
-) -> LoopResult:
+def train_proposals(encoder: ProposalEncoder, train: FrameBank, val: FrameBank, run: StageRun) -> LoopResult:
     """Fit the encoder with the Hungarian set loss on randomised train frames; select by val IoU."""
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(run.seed)
+    gen = torch.Generator().manual_seed(run.seed)
+    schedule = run.schedule
 
     def step(_step: int) -> tuple[Tensor, dict[str, float]]:
         idx = rng.choice(len(train.frames), size=schedule.batch, replace=False)
@@ -166,12 +157,4 @@ def train_proposals(
         with torch.autocast("cpu", enabled=False):
             return proposal_loss(out, masks, part_depth(train, idx))
 
-    cfg = LoopConfig.from_schedule(schedule, bf16=bf16)
-    return fit(
-        encoder,
-        step,
-        lambda: named_iou(encoder, val),
-        cfg,
-        desc="proposals",
-        progress=progress,
-    )
+    return fit(encoder, step, lambda: named_iou(encoder, val), run, desc="proposals")

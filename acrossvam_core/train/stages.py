@@ -6,7 +6,6 @@ Each stage selects its weights on the validation split only; the test split is n
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,8 +17,7 @@ from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
 from acrossvam_core.model.text import TextEmbeddingCache
-from acrossvam_core.train.config import StageSchedule
-from acrossvam_core.train.loop import LoopConfig, LoopResult, fit
+from acrossvam_core.train.loop import LoopResult, StageRun, fit
 
 
 @dataclass
@@ -65,36 +63,18 @@ def recon_psnr(codec: ParticleCodec, bank: FrameBank, batch: int = 32) -> float:
     return float(torch.cat(out).mean())
 
 
-def train_codec(
-    codec: ParticleCodec,
-    train: FrameBank,
-    val: FrameBank,
-    sched: StageSchedule,
-    *,
-    seed: int,
-    bf16: bool,
-    state_path: Path | None,
-    progress: bool = True,
-) -> LoopResult:
+def train_codec(codec: ParticleCodec, train: FrameBank, val: FrameBank, run: StageRun) -> LoopResult:
     """Stage (i): autoencoder training; selection by validation reconstruction PSNR."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    torch.manual_seed(run.seed)
+    rng = np.random.default_rng(run.seed)
+    sched = run.schedule
     codec.to(memory_format=torch.channels_last)
 
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
         frames, masks, geom = train.batch(rng.integers(0, len(train.frames), sched.batch))
         return codec_loss(codec, frames, masks, geom)
 
-    cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
-    return fit(
-        codec,
-        step,
-        lambda: recon_psnr(codec, val),
-        cfg,
-        desc="stage i: codec",
-        state_path=state_path,
-        progress=progress,
-    )
+    return fit(codec, step, lambda: recon_psnr(codec, val), run, desc="stage i: codec")
 
 
 @dataclass
@@ -130,19 +110,12 @@ def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 25
 
 
 def train_dynamics(
-    model: ParticleDynamics,
-    train: TrajectoryBank,
-    val: TrajectoryBank,
-    sched: StageSchedule,
-    *,
-    seed: int,
-    bf16: bool,
-    state_path: Path | None,
-    progress: bool = True,
+    model: ParticleDynamics, train: TrajectoryBank, val: TrajectoryBank, run: StageRun
 ) -> LoopResult:
     """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
+    torch.manual_seed(run.seed)
+    rng = np.random.default_rng(run.seed)
+    sched = run.schedule
     n = len(train.clip_ids)
 
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
@@ -150,13 +123,4 @@ def train_dynamics(
         loss, parts = dynamics_loss(model, train.y[idx], train.e[idx], return_parts=True)  # type: ignore[misc]
         return loss, parts
 
-    cfg = LoopConfig.from_schedule(sched, bf16=bf16, seed=seed)
-    return fit(
-        model,
-        step,
-        lambda: -rollout_error(model, val),
-        cfg,
-        desc="stage iii: dynamics",
-        state_path=state_path,
-        progress=progress,
-    )
+    return fit(model, step, lambda: -rollout_error(model, val), run, desc="stage iii: dynamics")

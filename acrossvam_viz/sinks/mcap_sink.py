@@ -61,6 +61,24 @@ CLIP_GAP_NS = 1_000_000_000
 FRAME_ID = "camera"
 _OBJ = {"type": "object"}
 _NUM_OR_NULL = {"type": ["number", "null"]}
+_AT_FRAME = {"clip_id": {"type": "string"}, "frame": {"type": "integer"}}  # every per-frame message
+
+
+def _rows(description: str) -> dict[str, Any]:
+    """A JSON-schema array of number rows (a matrix such as (K, 6) geometry)."""
+    return {
+        "type": "array",
+        "description": description,
+        "items": {"type": "array", "items": {"type": "number"}},
+    }
+
+
+def _vector(description: str, item: str, *, nullable: bool = False) -> dict[str, Any]:
+    """A JSON-schema array of ``item`` values (``null`` too where ``nullable``)."""
+    kind: Any = ["array", "null"] if nullable else "array"
+    return {"type": kind, "description": description, "items": {"type": item}}
+
+
 JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     "ClipInfo": {
         "properties": {
@@ -91,58 +109,31 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     },
     "Particles": {
         "properties": {
-            "clip_id": {"type": "string"},
-            "frame": {"type": "integer"},
+            **_AT_FRAME,
             "parts": {"type": "array"},
-            "geometry": {
-                "type": "array",
-                "description": "(K, 6) rows [px, py, sx, sy, d, q], image fractions",
-                "items": {"type": "array", "items": {"type": "number"}},
-            },
+            "geometry": _rows("(K, 6) rows [px, py, sx, sy, d, q], image fractions"),
         }
     },
     "Proposals": {
         "properties": {
-            "clip_id": {"type": "string"},
-            "frame": {"type": "integer"},
-            "geometry": {
-                "type": "array",
-                "description": "(P, 6) rows [px, py, sx, sy, d, q] of the raw (unaligned) proposals",
-                "items": {"type": "array", "items": {"type": "number"}},
-            },
+            **_AT_FRAME,
+            "geometry": _rows("(P, 6) rows [px, py, sx, sy, d, q] of the raw (unaligned) proposals"),
             "label_names": {"type": "array", "items": {"type": "string"}},
-            "labels": {
-                "type": "array",
-                "description": "(P, K + 1) label probabilities, columns in label_names order",
-                "items": {"type": "array", "items": {"type": "number"}},
-            },
+            "labels": _rows("(P, K + 1) label probabilities, columns in label_names order"),
         }
     },
     "TrackAlignment": {
         "properties": {
-            "clip_id": {"type": "string"},
-            "frame": {"type": "integer"},
-            "perm": {
-                "type": "array",
-                "description": "(P,) the raw proposal index of track i at this frame",
-                "items": {"type": "integer"},
-            },
+            **_AT_FRAME,
+            "perm": _vector("(P,) the raw proposal index of track i at this frame", "integer"),
             "parts": {"type": "array", "items": {"type": "string"}},
-            "part_tracks": {
-                "type": "array",
-                "description": "(K,) the track named robot, arm, gripper",
-                "items": {"type": "integer"},
-            },
-            "confidence": {
-                "type": "array",
-                "description": "(K,) each named track's probability of its part",
-                "items": {"type": "number"},
-            },
-            "matched": {
-                "type": ["array", "null"],
-                "description": "(K,) the true part matched to each named track, -1 none; null without masks",
-                "items": {"type": "integer"},
-            },
+            "part_tracks": _vector("(K,) the track named robot, arm, gripper", "integer"),
+            "confidence": _vector("(K,) each named track's probability of its part", "number"),
+            "matched": _vector(
+                "(K,) the true part matched to each named track, -1 none; null without masks",
+                "integer",
+                nullable=True,
+            ),
             "identity_switches": {"type": ["integer", "null"], "description": "switches up to this frame"},
         }
     },
@@ -156,8 +147,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
     },
     "Metrics": {
         "properties": {
-            "clip_id": {"type": "string"},
-            "frame": {"type": "integer"},
+            **_AT_FRAME,
             "step": {"type": "integer"},
             "series": {
                 "type": "object",
@@ -329,59 +319,7 @@ class McapSink(SinkBase):
         start = self._clock
         times = [start + round(f * 1e9 / r.fps) for f in range(t)]
         size = (r.frames.shape[2], r.frames.shape[1])
-        self._json(
-            n.CLIP,
-            "ClipInfo",
-            {
-                "clip_id": r.clip_id,
-                "index": self.count,
-                "robot": r.robot,
-                "split": r.split,
-                "protocol": r.protocol,
-                "group": r.group,
-                "fps": r.fps,
-                "num_frames": t,
-                "start_ns": start,
-                "has_particles": r.has_particles,
-                "has_masks": r.has_masks,
-                "particle_source": r.particle_source,
-                "has_proposals": r.has_proposals,
-                "lpips_backbone": r.lpips_backbone,
-                "notes": r.notes,
-            },
-            start,
-        )
-        self._json(
-            n.INSTRUCTIONS,
-            "Instructions",
-            {
-                "clip_id": r.clip_id,
-                "instruction": r.instruction,
-                "shuffled_instruction": r.shuffled_instruction,
-                "rollouts": {lab: ro.prediction.instruction for lab, ro in r.rollouts.items()},
-            },
-            start,
-        )
-        if not r.has_particles:
-            self._log(
-                Log.WARNING,
-                f"{r.clip_id}: no particles (no masks): frames, persistence and instruction only",
-                start,
-            )
-        for note in r.notes:
-            self._log(Log.INFO, f"{r.clip_id}: {note}", start)
-        if r.identity_switches is not None:
-            self._json(
-                n.IDENTITY,
-                "Identity",
-                {
-                    "clip_id": r.clip_id,
-                    "switches": r.identity_switches,
-                    "label_accuracy": r.identity_label_accuracy,
-                    "mean_iou": r.identity_mean_iou,
-                },
-                start,
-            )
+        self._clip_header(r, start)
         owners: list[tuple[str, np.ndarray]] = []
         if r.gt_geometry is not None:
             owners.append((n.GROUND_TRUTH, r.gt_geometry))
@@ -414,6 +352,36 @@ class McapSink(SinkBase):
         self.count += 1
         if self.flush_due():
             self._w.flush()
+
+    def _clip_header(self, r: DiagnosticRecord, start: int) -> None:
+        """A clip's first messages, all at its start time: ClipInfo, its instructions, log lines for
+        its notes (a warning when it has no particles) and its identity scores where present."""
+        info = {"clip_id": r.clip_id, "index": self.count, "robot": r.robot, "split": r.split,
+                "protocol": r.protocol, "group": r.group, "fps": r.fps, "num_frames": len(r.frames),
+                "start_ns": start, "has_particles": r.has_particles, "has_masks": r.has_masks,
+                "particle_source": r.particle_source, "has_proposals": r.has_proposals,
+                "lpips_backbone": r.lpips_backbone, "notes": r.notes}  # fmt: skip
+        self._json(n.CLIP, "ClipInfo", info, start)
+        rollouts = {lab: ro.prediction.instruction for lab, ro in r.rollouts.items()}
+        texts = {"clip_id": r.clip_id, "instruction": r.instruction,
+                 "shuffled_instruction": r.shuffled_instruction, "rollouts": rollouts}  # fmt: skip
+        self._json(n.INSTRUCTIONS, "Instructions", texts, start)
+        if not r.has_particles:
+            self._log(
+                Log.WARNING,
+                f"{r.clip_id}: no particles (no masks): frames, persistence and instruction only",
+                start,
+            )
+        for note in r.notes:
+            self._log(Log.INFO, f"{r.clip_id}: {note}", start)
+        if r.identity_switches is not None:
+            scores = {
+                "clip_id": r.clip_id,
+                "switches": r.identity_switches,
+                "label_accuracy": r.identity_label_accuracy,
+                "mean_iou": r.identity_mean_iou,
+            }
+            self._json(n.IDENTITY, "Identity", scores, start)
 
     def _future_frame(self, r: DiagnosticRecord, f: int, ns: int) -> None:
         i = f - CONTEXT_FRAMES
