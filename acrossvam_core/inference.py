@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from acrossvam_core.common.windows import frames_tensor, to_uint8
+from acrossvam_core.common.frames import frames_tensor, to_uint8
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
 from acrossvam_core.model.decoder import DecoderInputs, MotionAppearanceDecoder

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from acrossvam_core.common.windows import frames_tensor
+from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.geometry import mask_geometry

@@ -22,17 +22,6 @@ if TYPE_CHECKING:
     from acrossvam_core.model.dynamics import ParticleDynamics
 
 
-def frames_tensor(frames: np.ndarray) -> torch.Tensor:
-    """uint8 (..., H, W, 3) → float (..., 3, H, W) in [0, 1]."""
-    t = torch.from_numpy(np.ascontiguousarray(frames)).float().div_(255)
-    return t.movedim(-1, -3)
-
-
-def to_uint8(x: torch.Tensor) -> np.ndarray:
-    """float (N, 3, H, W) in [0, 1] → uint8 (N, H, W, 3), rounded to nearest."""
-    return (x.float().clamp(0, 1).movedim(1, -1).numpy() * 255 + 0.5).astype(np.uint8)
-
-
 def persistence_frames(frames: np.ndarray) -> np.ndarray:
     """A window's frames uint8 (T, H, W, 3) → persistence (T − C, H, W, 3): x_C in every future step."""
     c = CONTEXT_FRAMES

@@ -44,13 +44,13 @@ def evaluate_proposal_path(
     require_proposal_encoder(model)
     assert model.proposals is not None
     text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
-    protos = model.proposals.prototypes.numpy()
+    protos, align = model.proposals.prototypes.numpy(), model.config.alignment
     y_prop = ws.y.copy()
     switches, accuracy, iou = [], [], []
     for i, clip in enumerate(tqdm(clips, desc="proposal path", unit="clip", disable=not progress)):
         props = propose(model.proposals, model.codec, clip.frames)
-        y_prop[i, :C] = track(props.first(C), protos).geometry
-        scores = identity_scores(track(props, protos).masks, clip.masks)  # type: ignore[arg-type]
+        y_prop[i, :C] = track(props.first(C), protos, alignment=align).geometry
+        scores = identity_scores(track(props, protos, alignment=align).masks, clip.masks)  # type: ignore[arg-type]
         switches.append(scores.switches)
         accuracy.append(scores.label_accuracy)
         iou.append(scores.mean_iou)

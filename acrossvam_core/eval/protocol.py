@@ -27,6 +27,7 @@ import torch
 from tqdm import tqdm
 
 from acrossvam_core.common.cache import ParticleCache, build_particle_cache
+from acrossvam_core.common.frames import to_uint8
 from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
 from acrossvam_core.common.metrics import frame_scores, motion_region
 from acrossvam_core.common.windows import (
@@ -35,7 +36,6 @@ from acrossvam_core.common.windows import (
     persistence,
     persistence_frames,
     rollout_all,
-    to_uint8,
     window_set,
 )
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset

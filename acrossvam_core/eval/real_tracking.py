@@ -50,7 +50,9 @@ def gripper_speed_correlation(
         states = np.asarray(ann["states"], np.float64)
         n = min(len(frames), len(states))
         frames = square_resize(frames[:n])
-        tracks = track(propose(model.proposals, model.codec, frames), protos)
+        tracks = track(
+            propose(model.proposals, model.codec, frames), protos, alignment=model.config.alignment
+        )
         pos = tracks.geometry[:, GRIPPER, :2].astype(np.float64)
         seen = tracks.geometry[:, GRIPPER, 5] > 0
         v_track = np.linalg.norm(np.diff(pos, axis=0), axis=-1)

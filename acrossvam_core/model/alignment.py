@@ -18,15 +18,33 @@ makes alignment the identity (matching is kept for proposal-based inference).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from acrossvam_core.errors import ConfigError
 from acrossvam_core.model.particles import POS, SCALE, Particles
 
 EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class AlignmentConfig:
+    """Identity alignment (§3.2): ``C_ij = λp‖p̄ᵢ−p̄ⱼ‖ + λa(1−cos(aᵢ,aⱼ))``, the cost with which the
+    mask-free path links proposals into tracks (:func:`acrossvam_core.model.tracking.track`). Mask
+    particles need none: a clip's part masks fix their identities."""
+
+    lambda_p: float = 1.0
+    lambda_a: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.lambda_p < 0 or self.lambda_a < 0:
+            raise ConfigError("alignment lambdas must be >= 0")
+        if self.lambda_p + self.lambda_a <= 0:
+            raise ConfigError("alignment needs lambda_p + lambda_a > 0")
 
 
 def _np(x: np.ndarray | torch.Tensor | None) -> np.ndarray | None:

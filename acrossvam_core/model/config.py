@@ -11,7 +11,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from acrossvam_core.data.format import CONTEXT_FRAMES, WINDOW
 from acrossvam_core.errors import ConfigError
+from acrossvam_core.model.alignment import AlignmentConfig
 from acrossvam_core.model.codec import CodecConfig
 from acrossvam_core.model.decoder import DecoderConfig
 from acrossvam_core.model.particles import GEOM_DIM, K
@@ -81,22 +83,6 @@ class DynamicsConfig:
 
 
 @dataclass(frozen=True)
-class AlignmentConfig:
-    """Identity alignment (§3.2): ``C_ij = λp‖p̄ᵢ−p̄ⱼ‖ + λa(1−cos(aᵢ,aⱼ))``.
-
-    ``fixed_ids`` bypasses matching (the VRS mask cache already fixes part identities).
-    """
-
-    lambda_p: float = 1.0
-    lambda_a: float = 1.0
-    fixed_ids: bool = True
-
-    def __post_init__(self) -> None:
-        _check(self.lambda_p >= 0 and self.lambda_a >= 0, "alignment lambdas must be >= 0")
-        _check(self.lambda_p + self.lambda_a > 0, "alignment needs lambda_p + lambda_a > 0")
-
-
-@dataclass(frozen=True)
 class ModelConfig:
     """Everything needed to rebuild the model; stored in ``config.json`` of a checkpoint."""
 
@@ -112,6 +98,11 @@ class ModelConfig:
         _check(
             self.text_tower in TEXT_TOWER_DIMS,
             f"unknown text_tower {self.text_tower!r}; known: {', '.join(TEXT_TOWER_DIMS)}",
+        )
+        _check(
+            (self.dynamics.context, self.dynamics.steps) == (CONTEXT_FRAMES, WINDOW),
+            f"dynamics context/steps {self.dynamics.context}/{self.dynamics.steps} differ from the data "
+            f"format's {CONTEXT_FRAMES} context frames in windows of {WINDOW}",
         )
         want = TEXT_TOWER_DIMS[self.text_tower]
         _check(
@@ -138,6 +129,9 @@ class ModelConfig:
         }
         kwargs: dict[str, Any] = {}
         for key, value in data.items():
+            if key == "alignment" and isinstance(value, dict) and "fixed_ids" in value:
+                # Written by checkpoints before the key was removed; it was never read.
+                value = {k: v for k, v in value.items() if k != "fixed_ids"}
             if key in sections:
                 kwargs[key] = _section(sections[key], value, key)
             elif key in ("text_tower", "name"):

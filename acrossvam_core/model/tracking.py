@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from acrossvam_core.model.alignment import sequence_permutations
+from acrossvam_core.model.alignment import AlignmentConfig, sequence_permutations
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.model.particles import K
 
@@ -90,13 +90,14 @@ def track(
     proposals: Proposals,
     prototypes: np.ndarray | None = None,
     *,
-    lambda_p: float = 1.0,
-    lambda_a: float = 1.0,
+    alignment: AlignmentConfig | None = None,
     lambda_proto: float = 0.5,
 ) -> Tracks:
-    """Link, name and measure the named tracks of one clip's proposals."""
+    """Link (with the ``alignment`` cost, the checkpoint's config), name and measure the named
+    tracks of one clip's proposals."""
+    a = alignment or AlignmentConfig()
     perms = sequence_permutations(
-        proposals.geometry, proposals.appearance, lambda_p=lambda_p, lambda_a=lambda_a
+        proposals.geometry, proposals.appearance, lambda_p=a.lambda_p, lambda_a=a.lambda_a
     )
     linked = proposals.permuted(perms)
     weight = linked.geometry[..., 5] + EPS  # presence of the binarised mask

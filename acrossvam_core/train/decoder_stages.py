@@ -16,8 +16,9 @@ from torch import Tensor
 from tqdm import tqdm
 
 from acrossvam_core.common.cache import ParticleCache
+from acrossvam_core.common.frames import frames_tensor, to_uint8
 from acrossvam_core.common.metrics import psnr, ssim
-from acrossvam_core.common.windows import frames_tensor, rollout_all, to_uint8
+from acrossvam_core.common.windows import rollout_all
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.model.codec import ParticleCodec

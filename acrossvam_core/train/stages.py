@@ -12,7 +12,7 @@ import torch
 from tqdm import tqdm
 
 from acrossvam_core.common.cache import ParticleCache, clip_geometry
-from acrossvam_core.common.windows import frames_tensor
+from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
