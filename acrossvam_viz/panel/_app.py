@@ -31,10 +31,13 @@ import viser
 
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES, PROTOCOLS, SPLITS
+from acrossvam_core.errors import UsageError
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.runtime import keep_freed_memory
 from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_viz.display_text import display_options, display_text
 from acrossvam_viz.panel import _views as views
+from acrossvam_viz.panel._guard import ConnectionGuard, check_port_free, guarding, netloc
 from acrossvam_viz.panel._recorder import PanelRecorder, open_mcap_sink
 from acrossvam_viz.panel._state import (
     ClipCatalog,
@@ -70,6 +73,13 @@ class ClientPanel:
         self.scene_at = 0.0  # perf_counter when the 3D trajectories were last queued
         self._catch_up: threading.Timer | None = None
         self.lines: views.Lines = {}
+        # Dataset text is shown through display_text: each dropdown maps its labels back to indices,
+        # and the Instruction box remembers (what it shows, the raw text it stands for).
+        self.robots = app.catalog.dataset.robots
+        self.robot_labels = display_options(self.robots)
+        self.clip_labels: dict[str, int] = {}
+        self.sibling_labels: dict[str, int] = {}
+        self.text_shown = ("", "")
         self.shown: dict[str, object] = {}  # view row -> the prediction its strip shows
         st = self.state = PanelState(
             app.catalog,
@@ -83,15 +93,15 @@ class ClientPanel:
         gui.main_panel.dock_left()
         with gui.add_folder("Clip"):
             self.split = gui.add_dropdown("Split", (ANY, *SPLITS), initial_value=app.split or ANY)
-            self.robot = gui.add_dropdown("Robot", (ANY, *app.catalog.dataset.robots), initial_value=ANY)
+            self.robot = gui.add_dropdown("Robot", (ANY, *self.robot_labels), initial_value=ANY)
             self.protocol = gui.add_dropdown("Protocol", (ANY, *PROTOCOLS), initial_value=ANY)
             self.clip = gui.add_dropdown("Clip", st.clip_ids or ("(none)",))
             self.browse = gui.add_button_group("Browse", ("Previous", "Next"))
-            self.info = gui.add_markdown("")
+            self.info = gui.add_html("")  # HTML with every field escaped (views.clip_info_html)
         with gui.add_folder("Text"):
-            self.text = gui.add_text("Instruction", st.instruction)
+            self.text = gui.add_text("Instruction", display_text(st.instruction))
             self.sibling = gui.add_dropdown("Sibling instruction", (PICK,), visible=False)
-            self.shuffled = gui.add_text("Shuffled text", st.shuffled or "", disabled=True)
+            self.shuffled = gui.add_text("Shuffled text", display_text(st.shuffled or ""), disabled=True)
             self.roll, self.shuffle = gui.add_button("Roll out"), gui.add_button("Shuffle")
             self.reset, self.record = gui.add_button("Reset"), gui.add_checkbox("Record", False)
             # HTML, not markdown: both change on every edit, and the browser sets HTML as is.
@@ -121,9 +131,7 @@ class ClientPanel:
         client.scene.configure_default_lights(cast_shadow=False)  # no shadow passes: cheap re-renders
         for h in (self.split, self.robot, self.protocol):
             self._bind(h, "clip", self._filter)
-        self._bind(
-            self.clip, "clip", lambda: self.clip.value in st.clip_ids and bool(st.select(self.clip.value))
-        )
+        self._bind(self.clip, "clip", self._pick_clip)
         self._bind(
             self.browse, "clip", lambda: st.step(-1 if self.browse.value == "Previous" else 1) is not None
         )
@@ -162,36 +170,47 @@ class ClientPanel:
 
     @contextmanager
     def _writing(self) -> Iterator[None]:
-        self.quiet = True
+        """Ignore the update callbacks of the panel's own writes (nestable)."""
+        before, self.quiet = self.quiet, True
         try:
             yield
         finally:
-            self.quiet = False
+            self.quiet = before
 
     # Actions -----------------------------------------------------------------------------------
     def _filter(self) -> bool:
-        split, robot, protocol = (
-            None if h.value == ANY else h.value for h in (self.split, self.robot, self.protocol)
-        )
+        split, protocol = (None if h.value == ANY else h.value for h in (self.split, self.protocol))
+        i = self.robot_labels.get(self.robot.value)
+        robot = None if i is None else self.robots[i]
         self.state.set_filters(Filters(split=split, robot=robot, protocol=protocol))
         return True
 
+    def _pick_clip(self) -> bool:
+        i = self.clip_labels.get(self.clip.value)
+        return i is not None and bool(self.state.select(self.state.clip_ids[i]))
+
     def _edit(self) -> bool:
-        self.state.set_instruction(self.text.value)
+        """The typed text; the box still showing the panel's own text means that text, raw."""
+        shown, raw = self.text_shown
+        self.state.set_instruction(raw if self.text.value == shown else self.text.value)
         return True
 
+    def _show_instruction(self, raw: str) -> None:
+        self.text_shown = (display_text(raw), raw)
+        with self._writing():
+            _put(self.text, self.text_shown[0])
+
     def _pick_sibling(self) -> bool:
-        pick, clip = self.sibling.value.split(": ", 1)[0], self.state.clip
-        sib = next((c for c in self.app.catalog.siblings(clip) if c.clip_id == pick), None) if clip else None
+        clip, i = self.state.clip, self.sibling_labels.get(self.sibling.value)
+        sib = self.app.catalog.siblings(clip)[i] if clip is not None and i is not None else None
         if sib is not None:
-            with self._writing():
-                _put(self.text, sib.instruction)
+            self._show_instruction(sib.instruction)
             self.state.set_instruction(sib.instruction)
         return sib is not None
 
     def _shuffle(self) -> bool:
         with self._writing():
-            _put(self.shuffled, self.state.shuffle() or "")
+            _put(self.shuffled, display_text(self.state.shuffle() or ""))
         return True
 
     def _toggle_record(self) -> bool:
@@ -206,21 +225,19 @@ class ClientPanel:
         """Clip widgets, ground-truth and persistence strips, placeholders for the predictions."""
         st, clip = self.state, self.state.clip
         with self._writing(), self.client.atomic():
-            self.clip.options = st.clip_ids or ("(none)",)
+            self.clip_labels = display_options(st.clip_ids)
+            self.clip.options = tuple(self.clip_labels) or ("(none)",)
             if clip is None:
                 return
-            _put(self.clip, clip.clip_id)
-            _put(self.text, st.instruction)
-            _put(self.shuffled, st.shuffled or "")
+            _put(self.clip, list(self.clip_labels)[st.clip_ids.index(clip.clip_id)])
+            self._show_instruction(st.instruction)
+            _put(self.shuffled, display_text(st.shuffled or ""))
             sibs = self.app.catalog.siblings(clip)
+            self.sibling_labels = display_options(f"{c.clip_id}: {c.instruction}" for c in sibs)
             self.sibling.visible = bool(sibs)
-            self.sibling.options = (PICK, *(f"{c.clip_id}: {c.instruction}" for c in sibs))
+            self.sibling.options = (PICK, *self.sibling_labels)
             _put(self.sibling, PICK)
-            group = f" · group `{clip.group}`" if clip.group else ""
-            source = f" · particles: {st.source}" if st.source else " · no particles"
-            self.info.content = (
-                f"**{clip.clip_id}** · {clip.robot} · {clip.split} · {clip.protocol}{group}{source}"
-            )
+            self.info.content = views.clip_info_html(clip, st.source)
             gt = self.app.catalog.ground_truth(clip)
             self.shown.clear()
             for row, img in views.clip_strips(clip.frames, gt).items():
@@ -338,13 +355,18 @@ class PanelApp:
     (:func:`~acrossvam_core.runtime.keep_freed_memory`: no page faults per rollout).
     ``open_sink`` opens the Record toggle's sink (default: MCAP in ``record_dir``); ``particles``
     (``auto``, ``masks``, ``proposals``) is where every clip's particles come from.
+
+    A taken ``port`` raises :class:`~acrossvam_core.errors.UsageError` (viser would move on to the
+    next port). Only the panel's own pages may open its WebSocket, and with ``token`` (default) only
+    through :attr:`url`, which carries this launch's random token (see :mod:`._guard`).
     """
 
     def __init__(self, session: InferenceSession, dataset: Dataset, *, split: str | None = "test",
                  host: str = "127.0.0.1", port: int = 8080, record_dir: str | Path = "runs/panel",
                  open_sink: Callable[[], Sink] | None = None, provenance: Mapping[str, str] | None = None,
                  threads: int | None = 1, decode_workers: int = 2, verbose: bool = False,
-                 particles: str = "auto") -> None:  # fmt: skip
+                 particles: str = "auto", token: bool = True) -> None:  # fmt: skip
+        check_port_free(host, port)
         if particles not in PARTICLE_SOURCES:
             raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
         if particles == "proposals" and session.model.proposals is None:
@@ -360,13 +382,26 @@ class PanelApp:
         prov = {"source": "acrossvam panel", **(provenance or {})}
         self.recorder = PanelRecorder(open_sink or functools.partial(open_mcap_sink, Path(record_dir), prov))
         self.panels: dict[int, ClientPanel] = {}
-        self.server = viser.ViserServer(host=host, port=port, label="AcrossVAM panel", verbose=verbose)
+        self.guard = ConnectionGuard(host, port, ConnectionGuard.new_token() if token else None)
+        with guarding(self.guard):
+            self.server = viser.ViserServer(host=host, port=port, label="AcrossVAM panel", verbose=verbose)
+        self.guard.port = self.server.get_port()
+        if port and self.guard.port != port:  # taken between the check and viser's bind
+            self.close()
+            raise UsageError(f"cannot serve the panel on {netloc(host, port)}: the port is already in use")
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
     @property
+    def ws_url(self) -> str:
+        """The WebSocket address the panel's page connects to (with the launch token)."""
+        return f"ws://{netloc(self.server.get_host(), self.guard.port)}{self.guard.ws_path}"
+
+    @property
     def url(self) -> str:
-        return f"http://{self.server.get_host()}:{self.server.get_port()}/"
+        """The page to open: viser's client, told to connect to :attr:`ws_url` when there is a token."""
+        page = f"http://{netloc(self.server.get_host(), self.guard.port)}/"
+        return f"{page}?websocket={self.ws_url}" if self.guard.token else page
 
     @property
     def states(self) -> dict[int, PanelState]:

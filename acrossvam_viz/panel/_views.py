@@ -6,7 +6,6 @@ type (5 future steps side by side) and the browser receives six small images, no
 
 from __future__ import annotations
 
-import html
 from collections.abc import Mapping
 
 import cv2
@@ -14,8 +13,10 @@ import numpy as np
 import viser
 from viser import uplot
 
+from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
+from acrossvam_viz.display_text import html_text
 
 # Overlay colours per particle slot (robot, arm, gripper), RGB.
 SLOT_COLORS: dict[str, tuple[int, int, int]] = {
@@ -199,8 +200,19 @@ _CELL = 'style="padding:2px 4px;border-bottom:1px solid #dee2e6;text-align:{}"'
 
 def paragraph(text: str, strong: bool = False) -> str:
     """One escaped HTML paragraph (the panel's status line and notes)."""
-    body = html.escape(text)
+    body = html_text(text)
     return f'<p style="margin:0.3em 0;{_BLOCK}">{f"<b>{body}</b>" if strong else body}</p>'
+
+
+def clip_info_html(clip: Clip, source: str | None) -> str:
+    """The clip line (id, robot, split, protocol, group, particle source) as HTML, every field escaped:
+    they come from the manifest, and markdown would render HTML in them (a stored XSS)."""
+    fields = (clip.robot, clip.split, clip.protocol)
+    parts = [f"<b>{html_text(clip.clip_id)}</b>", *(html_text(v) for v in fields)]
+    if clip.group:
+        parts.append(f"group <code>{html_text(clip.group)}</code>")
+    parts.append(f"particles: {html_text(source)}" if source else "no particles")
+    return f'<p style="margin:0.3em 0;{_BLOCK}">{" · ".join(parts)}</p>'
 
 
 def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
@@ -218,9 +230,9 @@ def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap
             continue
         e = float(np.mean(errors[label]))
         rel = f"{(e - ref) / ref * 100:+.1f} %" if label != "correct" and ref > 0 else "—"
-        shown = f" “{html.escape(_short(texts[label]))}”" if label in texts else ""
+        shown = f" “{html_text(_short(texts[label]))}”" if label in texts else ""
         if label == "sibling":
-            label, shown = "edited", f" vs the future of sibling <code>{html.escape(sibling or '')}</code>"
+            label, shown = "edited", f" vs the future of sibling <code>{html_text(sibling or '')}</code>"
         rows.append(
             f"<tr><td {left}><b>{label}</b>{shown}</td><td {right}>{e:.4f}</td><td {right}>{rel}</td></tr>"
         )
