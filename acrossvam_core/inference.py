@@ -9,6 +9,7 @@ leakage audit, on both paths).
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -26,6 +27,9 @@ from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
 from acrossvam_core.sources import SourcedParticles, resolve_source, source_particles
 from acrossvam_core.train.cache import frames_tensor
+
+TEXT_CACHE_TEXTS = 4096  # embeddings kept by a session's own text cache (~1.5 kB each at 384-d)
+CONTEXT_CACHE_CLIPS = 32  # encoded clip contexts kept by a session
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,10 @@ class InferenceSession:
     :func:`decode_future_pipelined`): meant for a process running torch on one intra-op thread (the
     panel), where it uses the other core without OpenMP's barriers, which stall whenever a browser on
     the same cores preempts one thread of a team. The frames are identical.
+
+    The session outlives many texts and clips (the panel: a new text per keystroke), so its own text
+    cache keeps the :data:`TEXT_CACHE_TEXTS` and its encoded contexts the :data:`CONTEXT_CACHE_CLIPS`
+    most recently used.
     """
 
     def __init__(
@@ -115,9 +123,11 @@ class InferenceSession:
             raise ValueError(f"decode_workers must be 1 or 2, got {decode_workers}")
         self.model = model.eval()
         self.stack = DecodeStack.from_model(model)
-        self.text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
+        self.text = text or TextEmbeddingCache(
+            build_text_tower(model.config.text_tower), capacity=TEXT_CACHE_TEXTS
+        )
         self.context: EncodedContext | None = None
-        self._contexts: dict[str, EncodedContext] = {}
+        self._contexts: OrderedDict[str, EncodedContext] = OrderedDict()
         self.decode_workers = decode_workers
         self._pool: ThreadPoolExecutor | None = None
 
@@ -134,6 +144,7 @@ class InferenceSession:
         source = resolve_source(self.model, clip, particles)
         key = f"{clip.clip_id}|{source}"
         if key in self._contexts:
+            self._contexts.move_to_end(key)
             self.context = self._contexts[key]
             return self.context
         c = CONTEXT_FRAMES
@@ -153,6 +164,8 @@ class InferenceSession:
             sourced=sourced,
         )
         self._contexts[key] = self.context
+        while len(self._contexts) > CONTEXT_CACHE_CLIPS:
+            self._contexts.popitem(last=False)
         return self.context
 
     def embed(self, instructions: Sequence[str]) -> torch.Tensor:

@@ -21,6 +21,7 @@ import json
 import os
 import re
 import uuid
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -231,15 +232,24 @@ class TextEmbeddingCache:
     With ``folder`` the cache lives in ``folder/text_embeddings-<tower_id>.safetensors`` (an
     ``embeddings (N, dim)`` tensor; the texts are a JSON list in the metadata) and is rewritten
     atomically after every call that had misses (``autosave``) or on :meth:`save`. The disk file is
-    keyed by ``tower_id`` only: keep one folder per set of tower weights.
+    keyed by ``tower_id`` only: keep one folder per set of tower weights. ``capacity`` bounds the
+    memory to that many texts, least recently used out first (None: unbounded, as training wants;
+    a long-running panel, where every keystroke is a new text, needs the bound).
     """
 
     def __init__(
-        self, tower: TextTower, *, folder: str | os.PathLike[str] | None = None, autosave: bool = True
+        self,
+        tower: TextTower,
+        *,
+        folder: str | os.PathLike[str] | None = None,
+        autosave: bool = True,
+        capacity: int | None = None,
     ) -> None:
-        self.tower, self.autosave = tower, autosave
+        if capacity is not None and capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
+        self.tower, self.autosave, self.capacity = tower, autosave, capacity
         self.hits = self.misses = 0
-        self._mem: dict[tuple[str, str], np.ndarray] = {}
+        self._mem: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
         self.path: Path | None = None
         if folder is not None:
             safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", tower.tower_id)
@@ -262,7 +272,8 @@ class TextEmbeddingCache:
         """``texts`` (N strings) -> ``(N, dim)`` float32; only the distinct misses reach the tower."""
         items = _as_list(texts)
         tid = self.tower_id
-        missing = list(dict.fromkeys(t for t in items if (tid, t) not in self._mem))
+        found = {t: self._touch((tid, t)) for t in dict.fromkeys(items) if (tid, t) in self._mem}
+        missing = [t for t in dict.fromkeys(items) if t not in found]
         self.misses += len(missing)
         self.hits += len(items) - len(missing)
         if missing:
@@ -270,12 +281,12 @@ class TextEmbeddingCache:
             if vecs.shape != (len(missing), self.dim):
                 raise ValueError(f"tower {tid} returned {vecs.shape}, expected {(len(missing), self.dim)}")
             for text, vec in zip(missing, vecs, strict=True):
-                self._store(text, vec)
+                found[text] = self._store(text, vec)
             if self.autosave and self.path is not None:
                 self.save()
         if not items:
             return np.zeros((0, self.dim), dtype=np.float32)
-        return np.stack([self._mem[(tid, t)] for t in items])
+        return np.stack([found[t] for t in items])
 
     def encode_tensor(self, texts: Sequence[str], device: str | torch.device = "cpu") -> torch.Tensor:
         """:meth:`encode` as a ``(N, dim)`` float32 tensor on ``device``."""
@@ -308,7 +319,15 @@ class TextEmbeddingCache:
         for text, vec in zip(texts, arr, strict=True):
             self._store(text, vec)
 
-    def _store(self, text: str, vec: np.ndarray) -> None:
+    def _touch(self, key: tuple[str, str]) -> np.ndarray:
+        self._mem.move_to_end(key)
+        return self._mem[key]
+
+    def _store(self, text: str, vec: np.ndarray) -> np.ndarray:
         row = np.array(vec, dtype=np.float32)
         row.flags.writeable = False
         self._mem[(self.tower_id, text)] = row
+        self._mem.move_to_end((self.tower_id, text))
+        while self.capacity is not None and len(self._mem) > self.capacity:
+            self._mem.popitem(last=False)
+        return row

@@ -75,6 +75,7 @@ def _panel(args: argparse.Namespace) -> int:
         )
     except OSError as err:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None
+    # The address carries this launch's token: the panel refuses WebSockets without it.
     print(f"panel: open {app.url} (Ctrl-C to stop)", flush=True)
     app.serve_forever()
     return 0

@@ -3,6 +3,11 @@
 A rollout becomes a :class:`~acrossvam_viz.record.DiagnosticRecord` (frames, particles, per-step
 metrics) and a ``rollout`` event (texts, trajectory errors, gap, time); an edit becomes an ``edit``
 event. With the MCAP sink the archive replays in Rerun like any recorded session.
+
+A sink flushes on a write that comes :attr:`~acrossvam_viz.sinks.base.SinkBase.flush_interval` after
+its last flush, so the last edits of a session would sit in memory until the next one; the recorder
+therefore flushes a sink that can (:class:`Flushable`) :data:`FLUSH_AFTER_S` after the first unflushed
+write, from a timer: every recorded event is on disk within a second.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -22,6 +27,15 @@ from acrossvam_core.eval.metrics import motion_region
 from acrossvam_viz.panel._state import PanelResult, PanelState
 from acrossvam_viz.record import DiagnosticRecord, Rollout, frame_metrics
 from acrossvam_viz.sinks.base import Sink, SinkEvent
+
+FLUSH_AFTER_S = 0.5  # a write reaches the file this long after it at the latest (plus the flush itself)
+
+
+@runtime_checkable
+class Flushable(Protocol):
+    """A sink that can push what it buffers to its file now."""
+
+    def flush(self) -> None: ...
 
 
 def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
@@ -77,23 +91,28 @@ def _finite(obj: Any) -> Any:
 
 
 class PanelRecorder:
-    """Appends rollouts (diagnostic records) and edits (events) to one sink, opened on first use."""
+    """Appends rollouts (diagnostic records) and edits (events) to one sink, opened on first use, and
+    flushes it at most ``flush_after`` seconds after a write."""
 
-    def __init__(self, open_sink: Callable[[], Sink]) -> None:
-        self._open, self._lock = open_sink, threading.Lock()
+    def __init__(self, open_sink: Callable[[], Sink], flush_after: float = FLUSH_AFTER_S) -> None:
+        self._open, self._lock, self.flush_after = open_sink, threading.Lock(), flush_after
         self._sink: Sink | None = None
-        self.records = self.events = 0
+        self._timer: threading.Timer | None = None
+        self.closed = False
+        self.records = self.events = self.flushes = 0
 
     def event(self, kind: str, message: str, clip_id: str | None, **data: Any) -> None:
         with self._lock:
             self._get().write_event(SinkEvent(kind, message, clip_id, _finite({"time": time.time(), **data})))
             self.events += 1
+            self._flush_soon()
 
     def rollout(self, result: PanelResult, state: PanelState) -> None:
         rec = to_record(result, state.catalog.clip(result.request.clip_id))
         with self._lock:
             self._get().write(rec)
             self.records += 1
+            self._flush_soon()
         errors = {k: v.tolist() for k, v in result.errors.items()}
         self.event("rollout", f"rollout #{result.seq}", rec.clip_id, client=state.client_id,
                    texts=result.request.texts, trajectory_error=errors, gap_percent=result.gap_percent,
@@ -101,8 +120,25 @@ class PanelRecorder:
 
     def close(self) -> None:
         with self._lock:
+            if self._timer is not None:
+                self._timer.cancel()
             if self._sink is not None:
                 self._sink.close()
+            self.closed = True
+
+    def _flush_soon(self) -> None:
+        """Start the flush timer unless one is already due (called with the lock held)."""
+        if self._timer is None and isinstance(self._sink, Flushable):
+            self._timer = threading.Timer(self.flush_after, self._flush)
+            self._timer.daemon = True
+            self._timer.start()
+
+    def _flush(self) -> None:
+        with self._lock:
+            self._timer = None
+            if not self.closed and isinstance(self._sink, Flushable):
+                self._sink.flush()
+                self.flushes += 1
 
     def _get(self) -> Sink:
         if self._sink is None:

@@ -494,6 +494,13 @@ class McapSink(SinkBase):
         if self.flush_due():
             self._w.flush()
 
+    def flush(self) -> None:
+        """Close the open chunk and write it to the file now (the panel's recorder calls this shortly
+        after a write, since :meth:`flush_due` only fires on a later write)."""
+        self._check_open()
+        self._w.flush()
+        self._last_flush = time.monotonic()
+
     def close(self) -> None:
         if self.closed:
             return
