@@ -17,6 +17,7 @@ import pytest
 from acrossvam_core.data import open_dataset
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
+from acrossvam_viz.display_text import display_text
 from acrossvam_viz.panel import PanelApp
 
 sync_api = pytest.importorskip("playwright.sync_api")
@@ -157,3 +158,55 @@ def test_two_clients_keep_their_own_state(client: tuple[Any, int], browser: Any,
         assert app.recorder.records >= 1 and app.recorder.events >= 2
     finally:
         b.close()
+
+
+# A manifest carrying script in every free-text field (clip ids cannot hold "/", so theirs has none).
+HOSTILE_ROBOT = "<iframe srcdoc=\"<script>parent.document.title='pwned-robot'</script>\">"
+HOSTILE_GROUP = "g` <img src=x onerror=\"document.title='pwned-group'\"> `"
+HOSTILE_ID = "<img src=x onerror=document.title='pwned-id'>"
+HOSTILE_TEXTS = (
+    "<img src=x onerror=\"document.title='pwned-text'\"> push \u202etfel the arm",
+    "<script>document.title='pwned-sibling'</script> lift the arm",
+)
+
+
+@pytest.fixture(scope="module")
+def hostile_dataset(simvrs_small: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One counterfactual group of ``simvrs_small`` with hostile robot, group, clip id and texts."""
+    import json
+
+    lines = [json.loads(x) for x in (simvrs_small / "manifest.jsonl").read_text().splitlines() if x]
+    group = next(r["group"] for r in lines if r["protocol"] == "counterfactual" and r["split"] == "test")
+    recs = [r for r in lines if r["group"] == group][: len(HOSTILE_TEXTS)]
+    out = tmp_path_factory.mktemp("hostile") / "ds"
+    (out / "clips").mkdir(parents=True)
+    shutil.copy(simvrs_small / "dataset.json", out / "dataset.json")
+    for i, (rec, text) in enumerate(zip(recs, HOSTILE_TEXTS, strict=True)):
+        old = rec["clip_id"]
+        rec.update(group=HOSTILE_GROUP, instruction=text, clip_id=HOSTILE_ID if i == 0 else old)
+        if i == 0:
+            rec["robot"] = HOSTILE_ROBOT
+        (out / "clips" / rec["clip_id"]).symlink_to(simvrs_small / "clips" / old)
+    (out / "manifest.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return out
+
+
+def test_manifest_script_does_not_run_and_shows_literally(
+    browser: Any, hostile_dataset: Path, tiny_checkpoint: Path, tmp_path: Path
+) -> None:
+    session = InferenceSession(load_checkpoint(tiny_checkpoint).model)
+    app = PanelApp(session, open_dataset(hostile_dataset), port=_free_port(), record_dir=tmp_path)
+    try:
+        page, _ = _open(browser, app)
+        page.get_by_text("Correct–shuffled gap").first.wait_for(timeout=60_000)
+        time.sleep(1.0)  # an injected onerror or srcdoc script would have run by now
+        assert "pwned" not in page.title()
+        assert page.evaluate("document.querySelectorAll('iframe, img[src=\"x\"]').length") == 0
+        body = page.locator("body").inner_text()
+        for shown in (HOSTILE_ROBOT, "<img src=x onerror=\"document.title='pwned-group'\">", HOSTILE_ID):
+            assert shown in body, shown  # the text itself, shown as text
+        assert page.locator(INSTRUCTION).input_value() == display_text(HOSTILE_TEXTS[0])
+        assert "\u202e" not in body and "push \\u202etfel" in display_text(HOSTILE_TEXTS[0])
+        page.close()
+    finally:
+        app.close()

@@ -164,12 +164,16 @@ class PanelResult:
 
 
 class PredictionCache:
-    """LRU of predictions by (clip id, particle source, text): an edit recomputes only the edited text."""
+    """LRU of predictions by (clip id, particle source, text): an edit recomputes only the edited text.
+    A prediction holds its frames, masks and blend weights (~1.7 MB at 128²), so 48 are ~80 MB."""
 
     def __init__(self, capacity: int = 48) -> None:
         self.capacity = capacity
         self._items: OrderedDict[tuple[str, str, str], Prediction] = OrderedDict()
         self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._items)
 
     def get(self, key: tuple[str, str, str]) -> Prediction | None:
         with self._lock:
