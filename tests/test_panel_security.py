@@ -181,10 +181,9 @@ def test_a_taken_port_is_one_clear_error(
             str(port),
         ]
         assert main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err == [
+    assert capsys.readouterr().err.splitlines() == [
         f"acrossvam: error: cannot serve the panel on 127.0.0.1:{port}: the port is already in use"
-    ]
+    ]  # one line, before the checkpoint is even loaded
 
 
 # Caches ----------------------------------------------------------------------------------------

@@ -37,7 +37,7 @@ def _panel(args: argparse.Namespace) -> int:
     from acrossvam_core.inference import InferenceSession
     from acrossvam_core.model.checkpoint import CheckpointError
     from acrossvam_core.model.world_model import load_checkpoint
-    from acrossvam_viz.panel import PanelApp
+    from acrossvam_viz.panel import PanelApp, check_port_free
 
     if args.split not in (*SPLITS, "all"):
         raise UsageError(f"--split must be one of {', '.join(SPLITS)} or all, got {args.split!r}")
@@ -45,6 +45,7 @@ def _panel(args: argparse.Namespace) -> int:
         raise UsageError(f"--threads must be at least 1, got {args.threads}")
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535, got {args.port}")
+    check_port_free(args.host, args.port)  # before loading anything (PanelApp checks again)
     dataset = open_dataset(args.data)
     if len(dataset) == 0:
         raise UsageError(f"{args.data}: the dataset has no clips")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from acrossvam_viz.panel._app import ClientPanel as ClientPanel
 from acrossvam_viz.panel._app import PanelApp as PanelApp
+from acrossvam_viz.panel._guard import check_port_free as check_port_free
 from acrossvam_viz.panel._recorder import PanelRecorder as PanelRecorder
 from acrossvam_viz.panel._recorder import open_mcap_sink as open_mcap_sink
 from acrossvam_viz.panel._recorder import to_record as to_record
