@@ -477,6 +477,13 @@ class McapSink(SinkBase):
         """Where the archive is built until ``close()`` renames it onto :attr:`path`."""
         return self._out.tmp
 
+    def flush(self) -> None:
+        """Close the open chunk and write it to the file now (the panel's recorder calls this shortly
+        after a write, since :meth:`flush_due` only fires on a later write)."""
+        self._check_open()
+        self._w.flush()
+        self._last_flush = time.monotonic()
+
     def close(self) -> None:
         if self.closed:
             return
