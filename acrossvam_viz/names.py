@@ -6,6 +6,7 @@ both), so a user who knows one layout knows the other, and replay maps topics to
 
 from __future__ import annotations
 
+from acrossvam_core import palette
 from acrossvam_core.data.format import PART_NAMES
 
 APPLICATION_ID = "acrossvam"
@@ -17,7 +18,7 @@ EVENT = "event"  # sequence, panel edits and other events in the events recordin
 
 # Particle classes: class id k + 1 for part k (0 is left for background), in PART_NAMES order.
 PART_CLASS_IDS = tuple(range(1, len(PART_NAMES) + 1))
-PART_COLORS = ((230, 159, 0), (86, 180, 233), (0, 158, 115))  # Okabe-Ito: robot, arm, gripper
+PART_COLORS = tuple(palette.PART_COLORS[p] for p in PART_NAMES)  # robot, arm, gripper
 
 # Images and overlays shared by both sinks.
 CONTEXT = "/context/image"

@@ -19,6 +19,7 @@ from acrossvam_core.data import open_dataset
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
+from acrossvam_core.palette import PART_COLORS
 from acrossvam_viz.panel import (
     MAX_INSTRUCTION_CHARS,
     ClipCatalog,
@@ -253,7 +254,7 @@ def test_views_draw_particles_and_trajectories() -> None:
     )
     out = views.draw_particles(frame, geom, reference=geom)
     assert out.any() and not frame.any()
-    assert tuple(out[26, 38]) == views.SLOT_COLORS["robot"]  # the robot box's top-left corner bracket
+    assert tuple(out[26, 38]) == PART_COLORS["robot"]  # the robot box's top-left corner bracket
     mask = views.mask_colors(np.linspace(0, 1, 128 * 128).reshape(1, 128, 128))
     assert mask.shape == (1, 128, 128, 3) and tuple(mask[0, 0, 0]) == (68, 1, 84)
     traj = np.random.default_rng(0).random((9, 3, 6))

@@ -10,16 +10,17 @@ from PIL import Image, ImageDraw, ImageFont
 
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.palette import PART_COLORS
 
 # Overlay colours (RGB) for arm and gripper; robot = arm ∪ gripper, so it needs no colour of its own.
-ARM_COLOUR = np.array([40, 110, 255], np.float32)
-GRIPPER_COLOUR = np.array([255, 140, 0], np.float32)
+ARM_COLOUR = np.array(PART_COLORS["arm"], np.float32)
+GRIPPER_COLOUR = np.array(PART_COLORS["gripper"], np.float32)
 CONTEXT_BORDER = (80, 80, 80)
 FUTURE_BORDER = (30, 150, 60)
 
 
 def overlay_masks(frame: np.ndarray, masks: np.ndarray, alpha: float = 0.55) -> np.ndarray:
-    """frame (H, W, 3) uint8, masks (3, H, W) bool → frame with arm blue and gripper orange."""
+    """frame (H, W, 3) uint8, masks (3, H, W) bool → frame with arm and gripper in the palette's colours."""
     out = frame.astype(np.float32)
     for part, colour in ((1, ARM_COLOUR), (2, GRIPPER_COLOUR)):
         m = masks[part]

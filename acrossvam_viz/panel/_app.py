@@ -114,7 +114,7 @@ class ClientPanel:
                 hint=f"on: the 3D trajectories redraw on every keystroke; off: {PAUSE_3D_S:g} s after "
                 "typing pauses (a browser rendering WebGL in software spends ~40 ms on every 3D frame)",
             )
-            zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCE_COLORS}, 0, 0)
+            zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCES}, 0, 0)
             kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.2}
             self.plots = [
                 gui.add_uplot(zeros, series, title=f"{a} (image fraction) vs frame t", **kw) for a in "xy"
@@ -127,6 +127,7 @@ class ClientPanel:
             # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
             self.images = {r: gui.add_image(blank, label=views.ROW_LABELS[r], format="png") for r in ROWS}
             self.images["mask"].format = "jpeg"
+            gui.add_html(views.legend_html())
         client.camera.position, client.camera.look_at = (0.5, -0.4, 1.3), (0.5, 0.45, 0.05)
         client.scene.configure_default_lights(cast_shadow=False)  # no shadow passes: cheap re-renders
         for h in (self.split, self.robot, self.protocol):

@@ -17,21 +17,11 @@ from acrossvam_core.common.windows import persistence, persistence_frames
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
+from acrossvam_core.palette import PART_COLOR_NAMES, PART_COLORS, SOURCE_COLORS, hex_color
 from acrossvam_viz.display_text import html_text
 
-# Overlay colours per particle slot (robot, arm, gripper), RGB.
-SLOT_COLORS: dict[str, tuple[int, int, int]] = {
-    "robot": (255, 214, 10),
-    "arm": (0, 214, 240),
-    "gripper": (255, 64, 200),
-}
-# Plot / 3D colours per text source.
-SOURCE_COLORS: dict[str, tuple[int, int, int]] = {
-    "ground_truth": (20, 20, 20),
-    "correct": (31, 119, 180),
-    "edited": (255, 127, 14),
-    "shuffled": (148, 103, 189),
-}
+# Plot / 3D sources, in drawing order; their colours and the parts' are the shared palette's.
+SOURCES = ("ground_truth", "correct", "edited", "shuffled")
 ROW_LABELS: dict[str, str] = {
     "ground_truth": "Ground truth",
     "persistence": "Persistence",
@@ -49,10 +39,6 @@ _VIRIDIS_STOPS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201,
 _LUT = np.stack(
     [np.interp(np.linspace(0, 4, 256), np.arange(5), _VIRIDIS_STOPS[:, c]) for c in range(3)], axis=-1
 ).astype(np.uint8)
-
-
-def hex_color(rgb: tuple[int, int, int]) -> str:
-    return "#{:02x}{:02x}{:02x}".format(*rgb)
 
 
 def draw_particles(
@@ -76,7 +62,7 @@ def draw_particles(
         cx, cy = px * w, py * h
         x0, y0 = round(cx - sx * w / 2), round(cy - sy * h / 2)
         x1, y1 = round(cx + sx * w / 2), round(cy + sy * h / 2)
-        color = SLOT_COLORS[name]
+        color = PART_COLORS[name]
         if q >= MIN_PRESENCE and name == "robot":  # corner brackets: the whole robot's box holds the arm's
             arm = max(2, min(x1 - x0, y1 - y0) // 4)
             for (x, y), (dx, dy) in zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)),
@@ -198,6 +184,21 @@ def paragraph(text: str, strong: bool = False) -> str:
     """One escaped HTML paragraph (the panel's status line and notes)."""
     body = html_text(text)
     return f'<p style="margin:0.3em 0;{_BLOCK}">{f"<b>{body}</b>" if strong else body}</p>'
+
+
+def legend_html() -> str:
+    """What the colours mean, from the shared palette: particle boxes per part (ground truth drawn as
+    crosses) and plot / 3D lines per text source. Constant text, no dataset field."""
+
+    def swatch(rgb: tuple[int, int, int], label: str) -> str:
+        return f'<span style="color:{hex_color(rgb)};font-weight:bold">■</span>&nbsp;{label}'
+
+    parts = " ".join(swatch(PART_COLORS[p], f"{p} ({PART_COLOR_NAMES[p]})") for p in PART_NAMES)
+    lines = " ".join(swatch(SOURCE_COLORS[s], s.replace("_", " ")) for s in SOURCES)
+    return (
+        f'<p style="margin:0.3em 0;{_BLOCK}">boxes: {parts} · + ground truth</p>'
+        f'<p style="margin:0.3em 0;{_BLOCK}">lines: {lines}</p>'
+    )
 
 
 def clip_info_html(clip: Clip, source: str | None) -> str:

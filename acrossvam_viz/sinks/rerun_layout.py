@@ -13,6 +13,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from acrossvam_core import palette
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_viz import names as n
 from acrossvam_viz.record import (
@@ -33,9 +34,7 @@ METRIC_TITLES = {
     "motion_psnr": "motion PSNR (dB) ↑",
     "trajectory_error": "trajectory error ↓",
 }
-SWATCHES = ("(orange)", "(blue)", "(green)")  # n.PART_COLORS in words, for the text beside the frames
-SERIES_COLORS = {"correct": (0, 114, 178), "shuffled": (213, 94, 0), n.PERSISTENCE_SERIES: (120, 120, 120)}
-PROBE_COLORS = ((0, 158, 115), (204, 121, 167), (240, 228, 66), (86, 180, 233), (230, 159, 0))
+SWATCHES = tuple(f"({palette.PART_COLOR_NAMES[p]})" for p in PART_NAMES)  # for the text beside the frames
 SWITCH_COLOR = (90, 90, 90)
 GT_DRAW_ORDER = -9.0  # above the context image (Rerun's default for images is -10), for shared views
 
@@ -334,7 +333,7 @@ class ClipLogger:
             path = n.metric(name, series)
             frames = CONTEXT_FRAMES + np.arange(len(arr))
             ok = np.isfinite(arr)
-            color = SERIES_COLORS.get(series) or PROBE_COLORS[sum(map(ord, series)) % len(PROBE_COLORS)]
+            color = palette.series_color(series)
             self.s.log(path, rr.SeriesLines(names=series, colors=[color]), static=True)
             if ok.any():
                 self.s.send_columns(
