@@ -7,7 +7,9 @@ sees partial or inconsistent data: it gets the arrays or one :class:`DataError` 
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 from collections.abc import Iterator, Sequence
 from functools import cached_property
 from pathlib import Path
@@ -20,13 +22,21 @@ from acrossvam_core.data.format import (
     DATASET_JSON,
     FORMAT_NAME,
     FORMAT_VERSION,
+    INFO_TYPES,
     MANIFEST,
     ClipRecord,
     DataError,
     check_array,
+    check_inside,
+    check_layout,
     check_masks,
+    check_type,
     expected_shapes,
+    read_json,
+    read_text,
 )
+
+_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
 
 
 class Clip:
@@ -37,9 +47,10 @@ class Clip:
     (T, E, 3), ``gripper`` float32 (T, E) and ``joints`` float32 (T, J) or None.
     """
 
-    def __init__(self, record: ClipRecord, folder: Path) -> None:
+    def __init__(self, record: ClipRecord, folder: Path, root: Path | None = None) -> None:
         self.record = record
         self.folder = folder
+        self.root = root if root is not None else folder.parent.parent
 
     # Manifest fields -------------------------------------------------------------------------
     @property
@@ -110,16 +121,31 @@ class Clip:
             getattr(self, name)
 
     def _load(self, name: str) -> np.ndarray:
-        path = self.folder / f"{name}.npy"
+        path = check_inside(self.folder / f"{name}.npy", self.root)
         shape, dtype = expected_shapes(self.record)[name]
         try:
+            _check_header(path, name, shape, dtype)
             arr = np.load(path, allow_pickle=False)
+        except DataError:
+            raise
         except FileNotFoundError:
             raise DataError(f"{path}: missing array file") from None
         except (ValueError, OSError, EOFError) as err:
             raise DataError(f"{path}: unreadable or truncated array ({err})") from None
         check_array(name, arr, shape, dtype, str(path))
         return arr
+
+    def content_digest(self, names: tuple[str, ...] = ("frames", "masks", "depth")) -> str:
+        """sha256 (hex) over the bytes of the clip's array files among ``names`` that the record
+        declares, each prefixed by its name: changes whenever one of those files changes."""
+        h = hashlib.sha256()
+        for name in (n for n in names if n in expected_shapes(self.record)):
+            path = check_inside(self.folder / f"{name}.npy", self.root)
+            h.update(f"{name}\0".encode())
+            with path.open("rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+        return h.hexdigest()
 
     def __repr__(self) -> str:
         return (
@@ -195,13 +221,31 @@ class Dataset(Sequence[Clip]):
         return f"Dataset({str(self.root)!r}, {len(self)} clips)"
 
 
+def _check_header(path: Path, name: str, shape: tuple[int | None, ...], dtype: np.dtype[Any]) -> None:
+    """Check a ``.npy`` header's dtype and shape, and that the file holds that many bytes, before
+    anything is allocated (a header may claim any shape)."""
+    with path.open("rb") as f:
+        version = np.lib.format.read_magic(f)
+        if version not in _HEADER_READERS:
+            raise ValueError(f"unsupported .npy format version {version}")
+        got_shape, _, got_dtype = _HEADER_READERS[version](f)
+        check_layout(name, got_shape, got_dtype, shape, dtype, str(path))
+        need = math.prod(got_shape) * got_dtype.itemsize
+        have = path.stat().st_size - f.tell()
+    if have < need:
+        raise ValueError(f"header says {need} bytes of data, the file holds {have}")
+
+
 def open_dataset(path: str | Path) -> Dataset:
     """Open a VRS dataset folder; raises :class:`DataError` (one line) on any format problem."""
     root = Path(path)
     if not root.is_dir():
         raise DataError(f"{root}: not a dataset folder")
     info_path, manifest = root / DATASET_JSON, root / MANIFEST
-    info = _read_json(info_path) if info_path.is_file() else {}
+    info = read_json(info_path) if info_path.is_file() else {}
+    for key, types in INFO_TYPES.items():
+        if key in info:
+            check_type(info[key], types, key, str(info_path))
     if info and (info.get("format") != FORMAT_NAME or info.get("version") != FORMAT_VERSION):
         raise DataError(
             f"{info_path}: format {info.get('format')!r} v{info.get('version')!r}, "
@@ -211,7 +255,7 @@ def open_dataset(path: str | Path) -> Dataset:
         raise DataError(f"{manifest}: missing manifest")
     clips: list[Clip] = []
     seen: set[str] = set()
-    for lineno, line in enumerate(manifest.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(manifest).splitlines(), 1):
         if not line.strip():
             continue
         where = f"{manifest}:{lineno}"
@@ -228,19 +272,9 @@ def open_dataset(path: str | Path) -> Dataset:
         if rec.clip_id in seen:
             raise DataError(f"{where}: duplicate clip_id {rec.clip_id!r}")
         seen.add(rec.clip_id)
-        folder = root / CLIPS_DIR / rec.clip_id
+        folder = check_inside(root / CLIPS_DIR / rec.clip_id, root)
         for name in expected_shapes(rec):
-            if not (folder / f"{name}.npy").is_file():
+            if not check_inside(folder / f"{name}.npy", root).is_file():
                 raise DataError(f"{folder / (name + '.npy')}: missing array file")
-        clips.append(Clip(rec, folder))
+        clips.append(Clip(rec, folder, root))
     return Dataset(root, clips, info)
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path}: not valid JSON ({err.msg})") from None
-    if not isinstance(data, dict):
-        raise DataError(f"{path}: expected a JSON object")
-    return data

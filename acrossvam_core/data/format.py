@@ -21,6 +21,7 @@ This module owns the constants, the record type, the checks and the atomic write
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import uuid
@@ -49,6 +50,102 @@ MANIFEST = "manifest.jsonl"
 DATASET_JSON = "dataset.json"
 CLIPS_DIR = "clips"
 ARRAY_FILES = ("frames", "masks", "depth", "ee", "gripper", "joints")
+# The JSON type of every record field (checked on write, open and validate; bool is never a number).
+RECORD_TYPES: dict[str, tuple[type, ...]] = {
+    "clip_id": (str,),
+    "split": (str,),
+    "robot": (str,),
+    "instruction": (str,),
+    "protocol": (str,),
+    "group": (str, type(None)),
+    "fps": (int, float),
+    "frame_stride": (int,),
+    "source": (str,),
+    "provenance": (dict,),
+    "num_frames": (int,),
+    "has_masks": (bool,),
+    "has_depth": (bool,),
+    "has_states": (bool,),
+    "has_joints": (bool,),
+    "task": (dict, type(None)),
+    "flags": (tuple,),
+    "extra": (dict,),
+}
+# The fields of dataset.json that readers use; other keys are free-form provenance.
+INFO_TYPES: dict[str, tuple[type, ...]] = {
+    "format": (str,),
+    "version": (int,),
+    "name": (str,),
+    "created_by": (str,),
+    "num_clips": (int,),
+}
+_TYPE_NAMES = {
+    str: "a string",
+    int: "an integer",
+    float: "a number",
+    bool: "true or false",
+    dict: "an object",
+    tuple: "a list of strings",
+    type(None): "null",
+}
+
+
+def check_type(value: Any, types: tuple[type, ...], field_name: str, where: str) -> None:
+    """Raise DataError unless ``value`` is one of ``types`` (a JSON bool is never accepted as a number)."""
+    ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+    if not ok:
+        want = "a number" if float in types else " or ".join(_TYPE_NAMES[t] for t in types)
+        shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
+        raise DataError(f"{where}: field {field_name!r} must be {want}, got {type(value).__name__} {shown}")
+
+
+def check_text(value: str, field_name: str, where: str) -> None:
+    """Raise DataError for a string that is not valid Unicode (a lone surrogate from a JSON escape)."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as err:
+        raise DataError(
+            f"{where}: field {field_name!r} is not valid Unicode (lone surrogate at character {err.start})"
+        ) from None
+
+
+def check_name(name: object, where: str, what: str = "clip_id") -> str:
+    """``name`` if it is safe as one path component: a non-empty string, not ``.`` or ``..``, without
+    a path separator or NUL; else DataError. Every name that becomes a path goes through this check."""
+    bad = ("/", "\\", "\0") + ((os.altsep,) if os.altsep else ())
+    if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in bad):
+        raise DataError(
+            f"{where}: bad {what} {name!r} (must be a non-empty file name, not '.' or '..', "
+            "without '/', '\\' or NUL)"
+        )
+    return name
+
+
+def check_inside(path: Path, root: Path) -> Path:
+    """``path`` if, with symlinks followed, it stays inside the dataset ``root``; else DataError."""
+    real = path.resolve()
+    if not real.is_relative_to(root.resolve()):
+        raise DataError(f"{path}: symlink resolves outside the dataset {root} (to {real})")
+    return path
+
+
+def read_text(path: Path) -> str:
+    """A text file as UTF-8; DataError (naming the file) if it is not valid UTF-8."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: not valid UTF-8 (byte {err.start})") from None
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A UTF-8 JSON object file (``dataset.json``, ``meta.json``, a DROID annotation); else DataError."""
+    try:
+        data = json.loads(read_text(path))
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path}: not valid JSON ({err.msg})") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object")
+    return data
 
 
 @dataclass(frozen=True)
@@ -104,26 +201,33 @@ class ClipRecord:
             raise DataError(f"{where}: missing manifest field(s) {', '.join(missing)}")
         known = {f for f in ClipRecord.__dataclass_fields__}
         kwargs = {k: v for k, v in d.items() if k in known}
-        kwargs["flags"] = tuple(d.get("flags", ()))
+        flags = d.get("flags", [])
+        kwargs["flags"] = tuple(flags) if isinstance(flags, list) else flags
         rec = ClipRecord(**kwargs)
         rec.check(where)
         return rec
 
     def check(self, where: str) -> None:
-        """Raise DataError if a field is out of its domain."""
-        if not isinstance(self.clip_id, str) or not self.clip_id or "/" in self.clip_id:
-            raise DataError(f"{where}: bad clip_id {self.clip_id!r}")
+        """Raise DataError if a field has the wrong type or is out of its domain."""
+        check_name(self.clip_id, where)
+        here = f"{where}: clip {self.clip_id}"
+        for name, types in RECORD_TYPES.items():
+            value = getattr(self, name)
+            check_type(value, types, name, here)
+            if isinstance(value, str):
+                check_text(value, name, here)
+        for flag in self.flags:
+            check_type(flag, (str,), "flags", here)
+            check_text(flag, "flags", here)
         if self.split not in SPLITS:
             raise DataError(f"{where}: clip {self.clip_id}: split {self.split!r} not in {SPLITS}")
         if self.protocol not in PROTOCOLS:
             raise DataError(f"{where}: clip {self.clip_id}: protocol {self.protocol!r} not in {PROTOCOLS}")
         if self.protocol == "counterfactual" and not self.group:
             raise DataError(f"{where}: clip {self.clip_id}: counterfactual clip without a group id")
-        if not isinstance(self.instruction, str):
-            raise DataError(f"{where}: clip {self.clip_id}: instruction is not a string")
         if self.num_frames < WINDOW:
             raise DataError(f"{where}: clip {self.clip_id}: {self.num_frames} frames, need at least {WINDOW}")
-        if not (self.fps > 0 and self.frame_stride >= 1):
+        if not (math.isfinite(self.fps) and self.fps > 0 and self.frame_stride >= 1):
             raise DataError(
                 f"{where}: clip {self.clip_id}: bad fps/frame_stride {self.fps}/{self.frame_stride}"
             )
@@ -147,19 +251,42 @@ def expected_shapes(rec: ClipRecord) -> dict[str, tuple[tuple[int | None, ...], 
     return out
 
 
+def check_layout(
+    name: str,
+    got_shape: tuple[int, ...],
+    got_dtype: np.dtype[Any],
+    shape: tuple[int | None, ...],
+    dtype: np.dtype[Any],
+    where: str,
+) -> None:
+    """Raise DataError unless an array's (or a ``.npy`` header's) shape and dtype are the expected ones."""
+    if got_dtype != dtype:
+        raise DataError(f"{where}: {name} has dtype {got_dtype}, expected {dtype}")
+    same = len(got_shape) == len(shape) and all(
+        w is None or a == w for a, w in zip(got_shape, shape, strict=True)
+    )
+    if not same:
+        want = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+        raise DataError(f"{where}: {name} has shape {tuple(got_shape)}, expected {want}")
+
+
 def check_array(
     name: str, arr: np.ndarray, shape: tuple[int | None, ...], dtype: np.dtype[Any], where: str
 ) -> None:
-    if arr.dtype != dtype:
-        raise DataError(f"{where}: {name} has dtype {arr.dtype}, expected {dtype}")
-    if arr.ndim != len(shape) or any(w is not None and a != w for a, w in zip(arr.shape, shape, strict=True)):
-        want = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
-        raise DataError(f"{where}: {name} has shape {tuple(arr.shape)}, expected {want}")
+    """Shape and dtype as expected, and every value finite for a float array (depth, states)."""
+    check_layout(name, arr.shape, arr.dtype, shape, dtype, where)
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        bad = int(np.count_nonzero(~np.isfinite(arr)))
+        raise DataError(f"{where}: {name} has {bad} non-finite values (NaN or inf)")
 
 
 def check_masks(masks: np.ndarray, where: str) -> None:
-    """Part consistency: gripper ⊆ robot, arm ⊆ robot, arm ∩ gripper = ∅."""
+    """Part consistency: gripper ⊆ robot, arm ⊆ robot, arm ∩ gripper = ∅; some robot pixel somewhere."""
     robot, arm, grip = masks[:, 0], masks[:, 1], masks[:, 2]
+    if not robot.any():
+        raise DataError(
+            f"{where}: robot mask empty in every frame (a clip without masks has has_masks false)"
+        )
     if (grip & ~robot).any():
         raise DataError(f"{where}: gripper mask not inside robot mask")
     if (arm & ~robot).any():
@@ -186,13 +313,16 @@ def write_clip(root: str | Path, rec: ClipRecord, arrays: dict[str, np.ndarray])
         check_masks(arrays["masks"], where)
     clips = root / CLIPS_DIR
     clips.mkdir(parents=True, exist_ok=True)
+    check_inside(clips, root)
+    final = clips / rec.clip_id
+    if final.is_symlink():
+        raise DataError(f"{final}: clip folder is a symlink; refusing to replace it")
     tmp = clips / f".tmp-{rec.clip_id}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
         for name, arr in arrays.items():
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
-        (tmp / "meta.json").write_text(json.dumps(rec.to_json(), indent=1, sort_keys=True))
-        final = clips / rec.clip_id
+        (tmp / "meta.json").write_text(json.dumps(rec.to_json(), indent=1, sort_keys=True), encoding="utf-8")
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -204,7 +334,7 @@ def write_clip(root: str | Path, rec: ClipRecord, arrays: dict[str, np.ndarray])
 
 def clip_done(root: str | Path, clip_id: str) -> bool:
     """True if a complete clip folder exists (used to resume an interrupted generation)."""
-    return (Path(root) / CLIPS_DIR / clip_id / "meta.json").is_file()
+    return (Path(root) / CLIPS_DIR / check_name(clip_id, f"{root}") / "meta.json").is_file()
 
 
 def write_manifest(root: str | Path, info: dict[str, Any]) -> int:
@@ -221,7 +351,10 @@ def write_manifest(root: str | Path, info: dict[str, Any]) -> int:
             continue
         meta = d / "meta.json"
         if meta.is_file():
-            records.append(json.loads(meta.read_text()))
+            rec = read_json(meta)
+            if not isinstance(rec.get("clip_id"), str):
+                raise DataError(f"{meta}: no clip_id")
+            records.append(rec)
     records.sort(key=lambda r: r["clip_id"])
     _atomic_write(root / MANIFEST, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
     _atomic_write(
@@ -237,5 +370,5 @@ def write_manifest(root: str | Path, info: dict[str, Any]) -> int:
 
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_text(text)
+    tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
