@@ -13,7 +13,9 @@ and is flagged ``empty_instruction``, never invented.
 
 from __future__ import annotations
 
-import json
+import os
+import shutil
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,9 @@ from acrossvam_core.data.format import (
     WINDOW,
     ClipRecord,
     DataError,
+    check_text,
+    check_type,
+    read_json,
     write_clip,
     write_manifest,
 )
@@ -102,16 +107,20 @@ def episode_clips(
     """Cut one episode into 9-frame windows with their records."""
     ann = read_annotation(ep.annotation)
     frames, fps = read_video(ep.video)
-    states = np.asarray(ann["states"], np.float32)
-    joints = np.asarray(ann["joints"], np.float32) if ann.get("joints") else None
-    n = min(len(frames), len(states), len(joints) if joints is not None else len(states))
+    states, joints = ann["states"], ann["joints"]
+    counts = {"video frames": len(frames), "state rows": len(states)}
+    if joints is not None:
+        counts["joint rows"] = len(joints)
+    if len(set(counts.values())) > 1:
+        got = ", ".join(f"{v} {k}" for k, v in counts.items())
+        raise DataError(f"{ep.annotation}: episode {ep.split}/{ep.episode} has {got}; they must match")
+    n = len(frames)
     stride = matching_stride(fps)
     span = (WINDOW - 1) * stride + 1
     if n < span:
         raise DataError(f"{ep.video}: {n} frames, a {WINDOW}-frame window at stride {stride} needs {span}")
     frames = square_resize(frames[:n])
-    texts = ann.get("texts") or [""]
-    instruction = str(texts[0]) if texts else ""
+    instruction = ann["texts"][0] if ann["texts"] else ""
     flags = ("no_masks",) + (("empty_instruction",) if not instruction.strip() else ())
     out_split = split or (ep.split if ep.split in SPLITS else "test")
     starts = list(range(0, n - span + 1, span))[:max_windows]
@@ -177,39 +186,84 @@ def import_droid(
     """Import every episode of ``src`` into the dataset folder ``out`` (created or extended)."""
     src, out = Path(src), Path(out)
     episodes = find_episodes(src, view)
-    n_clips, empty = 0, []
-    for ep in tqdm(episodes, desc="import-droid", unit="episode", disable=not progress):
-        clips = episode_clips(ep, view=view, split=split, max_windows=max_windows)
-        for rec, arrays in clips:
-            write_clip(out, rec, arrays)
-            if "empty_instruction" in rec.flags and f"{ep.split}/{ep.episode}" not in empty:
-                empty.append(f"{ep.split}/{ep.episode}")
-        n_clips += len(clips)
-    write_manifest(
-        out,
-        {
-            "name": out.name,
-            "created_by": "acrossvam data import-droid",
-            "source": str(src),
-            "view": view,
-            "attribution": DROID_CITATION,
-        },
-    )
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a dataset folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = out.parent / f".{out.name}.import-{uuid.uuid4().hex[:8]}"
+    try:
+        if out.is_dir():  # extend a copy (hard links: cheap), so a failure leaves ``out`` as it was
+            shutil.copytree(out, stage, symlinks=True, copy_function=_link_or_copy)
+        n_clips, empty = 0, []
+        for ep in tqdm(episodes, desc="import-droid", unit="episode", disable=not progress):
+            clips = episode_clips(ep, view=view, split=split, max_windows=max_windows)
+            for rec, arrays in clips:
+                write_clip(stage, rec, arrays)
+                if "empty_instruction" in rec.flags and f"{ep.split}/{ep.episode}" not in empty:
+                    empty.append(f"{ep.split}/{ep.episode}")
+            n_clips += len(clips)
+        info = {"name": out.name, "created_by": "acrossvam data import-droid", "source": str(src)}
+        write_manifest(stage, {**info, "view": view, "attribution": DROID_CITATION})
+        _replace_folder(stage, out)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
     return ImportReport(episodes=len(episodes), clips=n_clips, empty_instructions=empty)
 
 
-def read_annotation(path: Path) -> dict[str, Any]:
-    """An episode annotation, checked: valid JSON with ``states`` rows of 7 numbers."""
+def _link_or_copy(src: str, dst: str) -> None:
     try:
-        ann = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DataError(f"{path}: not valid JSON ({err.msg})") from None
-    if not isinstance(ann, dict) or "states" not in ann:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def _replace_folder(new: Path, out: Path) -> None:
+    """Move the finished folder ``new`` to ``out``; an existing ``out`` is set aside until then."""
+    if not out.exists():
+        os.replace(new, out)
+        return
+    old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
+    os.replace(out, old)
+    try:
+        os.replace(new, out)
+    except BaseException:
+        os.replace(old, out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def read_annotation(path: Path) -> dict[str, Any]:
+    """An episode annotation, checked: ``texts`` a list of strings, ``states`` rows of 7 numbers and
+    optional ``joints`` rows (as float32 arrays); every failure is one DataError line naming ``path``."""
+    ann = read_json(path)
+    if "states" not in ann:
         raise DataError(f"{path}: annotation lacks 'states'")
-    states = ann["states"]
-    if not states or any(len(s) != 7 for s in states):
+    texts = ann.get("texts") or []
+    check_type(texts, (list,), "texts", str(path))
+    for text in texts:
+        check_type(text, (str,), "texts", str(path))
+        check_text(text, "texts", str(path))
+    states = _rows(ann["states"], path, "states")
+    if not len(states) or states.shape[1] != 7:
         raise DataError(f"{path}: 'states' must be a list of 7-number rows")
-    return ann
+    joints = _rows(ann["joints"], path, "joints") if ann.get("joints") else None
+    return {**ann, "texts": texts, "states": states, "joints": joints}
+
+
+def _rows(value: Any, path: Path, name: str) -> np.ndarray:
+    """A JSON list of equal-length number rows as float32 (N, D); DataError otherwise."""
+    ok = isinstance(value, list) and all(
+        isinstance(r, list) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in r)
+        for r in value
+    )
+    try:
+        arr = np.asarray(value, np.float32) if ok else None
+    except ValueError:
+        arr = None
+    if arr is None or arr.ndim != 2:
+        raise DataError(f"{path}: {name!r} must be a list of equal-length rows of numbers")
+    if not np.isfinite(arr).all():
+        raise DataError(f"{path}: {name!r} has non-finite values (NaN or inf)")
+    return arr
 
 
 def _num(stem: str) -> tuple[int, str]:

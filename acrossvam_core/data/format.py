@@ -86,6 +86,7 @@ _TYPE_NAMES = {
     bool: "true or false",
     dict: "an object",
     tuple: "a list of strings",
+    list: "a list",
     type(None): "null",
 }
 
