@@ -9,6 +9,9 @@ Layout of a checkpoint folder::
 
 Any set of modules can be stored by name (``dynamics`` now; ``codec``, ``decoder`` later). Module
 names must not contain ``.``. Nothing is unpickled: tensors come only from safetensors.
+
+``config.json`` records ``weights_sha256``, the sha256 of ``model.safetensors``; loading checks it
+(a checkpoint written before it was recorded loads without that check) and refuses non-finite weights.
 """
 
 from __future__ import annotations
@@ -45,7 +48,37 @@ class LoadedCheckpoint(NamedTuple):
         for name, module in modules.items():
             if name not in self.state_dicts:
                 raise CheckpointError(f"checkpoint has no module {name!r} (has {sorted(self.state_dicts)})")
-            module.load_state_dict(self.state_dicts[name], strict=strict)
+            load_state(module, self.state_dicts[name], name, "checkpoint", strict=strict)
+
+
+def load_state(
+    module: nn.Module, state: dict[str, torch.Tensor], name: str, source: object, *, strict: bool = True
+) -> None:
+    """``module.load_state_dict(state)``; a missing, unexpected or mis-shaped tensor (weights from
+    another configuration) is one CheckpointError line naming the tensor."""
+    own = module.state_dict()
+    for key, value in state.items():
+        if key in own and own[key].shape != value.shape:
+            raise CheckpointError(
+                f"{source}: tensor '{name}.{key}' has shape {tuple(value.shape)}, but the model built from "
+                f"{CONFIG_FILE} expects {tuple(own[key].shape)} (weights and config do not match)"
+            )
+    try:
+        module.load_state_dict(state, strict=strict)
+    except RuntimeError as err:
+        first = str(err).strip().splitlines()
+        raise CheckpointError(
+            f"module {name!r}: weights do not match the model ({' '.join(first)[:300]})"
+        ) from None
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _atomic_write(path: Path, write: Any) -> None:
@@ -83,15 +116,16 @@ def save_checkpoint(
         extra_json = json.loads(json.dumps(extra or {}))
     except TypeError as err:
         raise CheckpointError(f"checkpoint extra must be JSON-serialisable: {err}") from None
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = {"schema_version": str(SCHEMA_VERSION)}  # one key: the header's map order is not fixed
+    _atomic_write(folder / WEIGHTS_FILE, lambda p: save_file(tensors, str(p), metadata=meta))
     doc = {
         "schema_version": SCHEMA_VERSION,
         "config": config.to_dict(),
         "modules": index,
         "extra": extra_json,
+        "weights_sha256": file_sha256(folder / WEIGHTS_FILE),
     }
-    folder.mkdir(parents=True, exist_ok=True)
-    meta = {"schema_version": str(SCHEMA_VERSION)}  # one key: the header's map order is not fixed
-    _atomic_write(folder / WEIGHTS_FILE, lambda p: save_file(tensors, str(p), metadata=meta))
     text = json.dumps(doc, indent=2, sort_keys=True) + "\n"
     _atomic_write(folder / CONFIG_FILE, lambda p: p.write_text(text, encoding="utf-8"))
     return folder
@@ -132,6 +166,12 @@ def load_checkpoint(
     weights = folder / WEIGHTS_FILE
     if not weights.is_file():
         raise CheckpointError(f"{weights}: missing weights file")
+    recorded = doc.get("weights_sha256")
+    if recorded is not None and recorded != file_sha256(weights):
+        raise CheckpointError(
+            f"{weights}: sha256 differs from the weights_sha256 recorded in {CONFIG_FILE} "
+            "(corrupt or modified weights)"
+        )
     index = doc.get("modules", {})
     state_dicts: dict[str, dict[str, torch.Tensor]] = {name: {} for name in index}
     try:
@@ -145,7 +185,12 @@ def load_checkpoint(
                     raise CheckpointError(
                         f"{weights}: tensor {full_key!r} of a module not listed in {CONFIG_FILE}"
                     )
-                state_dicts[name][key] = f.get_tensor(full_key)
+                tensor = f.get_tensor(full_key)
+                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                    raise CheckpointError(
+                        f"{weights}: tensor {full_key!r} has non-finite values (NaN or inf)"
+                    )
+                state_dicts[name][key] = tensor
     except CheckpointError:
         raise
     except Exception as err:

@@ -118,7 +118,7 @@ def load_checkpoint(folder: str | Path) -> LoadedCheckpoint:
     for name, module in model.stage_modules().items():
         if name not in states:
             raise ckpt.CheckpointError(f"{folder}: no weights for stage {name!r}")
-        module.load_state_dict(states[name], strict=True)
+        ckpt.load_state(module, states[name], name, folder / ckpt.WEIGHTS_FILE)
     model.eval()
     # Convolution weights in channels_last: with bf16 autocast the decoder runs ~1.5x faster on the CPU.
     for part in (model.decoder, model.masks):
