@@ -1,8 +1,9 @@
 """Stage (ii): the particle cache — geometry and appearance per frame for every clip of a dataset.
 
 The cache file is keyed by the frozen codec's hash and the clip set (``particles-<hash>-<ids>.npz`` in
-the cache folder) and records the clip ids, so a cache built by another codec or for other clips is
-never used. Training caches its train and val clips only; evaluation caches the split it evaluates.
+the cache folder) and records the clip ids and a digest of the clips' frames, masks and depth files,
+so a cache built by another codec, for other clips or before a clip's files changed is never used.
+Training caches its train and val clips only; evaluation caches the split it evaluates.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.geometry import mask_geometry
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,8 @@ def build_particle_cache(
     clips = [c for c in dataset if c.has_masks]
     ids = [c.clip_id for c in clips]
     path = cache_path(folder, codec_hash, ids)
-    cached = load_particle_cache(path, codec_hash, ids)
+    content = content_key(clips)
+    cached = load_particle_cache(path, codec_hash, ids, content)
     if cached is not None:
         return cached
     geometry, appearance, background = encode_clips(codec, clips, progress=progress)
@@ -95,14 +97,29 @@ def build_particle_cache(
         geometry=geometry,
         appearance=appearance,
         background=background,
-        meta=np.array(json.dumps({"version": CACHE_VERSION, "codec_hash": codec_hash, "clip_ids": ids})),
+        meta=np.array(
+            json.dumps(
+                {"version": CACHE_VERSION, "codec_hash": codec_hash, "clip_ids": ids, "content": content}
+            )
+        ),
     )
     tmp.replace(path)
     return ParticleCache(codec_hash, ids, geometry, appearance, background)
 
 
-def load_particle_cache(path: Path, codec_hash: str, clip_ids: list[str]) -> ParticleCache | None:
-    """The cache at ``path`` if it was built by this codec for exactly these clips, else None."""
+def content_key(clips: list[Clip]) -> str:
+    """sha256 over each clip's id and the bytes of its frames, masks and depth files."""
+    h = hashlib.sha256()
+    for clip in clips:
+        h.update(f"{clip.clip_id}\0{clip.content_digest()}\n".encode())
+    return h.hexdigest()
+
+
+def load_particle_cache(
+    path: Path, codec_hash: str, clip_ids: list[str], content: str
+) -> ParticleCache | None:
+    """The cache at ``path`` if it was built by this codec for exactly these clips with this
+    ``content`` (:func:`content_key`), else None."""
     if not path.is_file():
         return None
     with np.load(path, allow_pickle=False) as z:
@@ -111,6 +128,7 @@ def load_particle_cache(path: Path, codec_hash: str, clip_ids: list[str]) -> Par
             meta.get("version") != CACHE_VERSION
             or meta.get("codec_hash") != codec_hash
             or meta.get("clip_ids") != clip_ids
+            or meta.get("content") != content
         ):
             return None
         return ParticleCache(codec_hash, clip_ids, z["geometry"], z["appearance"], z["background"])
