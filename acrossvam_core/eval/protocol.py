@@ -17,6 +17,7 @@ training, and every test row is computed once from the frozen checkpoint.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from tqdm import tqdm
 
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.errors import DataError
 from acrossvam_core.eval.lpips import load_lpips, lpips_unavailable_reason
 from acrossvam_core.eval.metrics import motion_psnr, motion_region, psnr, ssim
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
@@ -177,6 +179,8 @@ def run_evaluation(
     out.mkdir(parents=True, exist_ok=True)
     full = open_dataset(data)
     ds: Dataset = full.split(split)
+    if not any(c.has_masks for c in ds):
+        raise DataError(f"{data}: split {split!r} has {len(ds)} clips and none with masks: nothing to score")
     loaded = load_checkpoint(checkpoint)
     model = loaded.model
     missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
@@ -184,8 +188,6 @@ def run_evaluation(
         raise ValueError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
     cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
     ws = window_set(ds, cache)
-    if not ws.clip_ids:
-        raise ValueError(f"{data}: split {split!r} has no clips with masks to evaluate")
     traj = evaluate_trajectories(model, ws)
     pred = traj.pop("predictions")
     gt_geom = ws.y.copy()
@@ -231,7 +233,8 @@ def run_evaluation(
     )
     metrics["seconds"] = round(time.perf_counter() - t0, 1)
     _ledger(full.root, loaded.hash, split, metrics)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
+    text = json.dumps(_json_safe(metrics), indent=1, default=_json_default, allow_nan=False)
+    (out / "metrics.json").write_text(text)
     write_report(metrics, out)
     return metrics
 
@@ -283,6 +286,19 @@ def _ledger(root: Path, ckpt_hash: str, split: str, metrics: dict[str, Any]) -> 
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(ledger, indent=1))
         tmp.replace(path)
+
+
+def _json_safe(x: Any) -> Any:
+    """``x`` with every NaN or infinite number (an undefined value) replaced by None (JSON ``null``)."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    return x
 
 
 def _json_default(x: Any) -> Any:

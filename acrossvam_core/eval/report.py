@@ -6,6 +6,7 @@ they are context, not a comparison on the same data.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -35,13 +36,27 @@ PAPER_LANGUAGE = {"shuffled": "2.8% [1.5, 4.9]", "pseudo_text": "0.3%", "random_
 PAPER_ROBOTS = "Franka +21.1% (136), WidowX +19.0% (68), Mobile ALOHA −16.1% (60), Sawyer −12.9% (20)"
 
 
+UNDEFINED_NOTE = (
+    "n/a: not computed or undefined (`null` in metrics.json); a reduction or gap is undefined where its "
+    "reference error is 0 (no particle moved in those windows, e.g. a static scene)."
+)
+
+
+def _defined(x: Any) -> bool:
+    return x is not None and math.isfinite(x)
+
+
 def _f(x: Any, nd: int = 3) -> str:
-    return "n/a" if x is None else f"{x:.{nd}f}"
+    return f"{x:.{nd}f}" if _defined(x) else "n/a"
+
+
+def _pct(x: Any) -> str:
+    return f"{x:+.1f}%" if _defined(x) else "n/a"
 
 
 def _pm(row: dict[str, Any], key: str, nd: int) -> str:
     std = row.get(f"{key}_std")
-    return _f(row.get(key), nd) + (f" ± {std:.{nd}f}" if std is not None else "")
+    return _f(row.get(key), nd) + (f" ± {std:.{nd}f}" if _defined(std) else "")
 
 
 def video_table(m: dict[str, Any]) -> list[str]:
@@ -74,8 +89,8 @@ def trajectory_table(m: dict[str, Any]) -> list[str]:
     for proto, t in m["trajectory"].items():
         s = m["seeds"][proto]
         lines.append(
-            f"| {proto} | {t['windows']} | {t['persistence_error']:.4f} | {t['model_error']:.4f} | "
-            f"{t['reduction_pct']:+.1f}% | [{s['min']:+.1f}%, {s['max']:+.1f}%] | "
+            f"| {proto} | {t['windows']} | {_f(t['persistence_error'], 4)} | {_f(t['model_error'], 4)} | "
+            f"{_pct(t['reduction_pct'])} | [{_pct(s['min'])}, {_pct(s['max'])}] | "
             f"{'21.0% [20.6, 21.4]' if proto == 'standard' else '—'} |"
         )
     return lines
@@ -91,7 +106,7 @@ def language_table(m: dict[str, Any]) -> list[str]:
     ]
     for proto, ctl in m["language"].items():
         cells = [
-            f"{ctl[k]['gap_pct']:+.1f}%" if k in ctl else "n/a"
+            _pct(ctl[k]["gap_pct"]) if k in ctl else "n/a"
             for k in ("shuffled", "pseudo_text", "random_label")
         ]
         lines.append(f"| {proto} | {' | '.join(cells)} | {' / '.join(PAPER_LANGUAGE.values())} |")
@@ -101,7 +116,7 @@ def language_table(m: dict[str, Any]) -> list[str]:
 def robot_table(m: dict[str, Any]) -> list[str]:
     lines = ["### Per robot (Table 7 layout)", "", "| Robot | windows | reduction |", "|---|---|---|"]
     for robot, r in m["per_robot"].items():
-        lines.append(f"| {robot} | {r['windows']} | {r['reduction_pct']:+.1f}% |")
+        lines.append(f"| {robot} | {r['windows']} | {_pct(r['reduction_pct'])} |")
     lines += ["", f"Paper (another dataset): {PAPER_ROBOTS}."]
     if m.get("leave_one_robot_out"):
         lines += [
@@ -113,8 +128,8 @@ def robot_table(m: dict[str, Any]) -> list[str]:
         ]
         for robot, r in m["leave_one_robot_out"].items():
             lines.append(
-                f"| {robot} | {r['windows']} | {r['reduction_pct']:+.1f}% | "
-                f"{r['in_distribution_reduction_pct']:+.1f}% |"
+                f"| {robot} | {r['windows']} | {_pct(r['reduction_pct'])} | "
+                f"{_pct(r['in_distribution_reduction_pct'])} |"
             )
     return lines
 
@@ -132,23 +147,23 @@ def proposal_table(m: dict[str, Any]) -> list[str]:
     ]
     for proto, t in pp["trajectory"].items():
         lines.append(
-            f"| {proto} | {t['windows']} | {m['trajectory'][proto]['reduction_pct']:+.1f}% | "
-            f"{t['reduction_pct']:+.1f}% | {t['context_error']:.4f} |"
+            f"| {proto} | {t['windows']} | {_pct(m['trajectory'][proto]['reduction_pct'])} | "
+            f"{_pct(t['reduction_pct'])} | {_f(t['context_error'], 4)} |"
         )
     lines += [
         "",
         f"Identity over {ident['clips']} clips of {ident['frames_per_clip']} frames: "
-        f"**{ident['switches_per_clip']:.3f} identity switches per clip** (target < 0.1; "
-        f"{ident['clips_with_switches']} clips with any), label accuracy {ident['label_accuracy']:.3f}, "
-        f"mean IoU with the true part masks {ident['mean_iou']:.3f}.",
+        f"**{_f(ident['switches_per_clip'], 3)} identity switches per clip** (target < 0.1; "
+        f"{ident['clips_with_switches']} clips with any), label accuracy {_f(ident['label_accuracy'], 3)}, "
+        f"mean IoU with the true part masks {_f(ident['mean_iou'], 3)}.",
         "",
         "| Robot | windows | reduction, proposals | switches per clip | label accuracy | mean IoU |",
         "|---|---|---|---|---|---|",
     ]
     for robot, r in pp["per_robot"].items():
         lines.append(
-            f"| {robot} | {r['windows']} | {r['reduction_pct']:+.1f}% | {r['switches_per_clip']:.3f} | "
-            f"{r['label_accuracy']:.3f} | {r['mean_iou']:.3f} |"
+            f"| {robot} | {r['windows']} | {_pct(r['reduction_pct'])} | {_f(r['switches_per_clip'], 3)} | "
+            f"{_f(r['label_accuracy'], 3)} | {_f(r['mean_iou'], 3)} |"
         )
     return lines
 
@@ -212,6 +227,8 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
     for table in (video_table, trajectory_table, language_table, robot_table, proposal_table):
         lines += [*table(m), ""]
     lines += ["", "Definitions: docs/metrics.md. Oracles are upper bounds, not deployable methods.", ""]
+    if any("n/a" in line for line in lines):
+        lines += [UNDEFINED_NOTE, ""]
     lines += [f"![{p}]({p})" for p in pics]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")

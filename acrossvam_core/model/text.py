@@ -50,14 +50,19 @@ class TextTower(Protocol):
     def encode(self, texts: Sequence[str]) -> np.ndarray: ...
 
 
+_LONE_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
 def _as_list(texts: Sequence[str]) -> list[str]:
+    """``texts`` as a list of str; a lone surrogate (not valid Unicode, e.g. from a JSON ``\\ud800``
+    escape; the tokenizers reject it) becomes U+FFFD, the replacement character."""
     if isinstance(texts, str):
         raise TypeError("encode expects a sequence of strings, not a single str")
     out = list(texts)
     for t in out:
         if not isinstance(t, str):
             raise TypeError(f"texts must be str, got {type(t).__name__}")
-    return out
+    return [_LONE_SURROGATE.sub("\ufffd", t) for t in out]
 
 
 class MiniLMTower:
