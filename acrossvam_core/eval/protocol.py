@@ -172,8 +172,6 @@ def run_evaluation(
     particles; ``particles`` ``auto`` (with a proposal encoder in the checkpoint) or ``proposals``
     adds the mask-free path with the masks withheld (``proposal_path``), ``masks`` leaves it out.
     """
-    from acrossvam_core.eval.report import write_report
-
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -233,9 +231,7 @@ def run_evaluation(
     )
     metrics["seconds"] = round(time.perf_counter() - t0, 1)
     _ledger(full.root, loaded.hash, split, metrics)
-    text = json.dumps(_json_safe(metrics), indent=1, default=_json_default, allow_nan=False)
-    (out / "metrics.json").write_text(text)
-    write_report(metrics, out)
+    _write_outputs(metrics, out)
     return metrics
 
 
@@ -286,6 +282,15 @@ def _ledger(root: Path, ckpt_hash: str, split: str, metrics: dict[str, Any]) -> 
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(ledger, indent=1))
         tmp.replace(path)
+
+
+def _write_outputs(metrics: dict[str, Any], out: Path) -> None:
+    """``metrics.json`` (strict JSON: an undefined value is ``null``) and ``report.md`` beside it."""
+    from acrossvam_core.eval.report import write_report
+
+    text = json.dumps(_json_safe(metrics), indent=1, default=_json_default, allow_nan=False)
+    (out / "metrics.json").write_text(text)
+    write_report(metrics, out)
 
 
 def _json_safe(x: Any) -> Any:
