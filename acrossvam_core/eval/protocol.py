@@ -17,6 +17,7 @@ training, and every test row is computed once from the frozen checkpoint.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +41,7 @@ from acrossvam_core.common.windows import (
 )
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.errors import UsageError
+from acrossvam_core.errors import DataError, UsageError
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
 from acrossvam_core.eval.trajectory import evaluate_trajectories
 from acrossvam_core.inference import DecodeStack, decode_future, encode_context
@@ -179,20 +180,18 @@ def run_evaluation(
     particles; ``particles`` ``auto`` (with a proposal encoder in the checkpoint) or ``proposals``
     adds the mask-free path with the masks withheld (``proposal_path``), ``masks`` leaves it out.
     """
-    from acrossvam_core.eval.report import write_report
-
     t0 = time.perf_counter()
     # Every input is checked before anything is computed or written.
     full = open_dataset(data)
     ds: Dataset = full.split(split)
+    if not any(c.has_masks for c in ds):
+        raise DataError(f"{data}: split {split!r} has {len(ds)} clips and none with masks: nothing to score")
     loaded = load_checkpoint(checkpoint)
     model = loaded.model
     missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
     if missing:
         raise UsageError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
     check_particles(model, particles)
-    if not any(c.has_masks for c in ds):
-        raise UsageError(f"{data}: split {split!r} has no clips with masks to evaluate")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
@@ -229,8 +228,7 @@ def run_evaluation(
     _save_predictions(out / "predictions.npz", cache, ws, pred, sel, video["arrays"])
     metrics["seconds"] = round(time.perf_counter() - t0, 1)
     _ledger(full.root, loaded.hash, split, metrics)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
-    write_report(metrics, out)
+    _write_outputs(metrics, out)
     return metrics
 
 
@@ -296,6 +294,28 @@ def _ledger(root: Path, ckpt_hash: str, split: str, metrics: dict[str, Any]) -> 
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(ledger, indent=1))
         tmp.replace(path)
+
+
+def _write_outputs(metrics: dict[str, Any], out: Path) -> None:
+    """``metrics.json`` (strict JSON: an undefined value is ``null``) and ``report.md`` beside it."""
+    from acrossvam_core.eval.report import write_report
+
+    text = json.dumps(_json_safe(metrics), indent=1, default=_json_default, allow_nan=False)
+    (out / "metrics.json").write_text(text)
+    write_report(metrics, out)
+
+
+def _json_safe(x: Any) -> Any:
+    """``x`` with every NaN or infinite number (an undefined value) replaced by None (JSON ``null``)."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    return x
 
 
 def _json_default(x: Any) -> Any:
