@@ -225,7 +225,7 @@ def test_panel_edits_keep_session_caches_bounded(
 # Recorder --------------------------------------------------------------------------------------
 def _messages_on_disk(folder: Path) -> list[bytes]:
     """The messages already in the (still open) MCAP file: chunks read up to where the file ends."""
-    (path,) = folder.glob("panel-*.mcap")
+    (path,) = folder.glob("panel-*.mcap.partial")  # the archive is renamed into place on close
     out: list[bytes] = []
     with open(path, "rb") as f:
         records = StreamReader(f, emit_chunks=False).records
