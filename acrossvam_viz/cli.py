@@ -28,7 +28,8 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if "%(default)" in text or action.required or action.default in (None, False, argparse.SUPPRESS):
+        unset = action.default is None or action.default is False or action.default == argparse.SUPPRESS
+        if "%(default)" in text or action.required or unset:
             return text
         return f"{text} (default: %(default)s)" if action.option_strings else text
 
@@ -69,9 +70,11 @@ class _ConsoleHandler(logging.Handler):
         try:
             text = self.format(record)
             if record.levelno >= logging.WARNING:
-                sys.stderr.write(f"acrossvam: {record.levelname.lower()}: {text}\n")
+                stream, text = sys.stderr, f"acrossvam: {record.levelname.lower()}: {text}"
             else:
-                sys.stdout.write(text + "\n")
+                stream = sys.stdout
+            stream.write(text + "\n")
+            stream.flush()  # a reader on a pipe (a test, a supervisor) sees each line as it is logged
         except Exception:  # a closed stream must not turn a message into a crash
             self.handleError(record)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import platform
@@ -46,6 +47,8 @@ from acrossvam_viz.sinks.base import AtomicOutput, MultiSink, Sink
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_layout import mcap_blueprint
 from acrossvam_viz.sinks.rerun_sink import RerunSink
+
+log = logging.getLogger("acrossvam")
 
 LIBRARIES = (
     "acrossvam",
@@ -302,10 +305,9 @@ def log_records(
             psnr = summary.means.get("correct", {}).get("psnr", math.nan)
             pers = summary.means[PERSISTENCE_SERIES].get("psnr", math.nan)
             of = f"/{total}" if total else ""
-            print(
+            log.info(
                 f"  [{i}{of}] {rec.clip_id} ({rec.robot}): PSNR correct {psnr:.2f} dB, persistence "
                 f"{pers:.2f} dB{_particles_tag(rec)}  {time.perf_counter() - t0:.0f} s",
-                flush=True,
             )
     return kept
 

@@ -367,7 +367,6 @@ def test_failed_droid_import_leaves_an_existing_dataset_as_it_was(
 # 6. The particle cache follows the clips' file contents --------------------------------------------
 def test_particle_cache_is_rebuilt_after_masks_change(ds: Path) -> None:
     from acrossvam_core.common.cache import build_particle_cache
-
     from acrossvam_core.model.geometry import mask_geometry
     from acrossvam_core.model.world_model import build_model
 

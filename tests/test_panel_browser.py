@@ -186,7 +186,9 @@ def hostile_dataset(simvrs_small: Path, tmp_path_factory: pytest.TempPathFactory
         rec.update(group=HOSTILE_GROUP, instruction=text, clip_id=HOSTILE_ID if i == 0 else old)
         if i == 0:
             rec["robot"] = HOSTILE_ROBOT
-        (out / "clips" / rec["clip_id"]).symlink_to(simvrs_small / "clips" / old)
+        shutil.copytree(
+            simvrs_small / "clips" / old, out / "clips" / rec["clip_id"]
+        )  # a copy: links out of a dataset are refused
     (out / "manifest.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     return out
 

@@ -79,5 +79,5 @@ def contact_sheet(clip: Clip, scale: int = 2) -> Image.Image:
 def save_contact_sheet(clip: Clip, out: str | Path, scale: int = 2) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    contact_sheet(clip, scale=scale).save(out)
+    contact_sheet(clip, scale=scale).save(out, format=None if out.suffix else "PNG")  # PNG without a suffix
     return out

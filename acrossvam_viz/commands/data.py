@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from acrossvam_core.data.format import SPLITS
+
+log = logging.getLogger("acrossvam")
 
 if TYPE_CHECKING:
     from acrossvam_core.data.simvrs import GenerateReport
@@ -18,9 +21,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     gen = dsub.add_parser("generate", help="render the SimVRS benchmark with MuJoCo")
     gen.add_argument("--out", required=True, type=Path, help="dataset folder to create or resume")
-    gen.add_argument("--preset", default="small", choices=("small", "default"))
-    gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    gen.add_argument(
+        "--preset",
+        default="small",
+        choices=("small", "default"),
+        help="small: 27 clips, 4 robots; default: 2,310",
+    )
+    gen.add_argument(
+        "--seed", type=int, default=0, help="generator seed: the same seed renders the same bytes"
+    )
+    gen.add_argument("--workers", type=int, default=2, help="worker processes")
     gen.add_argument("--splits", default=None, help=f"comma-separated subset of {','.join(SPLITS)}")
     gen.add_argument("--clips", type=int, default=None, help="at most this many clips per split")
     gen.add_argument("--holdout-robot", default=None, help="keep this embodiment out of train/val")
@@ -28,18 +38,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     imp = dsub.add_parser("import-droid", help="import DROID-style episodes (no masks)")
     imp.add_argument("src", type=Path, help="folder with videos/ and annotation/")
-    imp.add_argument("--out", required=True, type=Path)
-    imp.add_argument("--view", type=int, default=0, help="camera view (video file stem), default 0")
+    imp.add_argument("--out", required=True, type=Path, help="dataset folder to write (made atomically)")
+    imp.add_argument("--view", type=int, default=0, help="camera view (video file stem)")
     imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
     imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
     imp.set_defaults(func=_import_droid)
 
     val = dsub.add_parser("validate", help="check every clip of a dataset")
-    val.add_argument("dataset", type=Path)
+    val.add_argument("dataset", type=Path, help="dataset folder (manifest.jsonl, clips/)")
     val.set_defaults(func=_validate)
 
     show = dsub.add_parser("show", help="contact sheet of one clip (frames, masks, instruction)")
-    show.add_argument("dataset", type=Path)
+    show.add_argument("dataset", type=Path, help="dataset folder (manifest.jsonl, clips/)")
     show.add_argument("--clip", required=True, help="clip id")
     show.add_argument("--out", required=True, type=Path, help="PNG file to write")
     show.set_defaults(func=_show)
@@ -63,22 +73,22 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def print_generate_report(report: GenerateReport) -> None:
-    print(
+    log.info(
         f"SimVRS {report.preset} (seed {report.seed}) in {report.out}: {report.written} clips written, "
         f"{report.skipped} already there, {report.manifest_clips} in the manifest "
         f"({report.seconds:.1f} s, {report.clips_per_s:.2f} clips/s with {report.workers} workers)"
     )
-    print(f"  splits {report.per_split}")
-    print(f"  robots {report.per_robot}")
+    log.info(f"  splits {report.per_split}")
+    log.info(f"  robots {report.per_robot}")
 
 
 def _import_droid(args: argparse.Namespace) -> int:
     from acrossvam_core.data.droid import import_droid
 
     rep = import_droid(args.src, args.out, view=args.view, split=args.split, max_windows=args.max_windows)
-    print(f"imported {rep.clips} clips from {rep.episodes} episodes into {args.out} (no masks)")
+    log.info(f"imported {rep.clips} clips from {rep.episodes} episodes into {args.out} (no masks)")
     for ep in rep.empty_instructions:
-        print(f"  episode {ep}: empty instruction, kept empty and flagged 'empty_instruction'")
+        log.info(f"  episode {ep}: empty instruction, kept empty and flagged 'empty_instruction'")
     return 0
 
 
@@ -86,7 +96,7 @@ def _validate(args: argparse.Namespace) -> int:
     from acrossvam_core.data.validate import validate_dataset
 
     for line in validate_dataset(args.dataset).lines():
-        print(line)
+        log.info(line)
     return 0
 
 
@@ -97,5 +107,5 @@ def _show(args: argparse.Namespace) -> int:
     ds = open_dataset(args.dataset)
     if args.clip not in ds:
         raise FileNotFoundError(f"no clip {args.clip!r} in {args.dataset}")
-    print(f"wrote {save_contact_sheet(ds[args.clip], args.out)}")
+    log.info(f"wrote {save_contact_sheet(ds[args.clip], args.out)}")
     return 0

@@ -11,8 +11,11 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 from pathlib import Path
+
+log = logging.getLogger("acrossvam")
 
 DEFAULT_DATA = Path("data/simvrs-demo")
 DEFAULT_CHECKPOINT = Path("checkpoints/simvrs-default")
@@ -24,16 +27,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = sub.add_parser(
         "demo", help="run the main job on the embedded default (data, eval, session, panel)"
     )
-    demo.add_argument(
-        "--data", type=Path, default=DEFAULT_DATA, help=f"dataset folder (default {DEFAULT_DATA})"
-    )
-    demo.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
+    demo.add_argument("--data", type=Path, default=DEFAULT_DATA, help="dataset folder (made once)")
+    demo.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT, help="checkpoint folder")
     demo.add_argument("--out", type=Path, default=DEFAULT_SESSION, help="session folder")
-    demo.add_argument("--clips", type=int, default=24, help="test clips to generate (default 24)")
-    demo.add_argument("--log-clips", type=int, default=6, help="clips to record to Rerun/MCAP (default 6)")
-    demo.add_argument("--workers", type=int, default=2)
-    demo.add_argument("--host", default="127.0.0.1")
-    demo.add_argument("--port", type=int, default=8080)
+    demo.add_argument("--clips", type=int, default=24, help="test clips to generate")
+    demo.add_argument("--log-clips", type=int, default=6, help="clips to record to Rerun/MCAP")
+    demo.add_argument("--workers", type=int, default=2, help="rendering processes")
+    demo.add_argument("--host", default="127.0.0.1", help="panel bind address")
+    demo.add_argument("--port", type=int, default=8080, help="panel port (refused if taken)")
     demo.add_argument("--no-panel", action="store_true", help="do not serve the panel (scripts, tests)")
     demo.set_defaults(func=_demo)
 
@@ -47,11 +48,13 @@ def _demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if not (args.checkpoint / "config.json").is_file():
         raise UsageError(f"{args.checkpoint}: no checkpoint (config.json) — pass --checkpoint FOLDER")
-    print(f"demo [1/4] SimVRS test clips in {args.data} (made once, then reused)")
+    log.info(f"demo [1/4] SimVRS test clips in {args.data} (made once, then reused)")
     print_generate_report(
         generate(args.data, preset="default", seed=0, workers=args.workers, splits=["test"], clips=args.clips)
     )
-    print(f"demo [2/4] checkpoint {args.checkpoint}; [3/4] evaluating and recording a session in {args.out}")
+    log.info(
+        f"demo [2/4] checkpoint {args.checkpoint}; [3/4] evaluating and recording a session in {args.out}"
+    )
     spec = SessionSpec(
         name="demo",
         data=args.data,
@@ -63,16 +66,16 @@ def _demo(args: argparse.Namespace) -> int:
     )
     result = run_session(spec, out=args.out)
     out = result.out
-    print(f"demo: session ready in {time.perf_counter() - t0:.0f} s")
-    print(f"  report      {out / 'report.md'}")
-    print(f"  Rerun       rerun {out / 'session.rrd'}")
-    print(
+    log.info(f"demo: session ready in {time.perf_counter() - t0:.0f} s")
+    log.info(f"  report      {out / 'report.md'}")
+    log.info(f"  Rerun       rerun {out / 'session.rrd'}")
+    log.info(
         f"  MCAP        {out / 'session.mcap'}  (Foxglove, or: rerun mcap convert {out / 'session.mcap'} "
         f"-o {out / 'from-mcap.rrd'})"
     )
-    print(f"  replay      acrossvam replay {out / 'session.mcap'} --rrd {out / 'replayed.rrd'}")
+    log.info(f"  replay      acrossvam replay {out / 'session.mcap'} --rrd {out / 'replayed.rrd'}")
     if args.no_panel:
-        print(f"  panel       acrossvam panel --data {args.data} --checkpoint {args.checkpoint}")
+        log.info(f"  panel       acrossvam panel --data {args.data} --checkpoint {args.checkpoint}")
         return 0
     return _serve_panel(args, t0)
 
@@ -83,7 +86,7 @@ def _serve_panel(args: argparse.Namespace, t0: float) -> int:
     from acrossvam_core.model.world_model import load_checkpoint
     from acrossvam_viz.panel import PanelApp
 
-    print("demo [4/4] panel")
+    log.info("demo [4/4] panel")
     app = PanelApp(
         InferenceSession(load_checkpoint(args.checkpoint).model),
         open_dataset(args.data),
@@ -92,9 +95,8 @@ def _serve_panel(args: argparse.Namespace, t0: float) -> int:
         port=args.port,
         record_dir=args.out / "panel",
     )
-    print(
+    log.info(
         f"  panel       {app.url}  (ready {time.perf_counter() - t0:.0f} s after start; Ctrl-C to stop)",
-        flush=True,
     )
     try:
         app.serve_forever()

@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
 
 from acrossvam_core.sources import PARTICLE_SOURCES
 
+log = logging.getLogger("acrossvam")
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev = sub.add_parser("eval", help="the paper's evaluation protocol on one split")
-    ev.add_argument("--data", required=True, type=Path)
+    ev.add_argument("--data", required=True, type=Path, help="dataset folder")
     ev.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder")
     ev.add_argument("--out", required=True, type=Path, help="folder for metrics.json, report.md, plots")
-    ev.add_argument("--split", default="test", choices=("train", "val", "test"))
-    ev.add_argument("--seeds", default="0,1,2", help="blend-mask seeds to average (default 0,1,2)")
+    ev.add_argument(
+        "--split", default="test", choices=("train", "val", "test"), help="split to score (select on val)"
+    )
+    ev.add_argument("--seeds", default="0,1,2", help="blend-mask seeds to average")
     ev.add_argument(
         "--protocol",
         default="standard",
@@ -33,17 +38,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     dr = sub.add_parser(
         "eval-droid", help="does the mask-free gripper track follow DROID's end effector? (Spearman rho)"
     )
-    dr.add_argument("--checkpoint", required=True, type=Path)
+    dr.add_argument(
+        "--checkpoint", required=True, type=Path, help="checkpoint folder with a proposal encoder"
+    )
     dr.add_argument("--src", required=True, type=Path, help="DROID-style folder (annotation/, videos/)")
     dr.add_argument("--out", required=True, type=Path, help="folder for droid_tracking.json and .png")
-    dr.add_argument("--view", type=int, default=0, help="camera view (default 0)")
+    dr.add_argument("--view", type=int, default=0, help="camera view (video file stem)")
     dr.set_defaults(func=_eval_droid)
 
     pr = sub.add_parser("predict", help="predict one clip's future frames, masks and particles")
-    pr.add_argument("--checkpoint", required=True, type=Path)
-    pr.add_argument("--data", required=True, type=Path)
-    pr.add_argument("--clip", required=True)
-    pr.add_argument("--out", required=True, type=Path)
+    pr.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder")
+    pr.add_argument("--data", required=True, type=Path, help="dataset folder")
+    pr.add_argument("--clip", required=True, help="clip id (see the manifest)")
+    pr.add_argument("--out", required=True, type=Path, help="folder for the frames, masks and particles")
     pr.add_argument("--instruction", default=None, help="instead of the clip's own instruction")
     pr.add_argument(
         "--particles",
@@ -68,25 +75,27 @@ def _eval(args: argparse.Namespace) -> int:
         particles=args.particles,
     )
     rows = m["rows"]
-    print(f"evaluated {m['n_clips']} windows of {args.data} ({args.split}) in {m['seconds']} s -> {args.out}")
+    log.info(
+        f"evaluated {m['n_clips']} windows of {args.data} ({args.split}) in {m['seconds']} s -> {args.out}"
+    )
     for name in ("persistence", "raw_generation", "learned_mask"):
         r = rows[name]
         lp = "n/a" if r["lpips"] is None else f"{r['lpips']:.4f}"
-        print(
+        log.info(
             f"  {name:15s} PSNR {r['psnr']:.3f}  SSIM {r['ssim']:.4f}  LPIPS {lp}  motion PSNR "
             f"{r['motion_psnr'] if r['motion_psnr'] is None else round(r['motion_psnr'], 3)}"
         )
     for proto, t in m["trajectory"].items():
-        print(
+        log.info(
             f"  trajectory {proto:14s} reduction {t['reduction_pct']:+.1f}%  "
             f"shuffled-text gap {m['language'][proto]['shuffled']['gap_pct']:+.1f}%"
         )
     if "proposal_path" in m:
         pp = m["proposal_path"]
         for proto, t in pp["trajectory"].items():
-            print(f"  proposals  {proto:14s} reduction {t['reduction_pct']:+.1f}% (masks withheld)")
-        print(f"  proposals  identity switches per clip {pp['identity']['switches_per_clip']:.3f}")
-    print(f"  report: {args.out / 'report.md'}")
+            log.info(f"  proposals  {proto:14s} reduction {t['reduction_pct']:+.1f}% (masks withheld)")
+        log.info(f"  proposals  identity switches per clip {pp['identity']['switches_per_clip']:.3f}")
+    log.info(f"  report: {args.out / 'report.md'}")
     return 0
 
 
@@ -97,13 +106,13 @@ def _eval_droid(args: argparse.Namespace) -> int:
     result = gripper_speed_correlation(load_checkpoint(args.checkpoint).model, args.src, view=args.view)
     path = write_tracking_report(result, args.out)
     for name, e in result["episodes"].items():
-        print(f"  {name:12s} {e['frames']:4d} frames  Spearman rho {e['spearman_rho']:+.3f}")
-    print(
+        log.info(f"  {name:12s} {e['frames']:4d} frames  Spearman rho {e['spearman_rho']:+.3f}")
+    log.info(
         f"  pooled rho {result['pooled_spearman_rho']:+.3f}  (within-episode ranks "
         f"{result['pooled_within_episode_rank_rho']:+.3f}; "
         f"median episode {result['median_episode_rho']:+.3f})"
     )
-    print(f"  wrote {path} and {path.with_suffix('.png')}")
+    log.info(f"  wrote {path} and {path.with_suffix('.png')}")
     return 0
 
 
@@ -160,8 +169,8 @@ def _predict(args: argparse.Namespace) -> int:
         )
     )
     if ctx.sourced is not None:
-        print(f"{clip.clip_id}: {ctx.sourced.note}")
-    print(
+        log.info(f"{clip.clip_id}: {ctx.sourced.note}")
+    log.info(
         f"wrote {args.out / 'prediction.npz'} and {args.out / 'prediction.png'} for {clip.clip_id} ({text!r})"
     )
     return 0

@@ -9,7 +9,7 @@ same options keeps the clips they hold and logs only the rest.
 from __future__ import annotations
 
 import argparse
-import sys
+import logging
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
+
+log = logging.getLogger("acrossvam")
 
 if TYPE_CHECKING:
     from acrossvam_viz.record import DiagnosticRecord
@@ -43,9 +45,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     log.add_argument("--data", required=True, type=Path, help="VRS dataset folder")
     log.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder")
-    log.add_argument("--split", default="test")
+    log.add_argument("--split", default="test", help="split whose clips are logged")
     pick = log.add_mutually_exclusive_group()
-    pick.add_argument("--clips", type=int, default=None, help="the first N clips of the split (default all)")
+    pick.add_argument(
+        "--clips", type=int, default=None, help="the first N clips of the split (all when not given)"
+    )
     pick.add_argument("--clip-ids", default=None, help="comma-separated clip ids")
     log.add_argument(
         "--instruction",
@@ -79,7 +83,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         type=int,
         default=None,
         metavar="PORT",
-        help="serve the recordings over gRPC on 127.0.0.1:PORT (default 9876) until Ctrl-C",
+        help="serve the recordings over gRPC on 127.0.0.1:PORT (9876 when PORT is left out) until Ctrl-C",
     )
     log.add_argument(
         "--connect",
@@ -135,7 +139,7 @@ def _log(args: argparse.Namespace) -> int:
     if args.resume:
         session_id, kept, resume_parts = _leftovers(args, spec.config_hash(), session_id)
     prov = make_provenance(spec, inputs.info, session_id)
-    print(
+    log.info(
         f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}; "
         f"particles {args.particles}"
     )
@@ -143,7 +147,7 @@ def _log(args: argparse.Namespace) -> int:
     _write(args, _resumed(inputs, kept, resume_parts), prov, session_id, spec.labels, resume_parts, total)
     for path in (args.rrd, args.mcap):
         if path:
-            print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+            log.info(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if args.resume and args.mcap:
         _old_partial(args.mcap).unlink(missing_ok=True)
     return 0
@@ -232,7 +236,7 @@ def _resumed(inputs: Inputs, kept: Iterator[DiagnosticRecord], skip: int) -> Ite
         yield rec
         done += 1
     if done:
-        print(f"  resumed after {done} clips already logged", flush=True)
+        log.info(f"  resumed after {done} clips already logged")
     inputs.clips = inputs.clips[done:]
     yield from iter_records(inputs)
 
@@ -268,7 +272,7 @@ def _write(
     if args.mcap:
         sinks.append(McapSink(args.mcap, provenance=prov))
     if args.serve:
-        print(
+        log.info(
             f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
             f"rerun+http://127.0.0.1:{args.serve}/proxy)"
         )
@@ -280,21 +284,20 @@ def _write(
     except BaseException:
         left = [str(p) for p in (args.rrd, args.mcap) if p and _leftovers_of(p)]
         if left:
-            print(
-                f"acrossvam: the clips logged so far are kept next to {' and '.join(left)}; "
-                "run the same command with --resume to finish",
-                file=sys.stderr,
+            log.warning(
+                f"the clips logged so far are kept next to {' and '.join(left)}; "
+                "run the same command with --resume to finish"
             )
         raise
 
 
 def _serve_until_interrupted() -> None:
-    print("logged; still serving, Ctrl-C to stop", flush=True)
+    log.info("logged; still serving, Ctrl-C to stop")
     try:
         while True:
             time.sleep(1)
     except KeyboardInterrupt:
-        print("stopped")
+        log.info("stopped")
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -305,10 +308,7 @@ def _replay(args: argparse.Namespace) -> int:
     if args.rrd.exists() and not args.force:
         raise UsageError(f"{args.rrd} exists; give --force to replace it")
     arc = replay(args.mcap, args.rrd, recover=not args.strict)
-    print(f"replayed {arc.clips} clips from {args.mcap} into {args.rrd}")
+    log.info(f"replayed {arc.clips} clips from {args.mcap} into {args.rrd}")
     if arc.problem:
-        print(
-            f"acrossvam: warning: {args.mcap} is {arc.problem}; {arc.partial_clips} partial clip(s) left out",
-            file=sys.stderr,
-        )
+        log.warning(f"{args.mcap} is {arc.problem}; {arc.partial_clips} partial clip(s) left out")
     return 0

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 
 from acrossvam_core.model.registry import PRESET_NAMES, TEXT_TOWER_DIMS
+
+log = logging.getLogger("acrossvam")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -13,7 +16,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     msub = model.add_subparsers(dest="model_command", required=True, metavar="ACTION")
 
     summ = msub.add_parser("summary", help="trainable and frozen parameter counts of a preset")
-    summ.add_argument("--preset", default="default", choices=PRESET_NAMES)
+    summ.add_argument("--preset", default="default", choices=PRESET_NAMES, help="model preset")
     summ.add_argument(
         "--text-dim",
         type=int,
@@ -49,14 +52,14 @@ def _summary(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     summary = model_summary(config)
     if args.json:
-        print(json.dumps(summary, indent=2, sort_keys=True))
+        print(json.dumps(summary, indent=2, sort_keys=True))  # data on stdout, also under -q
         return 0
-    print(f"preset {summary['preset']}: text tower {summary['text_tower']} ({summary['text_dim']}-d)")
+    log.info(f"preset {summary['preset']}: text tower {summary['text_tower']} ({summary['text_dim']}-d)")
     for name, counts in summary["modules"].items():
-        print(f"  {name:36s} trainable {counts['trainable']:>12,d}  frozen {counts['frozen']:>12,d}")
+        log.info(f"  {name:36s} trainable {counts['trainable']:>12,d}  frozen {counts['frozen']:>12,d}")
     total, frozen = summary["total_trainable"], summary["total_frozen"]
-    print(f"  {'total':36s} trainable {total:>12,d}  frozen {frozen:>12,d}")
+    log.info(f"  {'total':36s} trainable {total:>12,d}  frozen {frozen:>12,d}")
     stack, prop = summary["future_prediction_trainable"], summary["proposal_encoder_trainable"]
-    print(f"  future-prediction stack (the paper: ~9.5M + 0.28M): {stack:,d}")
-    print(f"  mask-free proposal encoder (separate, RGB → particles): {prop:,d}")
+    log.info(f"  future-prediction stack (the paper: ~9.5M + 0.28M): {stack:,d}")
+    log.info(f"  mask-free proposal encoder (separate, RGB → particles): {prop:,d}")
     return 0

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from acrossvam_core.sources import PARTICLE_SOURCES
+
+log = logging.getLogger("acrossvam")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -14,8 +17,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     panel.add_argument(
         "--checkpoint", type=Path, required=True, help="checkpoint folder (config.json + weights)"
     )
-    panel.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    panel.add_argument("--port", type=int, default=8080)
+    panel.add_argument("--host", default="127.0.0.1", help="bind address")
+    panel.add_argument("--port", type=int, default=8080, help="port (refused if taken)")
     panel.add_argument("--split", default="test", help="initial split filter ('all' for every clip)")
     panel.add_argument(
         "--threads", type=int, default=1, help="torch threads for inference (1 suits 2 shared cores)"
@@ -57,7 +60,9 @@ def _panel(args: argparse.Namespace) -> int:
         raise UsageError(
             f"{args.checkpoint}: --particles proposals needs a proposal encoder, and the checkpoint has none"
         )
-    print(f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]})")
+    log.info(
+        f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]})"
+    )
     try:
         app = PanelApp(
             InferenceSession(loaded.model),
@@ -77,6 +82,6 @@ def _panel(args: argparse.Namespace) -> int:
     except OSError as err:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None
     # The address carries this launch's token: the panel refuses WebSockets without it.
-    print(f"panel: open {app.url} (Ctrl-C to stop)", flush=True)
+    log.info(f"panel: open {app.url} (Ctrl-C to stop)")
     app.serve_forever()
     return 0

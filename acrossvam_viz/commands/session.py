@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
+
+log = logging.getLogger("acrossvam")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -11,7 +14,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ssub = session.add_subparsers(dest="session_command", required=True, metavar="ACTION")
     run = ssub.add_parser("run", help="run a spec: manifest, .rrd, .mcap, report")
     run.add_argument("spec", type=Path, help="sessions/NAME.toml")
-    run.add_argument("--out", type=Path, default=None, help="output folder (default: NAME/ next to the spec)")
+    run.add_argument(
+        "--out", type=Path, default=None, help="output folder (NAME/ next to the spec when not given)"
+    )
     run.set_defaults(func=_run)
 
 
@@ -23,12 +28,12 @@ def _run(args: argparse.Namespace) -> int:
     try:
         spec = load_spec(args.spec)
         out = args.out or spec.out_dir
-        print(f"session {spec.name}: {spec.data} split {spec.split!r} with {spec.checkpoint} -> {out}")
+        log.info(f"session {spec.name}: {spec.data} split {spec.split!r} with {spec.checkpoint} -> {out}")
         result = run_session(spec, out=out)
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     m = result.manifest
-    print(f"session {spec.name}: {m['clips_logged']} clips in {m['wall_s']:.0f} s -> {result.out}")
+    log.info(f"session {spec.name}: {m['clips_logged']} clips in {m['wall_s']:.0f} s -> {result.out}")
     for name in ("manifest.json", "session.rrd", "session.mcap", "report.md", "metrics.json", "session.rbl"):
-        print(f"  {result.out / name}")
+        log.info(f"  {result.out / name}")
     return 0

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from acrossvam_core.model.registry import PRESET_NAMES
+
+log = logging.getLogger("acrossvam")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -16,14 +19,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint"
     )
-    p.add_argument("--preset", default="default", choices=PRESET_NAMES)
+    p.add_argument(
+        "--preset", default="default", choices=PRESET_NAMES, help="model and schedule preset (tiny: seconds)"
+    )
     p.add_argument(
         "--stages",
         default="all",
         help="comma list of codec,cache,dynamics,decoder,mask,proposals, or 'all'; "
         "'' with --loro adds only those",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch sampling")
     p.add_argument(
         "--no-variants",
         action="store_true",
@@ -50,5 +55,5 @@ def _train(args: argparse.Namespace) -> int:
         loro=[r for r in args.loro.split(",") if r],
     )
     for line in report.lines():
-        print(line)
+        log.info(line)
     return 0
