@@ -54,7 +54,7 @@ def test_render_shapes_and_ranges() -> None:
     assert (
         rgb.shape == (2, 3, 128, 128) and alpha.shape == (2, 1, 128, 128) and parts.shape == (2, 3, 128, 128)
     )
-    assert float(alpha.min()) >= 0 and float(alpha.max()) <= 1
+    assert float(alpha.detach().min()) >= 0 and float(alpha.detach().max()) <= 1
     far = (parts[:, :, :4, :4] == 0).all()  # nothing drawn far outside every box
     assert bool(far)
 

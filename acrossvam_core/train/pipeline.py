@@ -66,7 +66,8 @@ def parse_stages(text: str) -> list[str]:
     names = list(STAGES) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
     unknown = [s for s in names if s not in STAGES]
     if unknown:
-        raise UsageError(f"unknown training stage(s) {', '.join(unknown)}; known: {', '.join(STAGES)}, all")
+        known = ", ".join(STAGES)
+        raise UsageError(f"unknown stage(s) {', '.join(unknown)}; the training stages are {known}, all")
     return [s for s in STAGES if s in names]
 
 
