@@ -66,7 +66,7 @@ def test_absent_particle_draws_nothing() -> None:
     app = torch.randn(1, 3, 4)
     bg = torch.zeros(1, 4, 8, 8)
     rgb, alpha, _ = codec.render(geom, app, bg)
-    assert float(alpha.max()) == 0.0
+    assert float(alpha.detach().max()) == 0.0
     torch.testing.assert_close(rgb, codec.decode_background(bg))
 
 

@@ -167,6 +167,7 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> No
     os.kill(proc.pid, signal.SIGKILL)
     killed = time.monotonic()
     proc.wait(10)
+    proc.stdout.close()  # the pipe belongs to this test: close it, not the garbage collector
     assert len(written) >= 12, "child did not log"
     must_survive = sum(t < killed - 1.0 for t in written)  # written more than ~1 s before the kill
     assert not (tmp_path / "s.mcap").exists() and not (tmp_path / "s.rrd").exists()  # never half-written
