@@ -97,6 +97,11 @@ class Prediction:
     alpha: np.ndarray
     persistence: np.ndarray
 
+    @property
+    def particles(self) -> Particles:
+        """The rollout as a typed value: geometry (1, T, K, 6)."""
+        return Particles(geometry=torch.from_numpy(self.geometry)[None])
+
 
 class InferenceSession:
     """Holds the model, a text-embedding cache and the current clip's encoded context.
@@ -168,14 +173,15 @@ class InferenceSession:
         return torch.from_numpy(self.text.encode(list(instructions)))
 
     @torch.inference_mode()
-    def rollout(self, instructions: str | Sequence[str], steps: int = FUTURE_FRAMES) -> torch.Tensor:
-        """Future geometry for each instruction: (N, C + steps, K, 6), context rows included."""
+    def rollout(self, instructions: str | Sequence[str], steps: int = FUTURE_FRAMES) -> Particles:
+        """The particles rolled out under each instruction: geometry (N, C + steps, K, 6), context
+        rows included. No appearance: the renderer pastes the context's (frame C) into every step."""
         if self.context is None:
             raise RuntimeError("encode a clip before rolling out")
         texts = [instructions] if isinstance(instructions, str) else list(instructions)
         e = self.embed(texts)
         y = self.context.particles.geometry.expand(len(texts), -1, -1, -1)
-        return self.model.dynamics.rollout(y, e, steps=steps)
+        return Particles(geometry=self.model.dynamics.rollout(y, e, steps=steps))
 
     @torch.inference_mode()
     def predict(self, instructions: str | Sequence[str], *, mask_seed: str = "seed0") -> list[Prediction]:
@@ -185,10 +191,11 @@ class InferenceSession:
 
     @torch.inference_mode()
     def decode(
-        self, instructions: Sequence[str], geometry: torch.Tensor, *, mask_seed: str = "seed0"
+        self, instructions: Sequence[str], particles: Particles, *, mask_seed: str = "seed0"
     ) -> list[Prediction]:
-        """Decode rolled-out geometry (N, C + F, K, 6) of the current context, one row per instruction
-        (:meth:`predict` is :meth:`rollout`, then this)."""
+        """Decode particles of the current context (geometry (N, C + F, K, 6), from :meth:`rollout`
+        or edited by hand), one row per instruction (:meth:`predict` is :meth:`rollout`, then this)."""
+        geometry = particles.geometry
         ctx = self.context
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")

@@ -13,6 +13,7 @@ masks where the clip has them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -90,6 +91,16 @@ class DiagnosticRecord:
     identity_matched: np.ndarray | None = None
     identity_label_accuracy: float | None = None
     identity_mean_iou: float | None = None
+
+    @classmethod
+    def of_clip(cls, clip: Clip, **fields: Any) -> DiagnosticRecord:
+        """A record of ``clip``: its identity, instruction, frames and persistence (x_C in every future
+        step); ``fields`` sets the rest (``shuffled_instruction`` defaults to None)."""
+        fields.setdefault("shuffled_instruction", None)
+        fields.setdefault("gt_geometry", None)
+        return cls(clip_id=clip.clip_id, robot=clip.robot, split=clip.split, protocol=clip.protocol,
+                   group=clip.group, instruction=clip.instruction, fps=clip.fps, frames=clip.frames,
+                   persistence=persistence_frames(clip.frames), **fields)  # fmt: skip
 
     @property
     def context(self) -> np.ndarray:
@@ -197,21 +208,12 @@ def build_record(
     c = CONTEXT_FRAMES
     frames = clip.frames
     future = frames[c:]
-    pers = persistence_frames(frames)
-    rec = DiagnosticRecord(
-        clip_id=clip.clip_id,
-        robot=clip.robot,
-        split=clip.split,
-        protocol=clip.protocol,
-        group=clip.group,
-        instruction=clip.instruction,
+    rec = DiagnosticRecord.of_clip(
+        clip,
         shuffled_instruction=shuffled_instruction,
-        fps=clip.fps,
-        frames=frames,
-        gt_geometry=None,
-        persistence=pers,
         lpips_backbone=lpips.backbone if lpips is not None else None,
     )
+    pers = rec.persistence
     if not clip.instruction.strip():
         rec.notes.append("empty instruction (kept as recorded)")
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None

@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -33,7 +34,9 @@ from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_layout import error_map
 from acrossvam_viz.sinks.rerun_sink import RerunSink, verify_rrd
-from acrossvam_viz.sinks.synthetic import synthetic_record
+
+sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))
+from synthetic_records import synthetic_record
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "logging.json"
 
@@ -129,7 +132,7 @@ def main() -> None:
         records, source = real_records(args.data, args.checkpoint, args.clips)
     else:
         records = [synthetic_record(i) for i in range(args.clips)]
-        source = f"{args.clips} synthetic records (acrossvam_viz.sinks.synthetic): no data/checkpoint given"
+        source = f"{args.clips} synthetic records (tests/synthetic_records.py): no data/checkpoint given"
     images = [images_of(r) for r in records]
     n_images = sum(len(x) for x in images)
     tmp = Path(tempfile.mkdtemp(prefix="bench-logging-"))

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.writer import Writer
+from synthetic_records import synthetic_record
 
 from acrossvam_core.errors import DataError
 from acrossvam_viz import names as n
@@ -21,7 +22,6 @@ from acrossvam_viz.cli import main
 from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.replay import Archive, read_records
-from acrossvam_viz.sinks.synthetic import synthetic_record
 
 
 def write_archive(path: Path, records: list[DiagnosticRecord]) -> bytes:

@@ -120,7 +120,7 @@ def test_step_offset_changes_the_decode(session: InferenceSession, simvrs_small:
     from acrossvam_core.inference import decode_future
 
     ctx = session.encode(open_dataset(simvrs_small).split("test")[0])
-    future = session.rollout("move left")[:, 4:]
+    future = session.rollout("move left").geometry[:, 4:]
     whole = decode_future(session.model, session.stack, ctx, future)["raw"]
     tail = decode_future(session.model, session.stack, ctx, future[:, 3:], first_step=4)["raw"]
     wrong = decode_future(session.model, session.stack, ctx, future[:, 3:])["raw"]
@@ -137,7 +137,7 @@ def test_pipelined_decode_any_length(session: InferenceSession, simvrs_small: Pa
     from acrossvam_core.inference import decode_future, decode_future_pipelined
 
     ctx = session.encode(open_dataset(simvrs_small).split("test")[0])
-    future = session.rollout(["move left", "lift"])[:, 4 : 4 + steps]
+    future = session.rollout(["move left", "lift"]).geometry[:, 4 : 4 + steps]
     with ThreadPoolExecutor(2) as pool:
         two = decode_future_pipelined(session.model, session.stack, ctx, future, pool)
     one = decode_future(session.model, session.stack, ctx, future)
@@ -153,7 +153,7 @@ def test_pipelined_decode_reports_a_failure_instead_of_hanging(
     from acrossvam_core import inference
 
     ctx = session.encode(open_dataset(simvrs_small).split("test")[0])
-    future = session.rollout("move left")[:, 4:]
+    future = session.rollout("move left").geometry[:, 4:]
     real, calls = inference._generate, []
 
     def flaky(*args: object) -> object:

@@ -11,13 +11,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from synthetic_records import synthetic_record
 
 from acrossvam_core.errors import DataError
 from acrossvam_viz.cli import main
 from acrossvam_viz.sinks.base import partial_path
 from acrossvam_viz.sinks.replay import read_records
 from acrossvam_viz.sinks.rerun_sink import parts_dir, read_rrd, verify_rrd
-from acrossvam_viz.sinks.synthetic import synthetic_record
 
 
 @dataclass

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from synthetic_records import synthetic_record
 
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord
@@ -19,7 +20,6 @@ from acrossvam_viz.sinks.base import partial_path
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.replay import Archive, read_records, replay
 from acrossvam_viz.sinks.rerun_sink import RerunSink, read_rrd, recover_rrd, verify_rrd
-from acrossvam_viz.sinks.synthetic import synthetic_record
 
 
 def assert_same(a: DiagnosticRecord, b: DiagnosticRecord) -> None:
@@ -128,10 +128,11 @@ def test_cut_off_archive_reads_up_to_the_cut(
 
 CHILD = """
 import dataclasses, sys, time
+sys.path.insert(0, sys.argv[2])  # tests/, for the synthetic records
 from acrossvam_viz.sinks.base import partial_path
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_sink import RerunSink
-from acrossvam_viz.sinks.synthetic import synthetic_record
+from synthetic_records import synthetic_record
 
 out = sys.argv[1]
 base = [synthetic_record(i, size=64) for i in range(3)]
@@ -150,7 +151,7 @@ while True:
 
 def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-c", CHILD, str(tmp_path)],
+        [sys.executable, "-c", CHILD, str(tmp_path), str(Path(__file__).parent)],
         stdout=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},

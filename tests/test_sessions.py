@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from synthetic_records import synthetic_record
 
 from acrossvam_viz import names as n
 from acrossvam_viz.cli import main
@@ -13,7 +14,6 @@ from acrossvam_viz.session_report import PROTOCOL, ClipSummary, evaluate
 from acrossvam_viz.sessions import SessionError, SessionSpec, load_spec, run_session, write_json_atomic
 from acrossvam_viz.sinks.replay import Archive, read_records
 from acrossvam_viz.sinks.rerun_sink import read_rrd, verify_rrd
-from acrossvam_viz.sinks.synthetic import synthetic_record
 
 REPO = Path(__file__).resolve().parents[1]
 

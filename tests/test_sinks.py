@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from synthetic_records import synthetic_record
 
 from acrossvam_viz import names as n
 from acrossvam_viz.record import build_record
 from acrossvam_viz.sinks import MultiSink, Sink, SinkEvent
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir, read_rrd, rerun_cli, verify_rrd
-from acrossvam_viz.sinks.synthetic import synthetic_record
 from tests.conftest import mcap_counts
 
 OVERLAY_LEAVES = (n.BOXES, n.POINTS, n.TRAJECTORIES)

@@ -21,6 +21,7 @@ from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_core.model.particles import Particles
 
 CACHE_VERSION = 2
 
@@ -35,6 +36,13 @@ class ParticleCache:
     geometry: np.ndarray
     appearance: np.ndarray
     background: np.ndarray
+
+    def particles(self, clip_ids: list[str]) -> Particles:
+        """The cached particles of ``clip_ids``: geometry (N, T, K, 6) and appearance (N, T, K, A)."""
+        rows = self.index(clip_ids)
+        return Particles(
+            geometry=torch.from_numpy(self.geometry[rows]), appearance=torch.from_numpy(self.appearance[rows])
+        )
 
     def index(self, clip_ids: list[str]) -> np.ndarray:
         pos = {c: i for i, c in enumerate(self.clip_ids)}

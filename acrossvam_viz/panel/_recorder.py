@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from acrossvam_core.common.metrics import frame_scores, motion_region
-from acrossvam_core.common.windows import persistence_frames
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_viz.panel._state import PanelResult, PanelState
@@ -41,26 +40,17 @@ def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
     """The diagnostic record of one panel rollout (what the Record toggle hands to the sink): frames,
     ground-truth and predicted particles, PSNR/SSIM and trajectory error per text and step."""
     c = CONTEXT_FRAMES
-    frames, future = clip.frames, clip.frames[c:]
+    future = clip.frames[c:]
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None
-    pers = persistence_frames(frames)
     texts = result.request.texts
-    rec = DiagnosticRecord(
-        clip_id=clip.clip_id,
-        robot=clip.robot,
-        split=clip.split,
-        protocol=clip.protocol,
-        group=clip.group,
-        instruction=clip.instruction,
+    rec = DiagnosticRecord.of_clip(
+        clip,
         shuffled_instruction=texts.get("shuffled"),
-        fps=clip.fps,
-        frames=frames,
         gt_geometry=result.gt_geometry,
-        persistence=pers,
-        persistence_metrics=frame_scores(pers, future, region, None),
         notes=[f"panel rollout #{result.seq} (client {result.request.client_id}): {texts['edited']!r}"],
         particle_source=result.source,
     )
+    rec.persistence_metrics = frame_scores(rec.persistence, future, region, None)
     if result.note:
         rec.notes.append(result.note)
     if "persistence" in result.errors:
