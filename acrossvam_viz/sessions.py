@@ -351,13 +351,17 @@ def run_session(
     out: Path | None = None,
     progress: bool = True,
     records: Iterable[DiagnosticRecord] | None = None,
+    force: bool = False,
 ) -> SessionResult:
     """Run a spec into its output folder. ``records`` replaces model inference (tests, replays).
 
     The manifest says ``running`` while it runs, then ``complete``, or ``failed`` with the one-line
-    reason (the exception is raised on).
+    reason (the exception is raised on). A folder that already holds a session is refused unless
+    ``force``: its files are replaced only as the new run writes them (each atomically).
     """
     out = Path(out) if out is not None else spec.out_dir
+    if (out / "manifest.json").is_file() and not force:
+        raise SessionError(f"{out} already holds a session; run with force to replace it")
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))

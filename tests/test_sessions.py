@@ -241,3 +241,14 @@ def test_failed_session_is_marked_failed(tmp_path: Path) -> None:
     assert m["status"] == "failed" and m["error"] == "clip 2: frames.vrs is cut short" and m["end_time"]
     assert not good.exists()  # never a half archive under the final name; the clip so far is kept
     assert [r.clip_id for r in read_records(good.with_name("session.mcap.partial"))] == ["synth-0-0000"]
+
+
+def test_an_existing_session_is_kept_unless_forced(tmp_path: Path) -> None:
+    spec = load_spec(write_spec(tmp_path, 'data = "d"\ncheckpoint = "c"\nclips = 1\n', "twice.toml"))
+    run_session(spec, records=iter([synthetic_record(0)]), progress=False)
+    first = (tmp_path / "twice" / "manifest.json").read_bytes()
+    with pytest.raises(SessionError, match="already holds a session"):
+        run_session(spec, records=iter([synthetic_record(1)]), progress=False)
+    assert (tmp_path / "twice" / "manifest.json").read_bytes() == first
+    run_session(spec, records=iter([synthetic_record(1)]), progress=False, force=True)
+    assert (tmp_path / "twice" / "manifest.json").read_bytes() != first

@@ -64,7 +64,7 @@ def _demo(args: argparse.Namespace) -> int:
         instructions=PROBES,
         seed=0,
     )
-    result = run_session(spec, out=args.out)
+    result = run_session(spec, out=args.out, force=True)  # the demo's own folder: each run replaces it
     out = result.out
     log.info(f"demo: session ready in {time.perf_counter() - t0:.0f} s")
     log.info(f"  report      {out / 'report.md'}")

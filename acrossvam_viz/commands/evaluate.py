@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 from pathlib import Path
 
 from acrossvam_core.sources import PARTICLE_SOURCES
@@ -61,6 +62,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     pr.set_defaults(func=_predict)
 
 
+def _num(value: float | None, spec: str, unit: str = "") -> str:
+    """A figure as ``spec`` formats it, or ``n/a`` where it is undefined (None or NaN; see report.md)."""
+    return f"{value:{spec}}{unit}" if value is not None and math.isfinite(value) else "n/a"
+
+
 def _eval(args: argparse.Namespace) -> int:
     from acrossvam_core.eval.protocol import run_evaluation
 
@@ -80,21 +86,25 @@ def _eval(args: argparse.Namespace) -> int:
     )
     for name in ("persistence", "raw_generation", "learned_mask"):
         r = rows[name]
-        lp = "n/a" if r["lpips"] is None else f"{r['lpips']:.4f}"
         log.info(
-            f"  {name:15s} PSNR {r['psnr']:.3f}  SSIM {r['ssim']:.4f}  LPIPS {lp}  motion PSNR "
-            f"{r['motion_psnr'] if r['motion_psnr'] is None else round(r['motion_psnr'], 3)}"
+            f"  {name:15s} PSNR {_num(r['psnr'], '.3f')}  SSIM {_num(r['ssim'], '.4f')}  "
+            f"LPIPS {_num(r['lpips'], '.4f')}  motion PSNR {_num(r['motion_psnr'], '.3f')}"
         )
     for proto, t in m["trajectory"].items():
+        gap = m["language"][proto]["shuffled"]["gap_pct"]
         log.info(
-            f"  trajectory {proto:14s} reduction {t['reduction_pct']:+.1f}%  "
-            f"shuffled-text gap {m['language'][proto]['shuffled']['gap_pct']:+.1f}%"
+            f"  trajectory {proto:14s} reduction {_num(t['reduction_pct'], '+.1f', '%')}  "
+            f"shuffled-text gap {_num(gap, '+.1f', '%')}"
         )
     if "proposal_path" in m:
         pp = m["proposal_path"]
         for proto, t in pp["trajectory"].items():
-            log.info(f"  proposals  {proto:14s} reduction {t['reduction_pct']:+.1f}% (masks withheld)")
-        log.info(f"  proposals  identity switches per clip {pp['identity']['switches_per_clip']:.3f}")
+            log.info(
+                f"  proposals  {proto:14s} reduction {_num(t['reduction_pct'], '+.1f', '%')} (masks withheld)"
+            )
+        log.info(
+            f"  proposals  identity switches per clip {_num(pp['identity']['switches_per_clip'], '.3f')}"
+        )
     log.info(f"  report: {args.out / 'report.md'}")
     return 0
 

@@ -17,6 +17,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     run.add_argument(
         "--out", type=Path, default=None, help="output folder (NAME/ next to the spec when not given)"
     )
+    run.add_argument("--force", action="store_true", help="replace the session already in the folder")
     run.set_defaults(func=_run)
 
 
@@ -29,7 +30,7 @@ def _run(args: argparse.Namespace) -> int:
         spec = load_spec(args.spec)
         out = args.out or spec.out_dir
         log.info(f"session {spec.name}: {spec.data} split {spec.split!r} with {spec.checkpoint} -> {out}")
-        result = run_session(spec, out=out)
+        result = run_session(spec, out=out, force=args.force)
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     m = result.manifest
