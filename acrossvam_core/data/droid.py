@@ -1,4 +1,4 @@
-"""Import DROID-style episodes into the VRS format.
+"""Import DROID-style episodes into AcrossVAM clip folders.
 
 Source layout (as in DROID's ``droid_subset`` example)::
 
@@ -13,9 +13,6 @@ and is flagged ``empty_instruction``, never invented.
 
 from __future__ import annotations
 
-import os
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,17 +22,20 @@ import numpy as np
 from tqdm import tqdm
 
 from acrossvam_core.data.format import (
-    FRAME_DT,
-    IMAGE_SIZE,
     SPLITS,
-    WINDOW,
     ClipRecord,
     DataError,
     check_text,
     check_type,
     read_json,
-    write_clip,
-    write_manifest,
+)
+from acrossvam_core.data.importing import (
+    ImportReport,
+    StagedImport,
+    instruction_flags,
+    matching_stride,
+    square_resize,
+    window_indices,
 )
 
 DROID_CITATION = (
@@ -87,20 +87,6 @@ def read_video(path: Path, fps_hint: float | None = None) -> tuple[np.ndarray, f
     return np.stack(frames), fps
 
 
-def square_resize(frames: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
-    """Centre-crop (N, H, W, 3) to a square and resize to ``size``² with area interpolation."""
-    _, h, w, _ = frames.shape
-    side = min(h, w)
-    y0, x0 = (h - side) // 2, (w - side) // 2
-    crop = frames[:, y0 : y0 + side, x0 : x0 + side]
-    return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in crop])
-
-
-def matching_stride(fps: float, dt: float = FRAME_DT) -> int:
-    """The frame stride whose time step is closest to ``dt`` seconds (at least 1)."""
-    return max(1, round(fps * dt))
-
-
 def episode_clips(
     ep: DroidEpisode, *, view: int, split: str | None, max_windows: int | None
 ) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
@@ -114,23 +100,18 @@ def episode_clips(
     if len(set(counts.values())) > 1:
         got = ", ".join(f"{v} {k}" for k, v in counts.items())
         raise DataError(f"{ep.annotation}: episode {ep.split}/{ep.episode} has {got}; they must match")
-    n = len(frames)
+    windows = window_indices(len(frames), fps, str(ep.video), max_windows)
     stride = matching_stride(fps)
-    span = (WINDOW - 1) * stride + 1
-    if n < span:
-        raise DataError(f"{ep.video}: {n} frames, a {WINDOW}-frame window at stride {stride} needs {span}")
-    frames = square_resize(frames[:n])
+    frames = square_resize(frames)
     instruction = ann["texts"][0] if ann["texts"] else ""
-    flags = ("no_masks",) + (("empty_instruction",) if not instruction.strip() else ())
+    flags = instruction_flags(instruction)
     out_split = split or (ep.split if ep.split in SPLITS else "test")
-    starts = list(range(0, n - span + 1, span))[:max_windows]
     clips = []
-    for w, s in enumerate(starts):
-        idx = np.arange(s, s + span, stride)
+    for w, idx in enumerate(windows):
         arrays: dict[str, np.ndarray] = {
             "frames": np.ascontiguousarray(frames[idx]),
             "ee": states[idx, None, :3].copy(),
-            # DROID's gripper position is 0 open .. 1 closed; the VRS field is the opening.
+            # DROID's gripper position is 0 open .. 1 closed; the clip format's field is the opening.
             "gripper": (1.0 - states[idx, 6:7]).astype(np.float32),
         }
         if joints is not None:
@@ -167,13 +148,6 @@ def episode_clips(
     return clips
 
 
-@dataclass
-class ImportReport:
-    episodes: int
-    clips: int
-    empty_instructions: list[str]
-
-
 def import_droid(
     src: str | Path,
     out: str | Path,
@@ -184,51 +158,15 @@ def import_droid(
     progress: bool = True,
 ) -> ImportReport:
     """Import every episode of ``src`` into the dataset folder ``out`` (created or extended)."""
-    src, out = Path(src), Path(out)
+    src = Path(src)
     episodes = find_episodes(src, view)
-    if out.exists() and not out.is_dir():
-        raise DataError(f"{out}: exists and is not a dataset folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = out.parent / f".{out.name}.import-{uuid.uuid4().hex[:8]}"
-    try:
-        if out.is_dir():  # extend a copy (hard links: cheap), so a failure leaves ``out`` as it was
-            shutil.copytree(out, stage, symlinks=True, copy_function=_link_or_copy)
-        n_clips, empty = 0, []
+    with StagedImport(out) as stage:
         for ep in tqdm(episodes, desc="import-droid", unit="episode", disable=not progress):
-            clips = episode_clips(ep, view=view, split=split, max_windows=max_windows)
-            for rec, arrays in clips:
-                write_clip(stage, rec, arrays)
-                if "empty_instruction" in rec.flags and f"{ep.split}/{ep.episode}" not in empty:
-                    empty.append(f"{ep.split}/{ep.episode}")
-            n_clips += len(clips)
-        info = {"name": out.name, "created_by": "acrossvam data import-droid", "source": str(src)}
-        write_manifest(stage, {**info, "view": view, "attribution": DROID_CITATION})
-        _replace_folder(stage, out)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-    return ImportReport(episodes=len(episodes), clips=n_clips, empty_instructions=empty)
-
-
-def _link_or_copy(src: str, dst: str) -> None:
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)
-
-
-def _replace_folder(new: Path, out: Path) -> None:
-    """Move the finished folder ``new`` to ``out``; an existing ``out`` is set aside until then."""
-    if not out.exists():
-        os.replace(new, out)
-        return
-    old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-    os.replace(out, old)
-    try:
-        os.replace(new, out)
-    except BaseException:
-        os.replace(old, out)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
+            for rec, arrays in episode_clips(ep, view=view, split=split, max_windows=max_windows):
+                stage.add(rec, arrays, f"{ep.split}/{ep.episode}")
+        info = {"name": stage.out.name, "created_by": "acrossvam data import-droid", "source": str(src)}
+        stage.commit({**info, "view": view, "attribution": DROID_CITATION})
+    return stage.report(len(episodes))
 
 
 def read_annotation(path: Path) -> dict[str, Any]:

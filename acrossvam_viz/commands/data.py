@@ -1,4 +1,5 @@
-"""``acrossvam data …``: generate SimVRS, import DROID, validate, and draw contact sheets."""
+"""``acrossvam data …``: generate SimVRS, import DROID, LeRobot v3 and plain videos, validate, and draw
+contact sheets."""
 
 from __future__ import annotations
 
@@ -8,15 +9,17 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from acrossvam_core.data.format import SPLITS
+from acrossvam_core.errors import UsageError
 
 log = logging.getLogger("acrossvam")
 
 if TYPE_CHECKING:
+    from acrossvam_core.data.importing import ImportReport
     from acrossvam_core.data.simvrs import GenerateReport
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    data = sub.add_parser("data", help="make, import and check VRS datasets")
+    data = sub.add_parser("data", help="make, import and check AcrossVAM clip folders")
     dsub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")
 
     gen = dsub.add_parser("generate", help="render the SimVRS benchmark with MuJoCo")
@@ -43,6 +46,29 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
     imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
     imp.set_defaults(func=_import_droid)
+
+    ler = dsub.add_parser("import-lerobot", help="import LeRobotDataset v3 episodes, one camera (no masks)")
+    ler.add_argument("root", type=Path, help="LeRobot v3 dataset folder (meta/info.json, data/, videos/)")
+    ler.add_argument("--out", required=True, type=Path, help="dataset folder to write (made atomically)")
+    ler.add_argument("--camera", required=True, help="video feature key, e.g. observation.images.top")
+    ler.add_argument("--episodes", default=None, help="comma-separated episode indices (default: all)")
+    ler.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
+    ler.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
+    ler.set_defaults(func=_import_lerobot)
+
+    vid = dsub.add_parser("import-video", help="import a folder of .mp4 files with instructions (no masks)")
+    vid.add_argument("src", type=Path, help="folder of NAME.mp4 files, each with NAME.txt beside it")
+    vid.add_argument("--out", required=True, type=Path, help="dataset folder to write (made atomically)")
+    vid.add_argument(
+        "--instructions",
+        type=Path,
+        default=None,
+        help='JSON file {"NAME.mp4": "instruction", ...} used instead of the .txt files',
+    )
+    vid.add_argument("--split", default="test", choices=SPLITS, help="split of every clip")
+    vid.add_argument("--robot", default="unknown", help="embodiment name recorded in every clip")
+    vid.add_argument("--max-windows", type=int, default=None, help="at most this many windows per video")
+    vid.set_defaults(func=_import_video)
 
     val = dsub.add_parser("validate", help="check every clip of a dataset")
     val.add_argument("dataset", type=Path, help="dataset folder (manifest.jsonl, clips/)")
@@ -86,10 +112,52 @@ def _import_droid(args: argparse.Namespace) -> int:
     from acrossvam_core.data.droid import import_droid
 
     rep = import_droid(args.src, args.out, view=args.view, split=args.split, max_windows=args.max_windows)
-    log.info(f"imported {rep.clips} clips from {rep.episodes} episodes into {args.out} (no masks)")
-    for ep in rep.empty_instructions:
-        log.info(f"  episode {ep}: empty instruction, kept empty and flagged 'empty_instruction'")
+    _log_import(rep, args.out, "episodes")
     return 0
+
+
+def _import_lerobot(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.lerobot import import_lerobot
+
+    episodes = _int_list(args.episodes, "--episodes") if args.episodes is not None else None
+    rep = import_lerobot(
+        args.root,
+        args.out,
+        camera=args.camera,
+        episodes=episodes,
+        split=args.split,
+        max_windows=args.max_windows,
+    )
+    _log_import(rep, args.out, f"episodes of camera {args.camera}")
+    return 0
+
+
+def _import_video(args: argparse.Namespace) -> int:
+    from acrossvam_core.data.video import import_videos
+
+    rep = import_videos(
+        args.src,
+        args.out,
+        instructions=args.instructions,
+        split=args.split,
+        robot=args.robot,
+        max_windows=args.max_windows,
+    )
+    _log_import(rep, args.out, "videos")
+    return 0
+
+
+def _log_import(rep: ImportReport, out: Path, what: str) -> None:
+    log.info(f"imported {rep.clips} clips from {rep.episodes} {what} into {out} (no masks)")
+    for name in rep.empty_instructions:
+        log.info(f"  {name}: empty instruction, kept empty and flagged 'empty_instruction'")
+
+
+def _int_list(text: str, option: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{option} takes comma-separated integers, got {text!r}") from None
 
 
 def _validate(args: argparse.Namespace) -> int:

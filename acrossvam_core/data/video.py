@@ -1,0 +1,135 @@
+"""Plain robot videos as clips, and the PyAV span decoder the LeRobot import seeks with.
+
+Source layout for :func:`import_videos`::
+
+    SRC/NAME.mp4        # one episode per file, any frame rate and size
+    SRC/NAME.txt        # its instruction (UTF-8; surrounding whitespace stripped)
+
+or, instead of the ``.txt`` files, one JSON object mapping each video's file name (``"NAME.mp4"``) to
+its instruction. Every video must have an instruction entry (an empty string is kept and flagged
+``empty_instruction``); ``.txt`` files are ignored when a mapping is given.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import av
+import numpy as np
+from tqdm import tqdm
+
+from acrossvam_core.data.droid import read_video
+from acrossvam_core.data.format import ClipRecord, DataError, check_text, read_json, read_text
+from acrossvam_core.data.importing import (
+    ImportReport,
+    StagedImport,
+    clip_name,
+    instruction_flags,
+    matching_stride,
+    square_resize,
+    warn_uneven_rate,
+    window_indices,
+)
+
+
+def read_video_span(path: Path, start: float, end: float, slack: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of ``path`` (RGB uint8 (N, H, W, 3)) whose times lie in ``[start - slack, end - slack)``,
+    and those times in seconds. Seeks to the key frame before ``start`` and decodes only up to ``end``."""
+    if not path.is_file():
+        raise DataError(f"{path}: missing video shard")
+    frames, times = [], []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            tb = float(stream.time_base or 0) or 1.0
+            container.seek(max(0, int((start - slack) / tb)), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                t = frame.time
+                if t is None or t < start - slack:
+                    continue
+                if t >= end - slack:
+                    break
+                frames.append(frame.to_ndarray(format="rgb24"))
+                times.append(t)
+    except (av.FFmpegError, IndexError) as err:
+        raise DataError(f"{path}: cannot decode video ({err})") from None
+    if not frames:
+        raise DataError(f"{path}: no frames between {start:.3f} s and {end:.3f} s")
+    return np.stack(frames), np.asarray(times, np.float64)
+
+
+def find_videos(src: Path, instructions: Path | None) -> list[tuple[Path, str]]:
+    """Every ``*.mp4`` directly in ``src`` (sorted by name) with its instruction."""
+    if not src.is_dir():
+        raise DataError(f"{src}: not a folder of videos")
+    videos = sorted(src.glob("*.mp4"))
+    if not videos:
+        raise DataError(f"{src}: no .mp4 files")
+    mapping = read_json(instructions) if instructions is not None else None
+    out = []
+    for video in videos:
+        if mapping is not None:
+            if video.name not in mapping:
+                raise DataError(f"{instructions}: no instruction for {video.name!r}")
+            text, where = mapping[video.name], str(instructions)
+            if not isinstance(text, str):
+                raise DataError(f"{where}: instruction for {video.name!r} must be a string")
+        else:
+            txt = video.with_suffix(".txt")
+            if not txt.is_file():
+                raise DataError(f"{txt}: missing instruction for {video.name}")
+            text, where = read_text(txt), str(txt)
+        check_text(text, "instruction", where)
+        out.append((video, text.strip()))
+    return out
+
+
+def video_clips(
+    video: Path, instruction: str, *, split: str, robot: str, max_windows: int | None
+) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
+    """Cut one video into 9-frame windows (no masks, no states)."""
+    frames, fps = read_video(video)
+    warn_uneven_rate(fps, str(video))
+    windows = window_indices(len(frames), fps, str(video), max_windows)
+    frames = square_resize(frames)
+    clips = []
+    for w, idx in enumerate(windows):
+        rec = ClipRecord(
+            clip_id=clip_name(video.stem, f"w{w:02d}"),
+            split=split,
+            robot=robot,
+            instruction=instruction,
+            protocol="standard",
+            group=None,
+            fps=fps,
+            frame_stride=matching_stride(fps),
+            source="video",
+            has_masks=False,
+            flags=instruction_flags(instruction),
+            provenance={"video": video.name, "source_frames": [int(i) for i in idx]},
+        )
+        clips.append((rec, {"frames": np.ascontiguousarray(frames[idx])}))
+    return clips
+
+
+def import_videos(
+    src: str | Path,
+    out: str | Path,
+    *,
+    instructions: str | Path | None = None,
+    split: str = "test",
+    robot: str = "unknown",
+    max_windows: int | None = None,
+    progress: bool = True,
+) -> ImportReport:
+    """Import every video of ``src`` into the dataset folder ``out`` (created or extended, atomically)."""
+    src = Path(src)
+    videos = find_videos(src, Path(instructions) if instructions is not None else None)
+    with StagedImport(out) as stage:
+        for video, text in tqdm(videos, desc="import-video", unit="video", disable=not progress):
+            for rec, arrays in video_clips(video, text, split=split, robot=robot, max_windows=max_windows):
+                stage.add(rec, arrays, video.name)
+        stage.commit(
+            {"name": stage.out.name, "created_by": "acrossvam data import-video", "source": str(src)}
+        )
+    return stage.report(len(videos))
