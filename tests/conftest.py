@@ -17,7 +17,7 @@ DROID_FIXTURE = FIXTURES / "droid_subset"
 
 @pytest.fixture(scope="session")
 def droid_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The six DROID fixture episodes imported into a VRS dataset."""
+    """The six DROID fixture episodes imported into an AcrossVAM clip folder."""
     from acrossvam_core.data.droid import import_droid
 
     out = tmp_path_factory.mktemp("droid") / "ds"

@@ -1,4 +1,4 @@
-"""The VRS format: writing, reading, validation and bad input."""
+"""AcrossVAM clip folders: writing, reading, validation and bad input."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Reading VRS datasets: :func:`open_dataset` returns a sized, indexable :class:`Dataset` of :class:`Clip`.
+"""Reading AcrossVAM clip folders: :func:`open_dataset` returns a sized, indexable :class:`Dataset` of
+:class:`Clip`.
 
 The manifest is read and checked in full when the dataset is opened; a clip's arrays are loaded on
 first access and checked (dtype, shape, part consistency) before they are returned, so a caller never
@@ -23,6 +24,7 @@ from acrossvam_core.data.format import (
     FORMAT_NAME,
     FORMAT_VERSION,
     INFO_TYPES,
+    LEGACY_FORMAT_NAMES,
     MANIFEST,
     ClipRecord,
     DataError,
@@ -237,7 +239,8 @@ def _check_header(path: Path, name: str, shape: tuple[int | None, ...], dtype: n
 
 
 def open_dataset(path: str | Path) -> Dataset:
-    """Open a VRS dataset folder; raises :class:`DataError` (one line) on any format problem."""
+    """Open an AcrossVAM clip folder (format ``acrossvam-clips``, or its earlier id ``vrs``); raises
+    :class:`DataError` (one line) on any format problem."""
     root = Path(path)
     if not root.is_dir():
         raise DataError(f"{root}: not a dataset folder")
@@ -246,7 +249,8 @@ def open_dataset(path: str | Path) -> Dataset:
     for key, types in INFO_TYPES.items():
         if key in info:
             check_type(info[key], types, key, str(info_path))
-    if info and (info.get("format") != FORMAT_NAME or info.get("version") != FORMAT_VERSION):
+    known = info.get("format") in (FORMAT_NAME, *LEGACY_FORMAT_NAMES)
+    if info and (not known or info.get("version") != FORMAT_VERSION):
         raise DataError(
             f"{info_path}: format {info.get('format')!r} v{info.get('version')!r}, "
             f"expected {FORMAT_NAME!r} v{FORMAT_VERSION}"

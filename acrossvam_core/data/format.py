@@ -1,9 +1,9 @@
-"""The VRS clip format, version 1 (spec: ``docs/vrs-format.md``).
+"""AcrossVAM clip folders (format id ``acrossvam-clips``), version 1 (spec: ``docs/clip-format.md``).
 
 A dataset is a folder::
 
     DATASET/
-      dataset.json            # {"format": "vrs", "version": 1, "name", "created_by", ...}
+      dataset.json            # {"format": "acrossvam-clips", "version": 1, "name", "created_by", ...}
       manifest.jsonl          # one ClipRecord per line, sorted by clip_id
       clips/<clip_id>/        # one folder per clip, written atomically
         meta.json             # the clip's ClipRecord (the manifest is rebuilt from these)
@@ -33,7 +33,9 @@ import numpy as np
 
 from acrossvam_core.errors import DataError
 
-FORMAT_NAME = "vrs"
+FORMAT_NAME = "acrossvam-clips"
+# Earlier ids of the same format, still read (never written): "vrs" clashed with Meta's VRS file format.
+LEGACY_FORMAT_NAMES = ("vrs",)
 FORMAT_VERSION = 1
 IMAGE_SIZE = 128
 NUM_PARTS = 3

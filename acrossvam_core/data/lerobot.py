@@ -104,15 +104,22 @@ def check_camera(info: dict[str, Any], camera: str, where: Path) -> None:
     raise DataError(f"{where}: no video camera {camera!r}{stored}; known cameras: {known}")
 
 
-def read_table(path: Path, columns: Sequence[str], what: str, filters: Any = None) -> pa.Table:
-    """The ``columns`` of a parquet file; DataError naming the file for a missing file or column."""
+def parquet_schema(path: Path, what: str) -> pa.Schema:
+    """The schema of a parquet file; DataError naming the file if it is missing or unreadable."""
     if not path.is_file():
         raise DataError(f"{path}: missing {what}")
     try:
-        schema = pq.read_schema(path)
-        missing = [c for c in columns if c not in schema.names]
-        if missing:
-            raise DataError(f"{path}: {what} lacks column(s) {', '.join(missing)}")
+        return pq.read_schema(path)
+    except (pa.ArrowException, OSError) as err:
+        raise DataError(f"{path}: unreadable {what} ({str(err).splitlines()[0]})") from None
+
+
+def read_table(path: Path, columns: Sequence[str], what: str, filters: Any = None) -> pa.Table:
+    """The ``columns`` of a parquet file; DataError naming the file for a missing file or column."""
+    missing = [c for c in columns if c not in parquet_schema(path, what).names]
+    if missing:
+        raise DataError(f"{path}: {what} lacks column(s) {', '.join(missing)}")
+    try:
         return pq.read_table(path, columns=list(columns), filters=filters)
     except (pa.ArrowException, OSError) as err:
         raise DataError(f"{path}: unreadable {what} ({str(err).splitlines()[0]})") from None
@@ -121,9 +128,9 @@ def read_table(path: Path, columns: Sequence[str], what: str, filters: Any = Non
 def read_tasks(root: Path) -> dict[int, str]:
     """task_index → task text from ``meta/tasks.parquet`` (the text is the pandas index or ``task``)."""
     path = root / TASKS_PATH
-    schema = pq.read_schema(path) if path.is_file() else None
+    schema = parquet_schema(path, "task table")
     text_col = "task"
-    if schema is not None and "task" not in schema.names:
+    if "task" not in schema.names:
         index_cols = (schema.pandas_metadata or {}).get("index_columns", [])
         text_col = next((c for c in index_cols if isinstance(c, str)), "task")
     table = read_table(path, ["task_index", text_col], "task table")
@@ -161,8 +168,7 @@ def episode_data(src: LeRobotSource, index: int) -> dict[str, np.ndarray]:
     ep = src.episodes[index]
     path = src.shard("data_path", ep, "data")
     columns = ["episode_index", "frame_index", "timestamp", "task_index"]
-    schema = pq.read_schema(path) if path.is_file() else None
-    columns += [STATE] if schema is not None and STATE in schema.names else []
+    columns += [STATE] if STATE in parquet_schema(path, "data shard").names else []
     table = read_table(path, columns, "data shard", filters=[("episode_index", "==", index)])
     order = np.argsort(np.asarray(table["frame_index"].to_numpy()), kind="stable")
     if len(order) != ep["length"]:

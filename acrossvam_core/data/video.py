@@ -52,7 +52,7 @@ def read_video_span(path: Path, start: float, end: float, slack: float) -> tuple
                 frames.append(frame.to_ndarray(format="rgb24"))
                 times.append(t)
     except (av.FFmpegError, IndexError) as err:
-        raise DataError(f"{path}: cannot decode video ({err})") from None
+        raise DataError(f"{path}: cannot decode video ({getattr(err, 'strerror', None) or err})") from None
     if not frames:
         raise DataError(f"{path}: no frames between {start:.3f} s and {end:.3f} s")
     return np.stack(frames), np.asarray(times, np.float64)

@@ -12,8 +12,9 @@ extent, ``p̄ᵢ − p̄ⱼ = (pᵢ − pⱼ) / (½(sᵢ + sⱼ) + eps)``; the p
 displacement in particle sizes, so a small gripper that moves a little costs as much as a large
 robot that moves proportionally more. Without appearance the appearance term is zero.
 
-In the offline VRS cache the fixed part ids already define identities; ``fixed_ids=True`` then
-makes alignment the identity (matching is kept for proposal-based inference).
+In the offline particle cache (from clips with part masks) the fixed part ids already define
+identities; ``fixed_ids=True`` then makes alignment the identity (matching is kept for
+proposal-based inference).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 A particle is ``z = [p, s, d, q, a]`` (paper §3.2): position ``p`` in ``[0, 1]^2`` image coordinates
 (x right, y down, origin at the top-left corner), extent ``s > 0`` as a fraction of the image side
-(width, height), depth ``d`` in metres (from the VRS depth map; where none exists, a documented
+(width, height), depth ``d`` in metres (from the clip's depth map; where none exists, a documented
 estimate by the producer), presence ``q`` in ``[0, 1]`` and an optional appearance vector ``a``.
 The geometry ``y = [p, s, d, q]`` is what the dynamics predicts; appearance only serves the renderer.
 """

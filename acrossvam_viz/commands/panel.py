@@ -13,7 +13,7 @@ log = logging.getLogger("acrossvam")
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     panel = sub.add_parser("panel", help="serve the interactive panel (edit instructions, watch rollouts)")
-    panel.add_argument("--data", type=Path, required=True, help="VRS dataset folder")
+    panel.add_argument("--data", type=Path, required=True, help="AcrossVAM clip folder")
     panel.add_argument(
         "--checkpoint", type=Path, required=True, help="checkpoint folder (config.json + weights)"
     )

@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "train", help="train the model stages (codec, cache, dynamics, decoder, mask, proposals)"
     )
-    p.add_argument("--data", required=True, type=Path, help="VRS dataset with train and val splits")
+    p.add_argument("--data", required=True, type=Path, help="AcrossVAM clip folder with train and val splits")
     p.add_argument(
         "--out", required=True, type=Path, help="run folder; the checkpoint goes to OUT/checkpoint"
     )
