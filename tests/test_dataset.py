@@ -66,6 +66,20 @@ def test_round_trip_and_api(tiny_ds: Path) -> None:
     assert validate_dataset(tiny_ds, progress=False).clips == 4
 
 
+def test_format_id_and_the_legacy_vrs_id(tiny_ds: Path) -> None:
+    """Written as ``acrossvam-clips``; a folder whose dataset.json says ``vrs`` v1 (the old id) still
+    opens; another id or version is refused in one line."""
+    info_path = tiny_ds / "dataset.json"
+    info = json.loads(info_path.read_text())
+    assert (info["format"], info["version"]) == ("acrossvam-clips", 1)
+    info_path.write_text(json.dumps({**info, "format": "vrs"}))
+    assert len(open_dataset(tiny_ds)) == 4
+    for bad in ({"format": "vrs", "version": 2}, {"format": "meta-vrs"}):
+        info_path.write_text(json.dumps({**info, **bad}))
+        with pytest.raises(DataError, match="expected 'acrossvam-clips' v1"):
+            open_dataset(tiny_ds)
+
+
 def test_write_rejects_inconsistent_masks(tmp_path: Path) -> None:
     arrays = _arrays(np.random.default_rng(1))
     arrays["masks"][0, 0] = False  # gripper no longer inside robot

@@ -1,4 +1,4 @@
-"""Data: the VRS clip format, datasets, SimVRS generation and DROID import."""
+"""Data: AcrossVAM clip folders, datasets, SimVRS generation and the DROID, LeRobot and video imports."""
 
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
 from acrossvam_core.data.format import ClipRecord, DataError

@@ -1,4 +1,4 @@
-"""SimVRS: a simulated multi-embodiment robot-video benchmark written in the VRS clip format.
+"""SimVRS: a simulated multi-embodiment robot-video benchmark written as AcrossVAM clip folders.
 
 ``generate(out, preset="small")`` renders clips of eight MuJoCo embodiments (seven robosuite arms
 and ALOHA) doing instructed skills (move in a base-frame direction, open/close the gripper, reach a
