@@ -18,7 +18,8 @@ import numpy as np
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from acrossvam_core.data.droid import find_episodes, read_annotation, read_video, square_resize
+from acrossvam_core.data.droid import find_episodes, read_annotation, read_video
+from acrossvam_core.data.importing import square_resize
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.tracking import track
 from acrossvam_core.model.world_model import AcrossVAM
