@@ -12,11 +12,12 @@ Source layout (LeRobotDataset ``codebase_version`` v3.x)::
                                                  # timestamp, frame_index, episode_index, task_index
     ROOT/videos/<camera>/chunk-*/file-*.mp4      # several episodes back to back
 
-An episode's frames are the shard's frames from ``from_timestamp`` to ``to_timestamp``: frame ``k`` is
-the one nearest ``from_timestamp + timestamp[k]``. Only that span is decoded (PyAV, seeking to the key
-frame before it). Windows, resize and the atomic write are those of every importer
-(``importing.py``); ``observation.state`` becomes ``joints.npy`` (``has_joints``); ``action`` has no
-place in the clip format and is not kept. Clips carry no masks.
+An episode's frames lie in its shard from ``from_timestamp`` on: row ``k``'s frame is the one nearest
+``from_timestamp + timestamp[k]`` (within half a frame). Only the windows' span is decoded (PyAV,
+seeking to the key frame before it) and only the windows' frames are kept. Windows, resize and the
+atomic write are those of every importer (``importing.py``); ``observation.state`` becomes
+``joints.npy`` (``has_joints``); ``action`` has no place in the clip format and is not kept. Clips
+carry no masks.
 """
 
 from __future__ import annotations
@@ -32,7 +33,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from acrossvam_core.data.format import SPLITS, ClipRecord, DataError, check_text, check_type, read_json
+from acrossvam_core.data.format import (
+    SPLITS,
+    WINDOW,
+    ClipRecord,
+    DataError,
+    check_text,
+    check_type,
+    read_json,
+)
 from acrossvam_core.data.importing import (
     ImportReport,
     StagedImport,
@@ -43,7 +52,7 @@ from acrossvam_core.data.importing import (
     warn_uneven_rate,
     window_indices,
 )
-from acrossvam_core.data.video import read_video_span
+from acrossvam_core.data.video import read_video_frames
 
 INFO_PATH = Path("meta") / "info.json"
 TASKS_PATH = Path("meta") / "tasks.parquet"
@@ -69,7 +78,11 @@ class LeRobotSource:
         """The data or video file of episode row ``ep`` from the info.json path template."""
         template = self.info[template_key]
         fields = {"chunk_index": ep[f"{prefix}/chunk_index"], "file_index": ep[f"{prefix}/file_index"]}
-        return self.root / template.format(video_key=self.camera, **fields)
+        try:
+            return self.root / template.format(video_key=self.camera, **fields)
+        except (KeyError, IndexError, ValueError) as err:
+            where = self.root / INFO_PATH
+            raise DataError(f"{where}: cannot fill {template_key} {template!r} ({err!r})") from None
 
 
 def read_info(root: Path) -> dict[str, Any]:
@@ -151,6 +164,9 @@ def read_episodes(root: Path, camera: str) -> dict[int, dict[str, Any]]:
     episodes = {}
     for path in files:
         for row in read_table(path, columns, "episode table").to_pylist():
+            empty = [c for c in columns if not isinstance(row[c], int | float) or isinstance(row[c], bool)]
+            if empty:
+                raise DataError(f"{path}: episode {row['episode_index']}: no number in {', '.join(empty)}")
             episodes[int(row["episode_index"])] = row
     return episodes
 
@@ -185,22 +201,18 @@ def episode_data(src: LeRobotSource, index: int) -> dict[str, np.ndarray]:
 
 
 def episode_frames(src: LeRobotSource, index: int, timestamps: np.ndarray) -> np.ndarray:
-    """The camera's frame for each row timestamp of episode ``index`` (nearest within half a frame)."""
+    """The camera's frames of episode ``index`` at the given row timestamps (ascending; seconds from
+    the episode start), each the shard's frame nearest ``from_timestamp + timestamp``."""
     ep = src.episodes[index]
     prefix = f"videos/{src.camera}"
     path = src.shard("video_path", ep, prefix)
     start, end = float(ep[f"{prefix}/from_timestamp"]), float(ep[f"{prefix}/to_timestamp"])
-    half = 0.5 / src.fps
-    frames, times = read_video_span(path, start, end, half)
     want = start + timestamps.astype(np.float64)
-    nearest = np.abs(times[None, :] - want[:, None]).argmin(axis=1)
-    off = np.abs(times[nearest] - want)
-    if (off >= half).any():
-        k = int(off.argmax())
+    if len(want) and want[-1] >= end:
         raise DataError(
-            f"{path}: episode {index} frame {k}: no video frame within {half:.3f} s of {want[k]:.3f} s"
+            f"{path}: episode {index} needs a frame at {want[-1]:.3f} s, past its end {end:.3f} s"
         )
-    return frames[nearest]
+    return read_video_frames(path, want, 0.5 / src.fps)
 
 
 def split_of(info: dict[str, Any], index: int) -> str:
@@ -230,14 +242,14 @@ def episode_clips(
     rows = episode_data(src, index)
     where = f"{src.root}: episode {index}"
     windows = window_indices(len(rows["timestamp"]), src.fps, where, max_windows)
-    frames = square_resize(episode_frames(src, index, rows["timestamp"]))
+    frames = square_resize(episode_frames(src, index, rows["timestamp"][np.concatenate(windows)]))
     ep = src.episodes[index]
     video = src.shard("video_path", ep, f"videos/{src.camera}").relative_to(src.root)
     names = src.info["features"].get(STATE, {}).get("names") if STATE in rows else None
     clips = []
     for w, idx in enumerate(windows):
         instruction = window_instruction(src, rows["task_index"][idx], where)
-        arrays = {"frames": np.ascontiguousarray(frames[idx])}
+        arrays = {"frames": np.ascontiguousarray(frames[w * WINDOW : (w + 1) * WINDOW])}
         if STATE in rows:
             arrays["joints"] = np.ascontiguousarray(rows[STATE][idx])
         rec = ClipRecord(

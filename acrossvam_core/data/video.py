@@ -1,4 +1,4 @@
-"""Plain robot videos as clips, and the PyAV span decoder the LeRobot import seeks with.
+"""Plain robot videos as clips, and the PyAV decoder the LeRobot import seeks with.
 
 Source layout for :func:`import_videos`::
 
@@ -32,30 +32,37 @@ from acrossvam_core.data.importing import (
 )
 
 
-def read_video_span(path: Path, start: float, end: float, slack: float) -> tuple[np.ndarray, np.ndarray]:
-    """Frames of ``path`` (RGB uint8 (N, H, W, 3)) whose times lie in ``[start - slack, end - slack)``,
-    and those times in seconds. Seeks to the key frame before ``start`` and decodes only up to ``end``."""
+def read_video_frames(path: Path, times: np.ndarray, slack: float) -> np.ndarray:
+    """For each of ``times`` (seconds, ascending), the frame of ``path`` nearest it and at most ``slack``
+    away, as RGB uint8 (N, H, W, 3). Seeks to the key frame before the first time and decodes only up
+    to the last; only the frames kept are converted, so memory follows ``len(times)``."""
     if not path.is_file():
         raise DataError(f"{path}: missing video shard")
-    frames, times = [], []
+    want = np.asarray(times, np.float64)
+    best: list[np.ndarray | None] = [None] * len(want)
+    off = np.full(len(want), np.inf)
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             tb = float(stream.time_base or 0) or 1.0
-            container.seek(max(0, int((start - slack) / tb)), stream=stream, backward=True)
+            container.seek(max(0, int((want[0] - slack) / tb)), stream=stream, backward=True)
             for frame in container.decode(stream):
                 t = frame.time
-                if t is None or t < start - slack:
+                if t is None:
                     continue
-                if t >= end - slack:
+                if t > want[-1] + slack:
                     break
-                frames.append(frame.to_ndarray(format="rgb24"))
-                times.append(t)
+                close = np.flatnonzero((np.abs(want - t) <= slack) & (np.abs(want - t) < off))
+                if len(close):
+                    rgb = frame.to_ndarray(format="rgb24")
+                    for k in close:
+                        best[k], off[k] = rgb, abs(want[k] - t)
     except (av.FFmpegError, IndexError) as err:
         raise DataError(f"{path}: cannot decode video ({getattr(err, 'strerror', None) or err})") from None
-    if not frames:
-        raise DataError(f"{path}: no frames between {start:.3f} s and {end:.3f} s")
-    return np.stack(frames), np.asarray(times, np.float64)
+    if not np.isfinite(off).all():
+        first = want[~np.isfinite(off)][0]
+        raise DataError(f"{path}: no video frame within {slack:.3f} s of {first:.3f} s")
+    return np.stack([b for b in best if b is not None])
 
 
 def find_videos(src: Path, instructions: Path | None) -> list[tuple[Path, str]]:
