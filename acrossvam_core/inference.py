@@ -80,6 +80,11 @@ class EncodedContext:
     glimpses: torch.Tensor
     sourced: SourcedParticles | None = None
 
+    @property
+    def source(self) -> str | None:
+        """``masks`` or ``proposals`` where the session resolved it (None for a context built by hand)."""
+        return self.sourced.source if self.sourced is not None else None
+
 
 @dataclass(frozen=True)
 class Prediction:

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_core.sources import PARTICLE_SOURCES, check_particles
 
 log = logging.getLogger("acrossvam")
 
@@ -56,10 +56,7 @@ def _panel(args: argparse.Namespace) -> int:
         loaded = load_checkpoint(args.checkpoint)
     except CheckpointError as err:
         raise UsageError(str(err)) from None
-    if args.particles == "proposals" and loaded.model.proposals is None:
-        raise UsageError(
-            f"{args.checkpoint}: --particles proposals needs a proposal encoder, and the checkpoint has none"
-        )
+    check_particles(loaded.model, args.particles)
     log.info(
         f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]})"
     )

@@ -34,7 +34,7 @@ from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES, PROTOCOLS, SP
 from acrossvam_core.errors import UsageError
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.runtime import keep_freed_memory
-from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_core.sources import check_particles
 from acrossvam_viz.display_text import display_options, display_text
 from acrossvam_viz.panel import _views as views
 from acrossvam_viz.panel._guard import ConnectionGuard, check_port_free, guarding, netloc
@@ -368,11 +368,7 @@ class PanelApp:
                  threads: int | None = 1, decode_workers: int = 2, verbose: bool = False,
                  particles: str = "auto", token: bool = True) -> None:  # fmt: skip
         check_port_free(host, port)
-        if particles not in PARTICLE_SOURCES:
-            raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
-        if particles == "proposals" and session.model.proposals is None:
-            raise ValueError("particles 'proposals' needs a checkpoint with a proposal encoder")
-        self.particles = particles
+        self.particles = check_particles(session.model, particles)
         self._threads, self._decode_workers = torch.get_num_threads(), session.decode_workers
         if threads is not None:
             torch.set_num_threads(threads)

@@ -22,7 +22,7 @@ from acrossvam_core.common.windows import per_step_error, persistence
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
-from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source
+from acrossvam_core.sources import PARTICLE_SOURCES
 
 MAX_INSTRUCTION_CHARS = 1000
 LABELS = ("correct", "edited", "shuffled")
@@ -207,8 +207,8 @@ def compute_result(
     clip = catalog.clip(request.clip_id)
     if clip.masks is None and request.particles == "masks":
         raise ValueError(NO_PARTICLES)
-    source = resolve_source(session.model, clip, request.particles)
-    ctx = session.encode(clip, source)
+    ctx = session.encode(clip, request.particles)  # resolves the source once, for this clip
+    source = ctx.source or request.particles
     note = ""
     if source == "proposals":
         note = ctx.sourced.note if ctx.sourced is not None else FROM_PROPOSALS
