@@ -7,9 +7,10 @@ would show only each clip's last frame; separate recordings keep frames, particl
 clip together, and the viewer's recording list becomes the clip browser (named "003 · clip-id · robot").
 
 Crash safety: each clip is written to its own complete part file (``OUT.rrd.parts/00003.rrd``, flushed
-and closed right after the clip); ``close()`` merges the parts into ``OUT.rrd`` with ``rerun rrd merge``
+and closed right after the clip); the parts are merged into ``OUT.rrd`` with ``rerun rrd merge``
 (footer included, so ``rerun rrd verify`` passes; written under a temporary name and renamed) and
-removes them. ``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as
+removed. The merge runs beside the logging (:class:`PipedMerge`: each finished part is piped into one
+``rerun rrd merge`` process as soon as it is closed), so ``close()`` only waits for its tail. ``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as
 they were, losing at most the clip being written: :func:`recover_rrd` merges what is left, and
 :func:`leftover_parts` says how many clips a later run can keep (``resume_parts``).
 """
@@ -20,6 +21,7 @@ import shutil
 import subprocess
 import uuid
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -60,6 +62,63 @@ def merge_rrd(parts: Sequence[Path], out: Path, *, continue_on_error: bool = Fal
         if proc.returncode != 0:
             tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
             raise RuntimeError(f"rerun rrd merge failed for {out}: {tail[0]}")
+
+
+class PipedMerge:
+    """One ``rerun rrd merge`` reading concatenated .rrd files from its stdin, fed part by part (by a
+    thread, in order) while the logging goes on; :meth:`finish` renames its output onto ``out``.
+
+    It writes into ``PATH.parts/merged.tmp`` (not a ``*.rrd``, so never taken for a part): a crash of
+    this process ends its input, and what it then writes there is removed by the next run.
+    """
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.tmp = parts_dir(out) / "merged.tmp"
+        self._log = open(parts_dir(out) / "merge.log", "w+b")  # noqa: SIM115 (closed in finish/abort)
+        self.proc = subprocess.Popen(
+            [str(rerun_cli()), "rrd", "merge", "-o", str(self.tmp)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+        )
+        self._feeder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrd-merge")
+        self._fed: list[Any] = []
+
+    def add(self, part: Path) -> None:
+        """Queue a finished part file; it is piped to the merge in the order added."""
+        self._fed.append(self._feeder.submit(self._pipe, part))
+
+    def _pipe(self, part: Path) -> None:
+        assert self.proc.stdin is not None
+        with open(part, "rb") as f:
+            shutil.copyfileobj(f, self.proc.stdin, 1 << 20)
+
+    def finish(self) -> None:
+        """End the input, wait for the merge and move its output onto ``out`` (fsynced, atomically)."""
+        self._feeder.shutdown(wait=True)
+        assert self.proc.stdin is not None
+        try:
+            for fed in self._fed:
+                fed.result()
+            self.proc.stdin.close()
+        except OSError:  # the merge died early: its exit status says why
+            pass
+        if self.proc.wait() != 0:
+            self._log.seek(0)
+            tail = self._log.read().decode(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
+            self._log.close()
+            raise RuntimeError(f"rerun rrd merge failed for {self.out}: {tail[0]}")
+        self._log.close()
+        AtomicOutput(self.out, self.tmp).commit()
+
+    def abort(self) -> None:
+        """Stop the merge without output (the parts stay where they are)."""
+        self._feeder.shutdown(wait=False, cancel_futures=True)
+        self.proc.kill()
+        self.proc.wait()
+        self._log.close()
+        self.tmp.unlink(missing_ok=True)
 
 
 def parts_dir(path: Path) -> Path:
@@ -149,6 +208,7 @@ class RerunSink(SinkBase):
         self._server: rr.RecordingStream | None = None
         self._events: rr.RecordingStream | None = None
         self._event_seq = 0
+        self._merge: PipedMerge | None = None
         if serve_port is not None:  # a stream that only holds the server; clip streams connect to it
             self._server = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-server")
             self._server.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_port))
@@ -166,6 +226,9 @@ class RerunSink(SinkBase):
                 if p.name not in kept:
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
             parts.mkdir(exist_ok=True)
+            self._merge = PipedMerge(self.path)
+            for p in _clip_parts(self.path):
+                self._merge.add(p)
 
     def _stream(self, recording_id: str, part: str, name: str) -> rr.RecordingStream:
         stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id)
@@ -211,6 +274,8 @@ class RerunSink(SinkBase):
         ClipLogger(stream, record).log_all()
         stream.flush()
         stream.disconnect()  # closes the part file: this clip is now safe from a crash
+        if self._merge is not None and self.path is not None:
+            self._merge.add(parts_dir(self.path) / f"{i:05d}.rrd")
         self.count += 1
         self.flush_due()
 
@@ -239,23 +304,26 @@ class RerunSink(SinkBase):
             return
         super().abort()
         self._disconnect()
+        if self._merge is not None:
+            self._merge.abort()
 
     def close(self) -> None:
         if self.closed:
             return
         super().close()
         self._disconnect()
-        if self.path is None:
+        if self.path is None or self._merge is None:
             return
         parts = parts_dir(self.path)
-        files = sorted(parts.glob("*.rrd"))
-        if not files:  # an empty session still gives a valid file carrying the blueprint
+        if self._events is not None:
+            self._merge.add(parts / "events.rrd")
+        if not any(parts.glob("*.rrd")):  # an empty session still gives a valid file carrying the blueprint
             empty = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-empty")
             empty.set_sinks(rr.FileSink(str(parts / "empty.rrd")), default_blueprint=self.blueprint)
             empty.send_recording_name("empty session")
             empty.disconnect()
-            files = [parts / "empty.rrd"]
-        merge_rrd(files, self.path)
+            self._merge.add(parts / "empty.rrd")
+        self._merge.finish()
         if not self.keep_parts:
             shutil.rmtree(parts, ignore_errors=True)
 
