@@ -1,6 +1,10 @@
 """MCAP sink: a Foxglove-readable archive of the same records, which replay turns back into records.
 
-Images are ``foxglove.RawImage`` (``rgb8`` for uint8 RGB, ``32FC1`` for α_t and m_t: lossless);
+Images follow the ``images`` mode (:mod:`.images`): ``raw`` stores ``foxglove.RawImage`` (``rgb8`` for
+uint8 RGB, ``32FC1`` for α_t and m_t: lossless); ``jpeg`` stores ``foxglove.CompressedImage`` (format
+``jpeg``); ``h264`` stores ``foxglove.CompressedVideo`` (format ``h264``, Annex B, one message per frame,
+each topic's stream of a clip starting with a keyframe). In both encoded modes α_t and m_t are
+``RawImage`` ``mono8`` (0..255 for [0, 1]).
 particles are ``foxglove.ImageAnnotations`` for display plus exact JSON geometry; metrics, clip headers,
 instructions and events are JSON-schema channels; notes are ``foxglove.Log``. Chunks are zstd.
 Topic strings equal the Rerun entity paths (see :mod:`acrossvam_viz.names`).
@@ -35,6 +39,8 @@ from typing import IO, Any
 import numpy as np
 from foxglove_schemas_protobuf.CircleAnnotation_pb2 import CircleAnnotation
 from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.Point2_pb2 import Point2
@@ -47,6 +53,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
+from acrossvam_core.inference import Prediction
 from acrossvam_viz import names as n
 from acrossvam_viz.record import (
     LABEL_NAMES,
@@ -56,6 +63,7 @@ from acrossvam_viz.record import (
     track_caption,
 )
 from acrossvam_viz.sinks.base import AtomicOutput, SinkBase, SinkEvent, partial_path
+from acrossvam_viz.sinks.images import ImageMode, check_mode, encode_h264, encode_jpeg, quantize
 
 CLIP_GAP_NS = 1_000_000_000
 FRAME_ID = "camera"
@@ -184,10 +192,13 @@ def _color(rgb: tuple[int, int, int], a: float = 1.0) -> Color:
 
 
 def raw_image(img: np.ndarray, ns: int) -> RawImage:
-    """uint8 (H, W, 3) → ``rgb8``; float32 (H, W) → ``32FC1`` (little-endian); bytes as they are."""
+    """uint8 (H, W, 3) → ``rgb8``; uint8 (H, W) → ``mono8``; float32 (H, W) → ``32FC1`` (little-endian);
+    bytes as they are."""
     h, w = img.shape[:2]
     if img.dtype == np.uint8 and img.ndim == 3:
         enc, step = "rgb8", w * 3
+    elif img.dtype == np.uint8 and img.ndim == 2:
+        enc, step = "mono8", w
     elif img.dtype == np.float32 and img.ndim == 2:
         enc, step, img = "32FC1", w * 4, img.astype("<f4", copy=False)
     else:
@@ -201,6 +212,18 @@ def raw_image(img: np.ndarray, ns: int) -> RawImage:
         step=step,
         data=np.ascontiguousarray(img).tobytes(),
     )
+
+
+def prediction_images(p: Prediction) -> list[tuple[str, np.ndarray]]:
+    """A prediction's archived image leaves and their (F, ...) arrays, in message order."""
+    return [
+        (n.DELIVERED, p.delivered),
+        (n.RAW, p.raw),
+        (n.FIXED_ALPHA, p.fixed_alpha),
+        (n.PROPOSAL, p.proposal),
+        (n.ALPHA, p.alpha),
+        (n.MASK, p.mask),
+    ]
 
 
 def image_annotations(
@@ -252,7 +275,8 @@ def image_annotations(
 
 
 class McapSink(SinkBase):
-    """Write records to one MCAP file; ``provenance`` becomes the ``acrossvam.session`` metadata record."""
+    """Write records to one MCAP file; ``provenance`` becomes the ``acrossvam.session`` metadata record;
+    ``images`` is how images are stored (``raw``, ``jpeg`` or ``h264``)."""
 
     def __init__(
         self,
@@ -262,9 +286,12 @@ class McapSink(SinkBase):
         start_ns: int | None = None,
         flush_interval: float = 1.0,
         chunk_size: int = 1 << 20,
+        images: ImageMode = "raw",
     ) -> None:
         super().__init__(flush_interval=flush_interval)
         self.path = Path(path)
+        self.images = check_mode(images)
+        self._video: dict[str, list[bytes]] = {}
         self._out = AtomicOutput(self.path, partial_path(self.path))
         self._file: IO[bytes] = open(self._out.tmp, "wb")  # noqa: SIM115 (closed in close())
         self._w = Writer(
@@ -311,6 +338,31 @@ class McapSink(SinkBase):
         self._w.add_message(cid, log_time=ns, publish_time=ns, data=data, sequence=seq)
         self.counts[topic] = seq + 1
 
+    def _image(self, topic: str, img: np.ndarray, index: int, ns: int) -> None:
+        """Frame ``index`` of an image topic's clip, stored as :attr:`images` says (float maps: mono8
+        levels outside ``raw``; h264 samples come from :meth:`_encode_videos`)."""
+        msg: Message
+        if self.images == "raw" or img.dtype != np.uint8:
+            msg = raw_image(img if self.images == "raw" else quantize(img), ns)
+        elif self.images == "jpeg":
+            msg = CompressedImage(
+                timestamp=_stamp(ns), frame_id=FRAME_ID, data=encode_jpeg(img), format="jpeg"
+            )
+        else:
+            sample = self._video[topic][index]
+            msg = CompressedVideo(timestamp=_stamp(ns), frame_id=FRAME_ID, data=sample, format="h264")
+        self._pb(topic, msg, ns)
+
+    def _encode_videos(self, r: DiagnosticRecord) -> None:
+        """h264: one stream per RGB topic of this clip, encoded up front (keyframe first)."""
+        c = CONTEXT_FRAMES
+        stacks = {n.CONTEXT: r.frames[:c], n.GT_IMAGE: r.frames[c:], n.PERSISTENCE_IMAGE: r.persistence}
+        for lab, ro in r.rollouts.items():
+            for leaf, arr in prediction_images(ro.prediction):
+                if arr.dtype == np.uint8:
+                    stacks[n.prediction(lab, leaf)] = arr
+        self._video = {topic: encode_h264(arr, r.fps) for topic, arr in stacks.items()}
+
     # Records -----------------------------------------------------------------------------------
     def write(self, record: DiagnosticRecord) -> None:
         self._check_open()
@@ -327,10 +379,12 @@ class McapSink(SinkBase):
         if r.observed_geometry is not None:
             owners.append((n.TRACKS, r.observed_geometry))
         so_far = switches_so_far(r.identity_matched) if r.identity_matched is not None else None
+        if self.images == "h264":
+            self._encode_videos(r)
         for f in range(t):
             ns = times[f]
             if f < c:
-                self._pb(n.CONTEXT, raw_image(r.frames[f], ns), ns)
+                self._image(n.CONTEXT, r.frames[f], f, ns)
             else:
                 self._future_frame(r, f, ns)
             if r.has_proposals:
@@ -385,19 +439,11 @@ class McapSink(SinkBase):
 
     def _future_frame(self, r: DiagnosticRecord, f: int, ns: int) -> None:
         i = f - CONTEXT_FRAMES
-        self._pb(n.GT_IMAGE, raw_image(r.frames[f], ns), ns)
-        self._pb(n.PERSISTENCE_IMAGE, raw_image(r.persistence[i], ns), ns)
+        self._image(n.GT_IMAGE, r.frames[f], i, ns)
+        self._image(n.PERSISTENCE_IMAGE, r.persistence[i], i, ns)
         for lab, ro in r.rollouts.items():
-            p = ro.prediction
-            for leaf, arr in (
-                (n.DELIVERED, p.delivered),
-                (n.RAW, p.raw),
-                (n.FIXED_ALPHA, p.fixed_alpha),
-                (n.PROPOSAL, p.proposal),
-                (n.ALPHA, p.alpha),
-                (n.MASK, p.mask),
-            ):
-                self._pb(n.prediction(lab, leaf), raw_image(arr[i], ns), ns)
+            for leaf, arr in prediction_images(ro.prediction):
+                self._image(n.prediction(lab, leaf), arr[i], i, ns)
         series = {n.PERSISTENCE_SERIES: r.persistence_metrics}
         series |= {lab: ro.metrics for lab, ro in r.rollouts.items()}
         self._json(

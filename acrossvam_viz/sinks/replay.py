@@ -6,7 +6,10 @@ footer, half a chunk) still gives every clip whose messages were flushed, and a 
 clip before the damage; a clip that is only partly there is dropped and counted. A file that is not
 an MCAP, or an MCAP not written by AcrossVAM, is a :class:`~acrossvam_core.errors.DataError`.
 Replay rebuilds the Rerun recording from the decoded records (error maps are derived, so they are
-recomputed), bit-exact with what the live sink logged.
+recomputed), bit-exact with what the live sink logged for a ``raw`` archive. A ``jpeg`` or ``h264``
+archive (``foxglove.CompressedImage`` / ``CompressedVideo``, ``mono8`` float maps) is decoded (each
+topic's H.264 stream in order) and re-logged in the same mode by default; its metrics are the archived
+ones, computed on the lossless frames.
 A prediction's ``persistence`` is the last context frame by definition, so it is not archived twice;
 the aligned proposals are the raw ones permuted, so only the permutations are read back.
 """
@@ -21,6 +24,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 from mcap.records import Channel, Message, Metadata, Schema
@@ -30,6 +35,7 @@ from acrossvam_core.errors import DataError
 from acrossvam_core.inference import Prediction
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord, Rollout
+from acrossvam_viz.sinks.images import H264Decoder, ImageMode, decode_jpeg, dequantize
 from acrossvam_viz.sinks.mcap_reader import Scan, scan_records
 from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir
 
@@ -47,14 +53,17 @@ _PRED_FIELDS = {
 @dataclass
 class Archive:
     """What a (possibly truncated or damaged) archive holds: metadata records by name, messages per
-    topic, how many complete ``clips`` were read and partial clips dropped, and the walk's
-    :class:`~.mcap_reader.Scan` (where the file was cut short or damaged)."""
+    topic, how many complete ``clips`` were read and partial clips dropped, the walk's
+    :class:`~.mcap_reader.Scan` (where the file was cut short or damaged), how its images are stored
+    (``images``, from the image messages seen) and the H.264 decoder of each video topic."""
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     clips: int = 0
     partial_clips: int = 0
     scan: Scan = field(default_factory=Scan)
+    images: ImageMode = "raw"
+    videos: dict[str, H264Decoder] = field(default_factory=dict, repr=False)
 
     @property
     def truncated(self) -> bool:
@@ -69,9 +78,12 @@ class Archive:
 
 
 def decode_image(msg: RawImage) -> np.ndarray:
-    """``rgb8`` → uint8 (H, W, 3); ``32FC1`` → float32 (H, W)."""
+    """``rgb8`` → uint8 (H, W, 3); ``32FC1`` → float32 (H, W); ``mono8`` (a [0, 1] map in 256 levels)
+    → float32 (H, W)."""
     if msg.encoding == "rgb8":
         return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3).copy()
+    if msg.encoding == "mono8":
+        return dequantize(np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width))
     if msg.encoding == "32FC1":
         return np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.width).astype(np.float32)
     raise ValueError(f"unexpected RawImage encoding {msg.encoding!r}")
@@ -82,7 +94,9 @@ def iter_messages(
 ) -> Iterator[tuple[str, str, Any]]:
     """(topic, schema name, decoded payload) in file order, up to a cut-off end or damage.
 
-    JSON channels decode to dicts, ``foxglove.RawImage`` to arrays; other protobuf payloads stay bytes.
+    JSON channels decode to dicts; ``foxglove.RawImage``, ``CompressedImage`` (JPEG) and
+    ``CompressedVideo`` (H.264, decoded per topic in file order) to arrays; other protobuf payloads
+    stay bytes.
     Without ``recover`` a cut-off or damaged file raises :class:`DataError` where it ends.
     """
     arc = archive if archive is not None else Archive()
@@ -102,18 +116,27 @@ def iter_messages(
                 break
             schema = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
             arc.counts[ch.topic] = arc.counts.get(ch.topic, 0) + 1
-            yield ch.topic, schema, _decode(path, ch, schema, rec.data)
+            yield ch.topic, schema, _decode(path, ch, schema, rec.data, arc)
     if arc.problem and not recover:
         raise DataError(f"{path}: {arc.problem}")
 
 
-def _decode(path: str | Path, ch: Channel, schema: str, data: bytes) -> Any:
+def _decode(path: str | Path, ch: Channel, schema: str, data: bytes, arc: Archive) -> Any:
     """A message's payload by its channel's encoding; one-line error if it does not decode."""
     try:
         if ch.message_encoding == "json":
             return json.loads(data)
         if schema == "foxglove.RawImage":
             return decode_image(RawImage.FromString(data))
+        if schema == "foxglove.CompressedImage":
+            arc.images = "jpeg"
+            return decode_jpeg(CompressedImage.FromString(data).data)
+        if schema == "foxglove.CompressedVideo":
+            arc.images = "h264"
+            video = CompressedVideo.FromString(data)
+            if video.format != "h264":
+                raise ValueError(f"video format {video.format!r}, expected 'h264'")
+            return arc.videos.setdefault(ch.topic, H264Decoder()).decode(video.data)
     except (ValueError, DecodeError) as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         raise DataError(
             f"{path}: a {ch.topic} message does not decode as {schema or 'JSON'} ({err})"
@@ -280,8 +303,11 @@ def _finish(path: str | Path, builder: _ClipBuilder, arc: Archive) -> Iterator[D
         yield rec
 
 
-def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True) -> Archive:
-    """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive.
+def replay(
+    mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True, images: ImageMode | None = None
+) -> Archive:
+    """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive, its
+    images stored as ``images`` says (by default as in the archive: ``raw``, ``jpeg`` or ``h264``).
 
     ``rrd_path`` is written only if at least one complete clip is recovered (else :class:`DataError`),
     and only whole: a failure part-way leaves it as it was.
@@ -298,6 +324,7 @@ def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True)
         provenance=meta | {"replayed_from": str(mcap_path)},
         session_id=meta.get("session_id"),
         labels=list(first.rollouts) or ["correct", "shuffled"],
+        images=images or arc.images,
     )
     try:
         with sink:

@@ -1,11 +1,17 @@
 """What one clip looks like in Rerun: the default blueprint and the logging of a record into a stream.
 
 Every array goes in with ``send_columns`` (one call per entity, all frames at once, on both the
-``frame`` and ``time`` timelines); images stay raw (lossless), floats stay float32.
+``frame`` and ``time`` timelines). Images follow the sink's ``images`` mode (:mod:`.images`): ``raw``
+gives ``rr.Image`` (lossless) and float32 ``rr.DepthImage`` maps; ``jpeg`` gives ``rr.EncodedImage``
+(``image/jpeg``); ``h264`` gives one ``rr.VideoStream`` per image entity (codec H264, one sample per
+frame on both timelines, the first a keyframe). In both encoded modes the float maps are uint8
+``rr.DepthImage``s (their range onto 0..255, ``meter`` set so the viewer shows the values) with the
+same colour maps.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,6 +29,7 @@ from acrossvam_viz.record import (
     switches_so_far,
     track_caption,
 )
+from acrossvam_viz.sinks.images import ImageMode, check_mode, encode_h264, encode_jpeg, quantize
 
 OVERLAYS = (n.BOXES, n.POINTS, n.TRAJECTORIES)
 CMAP = rr.components.Colormap
@@ -147,8 +154,10 @@ def mcap_blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Bluep
     )
 
 
+@functools.cache
 def annotation_context() -> rr.AnnotationContext:
-    """Class ids → part names and colours for every particle overlay (logged once, at the root)."""
+    """Class ids → part names and colours for every particle overlay (logged once per clip, at the root;
+    built once)."""
     return rr.AnnotationContext(
         [
             (cid, name, color)
@@ -158,8 +167,10 @@ def annotation_context() -> rr.AnnotationContext:
 
 
 def error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """uint8 (F, H, W, 3) pair → float32 (F, H, W): per-pixel |pred − gt| averaged over RGB, in [0, 1]."""
-    return (np.abs(pred.astype(np.int16) - gt.astype(np.int16)).mean(axis=-1) / 255.0).astype(np.float32)
+    """uint8 (F, H, W, 3) pair → float32 (F, H, W): per-pixel |pred − gt| averaged over RGB, in [0, 1]
+    (the integer sum of the three differences over 765, one correctly rounded float32 division)."""
+    total = np.abs(pred.astype(np.int16) - gt.astype(np.int16)).sum(axis=-1, dtype=np.int16)
+    return total.astype(np.float32) / np.float32(765.0)
 
 
 def instructions_markdown(record: DiagnosticRecord) -> str:
@@ -193,12 +204,46 @@ def instructions_markdown(record: DiagnosticRecord) -> str:
     return text + "".join(f"\n- {note}" if i else f"\n\n- {note}" for i, note in enumerate(record.notes))
 
 
+@functools.cache
+def series_lines(name: str, color: tuple[int, ...]) -> rr.SeriesLines:
+    """A plot series' static style (name and colour), built once."""
+    return rr.SeriesLines(names=name, colors=[color])
+
+
+@functools.cache
+def _rgb_static(images: ImageMode, w: int, h: int, draw_order: float | None) -> Any:
+    """What an RGB entity logs once: its archetype's static fields (cached: the same for every clip)."""
+    if images == "jpeg":
+        return rr.EncodedImage.from_fields(media_type="image/jpeg", draw_order=draw_order)
+    if images == "h264":
+        return rr.VideoStream.from_fields(codec=rr.VideoCodec.H264, draw_order=draw_order)
+    fmt = rr.components.ImageFormat(width=w, height=h, color_model="RGB", channel_datatype="U8")
+    return rr.Image.from_fields(format=fmt, draw_order=draw_order)
+
+
+@functools.cache
+def _depth_static(
+    lossless: bool, w: int, h: int, colormap: rr.components.Colormap, depth_range: tuple[float, float]
+) -> rr.DepthImage:
+    """A float map's static fields: float32 over ``depth_range``, or uint8 levels 0..255 of that range
+    with ``meter`` set so the viewer shows the values (only for ranges starting at 0)."""
+    if lossless:
+        fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="F32")
+        return rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range)
+    fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="U8")
+    meter = 255.0 / (depth_range[1] - depth_range[0])
+    return rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=(0.0, 255.0), meter=meter)
+
+
 class ClipLogger:
     """Logs one record into one ``RecordingStream`` (the clip's own recording)."""
 
-    def __init__(self, stream: rr.RecordingStream, record: DiagnosticRecord) -> None:
+    def __init__(
+        self, stream: rr.RecordingStream, record: DiagnosticRecord, images: ImageMode = "raw"
+    ) -> None:
         self.s = stream
         self.r = record
+        self.images = check_mode(images)
         h, w = record.frames.shape[1:3]
         self.size = np.array([w, h], np.float32)
 
@@ -206,15 +251,17 @@ class ClipLogger:
         return [rr.TimeColumn(n.FRAME, sequence=frames), rr.TimeColumn(n.TIME, duration=frames / self.r.fps)]
 
     def rgb(self, path: str, images: np.ndarray, first: int, draw_order: float | None = None) -> None:
-        """uint8 (N, H, W, 3) at frames first..first+N-1."""
+        """uint8 (N, H, W, 3) at frames first..first+N-1, stored as the ``images`` mode says."""
         num, h, w = images.shape[:3]
-        fmt = rr.components.ImageFormat(width=w, height=h, color_model="RGB", channel_datatype="U8")
-        self.s.log(path, rr.Image.from_fields(format=fmt, draw_order=draw_order), static=True)
-        self.s.send_columns(
-            path,
-            indexes=self._times(np.arange(first, first + num)),
-            columns=rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1)),
-        )
+        self.s.log(path, _rgb_static(self.images, w, h, draw_order), static=True)
+        if self.images == "jpeg":
+            columns = rr.EncodedImage.columns(blob=[encode_jpeg(im) for im in images])
+        elif self.images == "h264":
+            samples = encode_h264(images, self.r.fps)
+            columns = rr.VideoStream.columns(sample=samples, is_keyframe=[i == 0 for i in range(num)])
+        else:
+            columns = rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1))
+        self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)), columns=columns)
 
     def scalar_image(
         self,
@@ -224,15 +271,16 @@ class ClipLogger:
         colormap: rr.components.Colormap,
         depth_range: tuple[float, float] = (0.0, 1.0),
     ) -> None:
-        """float32 (N, H, W) shown through a colour map over ``depth_range``."""
+        """float32 (N, H, W) shown through a colour map over ``depth_range``; uint8 levels over that
+        range outside ``raw`` mode."""
         num, h, w = images.shape
-        fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="F32")
-        self.s.log(
-            path,
-            rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range),
-            static=True,
-        )
-        buf = np.ascontiguousarray(images, np.float32).reshape(num, -1).view(np.uint8)
+        lossless = self.images == "raw"
+        static = _depth_static(lossless, w, h, colormap, depth_range)
+        self.s.log(path, static, static=True)
+        if lossless:
+            buf = np.ascontiguousarray(images, np.float32).reshape(num, -1).view(np.uint8)
+        else:
+            buf = quantize(images, depth_range).reshape(num, -1)
         self.s.send_columns(
             path,
             indexes=self._times(np.arange(first, first + num)),
@@ -318,12 +366,12 @@ class ClipLogger:
         times = self._times(np.arange(t))
         for k, part in enumerate(PART_NAMES):
             path = n.track_confidence(part)
-            self.s.log(path, rr.SeriesLines(names=part, colors=[n.PART_COLORS[k]]), static=True)
+            self.s.log(path, series_lines(part, tuple(n.PART_COLORS[k])), static=True)
             values = np.asarray(r.track_confidence[:, k], np.float64)
             self.s.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
         if r.identity_matched is not None:
             path = n.IDENTITY_SWITCHES
-            self.s.log(path, rr.SeriesLines(names="identity switches", colors=[SWITCH_COLOR]), static=True)
+            self.s.log(path, series_lines("identity switches", SWITCH_COLOR), static=True)
             so_far = switches_so_far(r.identity_matched).astype(np.float64)
             self.s.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=so_far))
 
@@ -333,8 +381,7 @@ class ClipLogger:
             path = n.metric(name, series)
             frames = CONTEXT_FRAMES + np.arange(len(arr))
             ok = np.isfinite(arr)
-            color = palette.series_color(series)
-            self.s.log(path, rr.SeriesLines(names=series, colors=[color]), static=True)
+            self.s.log(path, series_lines(series, tuple(palette.series_color(series))), static=True)
             if ok.any():
                 self.s.send_columns(
                     path,

@@ -10,8 +10,9 @@ Crash safety: each clip is written to its own complete part file (``OUT.rrd.part
 and closed right after the clip); the parts are merged into ``OUT.rrd`` with ``rerun rrd merge``
 (footer included, so ``rerun rrd verify`` passes; written under a temporary name and renamed) and
 removed. The merge runs beside the logging (:class:`PipedMerge`: each finished part is piped into one
-``rerun rrd merge`` process as soon as it is closed), so ``close()`` only waits for its tail. ``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as
-they were, losing at most the clip being written: :func:`recover_rrd` merges what is left, and
+``rerun rrd merge`` process as soon as it is closed), so ``close()`` only waits for its tail.
+``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as they were,
+losing at most the clip being written: :func:`recover_rrd` merges what is left, and
 :func:`leftover_parts` says how many clips a later run can keep (``resume_parts``).
 """
 
@@ -21,8 +22,8 @@ import shutil
 import subprocess
 import uuid
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ import rerun as rr
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.sinks.base import AtomicOutput, SinkBase, SinkEvent
+from acrossvam_viz.sinks.images import ImageMode, check_mode
 from acrossvam_viz.sinks.rerun_layout import ClipLogger, blueprint
 
 
@@ -177,6 +179,7 @@ class RerunSink(SinkBase):
     """Write records to an .rrd file and/or live: ``connect`` to a viewer URL, or ``serve_port`` (127.0.0.1).
 
     ``labels`` names the rollouts the default blueprint lays out (first = the main prediction);
+    ``images`` is how images are stored (``raw``, ``jpeg`` or ``h264``: :mod:`.images`);
     ``provenance`` is attached to every recording as the ``session`` property. ``resume_parts`` keeps
     that many leading clip parts of an interrupted run (same ``session_id``) and goes on after them;
     any other leftover parts are removed.
@@ -194,6 +197,7 @@ class RerunSink(SinkBase):
         flush_interval: float = 1.0,
         keep_parts: bool = False,
         resume_parts: int = 0,
+        images: ImageMode = "raw",
     ) -> None:
         super().__init__(flush_interval=flush_interval)
         if path is None and connect is None and serve_port is None:
@@ -203,6 +207,7 @@ class RerunSink(SinkBase):
         self.provenance = dict(provenance or {})
         self.blueprint = blueprint([n.check_label(lab) for lab in labels])
         self.keep_parts = keep_parts
+        self.images = check_mode(images)
         self.count = resume_parts
         self.urls = [connect] if connect else []
         self._server: rr.RecordingStream | None = None
@@ -271,7 +276,7 @@ class RerunSink(SinkBase):
         means = clip_means(record)
         if means:
             stream.send_property("metrics", any_values(means))
-        ClipLogger(stream, record).log_all()
+        ClipLogger(stream, record, self.images).log_all()
         stream.flush()
         stream.disconnect()  # closes the part file: this clip is now safe from a crash
         if self._merge is not None and self.path is not None:
