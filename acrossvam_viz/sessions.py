@@ -11,6 +11,7 @@ Spec (paths relative to the spec file)::
     lpips = true
     evaluate = true                  # run acrossvam_core.eval.protocol.run_evaluation for the report
     particles = "auto"               # auto (masks where a clip has them, else proposals), masks, proposals
+    images = "raw"                   # how the .rrd and .mcap store images: raw (lossless), jpeg, h264
 
 Output ``sessions/<name>/``: ``manifest.json`` (config hash, checkpoint hash, library versions, start
 and end time; rewritten atomically at start and end, so it never reads half-written), ``session.rrd``,
@@ -44,6 +45,7 @@ from acrossvam_viz.names import APPLICATION_ID, PERSISTENCE_SERIES, check_label
 from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.session_report import ClipSummary, evaluate
 from acrossvam_viz.sinks.base import AtomicOutput, MultiSink, Sink
+from acrossvam_viz.sinks.images import IMAGE_MODES, check_mode
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_layout import mcap_blueprint
 from acrossvam_viz.sinks.rerun_sink import RerunSink
@@ -72,6 +74,7 @@ SPEC_TYPES: dict[str, tuple[type, ...]] = {
     "lpips": (bool,),
     "evaluate": (bool,),
     "particles": (str,),
+    "images": (str,),
 }
 SPEC_KEYS = set(SPEC_TYPES)
 _TYPE_WORDS = {str: "a string", int: "an integer", list: "a list", bool: "true or false"}
@@ -99,6 +102,7 @@ class SessionSpec:
     lpips: bool = True
     evaluate: bool = True
     particles: str = "auto"
+    images: str = "raw"
     source: Path | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -115,6 +119,8 @@ class SessionSpec:
             raise SessionError(
                 f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {self.particles!r}"
             )
+        if self.images not in IMAGE_MODES:
+            raise SessionError(f"images must be one of {', '.join(IMAGE_MODES)}, got {self.images!r}")
         check_name(self.name)
         check_label(self.name.replace(".", "-"))
 
@@ -166,6 +172,7 @@ def load_spec(path: str | Path) -> SessionSpec:
             lpips=raw.get("lpips", True),
             evaluate=raw.get("evaluate", True),
             particles=raw.get("particles", "auto"),
+            images=raw.get("images", "raw"),
             source=path,
         )
     except (SessionError, ValueError, TypeError) as err:
@@ -424,8 +431,11 @@ def _log_session(
     write_json_atomic(out / "manifest.json", manifest)
     session_id = manifest["session_id"]
     prov = provenance(spec, info, session_id, git_commit=manifest["git_commit"])
-    rerun = RerunSink(out / "session.rrd", provenance=prov, session_id=session_id, labels=spec.labels)
-    mcap = McapSink(out / "session.mcap", provenance=prov, start_ns=int(started * 1e9))
+    images = check_mode(spec.images)
+    rerun = RerunSink(
+        out / "session.rrd", provenance=prov, session_id=session_id, labels=spec.labels, images=images
+    )
+    mcap = McapSink(out / "session.mcap", provenance=prov, start_ns=int(started * 1e9), images=images)
     with MultiSink(rerun, mcap) as sink:
         kept = log_records(records, sink, progress=progress, total=info.get("clips"))
     mcap_blueprint(spec.labels).save(APPLICATION_ID, str(out / "session.rbl"))

@@ -186,3 +186,32 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> No
         f"written {len(written)}, due {must_survive}, mcap {len(back)} (cut {arc.truncated}, "
         f"partial {arc.partial_clips}), rrd {len(read_rrd(tmp_path / 's.rrd'))}"
     )
+
+
+@pytest.mark.parametrize("mode", ["jpeg", "h264"])
+def test_replay_of_compressed_archives(mode: str, records: list[DiagnosticRecord], tmp_path: Path) -> None:
+    """A jpeg / h264 archive reads back into records (frames within the codec's error, float maps
+    within a level, metrics exact) and replays into a recording of the same mode."""
+    path = tmp_path / f"{mode}.mcap"
+    with McapSink(path, provenance={"session_id": mode}, start_ns=0, images=mode) as sink:
+        for r in records:
+            sink.write(r)
+    arc = Archive()
+    back = list(read_records(path, arc))
+    assert arc.images == mode and arc.partial_clips == 0 and len(back) == len(records)
+    for a, b in zip(records, back, strict=True):
+        assert a.frames.dtype == b.frames.dtype and a.frames.shape == b.frames.shape
+        assert np.abs(a.frames.astype(np.int16) - b.frames).mean() < 8
+        assert_metrics(a.persistence_metrics, b.persistence_metrics)
+        for label in a.rollouts:
+            pa, pb = a.rollouts[label].prediction, b.rollouts[label].prediction
+            np.testing.assert_allclose(pa.alpha, pb.alpha, atol=0.5 / 255 + 1e-6)
+            assert pa.delivered.shape == pb.delivered.shape
+            assert_metrics(a.rollouts[label].metrics, b.rollouts[label].metrics)
+    rrd = tmp_path / f"{mode}.rrd"
+    replay(path, rrd)
+    assert verify_rrd(rrd)[0]
+    content = read_rrd(rrd)
+    assert sorted(content) == [f"{mode}-{i:05d}" for i in range(len(records))]
+    names = {c for ch in content[f"{mode}-00000"][n.GT_IMAGE] for c in ch.to_record_batch().schema.names}
+    assert ("EncodedImage:blob" if mode == "jpeg" else "VideoStream:sample") in names

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
 from synthetic_records import synthetic_record
 
 from acrossvam_viz import names as n
@@ -226,3 +227,106 @@ def test_proposal_diagnostics_entities_and_topics(tmp_path: Path) -> None:
         assert counts[topic] == 2 * 9, topic
     assert counts[n.IDENTITY] == 1  # only the clip with masks has identity scores
     assert counts[n.overlay(n.GROUND_TRUTH, n.GEOMETRY)] == 9
+
+
+# Image modes ----------------------------------------------------------------------------------------
+ENCODED = {
+    "jpeg": ("EncodedImage:media_type", "EncodedImage:blob"),
+    "h264": ("VideoStream:codec", "VideoStream:sample"),
+}
+
+
+def _column(chunks: list, name: str, static: bool) -> list:
+    """The values of one component column across an entity's static or temporal chunks."""
+    out: list = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        if c.is_static == static and name in batch.schema.names:
+            out += [row[0] if isinstance(row, list) else row for row in batch.column(name).to_pylist()]
+    return out
+
+
+@pytest.mark.parametrize("mode", ["jpeg", "h264"])
+def test_rerun_encoded_images(mode: str, records: list, tmp_path: Path) -> None:
+    from acrossvam_viz.sinks.images import decode_h264, decode_jpeg, dequantize
+
+    path = tmp_path / "s.rrd"
+    with RerunSink(path, session_id="t", images=mode) as s:
+        s.write(records[0])
+    assert verify_rrd(path)[0]
+    content = read_rrd(path)["t-00000"]
+    rec, (static_col, data_col) = records[0], ENCODED[mode]
+    pred = rec.rollouts["correct"].prediction
+    for entity, frames in ((n.CONTEXT, rec.context), (n.prediction("correct", n.DELIVERED), pred.delivered)):
+        chunks = content[entity]
+        kind = _column(chunks, static_col, static=True)
+        assert kind == (["image/jpeg"] if mode == "jpeg" else [rr.VideoCodec.H264.value])  # fourcc "avc1"
+        blobs = [bytes(b) for b in _column(chunks, data_col, static=False)]
+        assert len(blobs) == len(frames)
+        decoded = np.stack([decode_jpeg(b) for b in blobs]) if mode == "jpeg" else decode_h264(blobs)
+        assert decoded.shape == frames.shape
+        assert np.abs(decoded.astype(np.int16) - frames).mean() < 8
+        if mode == "h264":
+            assert _column(chunks, "VideoStream:is_keyframe", static=False) == [True] + [False] * (
+                len(frames) - 1
+            )
+    frames, mask = buffer_frames(content[n.prediction("correct", n.MASK)], (128, 128), "u1")
+    assert frames.tolist() == [4, 5, 6, 7, 8]
+    np.testing.assert_allclose(dequantize(mask), pred.mask, atol=0.5 / 255 + 1e-6)
+
+
+def _mcap_messages(path: Path, topic: str) -> list[tuple[str, bytes]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(s.name, m.data) for s, _c, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+@pytest.mark.parametrize("mode", ["raw", "jpeg", "h264"])
+def test_mcap_image_schemas_and_decoding(mode: str, records: list, tmp_path: Path) -> None:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    from acrossvam_viz.sinks.images import decode_h264, decode_jpeg
+
+    path = tmp_path / "s.mcap"
+    with McapSink(path, start_ns=0, images=mode) as sink:
+        sink.write(records[0])
+    rec = records[0]
+    msgs = _mcap_messages(path, n.GT_IMAGE)
+    schema = {
+        "raw": "foxglove.RawImage",
+        "jpeg": "foxglove.CompressedImage",
+        "h264": "foxglove.CompressedVideo",
+    }
+    assert {s for s, _ in msgs} == {schema[mode]} and len(msgs) == len(rec.future)
+    if mode == "raw":
+        frames = np.stack([np.frombuffer(RawImage.FromString(d).data, np.uint8) for _, d in msgs])
+        np.testing.assert_array_equal(frames.reshape(rec.future.shape), rec.future)
+    elif mode == "jpeg":
+        imgs = [CompressedImage.FromString(d) for _, d in msgs]
+        assert {m.format for m in imgs} == {"jpeg"}
+        assert np.abs(decode_jpeg(imgs[0].data).astype(np.int16) - rec.future[0]).mean() < 8
+    else:
+        videos = [CompressedVideo.FromString(d) for _, d in msgs]
+        assert {m.format for m in videos} == {"h264"}
+        assert videos[0].data.startswith(b"\x00\x00\x00\x01")  # Annex B, SPS first (keyframe)
+        decoded = decode_h264(v.data for v in videos)
+        assert decoded.shape == rec.future.shape
+        assert np.abs(decoded.astype(np.int16) - rec.future).mean() < 8
+    masks = _mcap_messages(path, n.prediction("correct", n.MASK))
+    encoding = {RawImage.FromString(d).encoding for _, d in masks}
+    assert encoding == ({"32FC1"} if mode == "raw" else {"mono8"})
+
+
+def test_image_mode_is_checked(tmp_path: Path) -> None:
+    from acrossvam_viz.sessions import SessionError, SessionSpec
+
+    assert (
+        SessionSpec(name="s", data=tmp_path, checkpoint=tmp_path, images="h264").config()["images"] == "h264"
+    )
+    with pytest.raises(SessionError, match="images must be one of raw, jpeg, h264"):
+        SessionSpec(name="s", data=tmp_path, checkpoint=tmp_path, images="png")
+    with pytest.raises(ValueError, match="images must be one of"):
+        McapSink(tmp_path / "x.mcap", images="png")  # type: ignore[arg-type]

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_viz.sinks.images import IMAGE_MODES
 
 log = logging.getLogger("acrossvam")
 
@@ -66,6 +67,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=PARTICLE_SOURCES,
         help="particle source: auto (masks when the clip has them, else mask-free proposals), masks, "
         "proposals (also logs the proposals, their tracks and identity switches)",
+    )
+    log.add_argument(
+        "--images",
+        default="raw",
+        choices=IMAGE_MODES,
+        help="how the .rrd / .mcap store images: raw (lossless), jpeg (quality 90 per frame) or h264 "
+        "(one stream per image entity and clip, no B-frames); metrics always use the lossless frames",
     )
     log.add_argument("--rrd", type=Path, default=None, help="Rerun file to write")
     log.add_argument("--mcap", type=Path, default=None, help="MCAP archive to write")
@@ -129,6 +137,7 @@ def _log(args: argparse.Namespace) -> int:
             seed=args.seed,
             lpips=not args.no_lpips,
             particles=args.particles,
+            images=args.images,
         )
         inputs = open_inputs(spec)
     except (SessionError, CheckpointError) as err:
@@ -267,10 +276,11 @@ def _write(
                 session_id=session_id,
                 labels=labels,
                 resume_parts=resume_parts if args.rrd else 0,
+                images=args.images,
             )
         )
     if args.mcap:
-        sinks.append(McapSink(args.mcap, provenance=prov))
+        sinks.append(McapSink(args.mcap, provenance=prov, images=args.images))
     if args.serve:
         log.info(
             f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
