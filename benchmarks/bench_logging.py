@@ -8,13 +8,18 @@ Records are ready before timing starts (model inference is not timed): built fro
 with ``--data``/``--checkpoint``, or read back (bit-exact) from a session's archive with ``--from-mcap``;
 when there are fewer than ``--clips``, they are repeated under new clip ids (the JSON says so).
 Without either, synthetic records stand in. Each sink is timed once per repeat
-(best of ``--repeats``) on the same in-memory records, so the ratio sink / bare loop is the figure.
+(best of ``--repeats``) on the same in-memory records, so the ratio sink / bare loop is the figure:
+``ratio_rerun_sink_to_bare`` is the Rerun sink's images/s (``raw``, the default) over the bare loop's
+(target ≥ 0.8). Each image mode (``raw``, ``jpeg``, ``h264``) is also timed through both sinks, with
+the .rrd / .mcap size per clip and the viewer-side decoded size per clip (see ``decoded_size_note``).
+A machine-speed reference (``benchmarks/_machine.py``) is measured in the same run.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -31,11 +36,14 @@ import rerun as rr
 
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_viz.record import DiagnosticRecord
+from acrossvam_viz.sinks.images import IMAGE_MODES
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_layout import error_map
 from acrossvam_viz.sinks.rerun_sink import RerunSink, verify_rrd
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).parent))
+from _machine import speed_reference
 from synthetic_records import synthetic_record
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "logging.json"
@@ -107,6 +115,20 @@ def bare_loop(path: Path, images: list[list[tuple[str, int, np.ndarray]]]) -> No
     stream.disconnect()
 
 
+DECODED_NOTE = (
+    "viewer-side decoded bytes per clip: every image entity's frames as the viewer holds them decoded: "
+    "RGB streams H*W*3 per frame in every mode (a JPEG or H.264 frame decodes to the same H*W*3 RGB, "
+    "estimated so rather than measured in the viewer, whose video decoder may keep an RGBA or YUV "
+    "texture); float maps (alpha, mask, error maps) H*W*4 as float32 in raw, H*W*1 as uint8 otherwise"
+)
+
+
+def decoded_bytes(images: list[tuple[str, int, np.ndarray]], mode: str) -> int:
+    """What :data:`DECODED_NOTE` says, for one clip's images."""
+    float_bytes = 4 if mode == "raw" else 1
+    return sum(im.shape[0] * im.shape[1] * (3 if im.ndim == 3 else float_bytes) for _, _, im in images)
+
+
 def _best(fn: Callable[[], Any], repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -116,14 +138,61 @@ def _best(fn: Callable[[], Any], repeats: int) -> float:
     return min(times)
 
 
+def time_sinks(
+    records: list[DiagnosticRecord], images: list[list[tuple[str, int, np.ndarray]]], repeats: int, tmp: Path
+) -> dict[str, Any]:
+    """The bare loop, then each sink in each image mode: wall, images/s, file size per clip."""
+    n_images, clips = sum(len(x) for x in images), len(records)
+    close_s: dict[str, list[float]] = {m: [] for m in IMAGE_MODES}
+
+    def rerun_sink(mode: str) -> None:
+        sink = RerunSink(tmp / f"{mode}.rrd", session_id="bench", images=mode)  # type: ignore[arg-type]
+        for r in records:
+            sink.write(r)
+        t0 = time.perf_counter()
+        sink.close()  # waits for the merge of the per-clip parts (run beside the logging)
+        close_s[mode].append(time.perf_counter() - t0)
+
+    def mcap_sink(mode: str) -> None:
+        with McapSink(tmp / f"{mode}.mcap", start_ns=0, images=mode) as sink:  # type: ignore[arg-type]
+            for r in records:
+                sink.write(r)
+
+    def entry(wall: float, file: Path) -> dict[str, Any]:
+        return {
+            "wall_s": round(wall, 3),
+            "images_per_s": round(n_images / wall, 1),
+            "clips_per_s": round(clips / wall, 2),
+            "file_mb": round(file.stat().st_size / 1e6, 2),
+            "file_mb_per_clip": round(file.stat().st_size / 1e6 / clips, 3),
+        }
+
+    res: dict[str, Any] = {
+        "bare_rr_log": entry(_best(lambda: bare_loop(tmp / "bare.rrd", images), repeats), tmp / "bare.rrd")
+    }
+    for mode in IMAGE_MODES:
+        res[f"rerun_sink_{mode}"] = entry(
+            _best(functools.partial(rerun_sink, mode), repeats), tmp / f"{mode}.rrd"
+        )
+        res[f"rerun_sink_{mode}"]["of_which_close_s"] = round(min(close_s[mode]), 3)
+        res[f"rerun_sink_{mode}"]["rrd_verify"] = verify_rrd(tmp / f"{mode}.rrd")[1]
+        res[f"rerun_sink_{mode}"]["viewer_decoded_mb_per_clip"] = round(
+            sum(decoded_bytes(x, mode) for x in images) / 1e6 / clips, 3
+        )
+        res[f"mcap_sink_{mode}"] = entry(
+            _best(functools.partial(mcap_sink, mode), repeats), tmp / f"{mode}.mcap"
+        )
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--data", type=Path, default=None)
-    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--data", type=Path, default=None, help="VRS dataset folder (with --checkpoint)")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="checkpoint folder (with --data)")
     ap.add_argument("--from-mcap", type=Path, default=None, help="read the records from a session archive")
-    ap.add_argument("--clips", type=int, default=108)
-    ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--clips", type=int, default=108, help="how many clips are logged")
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs of each sink (the best is kept)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where the JSON is written")
     args = ap.parse_args()
 
     if args.from_mcap:
@@ -135,56 +204,34 @@ def main() -> None:
         source = f"{args.clips} synthetic records (tests/synthetic_records.py): no data/checkpoint given"
     images = [images_of(r) for r in records]
     n_images = sum(len(x) for x in images)
+    reference = speed_reference()
     tmp = Path(tempfile.mkdtemp(prefix="bench-logging-"))
     try:
-        close_s: list[float] = []
-
-        def rerun_sink() -> None:
-            sink = RerunSink(tmp / "s.rrd", session_id="bench")
-            for r in records:
-                sink.write(r)
-            t0 = time.perf_counter()
-            sink.close()  # merges the per-clip parts into one file
-            close_s.append(time.perf_counter() - t0)
-
-        def mcap_sink() -> None:
-            with McapSink(tmp / "s.mcap", start_ns=0) as sink:
-                for r in records:
-                    sink.write(r)
-
-        runs = {
-            "bare_rr_log": lambda: bare_loop(tmp / "bare.rrd", images),
-            "rerun_sink": rerun_sink,
-            "mcap_sink": mcap_sink,
-        }
-        res: dict[str, Any] = {}
-        files = {"bare_rr_log": "bare.rrd", "rerun_sink": "s.rrd", "mcap_sink": "s.mcap"}
-        for name, fn in runs.items():
-            wall = _best(fn, args.repeats)
-            res[name] = {
-                "wall_s": round(wall, 3),
-                "images_per_s": round(n_images / wall, 1),
-                "clips_per_s": round(len(records) / wall, 2),
-                "file_mb": round((tmp / files[name]).stat().st_size / 1e6, 1),
-            }
-        res["rerun_sink"]["of_which_merge_at_close_s"] = round(min(close_s), 3)
-        res["rerun_sink"]["rrd_verify"] = verify_rrd(tmp / "s.rrd")[1]
+        res = time_sinks(records, images, args.repeats, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    bare = res["bare_rr_log"]["wall_s"]
     out = {
         "source": source,
         "clips": len(records),
         "images": n_images,
         "images_per_clip": round(n_images / len(records), 1),
         "image_size": list(records[0].frames.shape[1:3]),
-        "what": "rerun_sink: every entity (images via send_columns, particles, trajectories, scalars, text, "
-        "properties) into per-clip recordings, merged into one .rrd at close; mcap_sink: Foxglove "
-        "protobuf images/annotations/logs + JSON channels, zstd chunks; bare_rr_log: one rr.log per "
-        "image (the same images, error maps precomputed), nothing else",
+        "what": "rerun_sink_MODE: every entity (images via send_columns, particles, trajectories, scalars, "
+        "text, properties) into per-clip recordings, merged into one .rrd (the merge runs beside the "
+        "logging, close waits for its tail); mcap_sink_MODE: Foxglove protobuf images/annotations/logs + "
+        "JSON channels, zstd chunks; bare_rr_log: one rr.log per raw image (the same images, error maps "
+        "precomputed), nothing else. MODE: raw (rr.Image / RawImage), jpeg (quality 90: rr.EncodedImage "
+        "/ CompressedImage), h264 (rr.VideoStream / CompressedVideo, libx264 no B-frames); float maps "
+        "float32 in raw, uint8 otherwise",
         **res,
-        "ratio_rerun_sink_to_bare": round(res["rerun_sink"]["wall_s"] / res["bare_rr_log"]["wall_s"], 2),
-        "ratio_mcap_sink_to_bare": round(res["mcap_sink"]["wall_s"] / res["bare_rr_log"]["wall_s"], 2),
+        "decoded_size_note": DECODED_NOTE,
+        "ratio_rerun_sink_to_bare": round(bare / res["rerun_sink_raw"]["wall_s"], 2),
+        "ratio_note": "images/s of the Rerun sink (raw, the default) over those of the bare loop; target 0.8",
+        "ratio_per_mode": {m: round(bare / res[f"rerun_sink_{m}"]["wall_s"], 2) for m in IMAGE_MODES},
+        "ratio_mcap_sink_to_bare": round(bare / res["mcap_sink_raw"]["wall_s"], 2),
         "statistic": f"min wall seconds over {args.repeats} repeats (records already in memory)",
+        "speed_reference": reference,
         "machine": {
             "cpus": os.cpu_count(),
             "load_avg_1m": round(os.getloadavg()[0], 2),

@@ -18,6 +18,7 @@ losing at most the clip being written: :func:`recover_rrd` merges what is left, 
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import subprocess
 import uuid
@@ -77,7 +78,8 @@ class PipedMerge:
     def __init__(self, out: Path) -> None:
         self.out = out
         self.tmp = parts_dir(out) / "merged.tmp"
-        self._log = open(parts_dir(out) / "merge.log", "w+b")  # noqa: SIM115 (closed in finish/abort)
+        self._log_path = parts_dir(out) / "merge.log"
+        self._log = open(self._log_path, "w+b")  # noqa: SIM115 (closed in finish/abort)
         self.proc = subprocess.Popen(
             [str(rerun_cli()), "rrd", "merge", "-o", str(self.tmp)],
             stdin=subprocess.PIPE,
@@ -99,28 +101,36 @@ class PipedMerge:
     def finish(self) -> None:
         """End the input, wait for the merge and move its output onto ``out`` (fsynced, atomically)."""
         self._feeder.shutdown(wait=True)
-        assert self.proc.stdin is not None
-        try:
+        with contextlib.suppress(OSError):  # the merge died early: its exit status says why
             for fed in self._fed:
                 fed.result()
-            self.proc.stdin.close()
-        except OSError:  # the merge died early: its exit status says why
-            pass
+        self._close_input()
         if self.proc.wait() != 0:
             self._log.seek(0)
             tail = self._log.read().decode(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
-            self._log.close()
+            self._close_log()
             raise RuntimeError(f"rerun rrd merge failed for {self.out}: {tail[0]}")
-        self._log.close()
+        self._close_log()
         AtomicOutput(self.out, self.tmp).commit()
+
+    def _close_input(self) -> None:
+        assert self.proc.stdin is not None
+        with contextlib.suppress(OSError):  # a broken pipe: the merge has gone
+            self.proc.stdin.close()
 
     def abort(self) -> None:
         """Stop the merge without output (the parts stay where they are)."""
         self._feeder.shutdown(wait=False, cancel_futures=True)
         self.proc.kill()
+        self._feeder.shutdown(wait=True)  # a pipe write in flight fails now that the merge is gone
+        self._close_input()
         self.proc.wait()
-        self._log.close()
+        self._close_log()
         self.tmp.unlink(missing_ok=True)
+
+    def _close_log(self) -> None:
+        self._log.close()
+        self._log_path.unlink(missing_ok=True)
 
 
 def parts_dir(path: Path) -> Path:
