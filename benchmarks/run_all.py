@@ -27,6 +27,7 @@ SCRIPTS = (
     ["bench_logging.py"],
     ["bench_panel.py", "--also-3d-every-keystroke", "--also-idle-server"],
     ["bench_demo.py", "--fresh-data"],
+    ["bench_cli.py"],
 )
 
 
