@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from rerun.experimental import ViewerClient
 
 DEFAULT_SIZE = (1400, 900)
-VULKAN_HINT = "a headless viewer needs a Vulkan driver (Debian: mesa-vulkan-drivers; scripts/setup.sh installs it)"
+VULKAN_HINT = "a headless viewer needs a Vulkan driver (Debian: mesa-vulkan-drivers, from scripts/setup.sh)"
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _T = TypeVar("_T")
 
@@ -44,7 +44,9 @@ def viewer_executable() -> Path:
     try:
         import rerun_cli
     except ImportError:
-        raise UsageError("rerun viewer not installed: the rerun_cli package of rerun-sdk is missing") from None
+        raise UsageError(
+            "rerun viewer not installed (no rerun_cli package in the rerun-sdk install)"
+        ) from None
     exe = Path(rerun_cli.__file__).parent / "rerun"
     if not exe.is_file():
         raise UsageError(f"{exe}: rerun viewer executable missing from the rerun-sdk install")
@@ -105,9 +107,8 @@ def headless_viewer(size: tuple[int, int], deadline: float) -> Iterator[ViewerCl
     with tempfile.TemporaryDirectory(prefix="acrossvam-viewer-") as tmp:
         log = Path(tmp) / "viewer.log"
         with open(log, "wb") as err:
-            proc = subprocess.Popen(
-                cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
-            )
+            null = subprocess.DEVNULL
+            proc = subprocess.Popen(cmd, env=env, stdin=null, stdout=null, stderr=err, start_new_session=True)
         try:
 
             def ready() -> ViewerClient | None:
