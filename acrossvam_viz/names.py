@@ -6,6 +6,9 @@ both), so a user who knows one layout knows the other, and replay maps topics to
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 from acrossvam_core import palette
 from acrossvam_core.data.format import PART_NAMES
 
@@ -24,6 +27,9 @@ PART_COLORS = tuple(palette.PART_COLORS[p] for p in PART_NAMES)  # robot, arm, g
 CONTEXT = "/context/image"
 GROUND_TRUTH = "/ground_truth"
 GT_IMAGE = "/ground_truth/image"
+GT_SEGMENTATION = "/ground_truth/segmentation"  # class id per pixel (PART_CLASS_IDS, 0 background), T frames
+CAMERA = "/camera/image"  # MCAP only: the clip's T frames on one topic, context then ground-truth future
+SEGMENTATION_CLASSES = {0: "background", **dict(zip(PART_CLASS_IDS, PART_NAMES, strict=True))}
 PERSISTENCE = "/persistence"
 PERSISTENCE_IMAGE = "/persistence/image"
 PERSISTENCE_ERROR = "/persistence/error"
@@ -79,6 +85,7 @@ CLIP = "/clip"  # MCAP JSON: clip header (ids, fps, frame count, notes, clock or
 # MCAP schema names and metadata record names.
 SESSION_METADATA = "acrossvam.session"
 SESSION_END_METADATA = "acrossvam.session_end"
+SEGMENTATION_METADATA = "acrossvam.segmentation_classes"  # class id -> part name of GT_SEGMENTATION
 JSON_SCHEMA_PREFIX = "acrossvam."
 
 
@@ -102,8 +109,41 @@ def track_confidence(part: str) -> str:
     return f"{TRACK_CONFIDENCE}/{part}"
 
 
+def _is_segment(text: str) -> bool:
+    return bool(text) and all(ch.isalnum() or ch in "_-" for ch in text)
+
+
 def check_label(label: str) -> str:
-    """A rollout label becomes a path segment: letters, digits, ``_`` and ``-`` only."""
-    if not label or not all(ch.isalnum() or ch in "_-" for ch in label):
-        raise ValueError(f"rollout label {label!r} must be letters, digits, '_' or '-'")
+    """A rollout label becomes a path segment: letters, digits, ``_`` and ``-`` only; a comparison
+    label is ``<run>/<text label>`` (two such segments: ``/prediction/<run>/<text label>/...``)."""
+    parts = label.split("/")
+    if len(parts) > 2 or not all(_is_segment(p) for p in parts):
+        raise ValueError(f"rollout label {label!r} must be letters, digits, '_' or '-' (or RUN/LABEL)")
     return label
+
+
+def compared_label(run: str, label: str) -> str:
+    """``<run>/<label>``: a rollout of one of several compared checkpoints."""
+    return check_label(f"{run}/{label}")
+
+
+def label_runs(labels: list[str] | tuple[str, ...]) -> list[str]:
+    """The runs of comparison labels (``A/correct``, ``B/correct`` → ``[A, B]``), in order; [] for none."""
+    return list(dict.fromkeys(lab.split("/", 1)[0] for lab in labels if "/" in lab))
+
+
+def check_run_name(name: str) -> str:
+    """A run name is one label segment (it prefixes the compared rollouts' labels)."""
+    if not _is_segment(name):
+        raise ValueError(f"run name {name!r} must be letters, digits, '_' or '-'")
+    return name
+
+
+def default_run_name(checkpoint: str | Path, checkpoint_hash: str | None = None) -> str:
+    """``<folder>-<hash[:8]>``: the checkpoint folder's name (its parent's when the folder is just
+    ``checkpoint``, as in ``runs/tiny/checkpoint``) and the short checkpoint hash, as one segment."""
+    path = Path(checkpoint)
+    folder = path.name if path.name not in ("checkpoint", "") else (path.parent.name or path.name)
+    stem = re.sub(r"[^0-9A-Za-z_-]+", "-", folder).strip("-") or "run"
+    short = re.sub(r"[^0-9A-Za-z]", "", checkpoint_hash or "")[:8]
+    return f"{stem}-{short}" if short else stem

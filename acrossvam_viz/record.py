@@ -63,6 +63,9 @@ class DiagnosticRecord:
     probability of its part. Against the masks, where the clip has them: ``identity_switches``,
     ``identity_matched`` int64 (T, K), the ground-truth part matched to each named track per frame
     (−1: none), ``identity_label_accuracy`` and ``identity_mean_iou``.
+
+    ``part_masks`` uint8 (T, H, W): the ground-truth part masks as one class id per pixel
+    (:func:`part_class_map`), or None for a clip without masks.
     """
 
     clip_id: str
@@ -91,6 +94,7 @@ class DiagnosticRecord:
     identity_matched: np.ndarray | None = None
     identity_label_accuracy: float | None = None
     identity_mean_iou: float | None = None
+    part_masks: np.ndarray | None = None
 
     @classmethod
     def of_clip(cls, clip: Clip, **fields: Any) -> DiagnosticRecord:
@@ -124,6 +128,16 @@ class DiagnosticRecord:
     def has_proposals(self) -> bool:
         """The proposal diagnostics are present (see the class docstring)."""
         return self.proposal_geometry is not None
+
+
+def part_class_map(masks: np.ndarray) -> np.ndarray:
+    """bool (T, K, H, W) part masks → uint8 (T, H, W) class ids: 0 background, k + 1 for part k
+    (:data:`~acrossvam_viz.names.PART_CLASS_IDS`); a later part wins where parts overlap, so the arm and
+    gripper show inside the whole robot's mask."""
+    out = np.zeros((masks.shape[0], *masks.shape[2:]), np.uint8)
+    for k in range(masks.shape[1]):
+        out[np.asarray(masks[:, k], bool)] = k + 1
+    return out
 
 
 def switches_so_far(matched: np.ndarray) -> np.ndarray:
@@ -230,6 +244,7 @@ def build_record(
     rec.particle_source = source
     if clip.masks is not None:
         rec.gt_geometry = mask_geometry(clip.masks, clip.depth)
+        rec.part_masks = part_class_map(clip.masks)
     gt = rec.gt_geometry
     rec.persistence_metrics["trajectory_error"] = (
         per_step_error(persistence(gt), gt) if gt is not None else np.full(len(future), np.nan)

@@ -23,6 +23,7 @@ from acrossvam_viz.record import (
     DiagnosticRecord,
     Rollout,
     add_proposal_diagnostics,
+    part_class_map,
 )
 
 SIZE = 128
@@ -162,6 +163,7 @@ def synthetic_record(
     region = None
     if masks:
         rec.gt_geometry = mask_geometry(m)
+        rec.part_masks = part_class_map(m)
         region = motion_region(m[:, 0])
         rec.persistence_metrics = score(pers, future, region)
         rec.persistence_metrics["trajectory_error"] = per_step_error(

@@ -1,6 +1,11 @@
 """MCAP sink: a Foxglove-readable archive of the same records, which replay turns back into records.
 
 Images are ``foxglove.RawImage`` (``rgb8`` for uint8 RGB, ``32FC1`` for α_t and m_t: lossless);
+``/camera/image`` carries each clip's T frames on one topic (context, then the ground-truth future:
+one continuous camera for Foxglove's Image panel, with the ground-truth particle annotations at the
+same timestamps and ``frame_id``), beside the per-role topics replay reads; the ground-truth part
+masks are ``/ground_truth/segmentation``, ``mono8`` class ids (0 background, 1 robot, 2 arm,
+3 gripper: the ``acrossvam.segmentation_classes`` metadata record) at all T frames.
 particles are ``foxglove.ImageAnnotations`` for display plus exact JSON geometry; metrics, clip headers,
 instructions and events are JSON-schema channels; notes are ``foxglove.Log``. Chunks are zstd.
 Topic strings equal the Rerun entity paths (see :mod:`acrossvam_viz.names`).
@@ -184,10 +189,13 @@ def _color(rgb: tuple[int, int, int], a: float = 1.0) -> Color:
 
 
 def raw_image(img: np.ndarray, ns: int) -> RawImage:
-    """uint8 (H, W, 3) → ``rgb8``; float32 (H, W) → ``32FC1`` (little-endian); bytes as they are."""
+    """uint8 (H, W, 3) → ``rgb8``; uint8 (H, W) → ``mono8`` (class ids); float32 (H, W) → ``32FC1``
+    (little-endian); bytes as they are."""
     h, w = img.shape[:2]
     if img.dtype == np.uint8 and img.ndim == 3:
         enc, step = "rgb8", w * 3
+    elif img.dtype == np.uint8 and img.ndim == 2:
+        enc, step = "mono8", w
     elif img.dtype == np.float32 and img.ndim == 2:
         enc, step, img = "32FC1", w * 4, img.astype("<f4", copy=False)
     else:
@@ -277,6 +285,8 @@ class McapSink(SinkBase):
         self._w.start(profile="", library="acrossvam")
         self.provenance = {k: str(v) for k, v in (provenance or {}).items()}
         self._w.add_metadata(n.SESSION_METADATA, self.provenance)
+        classes = {str(k): v for k, v in n.SEGMENTATION_CLASSES.items()}
+        self._w.add_metadata(n.SEGMENTATION_METADATA, classes)
         self._clock = time.time_ns() if start_ns is None else start_ns
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -329,6 +339,9 @@ class McapSink(SinkBase):
         so_far = switches_so_far(r.identity_matched) if r.identity_matched is not None else None
         for f in range(t):
             ns = times[f]
+            self._pb(n.CAMERA, raw_image(r.frames[f], ns), ns)
+            if r.part_masks is not None:
+                self._pb(n.GT_SEGMENTATION, raw_image(r.part_masks[f], ns), ns)
             if f < c:
                 self._pb(n.CONTEXT, raw_image(r.frames[f], ns), ns)
             else:

@@ -69,9 +69,11 @@ class Archive:
 
 
 def decode_image(msg: RawImage) -> np.ndarray:
-    """``rgb8`` → uint8 (H, W, 3); ``32FC1`` → float32 (H, W)."""
+    """``rgb8`` → uint8 (H, W, 3); ``mono8`` → uint8 (H, W); ``32FC1`` → float32 (H, W)."""
     if msg.encoding == "rgb8":
         return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3).copy()
+    if msg.encoding == "mono8":
+        return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width).copy()
     if msg.encoding == "32FC1":
         return np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.width).astype(np.float32)
     raise ValueError(f"unexpected RawImage encoding {msg.encoding!r}")
@@ -191,6 +193,7 @@ class _ClipBuilder:
             lpips_backbone=info["lpips_backbone"],
             notes=list(info["notes"]),
             particle_source=info.get("particle_source"),
+            part_masks=self._stack(n.GT_SEGMENTATION, t),
         )
         if info.get("has_proposals") and not self._proposals(rec, t):
             return None

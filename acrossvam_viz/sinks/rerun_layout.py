@@ -37,6 +37,8 @@ METRIC_TITLES = {
 SWATCHES = tuple(f"({palette.PART_COLOR_NAMES[p]})" for p in PART_NAMES)  # for the text beside the frames
 SWITCH_COLOR = (90, 90, 90)
 GT_DRAW_ORDER = -9.0  # above the context image (Rerun's default for images is -10), for shared views
+SEGMENTATION_DRAW_ORDER = -8.0  # the part masks over the frames, under the particle overlays
+SEGMENTATION_OPACITY = 0.45
 
 
 def _view(name: str, origin: str, leaves: Sequence[str]) -> rrb.Spatial2DView:
@@ -47,6 +49,11 @@ def _frames_view(name: str, owner: str, leaves: Sequence[str]) -> rrb.Spatial2DV
     """Overlays of all T frames on the frame itself: the context image, then the ground truth."""
     contents = [n.CONTEXT, n.GT_IMAGE, *(n.overlay(owner, leaf) for leaf in leaves)]
     return rrb.Spatial2DView(name=name, origin="/", contents=contents)
+
+
+def _gt_view() -> rrb.Spatial2DView:
+    """The ground-truth frames with the part masks (segmentation) and the particles over them."""
+    return _view("ground truth + particles", n.GROUND_TRUTH, ["image", "segmentation", *OVERLAYS])
 
 
 def proposal_views() -> tuple[rrb.Tabs, rrb.Tabs]:
@@ -66,15 +73,27 @@ def proposal_views() -> tuple[rrb.Tabs, rrb.Tabs]:
     return spatial, plots
 
 
+def comparison_row(runs: Sequence[str], labels: Sequence[str]) -> rrb.Horizontal:
+    """Compared checkpoints side by side: the ground truth, then each run's correct-text prediction,
+    then each run's |error| (labels ``<run>/correct``; a run without one shows its first label)."""
+    mains = [next((lab for lab in labels if lab == f"{run}/correct"),
+                  next(lab for lab in labels if lab.startswith(f"{run}/"))) for run in runs]  # fmt: skip
+    preds = [_view(f"{lab} (prediction)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS]) for lab in mains]
+    errors = [_view(f"|error| {lab} (0–{ERROR_RANGE[1]})", f"{n.PREDICTION}/{lab}", [n.ERROR]) for lab in mains]
+    return rrb.Horizontal(_gt_view(), *preds, *errors, name="checkpoints side by side")
+
+
 def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
-    """Top: context | ground truth | prediction | persistence | mask | instructions; middle: the other
-    rollouts, the decoder's intermediates and the particle proposals (mask-free clips); bottom: one
-    plot per metric, the proposal tracks' confidence and identity switches, and the notes."""
+    """Top: context | ground truth | prediction | persistence | mask | instructions; then, when the
+    labels compare checkpoints (``<run>/<label>``), the runs side by side (:func:`comparison_row`);
+    middle: the other rollouts, the decoder's intermediates and the particle proposals (mask-free
+    clips); bottom: one plot per metric, the proposal tracks' confidence and identity switches, and
+    the notes."""
     main = labels[0] if labels else "correct"
     pred = f"{n.PREDICTION}/{main}"
     top = rrb.Horizontal(
         _view("context", "/context", ["image"]),
-        _view("ground truth + particles", n.GROUND_TRUTH, ["image", *OVERLAYS]),
+        _gt_view(),
         _view(f"prediction ({main} text)", pred, [n.DELIVERED, *OVERLAYS]),
         _view("persistence", n.PERSISTENCE, ["image"]),
         _view("blend mask m_t", pred, [n.MASK]),
@@ -105,8 +124,10 @@ def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
         for i, m in enumerate(METRIC_NAMES)
     ]  # one legend: the series colours are the same everywhere
     bottom = rrb.Horizontal(*plots, tracks, rrb.TextLogView(name="notes", origin=n.LOG))
+    runs = n.label_runs(list(labels))
+    rows = [top, comparison_row(runs, labels), middle, bottom] if len(runs) > 1 else [top, middle, bottom]
     return rrb.Blueprint(
-        rrb.Vertical(top, middle, bottom, row_shares=[3, 3, 2]),
+        rrb.Vertical(*rows, row_shares=[3] * (len(rows) - 1) + [2]),
         rrb.TimePanel(state="collapsed", timeline=n.FRAME),
         rrb.BlueprintPanel(state="expanded"),  # its recording list is the clip browser
         rrb.SelectionPanel(state="collapsed"),
@@ -239,6 +260,20 @@ class ClipLogger:
             columns=rr.DepthImage.columns(buffer=buf),
         )
 
+    def segmentation(self, path: str, classes: np.ndarray) -> None:
+        """uint8 (T, H, W) class ids at frames 0..T-1, coloured and named by the annotation context."""
+        num, h, w = classes.shape
+        fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="U8")
+        seg = rr.SegmentationImage.from_fields(
+            format=fmt, opacity=SEGMENTATION_OPACITY, draw_order=SEGMENTATION_DRAW_ORDER
+        )
+        self.s.log(path, seg, static=True)
+        self.s.send_columns(
+            path,
+            indexes=self._times(np.arange(num)),
+            columns=rr.SegmentationImage.columns(buffer=np.ascontiguousarray(classes).reshape(num, -1)),
+        )
+
     def particles(self, owner: str, geometry: np.ndarray) -> None:
         """(T, K, 6) geometry → boxes, centre points and growing trajectories at every frame."""
         t, k = geometry.shape[:2]
@@ -368,6 +403,8 @@ class ClipLogger:
         self.metrics(n.PERSISTENCE_SERIES, r.persistence_metrics)
         if r.gt_geometry is not None:
             self.particles(n.GROUND_TRUTH, r.gt_geometry)
+        if r.part_masks is not None:
+            self.segmentation(n.GT_SEGMENTATION, r.part_masks)
         if r.has_proposals:
             self.proposals()
         for label, ro in r.rollouts.items():

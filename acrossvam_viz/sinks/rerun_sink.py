@@ -16,6 +16,7 @@ they were, losing at most the clip being written: :func:`recover_rrd` merges wha
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import uuid
@@ -110,17 +111,38 @@ def clip_means(record: DiagnosticRecord) -> dict[str, float]:
         for m, v in vals.items():
             v = np.asarray(v, np.float64)
             if np.isfinite(v).any():
-                out[f"{m}_{s}"] = float(np.nanmean(v))
+                out[f"{m}_{s.replace('/', '_')}"] = float(np.nanmean(v))  # A/correct: psnr_A_correct
+    return out
+
+
+RUN_KEYS = ("run_name", "checkpoint", "checkpoint_hash")
+
+
+def run_properties(provenance: Mapping[str, str]) -> dict[str, Any]:
+    """The ``run`` property (run name, checkpoint path and hash) and, for compared checkpoints
+    (``runs``: a JSON list of ``{run_name, checkpoint, checkpoint_hash}``), the ``compare`` property
+    with one list per key; {} where the provenance names no run."""
+    out: dict[str, Any] = {}
+    run = {k: provenance[k] for k in RUN_KEYS if k in provenance}
+    if run:
+        out["run"] = run
+    runs = json.loads(provenance.get("runs", "[]"))
+    if len(runs) > 1:
+        out["compare"] = {f"{k}s": [str(r.get(k, "")) for r in runs] for k in RUN_KEYS}
     return out
 
 
 class RerunSink(SinkBase):
-    """Write records to an .rrd file and/or live: ``connect`` to a viewer URL, or ``serve_port`` (127.0.0.1).
+    """Write records to an .rrd file and/or live: ``connect`` to a viewer URL, ``serve_port`` (a gRPC
+    server on 127.0.0.1; ``web_viewer`` also hosts Rerun's web viewer on it and, unless ``headless``,
+    opens a browser), ``spawn_port`` (spawn a native viewer there), or ``stdout`` (an .rrd stream
+    to pipe into ``rerun -``; nothing else can be combined with it).
 
     ``labels`` names the rollouts the default blueprint lays out (first = the main prediction);
-    ``provenance`` is attached to every recording as the ``session`` property. ``resume_parts`` keeps
-    that many leading clip parts of an interrupted run (same ``session_id``) and goes on after them;
-    any other leftover parts are removed.
+    ``provenance`` is attached to every recording as the ``session`` property, its run (name,
+    checkpoint path and hash, :func:`run_properties`) as the ``run`` and ``compare`` properties, and
+    the run name ends every recording's name. ``resume_parts`` keeps that many leading clip parts of
+    an interrupted run (same ``session_id``) and goes on after them; any other leftover parts are removed.
     """
 
     def __init__(
@@ -135,13 +157,24 @@ class RerunSink(SinkBase):
         flush_interval: float = 1.0,
         keep_parts: bool = False,
         resume_parts: int = 0,
+        stdout: bool = False,
+        spawn_port: int | None = None,
+        web_viewer: bool = False,
+        headless: bool = False,
     ) -> None:
         super().__init__(flush_interval=flush_interval)
-        if path is None and connect is None and serve_port is None:
-            raise ValueError("RerunSink needs a file path, a viewer URL to connect to, or a port to serve on")
+        live = (connect, serve_port, spawn_port)
+        if path is None and not stdout and all(x is None for x in live):
+            raise ValueError(
+                "RerunSink needs a file path, a viewer URL to connect to, a port to serve or spawn on, or stdout"
+            )
+        if stdout and (path is not None or any(x is not None for x in live)):
+            raise ValueError("RerunSink: stdout cannot be combined with a file or a viewer")
         self.path = Path(path) if path is not None else None
+        self.stdout = stdout
         self.session_id = session_id or uuid.uuid4().hex[:12]
         self.provenance = dict(provenance or {})
+        self.run_name = self.provenance.get("run_name")
         self.blueprint = blueprint([n.check_label(lab) for lab in labels])
         self.keep_parts = keep_parts
         self.count = resume_parts
@@ -156,6 +189,11 @@ class RerunSink(SinkBase):
             if self.provenance:
                 self._server.send_property("session", any_values(self.provenance))
             self.urls.append(f"rerun+http://127.0.0.1:{serve_port}/proxy")
+            if web_viewer:
+                rr.serve_web_viewer(open_browser=not headless, connect_to=self.urls[-1])
+        if spawn_port is not None:
+            rr.spawn(port=spawn_port, connect=False)
+            self.urls.append(f"rerun+http://127.0.0.1:{spawn_port}/proxy")
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             parts = parts_dir(self.path)
@@ -169,14 +207,20 @@ class RerunSink(SinkBase):
 
     def _stream(self, recording_id: str, part: str, name: str) -> rr.RecordingStream:
         stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id)
-        sinks: list[Any] = [rr.GrpcSink(url) for url in self.urls]
-        if self.path is not None:
-            sinks.insert(0, rr.FileSink(str(parts_dir(self.path) / part)))
         first = self.count == 0 and self._events is None  # a resumed run's part 00000 has the blueprint
-        stream.set_sinks(*sinks, default_blueprint=self.blueprint if first else None)
-        stream.send_recording_name(name)
+        default = self.blueprint if first else None
+        if self.stdout:  # one .rrd stream per recording, one after the other: `rerun -` reads them all
+            stream.stdout(default_blueprint=default)
+        else:
+            sinks: list[Any] = [rr.GrpcSink(url) for url in self.urls]
+            if self.path is not None:
+                sinks.insert(0, rr.FileSink(str(parts_dir(self.path) / part)))
+            stream.set_sinks(*sinks, default_blueprint=default)
+        stream.send_recording_name(f"{name} · {self.run_name}" if self.run_name else name)
         if self.provenance:
             stream.send_property("session", any_values(self.provenance))
+        for key, values in run_properties(self.provenance).items():
+            stream.send_property(key, any_values(values))
         return stream
 
     def write(self, record: DiagnosticRecord) -> None:
