@@ -63,8 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class _ConsoleHandler(logging.Handler):
-    """Info and debug to stdout as plain lines (a command's report), warnings to stderr as
-    ``acrossvam: warning: …``; the stream is looked up per message, so redirection is honoured."""
+    """Info and debug to stdout as plain lines (a command's report; stderr once
+    :func:`reports_to_stderr` was called), warnings to stderr as ``acrossvam: warning: …``; the stream
+    is looked up per message, so redirection is honoured."""
+
+    reports_on_stderr = False
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
@@ -72,7 +75,7 @@ class _ConsoleHandler(logging.Handler):
             if record.levelno >= logging.WARNING:
                 stream, text = sys.stderr, f"acrossvam: {record.levelname.lower()}: {text}"
             else:
-                stream = sys.stdout
+                stream = sys.stderr if self.reports_on_stderr else sys.stdout
             stream.write(text + "\n")
             stream.flush()  # a reader on a pipe (a test, a supervisor) sees each line as it is logged
         except Exception:  # a closed stream must not turn a message into a crash
@@ -80,13 +83,24 @@ class _ConsoleHandler(logging.Handler):
 
 
 def setup_logging(*, verbose: bool = False, quiet: bool = False) -> logging.Logger:
-    """The ``acrossvam`` logger at INFO (DEBUG with ``verbose``, WARNING with ``quiet``), one handler."""
+    """The ``acrossvam`` logger at INFO (DEBUG with ``verbose``, WARNING with ``quiet``), one handler
+    (its reports back on stdout)."""
     log = logging.getLogger("acrossvam")
     if not any(isinstance(h, _ConsoleHandler) for h in log.handlers):
         log.addHandler(_ConsoleHandler())
+    for h in log.handlers:
+        if isinstance(h, _ConsoleHandler):
+            h.reports_on_stderr = False
     log.propagate = False
     log.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
     return log
+
+
+def reports_to_stderr() -> None:
+    """Send the command's report lines to stderr: its stdout carries data (``log --stdout``)."""
+    for h in logging.getLogger("acrossvam").handlers:
+        if isinstance(h, _ConsoleHandler):
+            h.reports_on_stderr = True
 
 
 def main(argv: Sequence[str] | None = None) -> int:

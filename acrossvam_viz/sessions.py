@@ -11,6 +11,9 @@ Spec (paths relative to the spec file)::
     lpips = true
     evaluate = true                  # run acrossvam_core.eval.protocol.run_evaluation for the report
     particles = "auto"               # auto (masks where a clip has them, else proposals), masks, proposals
+    run_name = "tiny-v2"             # names the checkpoint's run (default: <folder>-<short hash>)
+    compare = ["../runs/other/checkpoint"]  # more checkpoints, side by side in the same recordings
+    compare_names = ["other"]        # their run names, in order (default: derived as for run_name)
 
 Output ``sessions/<name>/``: ``manifest.json`` (config hash, checkpoint hash, library versions, start
 and end time; rewritten atomically at start and end, so it never reads half-written), ``session.rrd``,
@@ -40,7 +43,14 @@ from typing import Any
 from acrossvam_core.data.format import SPLITS
 from acrossvam_core.errors import SessionError
 from acrossvam_core.sources import PARTICLE_SOURCES
-from acrossvam_viz.names import APPLICATION_ID, PERSISTENCE_SERIES, check_label
+from acrossvam_viz.names import (
+    APPLICATION_ID,
+    PERSISTENCE_SERIES,
+    check_label,
+    check_run_name,
+    compared_label,
+    default_run_name,
+)
 from acrossvam_viz.record import DiagnosticRecord
 from acrossvam_viz.session_report import ClipSummary, evaluate
 from acrossvam_viz.sinks.base import AtomicOutput, MultiSink, Sink
@@ -72,6 +82,9 @@ SPEC_TYPES: dict[str, tuple[type, ...]] = {
     "lpips": (bool,),
     "evaluate": (bool,),
     "particles": (str,),
+    "run_name": (str,),
+    "compare": (list,),
+    "compare_names": (list,),
 }
 SPEC_KEYS = set(SPEC_TYPES)
 _TYPE_WORDS = {str: "a string", int: "an integer", list: "a list", bool: "true or false"}
@@ -99,6 +112,9 @@ class SessionSpec:
     lpips: bool = True
     evaluate: bool = True
     particles: str = "auto"
+    run_name: str | None = None
+    compare: tuple[Path, ...] = ()
+    compare_names: tuple[str, ...] = ()
     source: Path | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -117,19 +133,37 @@ class SessionSpec:
             )
         check_name(self.name)
         check_label(self.name.replace(".", "-"))
+        try:
+            for name in (self.run_name, *self.compare_names):
+                if name is not None:
+                    check_run_name(name)
+        except ValueError as err:
+            raise SessionError(str(err)) from None
+        if len(self.compare_names) > len(self.compare):
+            raise SessionError(f"{len(self.compare_names)} compare names for {len(self.compare)} compared checkpoints")
 
     @property
     def labels(self) -> list[str]:
         """Rollout labels: correct, shuffled, then one per probe instruction."""
         return ["correct", "shuffled", *(f"probe_{i + 1}" for i in range(len(self.instructions)))]
 
+    @property
+    def checkpoints(self) -> tuple[Path, ...]:
+        """The checkpoint, then the compared ones."""
+        return (self.checkpoint, *self.compare)
+
     def config(self) -> dict[str, Any]:
-        """The spec as plain JSON (paths as given, resolved against the spec file)."""
+        """The spec as plain JSON (paths as given, resolved against the spec file); the run name and
+        the comparison only when given, so a spec without them keeps its config hash."""
         d = asdict(self)
         d.pop("source")
         d["data"], d["checkpoint"] = str(self.data), str(self.checkpoint)
         d["clips"] = list(self.clips) if isinstance(self.clips, tuple) else self.clips
         d["instructions"] = list(self.instructions)
+        d["compare"], d["compare_names"] = [str(c) for c in self.compare], list(self.compare_names)
+        for key in ("run_name", "compare", "compare_names"):
+            if not d[key]:
+                del d[key]
         return d
 
     def config_hash(self) -> str:
@@ -166,6 +200,9 @@ def load_spec(path: str | Path) -> SessionSpec:
             lpips=raw.get("lpips", True),
             evaluate=raw.get("evaluate", True),
             particles=raw.get("particles", "auto"),
+            run_name=raw.get("run_name"),
+            compare=tuple(Path(os.path.normpath(path.parent / c)) for c in raw.get("compare", ())),
+            compare_names=tuple(raw.get("compare_names", ())),
             source=path,
         )
     except (SessionError, ValueError, TypeError) as err:
@@ -228,7 +265,9 @@ def _now() -> str:
 
 @dataclass
 class Inputs:
-    """A spec's opened inputs: the clips, an inference session on the checkpoint, LPIPS, and the texts."""
+    """A spec's opened inputs: the clips, an inference session on the checkpoint, LPIPS, and the texts;
+    with compared checkpoints, ``compare`` maps each further run name to its session (``run_name``
+    names the first)."""
 
     clips: list[Any]
     session: Any
@@ -237,15 +276,22 @@ class Inputs:
     extra: dict[str, str]
     info: dict[str, Any]
     particles: str = "auto"
+    run_name: str = ""
+    compare: dict[str, Any] = field(default_factory=dict)
+
+    def labels(self, base: list[str]) -> list[str]:
+        """Rollout labels: ``base`` for one checkpoint; ``<run>/<label>`` per run when comparing."""
+        if not self.compare:
+            return base
+        return [compared_label(run, lab) for run in (self.run_name, *self.compare) for lab in base]
 
 
 def open_inputs(spec: SessionSpec) -> Inputs:
-    """Open the dataset split, select the clips, load the checkpoint and LPIPS (one clear error each)."""
+    """Open the dataset split, select the clips, load the checkpoint(s) and LPIPS (one clear error each)."""
     from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
     from acrossvam_core.common.text_sources import shuffled
     from acrossvam_core.data.dataset import open_dataset
     from acrossvam_core.inference import InferenceSession
-    from acrossvam_core.model.world_model import load_checkpoint
 
     split = open_dataset(spec.data).split(spec.split)
     if not len(split):
@@ -258,37 +304,81 @@ def open_inputs(spec: SessionSpec) -> Inputs:
         clips = [split[c] for c in spec.clips]
     else:
         clips = list(split)[: spec.clips]
-    ckpt = load_checkpoint(spec.checkpoint)
-    if spec.particles == "proposals" and ckpt.model.proposals is None:
-        raise SessionError(
-            f"{spec.checkpoint}: particles 'proposals' needs a proposal encoder, and the checkpoint has "
-            "none (train one with the `proposals` training stage)"
-        )
+    runs = load_runs(spec)
     lpips = load_lpips() if spec.lpips else None
     info = {
-        "checkpoint_hash": ckpt.hash,
+        "checkpoint_hash": runs[0][0]["checkpoint_hash"],
+        "run_name": runs[0][0]["run_name"],
+        "runs": [run for run, _ in runs],
         "clips": len(clips),
         "dataset": str(spec.data),
         "lpips": lpips.backbone if lpips is not None else (lpips_unavailable_reason() or "disabled"),
         "particles": spec.particles,
     }
     extra = {f"probe_{i + 1}": text for i, text in enumerate(spec.instructions)}
-    return Inputs(clips, InferenceSession(ckpt.model), lpips, texts, extra, info, spec.particles)
+    sessions = [InferenceSession(ckpt.model) for _, ckpt in runs]
+    compare = {run["run_name"]: sess for (run, _), sess in zip(runs[1:], sessions[1:], strict=True)}
+    return Inputs(clips, sessions[0], lpips, texts, extra, info, spec.particles, runs[0][0]["run_name"], compare)
+
+
+def load_runs(spec: SessionSpec) -> list[tuple[dict[str, str], Any]]:
+    """Each checkpoint of the spec, loaded: ({run_name, checkpoint, checkpoint_hash}, checkpoint); a
+    run name is the one given (``run_name``, ``compare_names``) or ``<folder>-<short hash>``."""
+    from acrossvam_core.model.world_model import load_checkpoint
+
+    given = (spec.run_name, *spec.compare_names)
+    out: list[tuple[dict[str, str], Any]] = []
+    for i, path in enumerate(spec.checkpoints):
+        ckpt = load_checkpoint(path)
+        if spec.particles == "proposals" and ckpt.model.proposals is None:
+            raise SessionError(
+                f"{path}: particles 'proposals' needs a proposal encoder, and the checkpoint has "
+                "none (train one with the `proposals` training stage)"
+            )
+        name = (given[i] if i < len(given) else None) or default_run_name(path, ckpt.hash)
+        out.append(({"run_name": name, "checkpoint": str(path), "checkpoint_hash": ckpt.hash}, ckpt))
+    names = [run["run_name"] for run, _ in out]
+    twice = next((name for name in names if names.count(name) > 1), None)
+    if twice is not None:
+        raise SessionError(f"two checkpoints are both run {twice!r}: give each its own --run-name")
+    return out
 
 
 def iter_records(inputs: Inputs) -> Iterator[DiagnosticRecord]:
-    """One record per selected clip: encode, roll out every text, score (the slow part)."""
+    """One record per selected clip: encode, roll out every text, score (the slow part); with compared
+    checkpoints, every run's rollouts in the one record (:func:`compared_record`)."""
     from acrossvam_viz.record import build_record
 
     for clip in inputs.clips:
-        yield build_record(
-            inputs.session,
-            clip,
-            shuffled_instruction=inputs.shuffled[clip.clip_id],
-            extra_texts=inputs.extra,
-            lpips=inputs.lpips,
-            particles=inputs.particles,
-        )
+        records = [
+            build_record(
+                session,
+                clip,
+                shuffled_instruction=inputs.shuffled[clip.clip_id],
+                extra_texts=inputs.extra,
+                lpips=inputs.lpips,
+                particles=inputs.particles,
+            )
+            for session in (inputs.session, *inputs.compare.values())
+        ]
+        yield compared_record(dict(zip((inputs.run_name, *inputs.compare), records, strict=True)))
+
+
+def compared_record(by_run: dict[str, DiagnosticRecord]) -> DiagnosticRecord:
+    """One clip's records from several checkpoints as one: the first run's record, its rollouts and
+    every other run's relabelled ``<run>/<label>``, and the other runs' own notes, prefixed by run.
+    A single record is returned as it is."""
+    from acrossvam_viz.record import Rollout
+
+    (first, rec), *others = by_run.items()
+    if not others:
+        return rec
+    rollouts = {compared_label(first, lab): ro for lab, ro in rec.rollouts.items()}
+    for run, other in others:
+        rollouts |= {compared_label(run, lab): ro for lab, ro in other.rollouts.items()}
+        rec.notes += [f"{run}: {note}" for note in other.notes if note not in rec.notes]
+    rec.rollouts = {lab: Rollout(lab, ro.prediction, ro.metrics) for lab, ro in rollouts.items()}
+    return rec
 
 
 def log_records(
@@ -325,11 +415,23 @@ def _particles_tag(rec: DiagnosticRecord) -> str:
 def provenance(
     spec: SessionSpec, info: dict[str, Any], session_id: str, *, git_commit: str | None = None
 ) -> dict[str, str]:
-    """The strings every recording and archive carries: which spec, checkpoint, data and libraries."""
+    """The strings every recording and archive carries: which spec, run(s), checkpoint(s), data and
+    libraries. ``run_name``, ``checkpoint`` and ``checkpoint_hash`` name the one run (compared runs:
+    ``A vs B``, and the paths and hashes joined by ``, ``); ``runs`` is the JSON list of every run."""
+    runs = info.get("runs") or [
+        {
+            "run_name": spec.run_name or default_run_name(spec.checkpoint),
+            "checkpoint": str(spec.checkpoint),
+            "checkpoint_hash": str(info.get("checkpoint_hash", "none")),
+        }
+    ]
     return {
         "session_id": session_id,
         "config_hash": spec.config_hash(),
-        "checkpoint_hash": str(info.get("checkpoint_hash", "none")),
+        "run_name": " vs ".join(r["run_name"] for r in runs),
+        "checkpoint": ", ".join(r["checkpoint"] for r in runs),
+        "checkpoint_hash": ", ".join(r["checkpoint_hash"] for r in runs),
+        "runs": json.dumps(runs),
         "dataset": str(spec.data),
         "split": spec.split,
         "start_time": _now(),
@@ -351,8 +453,10 @@ def run_session(
     out: Path | None = None,
     progress: bool = True,
     records: Iterable[DiagnosticRecord] | None = None,
+    live: dict[str, Any] | None = None,
 ) -> SessionResult:
-    """Run a spec into its output folder. ``records`` replaces model inference (tests, replays).
+    """Run a spec into its output folder. ``records`` replaces model inference (tests, replays);
+    ``live`` streams the recordings as well (:class:`RerunSink` keywords: ``connect``, ``serve_port``, ...).
 
     The manifest says ``running`` while it runs, then ``complete``, or ``failed`` with the one-line
     reason (the exception is raised on).
@@ -361,10 +465,10 @@ def run_session(
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
-    manifest = _manifest(spec, f"{spec.name}-{stamp}-{uuid.uuid4().hex[:4]}")
+    manifest = _manifest(spec, f"{spec.name}-{stamp}-{uuid.uuid4().hex[:8]}")
     write_json_atomic(out / "manifest.json", manifest)
     try:
-        kept, counts = _log_session(spec, out, manifest, records, progress, started)
+        kept, counts = _log_session(spec, out, manifest, records, progress, started, live or {})
     except BaseException as err:
         reason = " ".join(str(err).split()) or type(err).__name__
         manifest.update(
@@ -413,22 +517,24 @@ def _log_session(
     records: Iterable[DiagnosticRecord] | None,
     progress: bool,
     started: float,
+    live: dict[str, Any],
 ) -> tuple[list[ClipSummary], dict[str, int]]:
     """Open the inputs, log every record to the .rrd and .mcap, write the blueprint and the report."""
     info: dict[str, Any] = {"checkpoint_hash": "none (records given)"}
     model_run = records is None
+    labels = spec.labels
     if records is None:
         inputs = open_inputs(spec)
-        info, records = inputs.info, iter_records(inputs)
+        info, records, labels = inputs.info, iter_records(inputs), inputs.labels(spec.labels)
     manifest.update(info)
     write_json_atomic(out / "manifest.json", manifest)
     session_id = manifest["session_id"]
     prov = provenance(spec, info, session_id, git_commit=manifest["git_commit"])
-    rerun = RerunSink(out / "session.rrd", provenance=prov, session_id=session_id, labels=spec.labels)
+    rerun = RerunSink(out / "session.rrd", provenance=prov, session_id=session_id, labels=labels, **live)
     mcap = McapSink(out / "session.mcap", provenance=prov, start_ns=int(started * 1e9))
     with MultiSink(rerun, mcap) as sink:
         kept = log_records(records, sink, progress=progress, total=info.get("clips"))
-    mcap_blueprint(spec.labels).save(APPLICATION_ID, str(out / "session.rbl"))
+    mcap_blueprint(labels).save(APPLICATION_ID, str(out / "session.rbl"))
     manifest["evaluation"] = evaluate(
         out, kept, spec, info=info, manifest=manifest, model_run=model_run, progress=progress
     )

@@ -4,6 +4,11 @@ Both write each output under a temporary name and rename it into place when it i
 failed or killed run never replaces an earlier file; they refuse an existing output unless ``--force``.
 An interrupted ``log`` leaves ``OUT.mcap.partial`` and ``OUT.rrd.parts/``; ``log --resume`` with the
 same options keeps the clips they hold and logs only the rest.
+
+Rerun output takes Rerun's standard flags (:mod:`.rerun_flags`: ``--save`` alias ``--rrd``,
+``--stdout``, ``--serve``/``--serve-web``, ``--connect``, ``--headless``). ``--checkpoint`` repeated
+compares checkpoints: every clip's rollouts of each run go into the same recording and archive as
+``<run>/<label>`` (``--run-name`` names the runs in order; by default ``<folder>-<short hash>``).
 """
 
 from __future__ import annotations
@@ -11,18 +16,20 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_viz.commands.rerun_flags import add_rerun_args, reports_to_stderr, rerun_targets
 
 log = logging.getLogger("acrossvam")
 
 if TYPE_CHECKING:
     from acrossvam_viz.record import DiagnosticRecord
-    from acrossvam_viz.sessions import Inputs
+    from acrossvam_viz.sessions import Inputs, SessionSpec
 
 LOG_EPILOG = """outputs: each file is written as a temporary file and renamed into place only when the run
 succeeds; a failed run leaves an existing OUT.rrd / OUT.mcap untouched. An existing output is
@@ -33,6 +40,12 @@ readable by 'acrossvam replay') and OUT.rrd.parts/ (one .rrd per clip). Run the 
 with --resume to keep those clips and log only the remaining ones: with --mcap the kept clips are
 read back from OUT.mcap.partial (and the .rrd rebuilt from them), with only --rrd the complete part
 files are kept. --force discards the leftovers and starts over.
+
+Rerun output: --save/--rrd FILE, --stdout (pipe into 'rerun -'), --serve/--serve-web (gRPC and web
+viewer on 127.0.0.1), --connect [--url URL]; with none of them (and no --mcap) a viewer is spawned
+unless --headless. Several --checkpoint options compare checkpoints: each clip's recording holds
+every run's rollouts (/prediction/<run>/<label>/...) with the runs' correct-text predictions side by
+side; --run-name names the runs in --checkpoint order.
 """
 
 
@@ -44,7 +57,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     log.add_argument("--data", required=True, type=Path, help="VRS dataset folder")
-    log.add_argument("--checkpoint", required=True, type=Path, help="checkpoint folder")
+    log.add_argument(
+        "--checkpoint",
+        required=True,
+        type=Path,
+        action="append",
+        help="checkpoint folder; repeat it to compare checkpoints side by side in the same recordings",
+    )
+    log.add_argument(
+        "--run-name",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="run name of each --checkpoint, in order (letters, digits, '_', '-'; default: "
+        "<checkpoint folder>-<short hash>), shown in recording names and properties",
+    )
     log.add_argument("--split", default="test", help="split whose clips are logged")
     pick = log.add_mutually_exclusive_group()
     pick.add_argument(
@@ -67,7 +94,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="particle source: auto (masks when the clip has them, else mask-free proposals), masks, "
         "proposals (also logs the proposals, their tracks and identity switches)",
     )
-    log.add_argument("--rrd", type=Path, default=None, help="Rerun file to write")
     log.add_argument("--mcap", type=Path, default=None, help="MCAP archive to write")
     redo = log.add_mutually_exclusive_group()
     redo.add_argument("--force", action="store_true", help="replace existing outputs and discard leftovers")
@@ -76,21 +102,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="finish an interrupted run of the same command: keep its logged clips, log the rest",
     )
-    log.add_argument(
-        "--serve",
-        nargs="?",
-        const=9876,
-        type=int,
-        default=None,
-        metavar="PORT",
-        help="serve the recordings over gRPC on 127.0.0.1:PORT (9876 when PORT is left out) until Ctrl-C",
-    )
-    log.add_argument(
-        "--connect",
-        default=None,
-        metavar="URL",
-        help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
-    )
+    add_rerun_args(log)
     log.set_defaults(func=_log)
 
     rep = sub.add_parser("replay", help="rebuild the Rerun recording of a session from its MCAP archive")
@@ -99,8 +111,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         type=Path,
         help="SESSION.mcap, or the OUT.mcap.partial of an interrupted log (read up to the cut or damage)",
     )
-    rep.add_argument("--rrd", required=True, type=Path, help="Rerun file to write")
-    rep.add_argument("--force", action="store_true", help="replace an existing --rrd file")
+    add_rerun_args(rep)
+    rep.add_argument("--force", action="store_true", help="replace an existing --save/--rrd file")
     rep.add_argument(
         "--strict", action="store_true", help="fail on a cut-off or damaged archive instead of recovering"
     )
@@ -109,31 +121,26 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _log(args: argparse.Namespace) -> int:
     from acrossvam_core.model.checkpoint import CheckpointError
-    from acrossvam_viz.sessions import SessionError, SessionSpec, open_inputs
+    from acrossvam_viz.sessions import SessionError, open_inputs
     from acrossvam_viz.sessions import provenance as make_provenance
 
-    if not (args.rrd or args.mcap or args.serve or args.connect):
-        raise UsageError("nothing to write: give --rrd, --mcap, --serve or --connect")
+    args.rrd = Path(args.save) if args.save else None
+    args.rerun = rerun_targets(args, other_output=bool(args.mcap))
+    if args.rerun is None and not args.mcap:
+        raise UsageError(
+            "nothing to write: give --save/--rrd, --mcap, --stdout, --serve or --connect "
+            "(or leave out --headless to spawn a viewer)"
+        )
     if args.rrd and args.mcap and args.rrd.resolve() == args.mcap.resolve():
-        raise UsageError(f"{args.rrd}: --rrd and --mcap name the same file")
+        raise UsageError(f"{args.rrd}: --save/--rrd and --mcap name the same file")
+    reports_to_stderr(args)
     _check_outputs(args)
     try:
-        ids = tuple(c for c in args.clip_ids.split(",") if c) if args.clip_ids else None
-        spec = SessionSpec(
-            name="log",
-            data=args.data,
-            checkpoint=args.checkpoint,
-            split=args.split,
-            clips=ids or args.clips,
-            instructions=tuple(args.instruction),
-            seed=args.seed,
-            lpips=not args.no_lpips,
-            particles=args.particles,
-        )
+        spec = _spec(args)
         inputs = open_inputs(spec)
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
-    session_id = f"log-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+    session_id = f"log-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{uuid.uuid4().hex[:8]}"
     kept: Iterator[DiagnosticRecord] = iter(())
     resume_parts = 0
     if args.resume:
@@ -141,16 +148,41 @@ def _log(args: argparse.Namespace) -> int:
     prov = make_provenance(spec, inputs.info, session_id)
     log.info(
         f"log: {len(inputs.clips)} clips of {args.data} split {args.split!r}; LPIPS {inputs.info['lpips']}; "
-        f"particles {args.particles}"
+        f"particles {args.particles}; run {prov['run_name']}"
     )
-    total = len(inputs.clips)
-    _write(args, _resumed(inputs, kept, resume_parts), prov, session_id, spec.labels, resume_parts, total)
+    total, labels = len(inputs.clips), inputs.labels(spec.labels)
+    _write(args, _resumed(inputs, kept, resume_parts), prov, session_id, labels, resume_parts, total)
     for path in (args.rrd, args.mcap):
         if path:
             log.info(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if args.resume and args.mcap:
         _old_partial(args.mcap).unlink(missing_ok=True)
     return 0
+
+
+def _spec(args: argparse.Namespace) -> SessionSpec:
+    """The session spec of a ``log`` command line: the first ``--checkpoint`` and the compared ones,
+    each with its ``--run-name`` where given."""
+    from acrossvam_viz.sessions import SessionSpec
+
+    names, ckpts = list(args.run_name), list(args.checkpoint)
+    if len(names) > len(ckpts):
+        raise UsageError(f"{len(names)} --run-name options for {len(ckpts)} --checkpoint options")
+    ids = tuple(c for c in args.clip_ids.split(",") if c) if args.clip_ids else None
+    return SessionSpec(
+        name="log",
+        data=args.data,
+        checkpoint=ckpts[0],
+        split=args.split,
+        clips=ids or args.clips,
+        instructions=tuple(args.instruction),
+        seed=args.seed,
+        lpips=not args.no_lpips,
+        particles=args.particles,
+        run_name=names[0] if names else None,
+        compare=tuple(ckpts[1:]),
+        compare_names=tuple(names[1:]),
+    )
 
 
 def _leftovers_of(path: Path) -> Path | None:
@@ -257,30 +289,18 @@ def _write(
     from acrossvam_viz.sinks.rerun_sink import RerunSink
 
     sinks: list[Sink] = []
-    if args.rrd or args.serve or args.connect:
-        sinks.append(
-            RerunSink(
-                args.rrd,
-                connect=args.connect,
-                serve_port=args.serve,
-                provenance=prov,
-                session_id=session_id,
-                labels=labels,
-                resume_parts=resume_parts if args.rrd else 0,
-            )
-        )
+    if args.rerun is not None:
+        resume = resume_parts if args.rrd else 0
+        sinks.append(RerunSink(args.rrd, provenance=prov, session_id=session_id, labels=labels,
+                               resume_parts=resume, **args.rerun))  # fmt: skip
     if args.mcap:
         sinks.append(McapSink(args.mcap, provenance=prov))
     if args.serve:
-        log.info(
-            f"serving on rerun+http://127.0.0.1:{args.serve}/proxy (view: rerun --connect "
-            f"rerun+http://127.0.0.1:{args.serve}/proxy)"
-        )
+        url = f"rerun+http://127.0.0.1:{args.grpc_port}/proxy"
+        log.info(f"serving on {url} (web viewer opened; native viewer: rerun {url})")
     try:
         with MultiSink(*sinks) as sink:
             log_records(records, sink, total=total)
-            if args.serve:
-                _serve_until_interrupted()
     except BaseException:
         left = [str(p) for p in (args.rrd, args.mcap) if p and _leftovers_of(p)]
         if left:
@@ -291,24 +311,20 @@ def _write(
         raise
 
 
-def _serve_until_interrupted() -> None:
-    log.info("logged; still serving, Ctrl-C to stop")
-    try:
-        while True:
-            time.sleep(1)
-    except KeyboardInterrupt:
-        log.info("stopped")
-
-
 def _replay(args: argparse.Namespace) -> int:
     from acrossvam_viz.sinks.replay import replay
 
+    rrd = Path(args.save) if args.save else None
+    live = rerun_targets(args)
+    if live is None:
+        raise UsageError("nothing to write: give --save/--rrd, --stdout, --serve or --connect (or no --headless)")
     if not args.mcap.is_file():
         raise UsageError(f"{args.mcap}: no such MCAP file")
-    if args.rrd.exists() and not args.force:
-        raise UsageError(f"{args.rrd} exists; give --force to replace it")
-    arc = replay(args.mcap, args.rrd, recover=not args.strict)
-    log.info(f"replayed {arc.clips} clips from {args.mcap} into {args.rrd}")
+    if rrd is not None and rrd.exists() and not args.force:
+        raise UsageError(f"{rrd} exists; give --force to replace it")
+    reports_to_stderr(args)
+    arc = replay(args.mcap, rrd, recover=not args.strict, live=live)
+    log.info(f"replayed {arc.clips} clips from {args.mcap}" + (f" into {rrd}" if rrd else ""))
     if arc.problem:
         log.warning(f"{args.mcap} is {arc.problem}; {arc.partial_clips} partial clip(s) left out")
     return 0

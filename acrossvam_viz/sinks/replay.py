@@ -283,11 +283,18 @@ def _finish(path: str | Path, builder: _ClipBuilder, arc: Archive) -> Iterator[D
         yield rec
 
 
-def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True) -> Archive:
+def replay(
+    mcap_path: str | Path,
+    rrd_path: str | Path | None,
+    *,
+    recover: bool = True,
+    live: dict[str, Any] | None = None,
+) -> Archive:
     """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive.
 
     ``rrd_path`` is written only if at least one complete clip is recovered (else :class:`DataError`),
-    and only whole: a failure part-way leaves it as it was.
+    and only whole: a failure part-way leaves it as it was. ``live`` streams it as well, or instead
+    (:class:`RerunSink` keywords: ``stdout``, ``connect``, ``serve_port``, ...).
     """
     arc = Archive()
     records = read_records(mcap_path, arc, recover=recover)
@@ -301,6 +308,7 @@ def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True)
         provenance=meta | {"replayed_from": str(mcap_path)},
         session_id=meta.get("session_id"),
         labels=list(first.rollouts) or ["correct", "shuffled"],
+        **(live or {}),
     )
     try:
         with sink:
@@ -308,5 +316,6 @@ def replay(mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True)
             for rec in records:
                 sink.write(rec)
     finally:
-        shutil.rmtree(parts_dir(Path(rrd_path)), ignore_errors=True)  # a replay's parts are never leftovers
+        if rrd_path is not None:  # a replay's parts are never leftovers
+            shutil.rmtree(parts_dir(Path(rrd_path)), ignore_errors=True)
     return arc

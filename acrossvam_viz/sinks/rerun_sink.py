@@ -21,7 +21,7 @@ import shutil
 import subprocess
 import uuid
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -141,7 +141,8 @@ class RerunSink(SinkBase):
     ``labels`` names the rollouts the default blueprint lays out (first = the main prediction);
     ``provenance`` is attached to every recording as the ``session`` property, its run (name,
     checkpoint path and hash, :func:`run_properties`) as the ``run`` and ``compare`` properties, and
-    the run name ends every recording's name. ``resume_parts`` keeps that many leading clip parts of
+    the run name ends every recording's name. ``hold`` runs when every record is written, before a
+    successful ``close()`` shuts the server (``--serve``: until Ctrl-C). ``resume_parts`` keeps that many leading clip parts of
     an interrupted run (same ``session_id``) and goes on after them; any other leftover parts are removed.
     """
 
@@ -161,6 +162,7 @@ class RerunSink(SinkBase):
         spawn_port: int | None = None,
         web_viewer: bool = False,
         headless: bool = False,
+        hold: Callable[[], object] | None = None,
     ) -> None:
         super().__init__(flush_interval=flush_interval)
         live = (connect, serve_port, spawn_port)
@@ -172,6 +174,7 @@ class RerunSink(SinkBase):
             raise ValueError("RerunSink: stdout cannot be combined with a file or a viewer")
         self.path = Path(path) if path is not None else None
         self.stdout = stdout
+        self.hold = hold
         self.session_id = session_id or uuid.uuid4().hex[:12]
         self.provenance = dict(provenance or {})
         self.run_name = self.provenance.get("run_name")
@@ -287,6 +290,8 @@ class RerunSink(SinkBase):
     def close(self) -> None:
         if self.closed:
             return
+        if self.hold is not None:
+            self.hold()
         super().close()
         self._disconnect()
         if self.path is None:
