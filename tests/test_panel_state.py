@@ -23,6 +23,7 @@ from acrossvam_core.palette import PART_COLORS
 from acrossvam_viz.panel import (
     MAX_INSTRUCTION_CHARS,
     ClipCatalog,
+    Compared,
     Filters,
     InferenceWorker,
     PanelApp,
@@ -372,3 +373,28 @@ def test_cli_panel_expected_errors_are_one_line(simvrs_small: Path, tmp_path: Pa
     assert main(["panel", "--data", str(simvrs_small), "--checkpoint", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("acrossvam: error: ") for line in err)
+
+
+def test_second_checkpoint_adds_its_correct_text_row(
+    session: InferenceSession, catalog: ClipCatalog, tiny_checkpoint: Path
+) -> None:
+    """``panel --compare CKPT2``: the second checkpoint's correct-text rollout is its own row, scored
+    like the others and recorded as a ``compare`` rollout (the same checkpoint twice: the same frames,
+    up to rounding between a batch of three texts and a batch of one)."""
+    compare = Compared(InferenceSession(load_checkpoint(tiny_checkpoint).model), name="tiny-2")
+    st = PanelState(catalog)
+    req = st.request()
+    assert req is not None
+    res = compute_result(session, catalog, req, PredictionCache(), compare)
+    assert set(res.predictions) == {"correct", "compare", "edited", "shuffled"}
+    diff = res.predictions["compare"].delivered.astype(int) - res.predictions["correct"].delivered
+    assert np.abs(diff).max() <= 2
+    assert res.errors["compare"].shape == (5,)
+    strips = views.prediction_strips(res.predictions, res.gt_geometry)
+    assert strips["compare"].shape == strips["correct"].shape
+    assert "<b>compare</b>" in views.metrics_html(req.texts, res.errors, res.gap_percent)
+    again = compute_result(session, catalog, req, PredictionCache(), compare)
+    assert again.predictions["compare"] is res.predictions["compare"]  # from the compare run's own cache
+    assert "compare" in to_record(res, st.clip).rollouts  # type: ignore[arg-type]
+    data, series = views.plot_data({k: p.geometry for k, p in res.predictions.items()}, slot=2, axis=0)
+    assert [s["label"] for s in series[1:]] == list(res.predictions)

@@ -30,6 +30,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=PARTICLE_SOURCES,
         help="particle source: auto (masks where a clip has them, else proposals), masks, proposals",
     )
+    panel.add_argument(
+        "--compare",
+        type=Path,
+        default=None,
+        metavar="CKPT2",
+        help="a second checkpoint: its correct-text rollout is shown as a row beside the main one",
+    )
     panel.set_defaults(func=_panel)
 
 
@@ -40,7 +47,8 @@ def _panel(args: argparse.Namespace) -> int:
     from acrossvam_core.inference import InferenceSession
     from acrossvam_core.model.checkpoint import CheckpointError
     from acrossvam_core.model.world_model import load_checkpoint
-    from acrossvam_viz.panel import PanelApp, check_port_free
+    from acrossvam_viz.names import default_run_name
+    from acrossvam_viz.panel import Compared, PanelApp, check_port_free
 
     if args.split not in (*SPLITS, "all"):
         raise UsageError(f"--split must be one of {', '.join(SPLITS)} or all, got {args.split!r}")
@@ -54,8 +62,13 @@ def _panel(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.data}: the dataset has no clips")
     try:
         loaded = load_checkpoint(args.checkpoint)
+        other = load_checkpoint(args.compare) if args.compare is not None else None
     except CheckpointError as err:
         raise UsageError(str(err)) from None
+    compare = None
+    if other is not None:
+        compare = Compared(InferenceSession(other.model), default_run_name(args.compare, other.hash))
+        log.info(f"panel: comparing with {args.compare} as {compare.name}")
     if args.particles == "proposals" and loaded.model.proposals is None:
         raise UsageError(
             f"{args.checkpoint}: --particles proposals needs a proposal encoder, and the checkpoint has none"
@@ -75,9 +88,12 @@ def _panel(args: argparse.Namespace) -> int:
                 "data": str(args.data),
                 "checkpoint": str(args.checkpoint),
                 "checkpoint_hash": loaded.hash,
+                "run_name": default_run_name(args.checkpoint, loaded.hash),
+                **({"compare": str(args.compare), "compare_hash": other.hash} if other is not None else {}),
             },
             threads=args.threads,
             particles=args.particles,
+            compare=compare,
         )
     except OSError as err:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None

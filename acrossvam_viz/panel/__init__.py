@@ -15,6 +15,7 @@ from acrossvam_viz.panel._recorder import open_mcap_sink as open_mcap_sink
 from acrossvam_viz.panel._recorder import to_record as to_record
 from acrossvam_viz.panel._state import MAX_INSTRUCTION_CHARS as MAX_INSTRUCTION_CHARS
 from acrossvam_viz.panel._state import ClipCatalog as ClipCatalog
+from acrossvam_viz.panel._state import Compared as Compared
 from acrossvam_viz.panel._state import Filters as Filters
 from acrossvam_viz.panel._state import InstructionCheck as InstructionCheck
 from acrossvam_viz.panel._state import PanelResult as PanelResult

@@ -41,6 +41,7 @@ from acrossvam_viz.panel._guard import ConnectionGuard, check_port_free, guardin
 from acrossvam_viz.panel._recorder import PanelRecorder, open_mcap_sink
 from acrossvam_viz.panel._state import (
     ClipCatalog,
+    Compared,
     Filters,
     PanelResult,
     PanelState,
@@ -125,7 +126,10 @@ class ClientPanel:
         with panel.add_tab("Views, t = 5…9"):
             blank = np.full((128, 656, 3), 255, np.uint8)
             # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
-            self.images = {r: gui.add_image(blank, label=views.ROW_LABELS[r], format="png") for r in ROWS}
+            labels = dict(views.ROW_LABELS)
+            if app.compare is not None:
+                labels["compare"] = f"Correct text, {display_text(app.compare.name)}"
+            self.images = {r: gui.add_image(blank, label=labels[r], format="png") for r in app.rows}
             self.images["mask"].format = "jpeg"
             gui.add_html(views.legend_html())
         client.camera.position, client.camera.look_at = (0.5, -0.4, 1.3), (0.5, 0.45, 0.05)
@@ -244,7 +248,7 @@ class ClientPanel:
             for row, img in views.clip_strips(clip.frames, gt).items():
                 self.images[row].image = img
             note = "rolling out..." if st.source is not None else "no masks:\nno particles"
-            for row in ROWS[2:]:
+            for row in self.app.rows[2:]:
                 self.images[row].image = views.message_strip(5, 128, note)
             self.cancel_catch_up()
             views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines)
@@ -357,6 +361,9 @@ class PanelApp:
     ``open_sink`` opens the Record toggle's sink (default: MCAP in ``record_dir``); ``particles``
     (``auto``, ``masks``, ``proposals``) is where every clip's particles come from.
 
+    ``compare`` (a second checkpoint's :class:`~._state.Compared`) adds its correct-text row beside
+    the main one (and its line to the plots and the 3D scene).
+
     A taken ``port`` raises :class:`~acrossvam_core.errors.UsageError` (viser would move on to the
     next port). Only the panel's own pages may open its WebSocket, and with ``token`` (default) only
     through :attr:`url`, which carries this launch's random token (see :mod:`._guard`).
@@ -366,13 +373,15 @@ class PanelApp:
                  host: str = "127.0.0.1", port: int = 8080, record_dir: str | Path = "runs/panel",
                  open_sink: Callable[[], Sink] | None = None, provenance: Mapping[str, str] | None = None,
                  threads: int | None = 1, decode_workers: int = 2, verbose: bool = False,
-                 particles: str = "auto", token: bool = True) -> None:  # fmt: skip
+                 particles: str = "auto", token: bool = True, compare: Compared | None = None) -> None:  # fmt: skip
         check_port_free(host, port)
         if particles not in PARTICLE_SOURCES:
             raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")
         if particles == "proposals" and session.model.proposals is None:
             raise ValueError("particles 'proposals' needs a checkpoint with a proposal encoder")
         self.particles = particles
+        self.compare = compare
+        self.rows = (*ROWS[:3], "compare", *ROWS[3:]) if compare is not None else ROWS
         self._threads, self._decode_workers = torch.get_num_threads(), session.decode_workers
         if threads is not None:
             torch.set_num_threads(threads)
@@ -411,7 +420,7 @@ class PanelApp:
 
     def compute(self, request: RolloutRequest) -> PanelResult:
         """The worker's job: the rollout result (its strips are composed on delivery, per client)."""
-        return compute_result(self.session, self.catalog, request, self.cache)
+        return compute_result(self.session, self.catalog, request, self.cache, self.compare)
 
     def serve_forever(self) -> None:
         try:
@@ -429,6 +438,8 @@ class PanelApp:
         torch.set_num_threads(self._threads)
         self.session.decode_workers = self._decode_workers
         self.session.close()
+        if self.compare is not None:
+            self.compare.session.close()
 
     def _connect(self, client: viser.ClientHandle) -> None:
         self.panels[client.client_id] = ClientPanel(self, client)

@@ -20,6 +20,7 @@ import numpy as np
 
 from acrossvam_core.common.windows import per_step_error, persistence
 from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.errors import AcrossVAMError
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source
@@ -195,14 +196,36 @@ def gap_percent(correct: float, shuffled: float) -> float | None:
     return (shuffled - correct) / correct * 100.0
 
 
+@dataclass
+class Compared:
+    """A second checkpoint for the panel's ``compare`` row: its session, run name and own cache."""
+
+    session: InferenceSession
+    name: str = "compare"
+    cache: PredictionCache = field(default_factory=PredictionCache)
+
+    def predict(self, clip: Clip, source: str, text: str) -> Prediction:
+        """This checkpoint's rollout of ``text`` (the clip's correct text) from the particle ``source``
+        (``masks`` or ``proposals``), cached like the main one."""
+        hit = self.cache.get((clip.clip_id, source, text))
+        if hit is not None:
+            return hit
+        self.session.encode(clip, source)
+        (pred,) = self.session.predict([text])
+        self.cache.put((clip.clip_id, source, text), pred)
+        return pred
+
+
 def compute_result(
     session: InferenceSession,
     catalog: ClipCatalog,
     request: RolloutRequest,
     cache: PredictionCache | None = None,
+    compare: Compared | None = None,
 ) -> PanelResult:
     """Encode the clip through the request's particle source (cached), predict the texts not in
-    ``cache`` in one batch, score each text against the masks' particles where the clip has them."""
+    ``cache`` in one batch, score each text against the masks' particles where the clip has them.
+    With ``compare``, the second checkpoint's correct-text rollout is the ``compare`` prediction."""
     t0 = time.perf_counter()
     clip = catalog.clip(request.clip_id)
     if clip.masks is None and request.particles == "masks":
@@ -224,6 +247,11 @@ def compute_result(
         if cache is not None:
             cache.put((clip.clip_id, source, text), pred)
     by_label = {label: preds[text] for label, text in request.texts.items()}
+    if compare is not None:  # the same particle source as the main run, or no compare row (and a note)
+        try:
+            by_label["compare"] = compare.predict(clip, source, request.texts["correct"])
+        except AcrossVAMError as err:
+            note = f"{note} {compare.name}: {err}".strip()
     gt = catalog.ground_truth(clip)
     errors = {} if gt is None else {k: per_step_error(p.geometry, gt) for k, p in by_label.items()}
     if gt is not None:

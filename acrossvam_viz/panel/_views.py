@@ -17,7 +17,7 @@ from acrossvam_core.common.windows import persistence, persistence_frames
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
-from acrossvam_core.palette import PART_COLOR_NAMES, PART_COLORS, SOURCE_COLORS, hex_color
+from acrossvam_core.palette import PART_COLOR_NAMES, PART_COLORS, SOURCE_COLORS, hex_color, series_color
 from acrossvam_viz.display_text import html_text
 
 # Plot / 3D sources, in drawing order; their colours and the parts' are the shared palette's.
@@ -29,6 +29,7 @@ ROW_LABELS: dict[str, str] = {
     "edited": "Edited text",
     "shuffled": "Shuffled text",
     "mask": "Blend mask m_t, edited text (dark 0: keep x_C · yellow 1: take g_t)",
+    "compare": "Correct text, second checkpoint",
 }
 GAP = 4
 GAP_COLOR = 255
@@ -147,7 +148,7 @@ def plot_data(
     for source, geom in geometries.items():
         data.append(np.asarray(geom[:, slot, axis], np.float64))
         gt = source == "ground_truth"
-        line: uplot.Series = {"label": source.replace("_", " "), "stroke": hex_color(SOURCE_COLORS[source]),
+        line: uplot.Series = {"label": source.replace("_", " "), "stroke": hex_color(series_color(source)),
                               "width": 2.0 if gt else 1.5}  # fmt: skip
         if not gt:
             line["dash"] = (6.0, 3.0)
@@ -222,7 +223,7 @@ def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap
     ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
     left, right = _CELL.format("left"), _CELL.format("right;white-space:nowrap")
     rows = [f"<tr><th {left}>text</th><th {right}>trajectory error ↓</th><th {right}>vs correct</th></tr>"]
-    for label in ("correct", "edited", "shuffled", "persistence", "sibling"):
+    for label in ("correct", "compare", "edited", "shuffled", "persistence", "sibling"):
         if label not in errors:
             continue
         e = float(np.mean(errors[label]))
@@ -269,7 +270,7 @@ def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray
             lines[source][1].points = seg
             lines[source] = (geom, lines[source][1])
         else:
-            color = SOURCE_COLORS[source]
+            color = series_color(source)
             handle = scene.add_line_segments(
                 f"/trajectories/{source}", seg, color, thickness=2.0, thickness_units="screen"
             )
