@@ -140,7 +140,9 @@ class SessionSpec:
         except ValueError as err:
             raise SessionError(str(err)) from None
         if len(self.compare_names) > len(self.compare):
-            raise SessionError(f"{len(self.compare_names)} compare names for {len(self.compare)} compared checkpoints")
+            raise SessionError(
+                f"{len(self.compare_names)} compare names for {len(self.compare)} compared checkpoints"
+            )
 
     @property
     def labels(self) -> list[str]:
@@ -318,7 +320,9 @@ def open_inputs(spec: SessionSpec) -> Inputs:
     extra = {f"probe_{i + 1}": text for i, text in enumerate(spec.instructions)}
     sessions = [InferenceSession(ckpt.model) for _, ckpt in runs]
     compare = {run["run_name"]: sess for (run, _), sess in zip(runs[1:], sessions[1:], strict=True)}
-    return Inputs(clips, sessions[0], lpips, texts, extra, info, spec.particles, runs[0][0]["run_name"], compare)
+    return Inputs(
+        clips, sessions[0], lpips, texts, extra, info, spec.particles, runs[0][0]["run_name"], compare
+    )
 
 
 def load_runs(spec: SessionSpec) -> list[tuple[dict[str, str], Any]]:

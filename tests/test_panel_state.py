@@ -396,5 +396,5 @@ def test_second_checkpoint_adds_its_correct_text_row(
     again = compute_result(session, catalog, req, PredictionCache(), compare)
     assert again.predictions["compare"] is res.predictions["compare"]  # from the compare run's own cache
     assert "compare" in to_record(res, st.clip).rollouts  # type: ignore[arg-type]
-    data, series = views.plot_data({k: p.geometry for k, p in res.predictions.items()}, slot=2, axis=0)
+    _, series = views.plot_data({k: p.geometry for k, p in res.predictions.items()}, slot=2, axis=0)
     assert [s["label"] for s in series[1:]] == list(res.predictions)

@@ -317,7 +317,9 @@ def _replay(args: argparse.Namespace) -> int:
     rrd = Path(args.save) if args.save else None
     live = rerun_targets(args)
     if live is None:
-        raise UsageError("nothing to write: give --save/--rrd, --stdout, --serve or --connect (or no --headless)")
+        raise UsageError(
+            "nothing to write: give --save/--rrd, --stdout, --serve or --connect (or no --headless)"
+        )
     if not args.mcap.is_file():
         raise UsageError(f"{args.mcap}: no such MCAP file")
     if rrd is not None and rrd.exists() and not args.force:

@@ -56,7 +56,12 @@ def add_rerun_args(parser: argparse.ArgumentParser, *, save_alias: str | None = 
     group.add_argument("--url", type=str, default=None, help="the viewer URL --connect streams to")
     names = ("--save", save_alias) if save_alias else ("--save",)
     group.add_argument(
-        *names, dest="save", type=str, default=None, metavar="PATH", help="save the recordings to this .rrd file"
+        *names,
+        dest="save",
+        type=str,
+        default=None,
+        metavar="PATH",
+        help="save the recordings to this .rrd file",
     )
     group.add_argument(
         "--stdout", dest="stdout", action="store_true", help="write an .rrd stream to stdout, for '| rerun -'"

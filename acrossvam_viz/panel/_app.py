@@ -373,7 +373,8 @@ class PanelApp:
                  host: str = "127.0.0.1", port: int = 8080, record_dir: str | Path = "runs/panel",
                  open_sink: Callable[[], Sink] | None = None, provenance: Mapping[str, str] | None = None,
                  threads: int | None = 1, decode_workers: int = 2, verbose: bool = False,
-                 particles: str = "auto", token: bool = True, compare: Compared | None = None) -> None:  # fmt: skip
+                 particles: str = "auto", token: bool = True,
+                 compare: Compared | None = None) -> None:  # fmt: skip
         check_port_free(host, port)
         if particles not in PARTICLE_SOURCES:
             raise ValueError(f"particles must be one of {', '.join(PARTICLE_SOURCES)}, got {particles!r}")

@@ -79,7 +79,9 @@ def comparison_row(runs: Sequence[str], labels: Sequence[str]) -> rrb.Horizontal
     mains = [next((lab for lab in labels if lab == f"{run}/correct"),
                   next(lab for lab in labels if lab.startswith(f"{run}/"))) for run in runs]  # fmt: skip
     preds = [_view(f"{lab} (prediction)", f"{n.PREDICTION}/{lab}", [n.DELIVERED, *OVERLAYS]) for lab in mains]
-    errors = [_view(f"|error| {lab} (0–{ERROR_RANGE[1]})", f"{n.PREDICTION}/{lab}", [n.ERROR]) for lab in mains]
+    errors = [
+        _view(f"|error| {lab} (0–{ERROR_RANGE[1]})", f"{n.PREDICTION}/{lab}", [n.ERROR]) for lab in mains
+    ]
     return rrb.Horizontal(_gt_view(), *preds, *errors, name="checkpoints side by side")
 
 

@@ -142,8 +142,9 @@ class RerunSink(SinkBase):
     ``provenance`` is attached to every recording as the ``session`` property, its run (name,
     checkpoint path and hash, :func:`run_properties`) as the ``run`` and ``compare`` properties, and
     the run name ends every recording's name. ``hold`` runs when every record is written, before a
-    successful ``close()`` shuts the server (``--serve``: until Ctrl-C). ``resume_parts`` keeps that many leading clip parts of
-    an interrupted run (same ``session_id``) and goes on after them; any other leftover parts are removed.
+    successful ``close()`` shuts the server (``--serve``: until Ctrl-C). ``resume_parts`` keeps that
+    many leading clip parts of an interrupted run (same ``session_id``) and goes on after them; any
+    other leftover parts are removed.
     """
 
     def __init__(
@@ -168,7 +169,8 @@ class RerunSink(SinkBase):
         live = (connect, serve_port, spawn_port)
         if path is None and not stdout and all(x is None for x in live):
             raise ValueError(
-                "RerunSink needs a file path, a viewer URL to connect to, a port to serve or spawn on, or stdout"
+                "RerunSink needs a file path, a viewer URL to connect to, a port to serve or spawn on, "
+                "or stdout"
             )
         if stdout and (path is not None or any(x is not None for x in live)):
             raise ValueError("RerunSink: stdout cannot be combined with a file or a viewer")
