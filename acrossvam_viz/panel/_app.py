@@ -126,10 +126,7 @@ class ClientPanel:
         with panel.add_tab("Views, t = 5…9"):
             blank = np.full((128, 656, 3), 255, np.uint8)
             # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
-            labels = dict(views.ROW_LABELS)
-            if app.compare is not None:
-                labels["compare"] = f"Correct text, {display_text(app.compare.name)}"
-            self.images = {r: gui.add_image(blank, label=labels[r], format="png") for r in app.rows}
+            self.images = {r: gui.add_image(blank, label=app.row_labels[r], format="png") for r in app.rows}
             self.images["mask"].format = "jpeg"
             gui.add_html(views.legend_html())
         client.camera.position, client.camera.look_at = (0.5, -0.4, 1.3), (0.5, 0.45, 0.05)
@@ -383,6 +380,9 @@ class PanelApp:
         self.particles = particles
         self.compare = compare
         self.rows = (*ROWS[:3], "compare", *ROWS[3:]) if compare is not None else ROWS
+        self.row_labels = dict(views.ROW_LABELS)  # the compare row is named after its run
+        if compare is not None:
+            self.row_labels["compare"] = f"Correct text, {display_text(compare.name)}"
         self._threads, self._decode_workers = torch.get_num_threads(), session.decode_workers
         if threads is not None:
             torch.set_num_threads(threads)
