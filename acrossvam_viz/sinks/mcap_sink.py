@@ -5,6 +5,11 @@ uint8 RGB, ``32FC1`` for α_t and m_t: lossless); ``jpeg`` stores ``foxglove.Com
 ``jpeg``); ``h264`` stores ``foxglove.CompressedVideo`` (format ``h264``, Annex B, one message per frame,
 each topic's stream of a clip starting with a keyframe). In both encoded modes α_t and m_t are
 ``RawImage`` ``mono8`` (0..255 for [0, 1]).
+``/camera/image`` carries each clip's T frames on one topic (context, then the ground-truth future:
+one continuous camera for Foxglove's Image panel, in the same image mode, with the ground-truth particle
+annotations at the same timestamps and ``frame_id``), beside the per-role topics replay reads; the
+ground-truth part masks are ``/ground_truth/segmentation``, ``mono8`` class ids (0 background, 1 robot,
+2 arm, 3 gripper: the ``acrossvam.segmentation_classes`` metadata record) at all T frames.
 particles are ``foxglove.ImageAnnotations`` for display plus exact JSON geometry; metrics, clip headers,
 instructions and events are JSON-schema channels; notes are ``foxglove.Log``. Chunks are zstd.
 Topic strings equal the Rerun entity paths (see :mod:`acrossvam_viz.names`).
@@ -192,8 +197,8 @@ def _color(rgb: tuple[int, int, int], a: float = 1.0) -> Color:
 
 
 def raw_image(img: np.ndarray, ns: int) -> RawImage:
-    """uint8 (H, W, 3) → ``rgb8``; uint8 (H, W) → ``mono8``; float32 (H, W) → ``32FC1`` (little-endian);
-    bytes as they are."""
+    """uint8 (H, W, 3) → ``rgb8``; uint8 (H, W) → ``mono8`` (class ids); float32 (H, W) → ``32FC1``
+    (little-endian); bytes as they are."""
     h, w = img.shape[:2]
     if img.dtype == np.uint8 and img.ndim == 3:
         enc, step = "rgb8", w * 3
@@ -304,6 +309,8 @@ class McapSink(SinkBase):
         self._w.start(profile="", library="acrossvam")
         self.provenance = {k: str(v) for k, v in (provenance or {}).items()}
         self._w.add_metadata(n.SESSION_METADATA, self.provenance)
+        classes = {str(k): v for k, v in n.SEGMENTATION_CLASSES.items()}
+        self._w.add_metadata(n.SEGMENTATION_METADATA, classes)
         self._clock = time.time_ns() if start_ns is None else start_ns
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -356,7 +363,8 @@ class McapSink(SinkBase):
     def _encode_videos(self, r: DiagnosticRecord) -> None:
         """h264: one stream per RGB topic of this clip, encoded up front (keyframe first)."""
         c = CONTEXT_FRAMES
-        stacks = {n.CONTEXT: r.frames[:c], n.GT_IMAGE: r.frames[c:], n.PERSISTENCE_IMAGE: r.persistence}
+        stacks = {n.CAMERA: r.frames, n.CONTEXT: r.frames[:c], n.GT_IMAGE: r.frames[c:],
+                  n.PERSISTENCE_IMAGE: r.persistence}  # fmt: skip
         for lab, ro in r.rollouts.items():
             for leaf, arr in prediction_images(ro.prediction):
                 if arr.dtype == np.uint8:
@@ -383,6 +391,9 @@ class McapSink(SinkBase):
             self._encode_videos(r)
         for f in range(t):
             ns = times[f]
+            self._image(n.CAMERA, r.frames[f], f, ns)
+            if r.part_masks is not None:
+                self._pb(n.GT_SEGMENTATION, raw_image(r.part_masks[f], ns), ns)
             if f < c:
                 self._image(n.CONTEXT, r.frames[f], f, ns)
             else:

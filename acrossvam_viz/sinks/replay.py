@@ -77,13 +77,14 @@ class Archive:
         return f"cut short: {self.scan.truncated}" if self.scan.truncated else None
 
 
-def decode_image(msg: RawImage) -> np.ndarray:
-    """``rgb8`` → uint8 (H, W, 3); ``32FC1`` → float32 (H, W); ``mono8`` (a [0, 1] map in 256 levels)
-    → float32 (H, W)."""
+def decode_image(msg: RawImage, *, classes: bool = False) -> np.ndarray:
+    """``rgb8`` → uint8 (H, W, 3); ``32FC1`` → float32 (H, W); ``mono8`` → float32 (H, W) (a [0, 1]
+    map in 256 levels), or uint8 (H, W) as stored where ``classes`` (the segmentation's class ids)."""
     if msg.encoding == "rgb8":
         return np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, 3).copy()
     if msg.encoding == "mono8":
-        return dequantize(np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width))
+        ids = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width).copy()
+        return ids if classes else dequantize(ids)
     if msg.encoding == "32FC1":
         return np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.width).astype(np.float32)
     raise ValueError(f"unexpected RawImage encoding {msg.encoding!r}")
@@ -127,7 +128,7 @@ def _decode(path: str | Path, ch: Channel, schema: str, data: bytes, arc: Archiv
         if ch.message_encoding == "json":
             return json.loads(data)
         if schema == "foxglove.RawImage":
-            return decode_image(RawImage.FromString(data))
+            return decode_image(RawImage.FromString(data), classes=ch.topic == n.GT_SEGMENTATION)
         if schema == "foxglove.CompressedImage":
             arc.images = "jpeg"
             return decode_jpeg(CompressedImage.FromString(data).data)
@@ -214,6 +215,7 @@ class _ClipBuilder:
             lpips_backbone=info["lpips_backbone"],
             notes=list(info["notes"]),
             particle_source=info.get("particle_source"),
+            part_masks=self._stack(n.GT_SEGMENTATION, t),
         )
         if info.get("has_proposals") and not self._proposals(rec, t):
             return None
@@ -304,13 +306,19 @@ def _finish(path: str | Path, builder: _ClipBuilder, arc: Archive) -> Iterator[D
 
 
 def replay(
-    mcap_path: str | Path, rrd_path: str | Path, *, recover: bool = True, images: ImageMode | None = None
+    mcap_path: str | Path,
+    rrd_path: str | Path | None,
+    *,
+    recover: bool = True,
+    images: ImageMode | None = None,
+    live: dict[str, Any] | None = None,
 ) -> Archive:
     """Rebuild the Rerun recording (one recording per clip, same blueprint) from an MCAP archive, its
     images stored as ``images`` says (by default as in the archive: ``raw``, ``jpeg`` or ``h264``).
 
     ``rrd_path`` is written only if at least one complete clip is recovered (else :class:`DataError`),
-    and only whole: a failure part-way leaves it as it was.
+    and only whole: a failure part-way leaves it as it was. ``live`` streams it as well, or instead
+    (:class:`RerunSink` keywords: ``stdout``, ``connect``, ``serve_port``, ...).
     """
     arc = Archive()
     records = read_records(mcap_path, arc, recover=recover)
@@ -325,6 +333,7 @@ def replay(
         session_id=meta.get("session_id"),
         labels=list(first.rollouts) or ["correct", "shuffled"],
         images=images or arc.images,
+        **(live or {}),
     )
     try:
         with sink:
@@ -332,5 +341,6 @@ def replay(
             for rec in records:
                 sink.write(rec)
     finally:
-        shutil.rmtree(parts_dir(Path(rrd_path)), ignore_errors=True)  # a replay's parts are never leftovers
+        if rrd_path is not None:  # a replay's parts are never leftovers
+            shutil.rmtree(parts_dir(Path(rrd_path)), ignore_errors=True)
     return arc
