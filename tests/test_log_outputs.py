@@ -77,7 +77,7 @@ def test_failed_run_leaves_existing_outputs_intact(
     assert "clip clip-2: broken" in err and "--resume" in err
     assert (rrd.read_bytes(), mcap.read_bytes()) == before  # the good outputs are untouched
     assert clip_ids(partial_path(mcap)) == ["clip-0", "clip-1"]  # the failed run's clips are kept
-    assert sorted(p.name for p in parts_dir(rrd).iterdir()) == ["00000.rrd", "00001.rrd"]
+    assert sorted(p.name for p in parts_dir(rrd).iterdir()) == ["00000.rrd", "00001.rrd", "blueprint.rrd"]
 
 
 def test_existing_output_needs_force(

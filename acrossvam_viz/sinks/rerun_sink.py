@@ -7,10 +7,12 @@ would show only each clip's last frame; separate recordings keep frames, particl
 clip together, and the viewer's recording list becomes the clip browser (named "003 · clip-id · robot").
 
 Crash safety: each clip is written to its own complete part file (``OUT.rrd.parts/00003.rrd``, flushed
-and closed right after the clip); the parts are merged into ``OUT.rrd`` with ``rerun rrd merge``
-(footer included, so ``rerun rrd verify`` passes; written under a temporary name and renamed) and
-removed. The merge runs beside the logging (:class:`PipedMerge`: each finished part is piped into one
-``rerun rrd merge`` process as soon as it is closed), so ``close()`` only waits for its tail.
+and closed right after the clip), the default blueprint to ``OUT.rrd.parts/blueprint.rrd``; the parts
+are joined into ``OUT.rrd`` with ``rerun rrd route`` (messages copied without decoding them, the
+recordings' footers joined, so ``rerun rrd verify`` passes; written under a temporary name and renamed)
+and removed. The join runs beside the logging (:class:`PipedMerge`: each finished part is piped into one
+``rerun rrd route`` process as soon as it is closed), so ``close()`` only waits for its tail; should it
+fail, the parts are merged with ``rerun rrd merge`` instead (which decodes and re-encodes every chunk).
 ``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as they were,
 losing at most the clip being written: :func:`recover_rrd` merges what is left, and
 :func:`leftover_parts` says how many clips a later run can keep (``resume_parts``).
@@ -30,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from acrossvam_viz import names as n
 from acrossvam_viz.record import DiagnosticRecord
@@ -68,8 +71,13 @@ def merge_rrd(parts: Sequence[Path], out: Path, *, continue_on_error: bool = Fal
 
 
 class PipedMerge:
-    """One ``rerun rrd merge`` reading concatenated .rrd files from its stdin, fed part by part (by a
+    """One ``rerun rrd route`` reading concatenated .rrd files from its stdin, fed part by part (by a
     thread, in order) while the logging goes on; :meth:`finish` renames its output onto ``out``.
+
+    ``route`` copies the messages as they are and joins the parts' footers, which needs each part's
+    stores to follow one another (a part holds one recording, or only the blueprint: see
+    :func:`write_blueprint_part`); if it fails (parts written otherwise), :meth:`finish` falls back to
+    :func:`merge_rrd` over the same parts.
 
     It writes into ``PATH.parts/merged.tmp`` (not a ``*.rrd``, so never taken for a part): a crash of
     this process ends its input, and what it then writes there is removed by the next run.
@@ -81,16 +89,18 @@ class PipedMerge:
         self._log_path = parts_dir(out) / "merge.log"
         self._log = open(self._log_path, "w+b")  # noqa: SIM115 (closed in finish/abort)
         self.proc = subprocess.Popen(
-            [str(rerun_cli()), "rrd", "merge", "-o", str(self.tmp)],
+            [str(rerun_cli()), "rrd", "route", "-o", str(self.tmp)],
             stdin=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
             stderr=self._log,
         )
         self._feeder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrd-merge")
         self._fed: list[Any] = []
+        self._parts: list[Path] = []
 
     def add(self, part: Path) -> None:
         """Queue a finished part file; it is piped to the merge in the order added."""
+        self._parts.append(part)
         self._fed.append(self._feeder.submit(self._pipe, part))
 
     def _pipe(self, part: Path) -> None:
@@ -105,12 +115,12 @@ class PipedMerge:
             for fed in self._fed:
                 fed.result()
         self._close_input()
-        if self.proc.wait() != 0:
-            self._log.seek(0)
-            tail = self._log.read().decode(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
-            self._close_log()
-            raise RuntimeError(f"rerun rrd merge failed for {self.out}: {tail[0]}")
+        ok = self.proc.wait() == 0
         self._close_log()
+        if not ok:  # ``route`` refuses parts whose stores interleave (as earlier versions wrote them)
+            self.tmp.unlink(missing_ok=True)
+            merge_rrd(self._parts, self.out)
+            return
         AtomicOutput(self.out, self.tmp).commit()
 
     def _close_input(self) -> None:
@@ -131,6 +141,20 @@ class PipedMerge:
     def _close_log(self) -> None:
         self._log.close()
         self._log_path.unlink(missing_ok=True)
+
+
+def write_blueprint_part(
+    path: Path, recording_id: str, blueprint: rrb.Blueprint, sinks: Sequence[Any] = ()
+) -> None:
+    """The default blueprint alone in part file ``path`` (and sent to ``sinks``): its stream logs no
+    data and sends no properties, so the file holds the blueprint store and only the store info of
+    ``recording_id`` (the session's first clip), which ``rerun rrd route`` can join."""
+    stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id, send_properties=False)
+    stream.set_sinks(rr.FileSink(str(path)), *sinks, default_blueprint=blueprint)
+    stream.disconnect()
+
+
+BLUEPRINT_PART = "blueprint.rrd"
 
 
 def parts_dir(path: Path) -> Path:
@@ -244,13 +268,16 @@ class RerunSink(SinkBase):
             self._merge = PipedMerge(self.path)
             for p in _clip_parts(self.path):
                 self._merge.add(p)
+            sinks = [rr.GrpcSink(url) for url in self.urls]
+            write_blueprint_part(parts / BLUEPRINT_PART, f"{self.session_id}-00000", self.blueprint, sinks)
+            self._merge.add(parts / BLUEPRINT_PART)
 
     def _stream(self, recording_id: str, part: str, name: str) -> rr.RecordingStream:
         stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id)
         sinks: list[Any] = [rr.GrpcSink(url) for url in self.urls]
         if self.path is not None:
             sinks.insert(0, rr.FileSink(str(parts_dir(self.path) / part)))
-        first = self.count == 0 and self._events is None  # a resumed run's part 00000 has the blueprint
+        first = self.path is None and self.count == 0 and self._events is None  # else: in its own part
         stream.set_sinks(*sinks, default_blueprint=self.blueprint if first else None)
         stream.send_recording_name(name)
         if self.provenance:
@@ -332,9 +359,9 @@ class RerunSink(SinkBase):
         parts = parts_dir(self.path)
         if self._events is not None:
             self._merge.add(parts / "events.rrd")
-        if not any(parts.glob("*.rrd")):  # an empty session still gives a valid file carrying the blueprint
+        if not _clip_parts(self.path) and self._events is None:  # an empty session: still one recording
             empty = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-empty")
-            empty.set_sinks(rr.FileSink(str(parts / "empty.rrd")), default_blueprint=self.blueprint)
+            empty.set_sinks(rr.FileSink(str(parts / "empty.rrd")))
             empty.send_recording_name("empty session")
             empty.disconnect()
             self._merge.add(parts / "empty.rrd")
