@@ -169,7 +169,8 @@ def annotation_context() -> rr.AnnotationContext:
 def error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """uint8 (F, H, W, 3) pair → float32 (F, H, W): per-pixel |pred − gt| averaged over RGB, in [0, 1]
     (the integer sum of the three differences over 765, one correctly rounded float32 division)."""
-    total = np.abs(pred.astype(np.int16) - gt.astype(np.int16)).sum(axis=-1, dtype=np.int16)
+    diff = np.maximum(pred, gt) - np.minimum(pred, gt)  # |pred − gt| in uint8: no widening, no overflow
+    total = diff[..., 0].astype(np.uint16) + diff[..., 1] + diff[..., 2]  # channel sum: no reduce loop
     return total.astype(np.float32) / np.float32(765.0)
 
 
