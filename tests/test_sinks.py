@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from acrossvam_viz import names as n
 from acrossvam_viz.record import build_record
 from acrossvam_viz.sinks import MultiSink, Sink, SinkEvent
 from acrossvam_viz.sinks.mcap_sink import McapSink
-from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir, read_rrd, rerun_cli, verify_rrd
+from acrossvam_viz.sinks.rerun_sink import RerunSink, merge_rrd, parts_dir, read_rrd, rerun_cli, verify_rrd
 from tests.conftest import mcap_counts
 
 OVERLAY_LEAVES = (n.BOXES, n.POINTS, n.TRAJECTORIES)
@@ -330,3 +331,36 @@ def test_image_mode_is_checked(tmp_path: Path) -> None:
         SessionSpec(name="s", data=tmp_path, checkpoint=tmp_path, images="png")
     with pytest.raises(ValueError, match="images must be one of"):
         McapSink(tmp_path / "x.mcap", images="png")  # type: ignore[arg-type]
+
+
+def _cells(path: Path) -> dict[tuple[str, str, str, str], Any]:
+    """Every cell of an .rrd: (recording id, entity path, row id, column) → that cell (a 1-row arrow
+    slice), over all recordings' chunks whatever their chunking; blueprints: (blueprint, column, ...)."""
+    reader = rr.chunk.RrdReader(str(path))
+    out: dict[tuple[str, str, str, str], Any] = {}
+    for store in reader.recordings() + reader.blueprints():
+        key = store.recording_id if store.kind == "recording" else "blueprint"
+        for chunk in reader.stream(store=store):
+            batch = chunk.to_record_batch()
+            row_ids = [str(r) for r in batch.column("rerun.controls.RowId").to_pylist()]
+            for name, col in zip(batch.schema.names[1:], batch.columns[1:], strict=True):
+                for i, row in enumerate(row_ids):
+                    out[(key, chunk.entity_path, row, name)] = col.slice(i, 1)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["raw", "h264"])
+def test_joined_rrd_equals_the_full_merge(mode: str, records: list, tmp_path: Path) -> None:
+    """``rerun rrd route`` (the sink's join) gives the same cells as ``rerun rrd merge`` of the same parts:
+    every recording, entity, row id (hence timeline stamps, the row's frame/time columns) and component
+    value, the blueprint included; with proposals, without particles and with probes."""
+    rec = [*records, synthetic_record(3, proposals=True)]
+    sink = RerunSink(tmp_path / "a.rrd", session_id="j", images=mode, keep_parts=True)  # type: ignore[arg-type]
+    for r in rec:
+        sink.write(r)
+    sink.close()
+    merge_rrd(sorted(parts_dir(tmp_path / "a.rrd").glob("*.rrd")), tmp_path / "m.rrd")
+    joined, merged = _cells(tmp_path / "a.rrd"), _cells(tmp_path / "m.rrd")
+    assert sorted({k[0] for k in joined}) == ["blueprint", "j-00000", "j-00001", "j-00002", "j-00003"]
+    assert joined.keys() == merged.keys()
+    assert all(joined[k].equals(merged[k]) for k in joined)
