@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 from mcap.reader import make_reader
+
+if TYPE_CHECKING:
+    from acrossvam_core.data.dataset import Dataset
+    from acrossvam_core.inference import InferenceSession
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -48,6 +54,35 @@ def tiny_run(simvrs_small: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_run: Path) -> Path:
     return tiny_run / "checkpoint"
+
+
+@pytest.fixture(scope="module")
+def dataset(simvrs_small: Path) -> Dataset:
+    """``simvrs_small`` opened."""
+    from acrossvam_core.data import open_dataset
+
+    return open_dataset(simvrs_small)
+
+
+@pytest.fixture(scope="module")
+def session(tiny_checkpoint: Path) -> InferenceSession:
+    """An inference session on the tiny checkpoint (one per test module: it caches contexts)."""
+    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.model.world_model import load_checkpoint
+
+    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """One intra-op thread, as the panel runs (two threads on two shared cores are several times
+    slower); modules that need it say ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def mcap_counts(path: Path) -> dict[str, int]:

@@ -14,11 +14,6 @@ from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
 
 
-@pytest.fixture(scope="module")
-def session(tiny_checkpoint: Path) -> InferenceSession:
-    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
-
-
 def _perturbed(clip: Clip) -> Clip:
     """The same clip with every future frame, mask and depth value changed."""
     other = copy.copy(clip)

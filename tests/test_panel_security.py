@@ -6,12 +6,10 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import viser
 import websockets
 from mcap.exceptions import EndOfFile
@@ -21,12 +19,10 @@ from websockets.exceptions import InvalidStatus
 from websockets.http11 import Request
 
 from acrossvam_core import inference
-from acrossvam_core.data import open_dataset
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.errors import UsageError
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.text import RandomLabelTower, TextEmbeddingCache
-from acrossvam_core.model.world_model import load_checkpoint
 from acrossvam_viz.display_text import display_options, display_text, html_text
 from acrossvam_viz.panel import (
     ClipCatalog,
@@ -43,28 +39,13 @@ from acrossvam_viz.panel._guard import ConnectionGuard
 PROTOCOL = websockets.Subprotocol(f"viser-v{viser.__version__}")
 
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def dataset(simvrs_small: Path) -> Dataset:
-    return open_dataset(simvrs_small)
-
-
-@pytest.fixture(scope="module")
-def session(tiny_checkpoint: Path) -> InferenceSession:
-    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
 
 
 # Display text ----------------------------------------------------------------------------------

@@ -8,14 +8,11 @@ import socket
 import threading
 import time
 import types
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from acrossvam_core.data import open_dataset
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.model.world_model import load_checkpoint
@@ -39,29 +36,12 @@ from acrossvam_viz.panel import _app as panel_app
 from acrossvam_viz.panel import _views as views
 from acrossvam_viz.panel._state import NO_PARTICLES, gap_percent
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> Iterator[None]:
-    """One intra-op thread, as the panel runs (two threads on two shared cores are several times slower)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def dataset(simvrs_small: Path) -> Dataset:
-    return open_dataset(simvrs_small)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def catalog(dataset: Dataset) -> ClipCatalog:
     return ClipCatalog(dataset)
-
-
-@pytest.fixture(scope="module")
-def session(tiny_checkpoint: Path) -> InferenceSession:
-    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
 
 
 def _without_masks(clip: Clip) -> Clip:

@@ -11,7 +11,6 @@ import pytest
 from acrossvam_core.data import open_dataset
 from acrossvam_core.data.format import PART_NAMES
 from acrossvam_core.inference import InferenceSession
-from acrossvam_core.model.world_model import load_checkpoint
 from acrossvam_viz import names as n
 from acrossvam_viz.cli import main
 from acrossvam_viz.record import build_record, switches_so_far
@@ -40,11 +39,6 @@ PROPOSAL_TOPICS = (
     n.overlay(n.TRACKS, n.GEOMETRY),
     n.ALIGNMENT,
 )
-
-
-@pytest.fixture(scope="module")
-def session(tiny_checkpoint: Path) -> InferenceSession:
-    return InferenceSession(load_checkpoint(tiny_checkpoint).model)
 
 
 def test_cli_log_droid_clip_through_proposals(
