@@ -4,9 +4,16 @@
 - ``pseudo_text``: a phrase made only from the context motion of the gripper particle (no future
   information, no instruction), e.g. "the gripper moves left and up" or "the gripper stays still".
 - ``random_label``: a label drawn at random per clip, independent of its content ("label 7").
+- ``text_free``: the same constant text for every clip, the empty string (so the text-free control
+  sees the text tower's embedding of ``""``: the architecture is unchanged, the input carries nothing).
+- ``other_intent``: each clip gets the text of a clip whose intent (skill + direction / object /
+  action) differs from its own, so a paraphrase of the correct instruction is never drawn.
+- ``siblings``: for counterfactual clips, the other clips of the group (same context, other text).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -14,6 +21,7 @@ from acrossvam_core.data.format import CONTEXT_FRAMES
 
 GRIPPER = 2
 STILL_THRESHOLD = 0.004  # image fraction per frame
+TEXT_FREE = ""
 
 
 def shuffled(instructions: list[str], seed: int) -> list[str]:
@@ -48,3 +56,31 @@ def pseudo_text(geometry: np.ndarray) -> list[str]:
 def random_labels(n: int, seed: int, vocabulary: int = 16) -> list[str]:
     rng = np.random.default_rng(seed)
     return [f"label {int(i)}" for i in rng.integers(0, vocabulary, n)]
+
+
+def text_free(n: int) -> list[str]:
+    """The text-free control's input: the empty string for each of ``n`` clips."""
+    return [TEXT_FREE] * n
+
+
+def other_intent(texts: Sequence[str], intents: Sequence[str], seed: int) -> list[str] | None:
+    """Per clip, the text of a clip drawn uniformly among those of another intent (seeded); None when
+    every clip has the same intent (there is nothing to draw from)."""
+    keys = np.asarray(intents)
+    if len(set(intents)) < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    out = []
+    for key in keys:
+        pool = np.flatnonzero(keys != key)
+        out.append(texts[int(pool[rng.integers(len(pool))])])
+    return out
+
+
+def siblings(groups: Sequence[str | None]) -> list[list[int]]:
+    """Per clip, the indices of the other clips of its counterfactual group ([] outside a group)."""
+    members: dict[str, list[int]] = {}
+    for i, g in enumerate(groups):
+        if g:
+            members.setdefault(g, []).append(i)
+    return [[j for j in members[g] if j != i] if g else [] for i, g in enumerate(groups)]

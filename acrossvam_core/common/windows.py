@@ -1,14 +1,15 @@
-"""Windows and the trivial baselines every figure stands beside: persistence, trajectory error.
+"""Windows and the trivial baselines every figure stands beside: persistence, constant velocity.
 
 A window is ``CONTEXT_FRAMES`` observed frames followed by ``FUTURE_FRAMES`` predicted ones; particle
 geometry is ``(..., T, K, 6)`` with positions in the first two columns (image units, [0, 1]).
-Persistence copies the last context frame (or particle state) into every future step.
+Persistence copies the last context frame (or particle state) into every future step; constant
+velocity moves each part on at its last context velocity (zero parameters, context rows only).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -35,6 +36,18 @@ def persistence(y: np.ndarray) -> np.ndarray:
     return np.concatenate([y[..., :c, :, :], np.repeat(y[..., c - 1 : c, :, :], t - c, axis=-3)], axis=-3)
 
 
+def constant_velocity(y: np.ndarray) -> np.ndarray:
+    """Geometry (..., T, K, 6) → the same with each future position extrapolated at the part's last
+    context velocity, ``p_{C−1} + k · (p_{C−1} − p_{C−2})`` at future step k; the other columns are
+    persistence. Only the context rows of ``y`` are read."""
+    c = CONTEXT_FRAMES
+    out = persistence(y)
+    k = np.arange(1, y.shape[-3] - c + 1, dtype=y.dtype)[:, None, None]
+    velocity = y[..., c - 1 : c, :, :2] - y[..., c - 2 : c - 1, :, :2]
+    out[..., c:, :, :2] = y[..., c - 1 : c, :, :2] + k * velocity
+    return out
+
+
 def position_distances(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Geometry (..., T, K, 6) pair → (..., T − C, K) L2 distance of each future position."""
     c = CONTEXT_FRAMES
@@ -55,13 +68,31 @@ def per_step_error(pred: np.ndarray, y: np.ndarray | None) -> np.ndarray:
 
 @dataclass(frozen=True)
 class WindowSet:
-    """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions."""
+    """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions; and per
+    window its counterfactual group (None outside one) and its task (None when unknown)."""
 
     clip_ids: list[str]
     robots: list[str]
     protocols: list[str]
     y: np.ndarray
     instructions: list[str]
+    groups: list[str | None] = field(default_factory=list)
+    tasks: list[dict[str, Any] | None] = field(default_factory=list)
+
+    def units(self) -> list[str]:
+        """The bootstrap's resampling unit of each window: its counterfactual group (the clips that
+        share one context move together), else the clip itself."""
+        groups = self.groups or [None] * len(self.clip_ids)
+        return [f"group:{g}" if g else f"clip:{c}" for c, g in zip(self.clip_ids, groups, strict=True)]
+
+    def task_list(self) -> list[dict[str, Any] | None]:
+        """Each window's task: the stored one, else parsed from the instruction (SimVRS templates)."""
+        tasks = self.tasks or [None] * len(self.clip_ids)
+        if all(tasks):
+            return list(tasks)
+        from acrossvam_core.data.simvrs.instructions import parse_instruction
+
+        return [t if t else parse_instruction(i) for t, i in zip(tasks, self.instructions, strict=True)]
 
 
 def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
@@ -73,7 +104,13 @@ def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
     for i, clip in enumerate(clips):
         y[i, :CONTEXT_FRAMES] = context_geometry(clip.masks, clip.depth, CONTEXT_FRAMES)  # type: ignore[arg-type]
     return WindowSet(
-        ids, [c.robot for c in clips], [c.protocol for c in clips], y, [c.instruction for c in clips]
+        ids,
+        [c.robot for c in clips],
+        [c.protocol for c in clips],
+        y,
+        [c.instruction for c in clips],
+        [c.group for c in clips],
+        [c.record.task for c in clips],
     )
 
 

@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from acrossvam_core.common.bootstrap import reduction
 from acrossvam_core.common.windows import WindowSet, per_window_error, persistence, rollout_all
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.eval.trajectory import _reduction
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.tracking import identity_scores, track
@@ -66,7 +66,7 @@ def evaluate_proposal_path(
         out["trajectory"][proto] = {
             "persistence_error": pe,
             "model_error": me,
-            "reduction_pct": _reduction(me, pe),
+            "reduction_pct": float(reduction(me, pe)),
             "context_error": float(ctx_err[sel].mean()),
             "windows": int(sel.sum()),
         }
@@ -84,7 +84,7 @@ def evaluate_proposal_path(
     for robot, idx in sorted(by_robot.items()):
         out["per_robot"][robot] = {
             "windows": len(idx),
-            "reduction_pct": _reduction(float(err_m[idx].mean()), float(err_p[idx].mean())),
+            "reduction_pct": float(reduction(float(err_m[idx].mean()), float(err_p[idx].mean()))),
             "switches_per_clip": float(sw[idx].mean()),
             "label_accuracy": float(acc[idx].mean()),
             "mean_iou": float(mi[idx].mean()),

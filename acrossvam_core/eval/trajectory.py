@@ -1,40 +1,174 @@
-"""Trajectory-level evaluation: particle persistence, the model, seeds and the language controls.
+"""Trajectory-level evaluation: baselines, the model, seeds, the language and text-free controls.
 
 Trajectory error is the mean L2 distance of particle positions over the 5 future steps and the 3
-slots (image units, [0, 1]); persistence copies the last context state. The language gap of a text
-source is the relative error increase when each clip's text is replaced by another clip's text of
-the same split: ``100 · (err_shuffled / err_correct − 1)``.
+slots (image units, [0, 1]). Baselines: persistence copies the last context state; constant velocity
+moves each part on at its last context velocity; the text-free control is the same dynamics trained
+on the empty string (when the checkpoint has it). The language gap of a text source is the relative
+error increase when each clip's text is replaced: ``100 · (err_replaced / err_correct − 1)``; what
+text adds is ``100 · (err_text_free − err) / err_text_free``. Every headline figure carries a 95%
+bootstrap interval over clips (a counterfactual group resampled as one unit; common/bootstrap.py).
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from acrossvam_core.common import text_sources
-from acrossvam_core.common.windows import WindowSet, per_window_error, persistence, rollout_all
+from acrossvam_core.common.bootstrap import Bootstrap, gap, reduction
+from acrossvam_core.common.windows import (
+    WindowSet,
+    constant_velocity,
+    per_window_error,
+    persistence,
+    rollout_all,
+)
+from acrossvam_core.data.simvrs.instructions import instruction_type, intent_key
 from acrossvam_core.model.dynamics import ParticleDynamics
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
 
+SHUFFLE_DRAWS = 5
+INSTRUCTION_TYPES = ("move", "reach", "push", "gripper", "other")
+TEXT_FREE_MISSING = (
+    "this checkpoint has no `text_free` dynamics variant (trained before the control existed): "
+    "retrain the dynamics stage (`acrossvam train --stages dynamics`) to get it"
+)
 
-def _gap(err_shuffled: float, err_correct: float) -> float:
-    return 100.0 * (err_shuffled / err_correct - 1.0) if err_correct > 0 else float("nan")
+
+@dataclass
+class WindowErrors:
+    """Per-window (N,) trajectory errors of every evaluated source; NaN where a source is undefined."""
+
+    units: np.ndarray  # each window's bootstrap resampling unit (WindowSet.units)
+    baselines: dict[str, np.ndarray | None]  # persistence, constant_velocity, text_free (None: missing)
+    controls: dict[
+        str, tuple[np.ndarray, np.ndarray]
+    ]  # correct / pseudo_text / random_label: (own, shuffled)
+    seeds: dict[str, np.ndarray]
+    text_rows: dict[str, np.ndarray] = field(default_factory=dict)  # (N,) or (draws, N)
+    boot_seed: int = 0
+
+    @property
+    def model(self) -> np.ndarray:
+        return self.controls["correct"][0]
+
+    @property
+    def persistence(self) -> np.ndarray:
+        pe = self.baselines["persistence"]
+        assert pe is not None
+        return pe
+
+    def bootstrap(self) -> Bootstrap:
+        return Bootstrap.over(list(self.units), seed=self.boot_seed)
+
+    def select(self, sel: np.ndarray) -> WindowErrors:
+        """The errors of the windows ``sel`` (a boolean mask over the last axis)."""
+        return WindowErrors(
+            self.units[sel],
+            {k: None if v is None else v[sel] for k, v in self.baselines.items()},
+            {k: (a[sel], b[sel]) for k, (a, b) in self.controls.items()},
+            {k: v[sel] for k, v in self.seeds.items()},
+            {k: v[..., sel] for k, v in self.text_rows.items()},
+            self.boot_seed,
+        )
 
 
-def _reduction(model: float, persist: float) -> float:
-    return 100.0 * (1.0 - model / persist) if persist > 0 else float("nan")
+def _float(x: Any) -> float:
+    return float(np.asarray(x))
+
+
+def compare(boot: Bootstrap, model: np.ndarray | None, reference: np.ndarray | None) -> dict[str, Any]:
+    """``reduction_pct`` of ``model`` below ``reference`` (mean errors) and its bootstrap ``ci95``;
+    both null when either is missing."""
+    if model is None or reference is None:
+        return {"reduction_pct": None, "ci95": None}
+    return {
+        "reduction_pct": _float(reduction(model.mean(), reference.mean())),
+        "ci95": boot.ci(reduction, model, reference),
+    }
+
+
+def baseline_row(boot: Bootstrap, b: np.ndarray | None, pe: np.ndarray) -> dict[str, Any]:
+    """A baseline's ``error`` and its ``reduction_pct`` (+ ``ci95``) over persistence; null if missing."""
+    return {"error": None if b is None else float(b.mean()), **compare(boot, b, pe)}
 
 
 def evaluate_trajectories(
-    model: AcrossVAM, ws: WindowSet, *, shuffle_seed: int = 0, text: TextEmbeddingCache | None = None
+    model: AcrossVAM,
+    ws: WindowSet,
+    *,
+    shuffle_seed: int = 0,
+    text: TextEmbeddingCache | None = None,
+    boot_seed: int = 0,
 ) -> dict[str, Any]:
-    """Per protocol: persistence/model error and reduction, seeds, language gaps; per robot reduction."""
+    """Per protocol: baselines/model error and reduction with CIs, seeds, language and text-free
+    controls, text-input rows, per instruction type; per robot reduction; the model's rollouts."""
     text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    errs, pred = window_errors(model, ws, text, shuffle_seed, boot_seed)
+    types = np.array([instruction_type(t) for t in ws.task_list()])
+    protocols = np.array(ws.protocols)
+    out: dict[str, Any] = {"trajectory": {}, "language": {}, "per_robot": {}, "seeds": {}}
+    out["by_instruction_type"] = {}
+    for proto in [*sorted(set(ws.protocols)), "all"]:
+        sel = protocols == proto if proto != "all" else np.ones(len(ws.y), bool)
+        sub = errs.select(sel)
+        out["trajectory"][proto] = trajectory_entry(sub)
+        out["language"][proto] = language_entry(sub)
+        out["seeds"][proto] = seeds_entry(sub)
+        out["by_instruction_type"][proto] = {
+            kind: type_entry(sub.select(types[sel] == kind))
+            for kind in INSTRUCTION_TYPES
+            if (types[sel] == kind).any()
+        }
+    by_robot: dict[str, list[int]] = defaultdict(list)
+    for i, r in enumerate(ws.robots):
+        by_robot[r].append(i)
+    for robot, idx in sorted(by_robot.items()):
+        pe, me = float(errs.persistence[idx].mean()), float(errs.model[idx].mean())
+        out["per_robot"][robot] = {
+            "windows": len(idx),
+            "persistence_error": pe,
+            "model_error": me,
+            "reduction_pct": _float(reduction(me, pe)),
+        }
+    out["predictions"] = pred
+    return out
+
+
+def window_errors(
+    model: AcrossVAM, ws: WindowSet, text: TextEmbeddingCache, shuffle_seed: int, boot_seed: int = 0
+) -> tuple[WindowErrors, np.ndarray]:
+    """Every source's per-window error, and the main model's rollouts (N, T, K, 6)."""
     y = ws.y
-    err_p = per_window_error(persistence(y), y)
+    baselines: dict[str, np.ndarray | None] = {
+        "persistence": per_window_error(persistence(y), y),
+        "constant_velocity": per_window_error(constant_velocity(y), y),
+        "text_free": None,
+    }
+    if "text_free" in model.variants:
+        e_free = text.encode(text_sources.text_free(len(y)))
+        baselines["text_free"] = per_window_error(
+            rollout_all(model.dynamics_variant("text_free"), y, e_free), y
+        )
+    controls, pred = _control_errors(model, ws, text, shuffle_seed)
+    seeds = {"seed0": controls["correct"][0]}
+    e_correct = text.encode(ws.instructions)
+    for name in sorted(model.variants):
+        if name.startswith("seed"):
+            seeds[name] = per_window_error(rollout_all(model.dynamics_variant(name), y, e_correct), y)
+    rows = text_row_errors(model.dynamics, ws, text, shuffle_seed)
+    return WindowErrors(np.array(ws.units()), baselines, controls, seeds, rows, boot_seed), pred
+
+
+def _control_errors(
+    model: AcrossVAM, ws: WindowSet, text: TextEmbeddingCache, shuffle_seed: int
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], np.ndarray]:
+    """(own-text, shuffled-text) errors of the main dynamics and of each language-control variant."""
+    y = ws.y
     sources: dict[str, tuple[ParticleDynamics, TextEmbeddingCache, list[str]]] = {
         "correct": (model.dynamics, text, ws.instructions)
     }
@@ -42,61 +176,145 @@ def evaluate_trajectories(
         sources["pseudo_text"] = (model.dynamics_variant("pseudo_text"), text, text_sources.pseudo_text(y))
     if "random_label" in model.variants:
         rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
-        sources["random_label"] = (
-            model.dynamics_variant("random_label"),
-            rand,
-            text_sources.random_labels(len(y), shuffle_seed + 7),
-        )
-    errs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    preds: dict[str, np.ndarray] = {}
+        labels = text_sources.random_labels(len(y), shuffle_seed + 7)
+        sources["random_label"] = (model.dynamics_variant("random_label"), rand, labels)
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    pred = np.empty(0)
     for name, (net, tower, texts) in sources.items():
-        e = tower.encode(texts)
-        e_shuf = tower.encode(text_sources.shuffled(texts, shuffle_seed))
-        pred = rollout_all(net, y, e)
-        preds[name] = pred
-        errs[name] = (per_window_error(pred, y), per_window_error(rollout_all(net, y, e_shuf), y))
-    seeds = {"seed0": errs["correct"][0]}
-    e_correct = text.encode(ws.instructions)
-    for name in sorted(model.variants):
-        if name.startswith("seed"):
-            seeds[name] = per_window_error(rollout_all(model.dynamics_variant(name), y, e_correct), y)
-    protocols = np.array(ws.protocols)
-    out: dict[str, Any] = {"trajectory": {}, "language": {}, "per_robot": {}, "seeds": {}}
-    for proto in [*sorted(set(ws.protocols)), "all"]:
-        sel = protocols == proto if proto != "all" else np.ones(len(y), bool)
-        pe, me = float(err_p[sel].mean()), float(errs["correct"][0][sel].mean())
-        out["trajectory"][proto] = {
-            "persistence_error": pe,
-            "model_error": me,
-            "reduction_pct": _reduction(me, pe),
-            "windows": int(sel.sum()),
+        own = rollout_all(net, y, tower.encode(texts))
+        shuf = rollout_all(net, y, tower.encode(text_sources.shuffled(texts, shuffle_seed)))
+        out[name] = (per_window_error(own, y), per_window_error(shuf, y))
+        if name == "correct":
+            pred = own
+    return out, pred
+
+
+def text_row_errors(
+    net: ParticleDynamics, ws: WindowSet, text: TextEmbeddingCache, shuffle_seed: int
+) -> dict[str, np.ndarray]:
+    """The main dynamics under other text inputs: ``empty`` (N,), ``shuffled`` and ``other_intent``
+    (SHUFFLE_DRAWS, N), ``sibling`` (N,: the mean over the clip's counterfactual siblings, NaN
+    outside a group). ``other_intent`` is absent when every window has the same intent."""
+    y, instr = ws.y, ws.instructions
+    intents = [intent_key(t, i) for t, i in zip(ws.task_list(), instr, strict=True)]
+
+    def err(texts: list[str]) -> np.ndarray:
+        return per_window_error(rollout_all(net, y, text.encode(texts)), y)
+
+    draws = [shuffle_seed + d for d in range(SHUFFLE_DRAWS)]
+    out = {
+        "empty": err(text_sources.text_free(len(y))),
+        "shuffled": np.stack([err(text_sources.shuffled(instr, s)) for s in draws]),
+    }
+    other = [text_sources.other_intent(instr, intents, s) for s in draws]
+    if all(o is not None for o in other):
+        out["other_intent"] = np.stack([err(o) for o in other if o is not None])
+    pairs = [(i, j) for i, sib in enumerate(text_sources.siblings(ws.groups or [None] * len(y))) for j in sib]
+    sibling = np.full(len(y), np.nan)
+    if pairs:
+        ii, jj = (np.array(v) for v in zip(*pairs, strict=True))
+        e = per_window_error(rollout_all(net, y[ii], text.encode([instr[j] for j in jj])), y[ii])
+        counts = np.bincount(ii, minlength=len(y))
+        sums = np.bincount(ii, weights=e, minlength=len(y))
+        sibling = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    out["sibling"] = sibling
+    return out
+
+
+def trajectory_entry(e: WindowErrors) -> dict[str, Any]:
+    """``trajectory.<protocol>``: persistence/model error, reduction + CI, and each baseline's row
+    (its own reduction over persistence, and the model's reduction below it)."""
+    boot, pe, me = e.bootstrap(), e.persistence, e.model
+    base: dict[str, Any] = {}
+    for name in ("constant_velocity", "text_free"):
+        b = e.baselines[name]
+        vs = compare(boot, me, b)
+        row = baseline_row(boot, b, pe)
+        row.update(model_reduction_pct=vs["reduction_pct"], model_ci95=vs["ci95"], available=b is not None)
+        if b is None:
+            row["reason"] = TEXT_FREE_MISSING
+        base[name] = row
+    return {
+        "persistence_error": float(pe.mean()),
+        "model_error": float(me.mean()),
+        "reduction_pct": _float(reduction(me.mean(), pe.mean())),
+        "windows": len(me),
+        "ci95": boot.ci(reduction, me, pe),
+        "baselines": base,
+    }
+
+
+def language_entry(e: WindowErrors) -> dict[str, Any]:
+    """``language.<protocol>``: each control's shuffled gap (+ CI) and what it adds over the
+    text-free control; what the instruction adds over it; the text-input rows."""
+    boot, tf = e.bootstrap(), e.baselines["text_free"]
+    out: dict[str, Any] = {}
+    for name, (co, sh) in e.controls.items():
+        row: dict[str, Any] = {
+            "gap_pct": _float(gap(sh.mean(), co.mean())),
+            "correct_error": float(co.mean()),
+            "shuffled_error": float(sh.mean()),
+            "windows": len(co),
+            "ci95": boot.ci(gap, sh, co),
         }
-        out["language"][proto] = {
-            ("shuffled" if name == "correct" else name): {
-                "gap_pct": _gap(float(sh[sel].mean()), float(co[sel].mean())),
-                "correct_error": float(co[sel].mean()),
-                "shuffled_error": float(sh[sel].mean()),
-                "windows": int(sel.sum()),
-            }
-            for name, (co, sh) in errs.items()
-        }
-        red = [_reduction(float(v[sel].mean()), pe) for v in seeds.values()]
-        out["seeds"][proto] = {
-            "reduction_pct": dict(zip(seeds, red, strict=True)),
-            "mean": float(np.mean(red)),
-            "min": float(np.min(red)),
-            "max": float(np.max(red)),
-        }
-    by_robot: dict[str, list[int]] = defaultdict(list)
-    for i, r in enumerate(ws.robots):
-        by_robot[r].append(i)
-    for robot, idx in sorted(by_robot.items()):
-        pe, me = float(err_p[idx].mean()), float(errs["correct"][0][idx].mean())
-        out["per_robot"][robot] = {
-            "windows": len(idx),
-            "persistence_error": pe,
-            "model_error": me,
-            "reduction_pct": _reduction(me, pe),
-        }
-    out["predictions"] = preds["correct"]
+        if name != "correct":
+            adds = compare(boot, co, tf)
+            row.update(adds_pct=adds["reduction_pct"], adds_ci95=adds["ci95"])
+        out["shuffled" if name == "correct" else name] = row
+    adds = compare(boot, e.model, tf)
+    out.update(text_adds_pct=adds["reduction_pct"], text_adds_ci95=adds["ci95"])
+    out["text_free_error"] = None if tf is None else float(tf.mean())
+    out["text_rows"] = text_rows_entry(e)
+    return out
+
+
+def text_rows_entry(e: WindowErrors) -> dict[str, Any]:
+    """The main dynamics' error under each text input, with its gap over the correct text (+ CI)
+    on the windows where the input exists; shuffled inputs also give their spread over the draws."""
+    rows: dict[str, Any] = {"correct": {"error": float(e.model.mean()), "windows": len(e.model)}}
+    for name, v in e.text_rows.items():
+        per_window = v if v.ndim == 1 else v.mean(axis=0)
+        ok = np.isfinite(per_window)
+        row: dict[str, Any] = {"error": None, "correct_error": None, "gap_pct": None, "ci95": None}
+        row["windows"] = int(ok.sum())
+        if ok.any():
+            co, other = e.model[ok], per_window[ok]
+            row.update(
+                error=float(other.mean()),
+                correct_error=float(co.mean()),
+                gap_pct=_float(gap(other.mean(), co.mean())),
+                ci95=e.select(ok).bootstrap().ci(gap, other, co),
+            )
+        if v.ndim == 2:
+            draws = [_float(gap(d[ok].mean(), e.model[ok].mean())) if ok.any() else None for d in v]
+            defined = [d for d in draws if d is not None and np.isfinite(d)]
+            row.update(draws=len(v), gap_pct_draws=draws)
+            row["gap_min"] = min(defined) if defined else None
+            row["gap_max"] = max(defined) if defined else None
+        rows[name] = row
+    return rows
+
+
+def seeds_entry(e: WindowErrors) -> dict[str, Any]:
+    """``seeds.<protocol>``: each dynamics seed's reduction over persistence, and their spread."""
+    pe = float(e.persistence.mean())
+    red = [_float(reduction(float(v.mean()), pe)) for v in e.seeds.values()]
+    return {
+        "reduction_pct": dict(zip(e.seeds, red, strict=True)),
+        "mean": float(np.mean(red)),
+        "min": float(np.min(red)),
+        "max": float(np.max(red)),
+    }
+
+
+def type_entry(e: WindowErrors) -> dict[str, Any]:
+    """``by_instruction_type.<protocol>.<type>``: each baseline's and the model's error (reductions
+    over persistence with CIs), the model's reduction below each baseline, and what it loses to."""
+    boot, pe, me = e.bootstrap(), e.persistence, e.model
+    out: dict[str, Any] = {"windows": len(me), "persistence": {"error": float(pe.mean())}}
+    for name in ("constant_velocity", "text_free"):
+        out[name] = baseline_row(boot, e.baselines[name], pe)
+    out["model"] = baseline_row(boot, me, pe)
+    out["model"]["vs"] = {n: compare(boot, me, e.baselines[n]) for n in ("constant_velocity", "text_free")}
+    out["model_loses_to"] = [n for n, b in e.baselines.items() if b is not None and me.mean() > b.mean()]
     return out

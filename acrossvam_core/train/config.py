@@ -26,7 +26,8 @@ class TrainConfig:
     """Schedules for stages (i) codec, (iii) dynamics, (iv) decoder, (v) mask and the mask-free
     proposal encoder (not a stage of the paper: the path for clips without masks); (ii) has none.
 
-    ``variant_steps`` is the schedule length of the extra dynamics (seeds, language controls).
+    ``variant_steps`` is the schedule length of the leave-one-robot-out dynamics; the other extra
+    dynamics (seeds, language and text-free controls) run the main ``dynamics`` schedule.
     """
 
     codec: StageSchedule

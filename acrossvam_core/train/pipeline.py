@@ -2,7 +2,8 @@
 
 Stages: (i) ``codec`` autoencoder, then frozen; (ii) ``cache`` particles per clip, keyed by the codec
 hash; (iii) ``dynamics`` FiLM particle Transformer on the cache (plus the evaluation protocol's
-variants: extra seeds and the pseudo-text / random-label controls); (iv) ``decoder`` residual prior and
+variants, each on the main schedule: extra seeds and the pseudo-text / random-label / text-free
+controls); (iv) ``decoder`` residual prior and
 refiner on rollout particles; (v) ``mask`` learned blend masks, one per mask seed. The checkpoint is
 rewritten after every stage, so ``--stages dynamics`` continues from a checkpoint whose codec is
 trained; the codec's and the dynamics' loop states are kept under ``OUT/state/`` for ``--resume``.
@@ -199,52 +200,60 @@ def _stage_dynamics(
     progress: bool,
     extra: dict[str, Any],
 ) -> None:
-    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
-    tr, va = trajectory_bank(train, cache, text), trajectory_bank(val, cache, text)
-    jobs: list[tuple[str, int, Any, Any]] = [("main", seed, tr, va)]
-    if variants:
-        jobs += [(f"seed{s}", seed + s, tr, va) for s in VARIANT_SEEDS]
-        # Language controls (Table 3): the same model trained on other text sources.
-        geo_tr, geo_va = tr.y.numpy(), va.y.numpy()
-        jobs.append(
-            (
-                "pseudo_text",
-                seed,
-                trajectory_bank(train, cache, text, text_sources.pseudo_text(geo_tr)),
-                trajectory_bank(val, cache, text, text_sources.pseudo_text(geo_va)),
-            )
-        )
-        rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
-        jobs.append(
-            (
-                "random_label",
-                seed,
-                trajectory_bank(train, cache, rand, text_sources.random_labels(len(tr.clip_ids), seed)),
-                trajectory_bank(val, cache, rand, text_sources.random_labels(len(va.clip_ids), seed + 1)),
-            )
-        )
-    for name, s, tbank, vbank in jobs:
+    """The main dynamics and (``variants``) its evaluation variants, every one on the main schedule
+    (steps, batch, lr): extra seeds, and the language controls with the main seed. Each run's
+    schedule and seed go to ``extra["provenance"]["dynamics_runs"]``."""
+    for name, s, text_kind, tbank, vbank in _dynamics_jobs(model, train, val, cache, seed, variants):
         torch.manual_seed(s)
         net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
-        sched = (
-            tcfg.dynamics
-            if name == "main"
-            else dataclasses.replace(
-                tcfg.dynamics,
-                steps=tcfg.variant_steps,
-                eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps),
-            )
-        )
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
-        run = StageRun(sched, s, bf16=False, state_path=state / f"dynamics-{name}.pt" if state else None,
-                       progress=progress)  # fmt: skip
+        path = state / f"dynamics-{name}.pt" if state else None
+        run = StageRun(tcfg.dynamics, s, bf16=False, state_path=path, progress=progress)
         res = train_dynamics(net, tbank, vbank, run)
         if name != "main":
             model.variants[name] = net
+        _record_run(extra, name, tcfg.dynamics.steps, tcfg.dynamics.batch, s, text_kind)
         extra["metrics"][f"dynamics_{name}_val_traj_error"] = round(-res.best_score, 5)
         extra["metrics"][f"dynamics_{name}_seconds"] = round(res.seconds, 1)
         extra["history"][f"dynamics_{name}"] = res.history
     extra["metrics"]["dynamics_trainable_params"] = count_trainable(model.dynamics)
+
+
+def _dynamics_jobs(
+    model: AcrossVAM, train: Dataset, val: Dataset, cache: ParticleCache, seed: int, variants: bool
+) -> list[tuple[str, int, str, Any, Any]]:
+    """(name, seed, text source, train bank, val bank) for the main dynamics and its variants."""
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    tr, va = trajectory_bank(train, cache, text), trajectory_bank(val, cache, text)
+    jobs: list[tuple[str, int, str, Any, Any]] = [("main", seed, "instruction", tr, va)]
+    if not variants:
+        return jobs
+    jobs += [(f"seed{s}", seed + s, "instruction", tr, va) for s in VARIANT_SEEDS]
+    n_tr, n_va = len(tr.clip_ids), len(va.clip_ids)
+    rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
+    # Language controls (Table 3) and the text-free control (the empty string for every clip): the
+    # same model trained on other text sources.
+    controls = (
+        ("pseudo_text", text, text_sources.pseudo_text(tr.y.numpy()), text_sources.pseudo_text(va.y.numpy())),
+        (
+            "random_label",
+            rand,
+            text_sources.random_labels(n_tr, seed),
+            text_sources.random_labels(n_va, seed + 1),
+        ),
+        ("text_free", text, text_sources.text_free(n_tr), text_sources.text_free(n_va)),
+    )
+    for name, tower, t_tr, t_va in controls:
+        source = "empty string" if name == "text_free" else name
+        banks = (trajectory_bank(train, cache, tower, t_tr), trajectory_bank(val, cache, tower, t_va))
+        jobs.append((name, seed, source, *banks))
+    return jobs
+
+
+def _record_run(extra: dict[str, Any], name: str, steps: int, batch: int, seed: int, text: str) -> None:
+    """Note a dynamics run's budget where evaluation reads it (``provenance.dynamics_runs``)."""
+    runs = extra.setdefault("provenance", {}).setdefault("dynamics_runs", {})
+    runs[name] = {"steps": steps, "batch": batch, "seed": seed, "text": text}
 
 
 def _stage_loro(
@@ -258,7 +267,7 @@ def _stage_loro(
     progress: bool,
     extra: dict[str, Any],
 ) -> None:
-    """Leave-one-robot-out dynamics: the variants' schedule on every robot but ``robot``."""
+    """Leave-one-robot-out dynamics: ``variant_steps`` steps on every robot but ``robot``."""
     if robot not in {c.robot for c in train}:
         raise ValueError(f"robot {robot!r} is not in the train split")
     keep = [c for c in train if c.robot != robot]
@@ -273,6 +282,7 @@ def _stage_loro(
     )
     res = train_dynamics(net, tr, va, StageRun(sched, seed, bf16=False, progress=progress))
     model.variants[f"loro_{robot}"] = net
+    _record_run(extra, f"loro_{robot}", sched.steps, sched.batch, seed, "instruction")
     extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)
     extra["history"][f"dynamics_loro_{robot}"] = res.history
 

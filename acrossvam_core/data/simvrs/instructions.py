@@ -5,10 +5,16 @@ A *task* is the structured form stored in a clip's ``task`` field, e.g. ``{"skil
 "object": "red cube"}`` or ``{"skill": "push", "object": "blue sphere", "direction": "forward"}``.
 :func:`sample_instruction` turns one into text with a randomly chosen paraphrase. Directions are in
 the robot's base frame: forward = away from the robot base, left = the robot's left.
+
+:func:`parse_instruction` is the inverse (text → task, for clip folders whose records carry no
+``task``), built from :func:`paraphrases` itself; :func:`intent_key` names what an instruction asks
+for (skill + direction / object / action), whatever its phrasing.
 """
 
 from __future__ import annotations
 
+import functools
+import re
 from typing import Any
 
 import numpy as np
@@ -95,3 +101,56 @@ def sample_instruction(rng: np.random.Generator, task: dict[str, Any], bimanual:
     """One paraphrase of ``task``, chosen uniformly."""
     options = paraphrases(task, bimanual)
     return options[int(rng.integers(len(options)))]
+
+
+# An object is named by two words, colour and shape (scene.ObjectSpec.name: "red cube").
+OBJECT_PATTERN = r"[a-z]+ [a-z]+"
+_OBJECT = "OBJECTNAME"  # stands for the object while the templates are turned into patterns
+INTENT_FIELDS = ("object", "direction", "action")
+
+
+@functools.cache
+def _inverse_patterns() -> tuple[tuple[re.Pattern[str], tuple[tuple[str, str], ...]], ...]:
+    """(full-match pattern, task items) for every phrasing of every task, single- and bimanual."""
+    tasks: list[dict[str, Any]] = [{"skill": "move", "direction": d} for d in _DIR_WORDS]
+    tasks += [{"skill": "gripper", "action": a} for a in GRIPPER_TEMPLATES]
+    tasks += [{"skill": "reach", "object": _OBJECT}]
+    tasks += [{"skill": "push", "object": _OBJECT, "direction": d} for d in _DIR_WORDS]
+    out = []
+    for task in tasks:
+        for bimanual in (False, True):
+            for text in paraphrases(task, bimanual):
+                pattern = re.escape(text).replace(_OBJECT, f"(?P<obj>{OBJECT_PATTERN})")
+                out.append((re.compile(pattern), tuple(sorted(task.items()))))
+    return tuple(out)
+
+
+def parse_instruction(text: str) -> dict[str, Any] | None:
+    """The task whose paraphrases include ``text`` (case, spacing and a final full stop ignored);
+    None when no template fits or two different tasks would (never a guess)."""
+    norm = " ".join(text.lower().strip().rstrip(".").split())
+    found: list[dict[str, Any]] = []
+    for pattern, items in _inverse_patterns():
+        m = pattern.fullmatch(norm)
+        if m is None:
+            continue
+        task = dict(items)
+        if "object" in task:
+            task["object"] = m["obj"]
+        if task not in found:
+            found.append(task)
+    return found[0] if len(found) == 1 else None
+
+
+def intent_key(task: dict[str, Any] | None, instruction: str = "") -> str:
+    """``skill:object:direction:action`` (the fields the task has), e.g. ``push:red cube:left``;
+    without a task, the normalised instruction text itself (``text:...``)."""
+    if not task or "skill" not in task:
+        return "text:" + " ".join(instruction.lower().split())
+    return ":".join([str(task["skill"]), *(str(task[k]) for k in INTENT_FIELDS if k in task)])
+
+
+def instruction_type(task: dict[str, Any] | None) -> str:
+    """The skill of ``task`` (``move``, ``reach``, ``push``, ``gripper``), ``other`` without one."""
+    skill = (task or {}).get("skill")
+    return str(skill) if skill in SKILLS else "other"
