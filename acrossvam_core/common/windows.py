@@ -66,6 +66,12 @@ def per_step_error(pred: np.ndarray, y: np.ndarray | None) -> np.ndarray:
     return position_distances(pred, y).mean(axis=1)
 
 
+def resampling_units(clip_ids: list[str], groups: list[str | None]) -> list[str]:
+    """The bootstrap's resampling unit of each clip: its counterfactual group (clips that share one
+    context move together), else the clip itself."""
+    return [f"group:{g}" if g else f"clip:{c}" for c, g in zip(clip_ids, groups, strict=True)]
+
+
 @dataclass(frozen=True)
 class WindowSet:
     """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions; and per
@@ -80,10 +86,8 @@ class WindowSet:
     tasks: list[dict[str, Any] | None] = field(default_factory=list)
 
     def units(self) -> list[str]:
-        """The bootstrap's resampling unit of each window: its counterfactual group (the clips that
-        share one context move together), else the clip itself."""
-        groups = self.groups or [None] * len(self.clip_ids)
-        return [f"group:{g}" if g else f"clip:{c}" for c, g in zip(self.clip_ids, groups, strict=True)]
+        """Each window's bootstrap resampling unit (:func:`resampling_units`)."""
+        return resampling_units(self.clip_ids, self.groups or [None] * len(self.clip_ids))
 
     def task_list(self) -> list[dict[str, Any] | None]:
         """Each window's task: the stored one, else parsed from the instruction (SimVRS templates)."""

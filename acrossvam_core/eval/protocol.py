@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from acrossvam_core.common.bootstrap import Bootstrap, difference
 from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.common.frames import to_uint8
 from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
@@ -36,6 +37,7 @@ from acrossvam_core.common.windows import (
     per_window_error,
     persistence,
     persistence_frames,
+    resampling_units,
     rollout_all,
     window_set,
 )
@@ -142,7 +144,23 @@ def evaluate_video(
     per_seed = {s: sc.summary(available) for s, sc in seeds.items()}
     summary["learned_mask"] = _mean_std(per_seed)
     summary["learned_mask"]["seeds"] = per_seed
+    _psnr_gains(summary, rows, seeds, resampling_units([c.clip_id for c in clips], [c.group for c in clips]))
     return {"rows": {r: summary[r] for r in ROWS}, "arrays": {k: np.stack(v) for k, v in arrays.items()}}
+
+
+def _psnr_gains(
+    summary: dict[str, Any], rows: dict[str, FrameScores], seeds: dict[str, FrameScores], units: list[str]
+) -> None:
+    """Each row's PSNR difference over persistence (``psnr_vs_persistence``, the mean over clips of the
+    clip differences) and its bootstrap ``psnr_vs_persistence_ci95``; learned_mask: seeds averaged."""
+    per_clip = {name: np.stack(sc.psnr).mean(axis=1) for name, sc in rows.items()}
+    per_clip["learned_mask"] = np.mean([np.stack(sc.psnr).mean(axis=1) for sc in seeds.values()], axis=0)
+    base = per_clip["persistence"]
+    boot = Bootstrap.over(units)
+    for name, v in per_clip.items():
+        if name != "persistence":
+            summary[name]["psnr_vs_persistence"] = float((v - base).mean())
+            summary[name]["psnr_vs_persistence_ci95"] = boot.ci(difference, v, base)
 
 
 def _mean_std(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -217,6 +235,7 @@ def run_evaluation(
         "lpips_unavailable": lpips_unavailable_reason("alex"),
         "rows": video["rows"],
         **traj,
+        "dynamics_budgets": dynamics_budgets(loaded.extra, sorted(model.variants)),
         "seconds": None,
         "particles_fields": list(PARTICLE_FIELDS),
     }
@@ -230,6 +249,25 @@ def run_evaluation(
     _ledger(full.root, loaded.hash, split, metrics)
     _write_outputs(metrics, out)
     return metrics
+
+
+def dynamics_budgets(extra: dict[str, Any], variants: list[str]) -> dict[str, Any]:
+    """Steps, batch and seed of the main dynamics and each variant, from the checkpoint's provenance
+    (``dynamics_runs``); for a checkpoint trained before that record, from its training schedule
+    (then ``recorded`` is false: variants ran ``variant_steps``, as that pipeline did)."""
+    prov = extra.get("provenance", {})
+    if "dynamics_runs" in prov:
+        return {name: {**run, "recorded": True} for name, run in prov["dynamics_runs"].items()}
+    tc = prov.get("train_config")
+    if not tc:
+        return {}
+    dyn, seed = tc["dynamics"], prov.get("seed")
+    out = {"main": {"steps": dyn["steps"], "batch": dyn["batch"], "seed": seed, "recorded": False}}
+    for name in variants:
+        offset = int(name[4:]) if name.startswith("seed") and name[4:].isdigit() else 0
+        run_seed = seed + offset if isinstance(seed, int) else None
+        out[name] = {"steps": tc["variant_steps"], "batch": dyn["batch"], "seed": run_seed, "recorded": False}
+    return out
 
 
 def _save_predictions(

@@ -54,6 +54,17 @@ def _pct(x: Any) -> str:
     return f"{x:+.1f}%" if _defined(x) else "n/a"
 
 
+def _ci(ci: Any, nd: int = 1, unit: str = "") -> str:
+    """``[lo, hi]`` of a 95% bootstrap interval, or ``[n/a]``."""
+    if not ci or not all(_defined(v) for v in ci):
+        return "[n/a]"
+    return f"[{ci[0]:+.{nd}f}{unit}, {ci[1]:+.{nd}f}{unit}]"
+
+
+def _pct_ci(x: Any, ci: Any) -> str:
+    return f"{_pct(x)} {_ci(ci)}" if _defined(x) else "n/a"
+
+
 def _pm(row: dict[str, Any], key: str, nd: int) -> str:
     std = row.get(f"{key}_std")
     return _f(row.get(key), nd) + (f" ± {std:.{nd}f}" if _defined(std) else "")
@@ -67,13 +78,17 @@ def video_table(m: dict[str, Any]) -> list[str]:
         "",
         f"LPIPS backbone: {lp}.",
         "",
-        f"| Method | PSNR↑ | SSIM↑ | LPIPS↓ | Motion PSNR↑ | frames | {PAPER}: "
+        f"| Method | PSNR↑ | PSNR − persistence [95% CI] | SSIM↑ | LPIPS↓ | Motion PSNR↑ | frames | {PAPER}: "
         "PSNR / SSIM / LPIPS / motion |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, row in m["rows"].items():
+        d = row.get("psnr_vs_persistence")
+        delta = f"{d:+.3f} dB {_ci(row.get('psnr_vs_persistence_ci95'), 3)}" if _defined(d) else "n/a"
+        delta = "—" if name == "persistence" else delta
         lines.append(
-            f"| {ROW_NAMES[name]} | {_pm(row, 'psnr', 3)} | {_pm(row, 'ssim', 4)} | {_pm(row, 'lpips', 4)} | "
+            f"| {ROW_NAMES[name]} | {_pm(row, 'psnr', 3)} | {delta} | "
+            f"{_pm(row, 'ssim', 4)} | {_pm(row, 'lpips', 4)} | "
             f"{_pm(row, 'motion_psnr', 3)} | {row['n_frames']} | {PAPER_VIDEO[name]} |"
         )
     return lines
@@ -83,33 +98,237 @@ def trajectory_table(m: dict[str, Any]) -> list[str]:
     lines = [
         "### Particle trajectories (error reduction over persistence)",
         "",
-        f"| Protocol | windows | persistence error | model error | reduction | 3-seed range | {PAPER} |",
+        "| Protocol | windows | persistence error | model error | reduction [95% CI] | 3-seed range | "
+        f"{PAPER} |",
         "|---|---|---|---|---|---|---|",
     ]
     for proto, t in m["trajectory"].items():
         s = m["seeds"][proto]
         lines.append(
             f"| {proto} | {t['windows']} | {_f(t['persistence_error'], 4)} | {_f(t['model_error'], 4)} | "
-            f"{_pct(t['reduction_pct'])} | [{_pct(s['min'])}, {_pct(s['max'])}] | "
+            f"{_pct_ci(t['reduction_pct'], t.get('ci95'))} | [{_pct(s['min'])}, {_pct(s['max'])}] | "
             f"{'21.0% [20.6, 21.4]' if proto == 'standard' else '—'} |"
         )
     return lines
+
+
+BASELINE_NAMES = {"constant_velocity": "constant velocity (0 parameters)", "text_free": "text-free dynamics"}
+
+
+def baseline_table(m: dict[str, Any]) -> list[str]:
+    """The stronger baselines beside persistence, and how far the model gets below each."""
+    lines = [
+        "### Stronger baselines (reduction over persistence; the model's reduction below the baseline)",
+        "",
+        "| Protocol | baseline | error | baseline's reduction [95% CI] | model below it [95% CI] |",
+        "|---|---|---|---|---|",
+    ]
+    for proto, t in m["trajectory"].items():
+        for name, b in t.get("baselines", {}).items():
+            if not b.get("available", True):
+                lines.append(f"| {proto} | {BASELINE_NAMES[name]} | not available | n/a | n/a |")
+                continue
+            lines.append(
+                f"| {proto} | {BASELINE_NAMES[name]} | {_f(b['error'], 4)} | "
+                f"{_pct_ci(b['reduction_pct'], b['ci95'])} | "
+                f"{_pct_ci(b['model_reduction_pct'], b['model_ci95'])} |"
+            )
+    reasons = {
+        b["reason"]
+        for t in m["trajectory"].values()
+        for b in t.get("baselines", {}).values()
+        if "reason" in b
+    }
+    lines += ["", *(f"Not available: {r}." for r in sorted(reasons))] if reasons else []
+    budgets = m.get("dynamics_budgets") or {}
+    if budgets:
+        cells = [
+            f"{n} {b['steps']} steps × batch {b['batch']} (seed {b['seed']})" for n, b in budgets.items()
+        ]
+        lines += ["", "Dynamics budgets: " + "; ".join(cells) + "."]
+        main = budgets.get("main", {}).get("steps")
+        short = [n for n, b in budgets.items() if main and b["steps"] < main and not n.startswith("loro_")]
+        if short:
+            lines.append(
+                f"{', '.join(short)} trained fewer steps than the main model ({main}): their figures are not "
+                "like-for-like with it (a shorter budget alone can make a control look worse)."
+            )
+    return lines
+
+
+def language_headline(m: dict[str, Any]) -> list[str]:
+    """The headline language figure: what text adds over the text-free control, or why it is missing
+    and what the shuffled gap does and does not show."""
+    lang = m["language"]
+    if all(_defined(lang[p].get("text_adds_pct")) for p in lang):
+        cells = [f"{p}: **{_pct(lang[p]['text_adds_pct'])}** {_ci(lang[p]['text_adds_ci95'])}" for p in lang]
+        return [
+            "**Text adds over the text-free control** (the same dynamics trained on the empty string; "
+            "100 · (e_text_free − e) / e_text_free): " + "; ".join(cells) + ".",
+        ]
+    return [
+        "**The text-free control is missing from this checkpoint** (retrain the dynamics stage to get "
+        "it), so there is no figure for what text adds over a text-free model of the same budget. The "
+        "shuffled gap below shows that this model *uses* its text (a wrong instruction raises its error); "
+        "it does not show that text helps beyond what the context motion alone gives, and it is not a "
+        "comparison with a text-free model.",
+    ]
 
 
 def language_table(m: dict[str, Any]) -> list[str]:
     lines = [
         "### Language controls (correct-vs-shuffled gap: relative trajectory-error increase)",
         "",
-        "| Protocol | correct text | kinematic pseudo-text | random label | "
+        *language_headline(m),
+        "",
+        "| Protocol | correct text [95% CI] | kinematic pseudo-text | random label | "
         f"{PAPER}: annotation / pseudo / random |",
         "|---|---|---|---|---|",
     ]
     for proto, ctl in m["language"].items():
         cells = [
-            _pct(ctl[k]["gap_pct"]) if k in ctl else "n/a"
+            _pct_ci(ctl[k]["gap_pct"], ctl[k].get("ci95")) if k in ctl else "n/a"
             for k in ("shuffled", "pseudo_text", "random_label")
         ]
         lines.append(f"| {proto} | {' | '.join(cells)} | {' / '.join(PAPER_LANGUAGE.values())} |")
+    adds = [(p, k, c[k]) for p, c in m["language"].items() for k in ("pseudo_text", "random_label") if k in c]
+    if any(_defined(r.get("adds_pct")) for _, _, r in adds):
+        cells = [f"{k} ({p}) {_pct_ci(r.get('adds_pct'), r.get('adds_ci95'))}" for p, k, r in adds]
+        lines += ["", "What each control's text adds over the text-free control: " + "; ".join(cells) + "."]
+    return [*lines, "", *text_rows_table(m)]
+
+
+TEXT_ROWS = {
+    "empty": "empty string",
+    "shuffled": "shuffled (any clip)",
+    "other_intent": "shuffled, another intent only",
+    "sibling": "same-context sibling's text",
+}
+
+
+def text_rows_table(m: dict[str, Any]) -> list[str]:
+    """The main model under each text input: error and gap over its correct text (+ CI, draw spread)."""
+    lines = [
+        "#### The main model under other text inputs (gap over its correct text)",
+        "",
+        "| Protocol | input | windows | error | gap [95% CI] | gap over draws: min / max |",
+        "|---|---|---|---|---|---|",
+    ]
+    for proto, ctl in m["language"].items():
+        rows = ctl.get("text_rows", {})
+        if "correct" in rows:
+            lines.append(
+                f"| {proto} | correct text | {rows['correct']['windows']} | "
+                f"{_f(rows['correct']['error'], 4)} | — | — |"
+            )
+        for key, label in TEXT_ROWS.items():
+            r = rows.get(key)
+            if r is None or not r["windows"]:
+                continue
+            spread = (
+                f"{_pct(r['gap_min'])} / {_pct(r['gap_max'])} ({r['draws']} draws)" if "draws" in r else "—"
+            )
+            lines.append(
+                f"| {proto} | {label} | {r['windows']} | {_f(r['error'], 4)} | "
+                f"{_pct_ci(r['gap_pct'], r['ci95'])} | {spread} |"
+            )
+    lines += [
+        "",
+        "*Another intent only*: each clip's text is drawn from clips whose skill + direction / object / "
+        "action differs from its own, so no paraphrase of the correct instruction is drawn (the plain "
+        "shuffle can draw one). *Sibling*: counterfactual clips only, the mean over the other instructions "
+        "of the same context. The empty string is an input change for the same model, not the trained "
+        "text-free control.",
+    ]
+    return lines
+
+
+TYPE_NAMES = {
+    "move": "direction move",
+    "reach": "reach object",
+    "push": "push",
+    "gripper": "gripper open/close",
+    "other": "other (no SimVRS template)",
+}
+
+
+def type_table(m: dict[str, Any]) -> list[str]:
+    """Per instruction type: each baseline's and the model's error, the model's reduction [CI]."""
+    by_type = m.get("by_instruction_type") or {}
+    lines = [
+        "### Per instruction type (trajectory error; the model's reduction over persistence)",
+        "",
+        "| Protocol | type | windows | persistence | constant velocity | text-free | model | "
+        "model reduction [95% CI] | model below constant velocity [95% CI] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for proto, types in by_type.items():
+        for kind, r in types.items():
+            cv = r["model"]["vs"]["constant_velocity"]
+            lines.append(
+                f"| {proto} | {TYPE_NAMES.get(kind, kind)} | {r['windows']} | "
+                f"{_f(r['persistence']['error'], 4)} | "
+                f"{_f(r['constant_velocity']['error'], 4)} | {_f(r['text_free']['error'], 4)} | "
+                f"{_f(r['model']['error'], 4)} | "
+                f"{_pct_ci(r['model']['reduction_pct'], r['model']['ci95'])} | "
+                f"{_pct_ci(cv['reduction_pct'], cv['ci95'])} |"
+            )
+    return lines
+
+
+def _verdict(name: str, red: Any, ci: Any) -> str | None:
+    """How the model stands against one reference, in words (None where it is clearly better)."""
+    if not _defined(red):
+        return None
+    lo, hi = ci if ci and all(_defined(v) for v in ci) else (None, None)
+    if red < 0:
+        sure = "the interval excludes 0" if hi is not None and hi < 0 else "within the interval's noise"
+        return f"**loses to {name}** ({_pct(red)} {_ci(ci)}; {sure})"
+    if lo is not None and lo < 0:
+        return f"is not distinguishable from {name} ({_pct(red)} {_ci(ci)})"
+    return None
+
+
+def _verdicts(refs: list[tuple[str, Any, Any]]) -> str:
+    said, beaten = [], []
+    for name, red, ci in refs:
+        verdict = _verdict(name, red, ci)
+        if verdict:
+            said.append(verdict)
+        elif _defined(red):
+            beaten.append(name)
+    parts = [*said, *([f"beats {', '.join(beaten)} (interval above 0)"] if beaten else [])]
+    return "; ".join(parts) or "has no reference to compare with"
+
+
+def losses_section(m: dict[str, Any]) -> list[str]:
+    """Where the model loses (to persistence, constant velocity, the text-free control), said plainly,
+    per protocol and per instruction type; the figure is the model's reduction below the reference."""
+    lines = ["### Where the model loses", ""]
+    for proto, t in m["trajectory"].items():
+        base = t.get("baselines", {})
+        refs = [("persistence", t["reduction_pct"], t.get("ci95"))]
+        refs += [
+            (BASELINE_NAMES[n], b["model_reduction_pct"], b["model_ci95"])
+            for n, b in base.items()
+            if b.get("available")
+        ]
+        lines.append(f"- **{proto}**: the model {_verdicts(refs)}.")
+        for kind, r in (m.get("by_instruction_type") or {}).get(proto, {}).items():
+            refs = [("persistence", r["model"]["reduction_pct"], r["model"]["ci95"])]
+            refs += [
+                (BASELINE_NAMES[n], v["reduction_pct"], v["ci95"])
+                for n, v in r["model"]["vs"].items()
+                if _defined(v["reduction_pct"])
+            ]
+            lines.append(f"  - {TYPE_NAMES.get(kind, kind)} ({r['windows']} windows): {_verdicts(refs)}.")
+    if not any(
+        t.get("baselines", {}).get("text_free", {}).get("available") for t in m["trajectory"].values()
+    ):
+        lines += [
+            "",
+            "The text-free control is not available, so no statement here says whether the model beats it.",
+        ]
     return lines
 
 
@@ -224,7 +443,8 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
             "this is a re-run of the same frozen model, not a new selection.",
             "",
         ]
-    for table in (video_table, trajectory_table, language_table, robot_table, proposal_table):
+    tables = (video_table, trajectory_table, losses_section, baseline_table, language_table, type_table)
+    for table in (*tables, robot_table, proposal_table):
         lines += [*table(m), ""]
     lines += ["", "Definitions: docs/metrics.md. Oracles are upper bounds, not deployable methods.", ""]
     if any("n/a" in line for line in lines):
