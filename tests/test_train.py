@@ -35,7 +35,7 @@ def test_checkpoint_round_trip_is_exact(tiny_checkpoint: Path, tmp_path: Path) -
     assert sa.keys() == sb.keys() and len(sa) > 50
     for k in sa:
         assert torch.equal(sa[k], sb[k]), k
-    assert set(a.model.variants) == {"seed1", "seed2", "pseudo_text", "random_label"}
+    assert set(a.model.variants) == {"seed1", "seed2", "pseudo_text", "random_label", "text_free"}
     assert set(a.model.masks) == {"seed0", "seed1", "seed2"}
     assert a.model.proposals is not None and b.model.proposals is not None
     assert torch.equal(a.model.proposals.prototypes, b.model.proposals.prototypes)

@@ -1,0 +1,195 @@
+"""Issue #14's measurements: constant velocity, intents and shuffles, the bootstrap, the text-free
+control's budget, and eval with and without that control."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acrossvam_core.common import text_sources
+from acrossvam_core.common.bootstrap import Bootstrap, reduction
+from acrossvam_core.common.windows import constant_velocity, per_window_error, persistence
+from acrossvam_core.data.simvrs import instructions as ins
+
+
+def test_constant_velocity_extrapolates_the_last_context_step_and_reads_only_the_context() -> None:
+    y = np.zeros((2, 9, 3, 6), np.float32)
+    t = np.arange(9, dtype=np.float32)[:, None]
+    y[0, :, :, 0], y[0, :, :, 1] = 0.1 + 0.01 * t, 0.5 - 0.02 * t  # uniform motion: exact
+    y[1, :4, :, :2] = 0.3
+    y[1, 3, :, 0] = 0.31  # only the last context step moves
+    cv = constant_velocity(y)
+    assert per_window_error(cv, y)[0] == pytest.approx(0.0, abs=1e-6)
+    assert per_window_error(cv, y)[0] < per_window_error(persistence(y), y)[0]
+    np.testing.assert_allclose(cv[1, 4:, 0, 0], 0.31 + 0.01 * np.arange(1, 6), atol=1e-6)
+    np.testing.assert_array_equal(cv[..., :4, :, :], y[..., :4, :, :])
+    np.testing.assert_array_equal(cv[..., 4:, :, 2:], persistence(y)[..., 4:, :, 2:])
+    other = y.copy()
+    other[:, 4:] = 7.0  # the future rows are never read
+    np.testing.assert_array_equal(constant_velocity(other), cv)
+
+
+def test_bootstrap_recovers_the_interval_of_a_mean() -> None:
+    """Mean of normal samples: the 95% interval covers the true mean at about the nominal rate and
+    its width matches 2 · 1.96 · σ / √n within 10%."""
+    rng = np.random.default_rng(0)
+    n, sigma, mu, reps = 100, 2.0, 5.0, 200
+    covered, widths = 0, []
+    for r in range(reps):
+        x = rng.normal(mu, sigma, n)
+        lo, hi = Bootstrap.over(range(n), seed=r).ci(lambda m: m, x)  # type: ignore[misc]
+        covered += lo <= mu <= hi
+        widths.append(hi - lo)
+    assert 0.90 <= covered / reps <= 0.99
+    assert np.mean(widths) == pytest.approx(2 * 1.96 * sigma / np.sqrt(n), rel=0.10)
+
+
+def test_bootstrap_resamples_a_group_as_one_unit() -> None:
+    """Four identical copies per group carry one group's information: treating the copies as one unit
+    gives the interval of the 30 distinct values; treating them as independent would halve it."""
+    x = np.random.default_rng(1).normal(0, 1, 30)
+    dup = np.repeat(x, 4)
+    groups = np.repeat(np.arange(30), 4)
+    width = lambda ci: ci[1] - ci[0]  # noqa: E731
+    alone = width(Bootstrap.over(range(30)).ci(lambda m: m, x))
+    grouped = width(Bootstrap.over(list(groups)).ci(lambda m: m, dup))
+    naive = width(Bootstrap.over(range(120)).ci(lambda m: m, dup))
+    assert grouped == pytest.approx(alone, rel=0.15) and naive < 0.7 * grouped
+    w = Bootstrap.over(list(groups), n=50).weights
+    assert (w.reshape(50, 30, 4) == w.reshape(50, 30, 4)[..., :1]).all()  # copies weigh the same
+    assert np.isnan(reduction(0.5, 0.0))  # undefined where the reference error is 0
+
+
+def _every_task() -> list[dict]:
+    from acrossvam_core.data.simvrs.scene import COLOURS, SHAPES
+
+    objects = [f"{c} {s}" for c in COLOURS for s in SHAPES]
+    dirs = list(ins._DIR_WORDS)
+    tasks: list[dict] = [{"skill": "move", "direction": d} for d in dirs]
+    tasks += [{"skill": "gripper", "action": a} for a in ins.GRIPPER_TEMPLATES]
+    tasks += [{"skill": "reach", "object": o} for o in objects]
+    tasks += [{"skill": "push", "object": o, "direction": d} for o in objects for d in dirs]
+    return tasks
+
+
+def test_parse_instruction_inverts_every_template() -> None:
+    n = 0
+    for task in _every_task():
+        for bimanual in (False, True):
+            for text in ins.paraphrases(task, bimanual):
+                assert ins.parse_instruction(text) == task, text
+                n += 1
+    assert n > 1000
+    assert ins.parse_instruction("  Push the red cube to the left.") == {
+        "skill": "push",
+        "object": "red cube",
+        "direction": "left",
+    }
+    assert ins.parse_instruction("pick up the cup") is None
+    assert (
+        ins.intent_key({"skill": "push", "object": "red cube", "direction": "left"}) == "push:red cube:left"
+    )
+    assert ins.intent_key(None, "Pick  up the cup") == "text:pick up the cup"
+    assert ins.instruction_type({"skill": "reach", "object": "red cube"}) == "reach"
+    assert ins.instruction_type(None) == "other"
+
+
+def test_other_intent_never_draws_the_same_intent_and_siblings() -> None:
+    tasks = _every_task()[:40]
+    rng = np.random.default_rng(0)
+    texts = [ins.sample_instruction(rng, t) for t in tasks] * 2  # paraphrases of one intent recur
+    intents = [ins.intent_key(ins.parse_instruction(t)) for t in texts]
+    for seed in range(5):
+        drawn = text_sources.other_intent(texts, intents, seed)
+        assert drawn is not None
+        assert all(ins.intent_key(ins.parse_instruction(d)) != k for d, k in zip(drawn, intents, strict=True))
+    assert text_sources.other_intent(["go left", "move the gripper left"], ["move:left"] * 2, 0) is None
+    assert text_sources.siblings(["g", None, "g", "g"]) == [[2, 3], [], [0, 3], [0, 2]]
+
+
+def test_stored_tasks_match_their_instructions(simvrs_small: Path) -> None:
+    records = [json.loads(line) for line in (simvrs_small / "manifest.jsonl").read_text().splitlines()]
+    assert records and all(r["task"] for r in records)
+    assert all(ins.parse_instruction(r["instruction"]) == r["task"] for r in records)
+
+
+def test_every_dynamics_variant_runs_the_main_budget(tiny_checkpoint: Path) -> None:
+    from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_core.train.config import get_train_preset
+
+    loaded = load_checkpoint(tiny_checkpoint)
+    dyn = get_train_preset("tiny").dynamics
+    runs = loaded.extra["provenance"]["dynamics_runs"]
+    assert set(runs) == {"main", "seed1", "seed2", "pseudo_text", "random_label", "text_free"}
+    assert "text_free" in loaded.model.variants and runs["text_free"]["text"] == "empty string"
+    for name, run in runs.items():
+        assert (run["steps"], run["batch"]) == (dyn.steps, dyn.batch), name
+        assert run["seed"] == {"seed1": 1, "seed2": 2}.get(name, 0), name
+
+
+@pytest.fixture(scope="module")
+def evals(simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """metrics.json and report.md of the tiny checkpoint, with and without its text-free variant."""
+    from acrossvam_core.eval.protocol import run_evaluation
+    from acrossvam_core.model.world_model import load_checkpoint, save_model
+
+    root = tmp_path_factory.mktemp("honest")
+    loaded = load_checkpoint(tiny_checkpoint)
+    del loaded.model.variants["text_free"]
+    loaded.extra["provenance"].pop("dynamics_runs")
+    save_model(loaded.model, root / "no-text-free", loaded.extra)
+    out = {}
+    for name, ckpt in (("with", tiny_checkpoint), ("without", root / "no-text-free")):
+        run_evaluation(simvrs_small, ckpt, root / name, seeds=(0,), particles="masks", progress=False)
+        out[name] = (
+            json.loads((root / name / "metrics.json").read_text()),
+            (root / name / "report.md").read_text(),
+        )
+    return out
+
+
+def test_eval_reports_the_baselines_controls_and_intervals(evals: dict) -> None:
+    m, report = evals["with"]
+    for proto, t in m["trajectory"].items():
+        assert t["ci95"][0] <= t["reduction_pct"] <= t["ci95"][1], proto
+        for name in ("constant_velocity", "text_free"):
+            b = t["baselines"][name]
+            assert b["available"] and b["error"] > 0 and len(b["ci95"]) == 2, (proto, name)
+        lang = m["language"][proto]
+        assert lang["text_adds_pct"] is not None and len(lang["text_adds_ci95"]) == 2
+        assert lang["pseudo_text"]["adds_pct"] is not None and lang["random_label"]["adds_pct"] is not None
+        rows = lang["text_rows"]
+        assert rows["other_intent"]["draws"] == 5 and len(rows["other_intent"]["gap_pct_draws"]) == 5
+        assert rows["shuffled"]["gap_min"] <= rows["shuffled"]["gap_pct"] <= rows["shuffled"]["gap_max"]
+        types = m["by_instruction_type"][proto]
+        assert sum(r["windows"] for r in types.values()) == t["windows"]
+        for r in types.values():
+            assert {"persistence", "constant_velocity", "text_free", "model"} <= set(r)
+            assert r["text_free"]["error"] is not None
+    assert m["language"]["counterfactual"]["text_rows"]["sibling"]["windows"] > 0
+    assert m["language"]["standard"]["text_rows"]["sibling"]["windows"] == 0
+    assert m["dynamics_budgets"]["text_free"]["steps"] == m["dynamics_budgets"]["main"]["steps"]
+    assert len(m["rows"]["learned_mask"]["psnr_vs_persistence_ci95"]) == 2
+    assert "Text adds over the text-free control" in report and "### Where the model loses" in report
+    assert "### Per instruction type" in report
+
+
+def test_eval_without_the_text_free_control_says_so(evals: dict) -> None:
+    m, report = evals["without"]
+    for proto, t in m["trajectory"].items():
+        b = t["baselines"]["text_free"]
+        assert not b["available"] and b["error"] is None and b["ci95"] is None and "retrain" in b["reason"]
+        assert m["language"][proto]["text_adds_pct"] is None
+        assert t["baselines"]["constant_velocity"]["available"]
+    assert not m["dynamics_budgets"]["main"]["recorded"]
+    assert m["dynamics_budgets"]["pseudo_text"]["steps"] < m["dynamics_budgets"]["main"]["steps"]
+    assert "The text-free control is missing from this checkpoint" in report and "retrain" in report
+    assert "not like-for-like" in report
+    with_m = evals["with"][0]
+    for proto in m["trajectory"]:  # the same data: every baseline that exists in both agrees
+        a, b = m["trajectory"][proto], with_m["trajectory"][proto]
+        assert a["persistence_error"] == b["persistence_error"]
+        assert a["baselines"]["constant_velocity"] == b["baselines"]["constant_velocity"]
