@@ -113,6 +113,7 @@ def trajectory_table(m: dict[str, Any]) -> list[str]:
 
 
 BASELINE_NAMES = {"constant_velocity": "constant velocity (0 parameters)", "text_free": "text-free dynamics"}
+VERDICT_NAMES = {"constant_velocity": "constant velocity", "text_free": "the text-free control"}
 
 
 def baseline_table(m: dict[str, Any]) -> list[str]:
@@ -297,7 +298,8 @@ def _verdicts(refs: list[tuple[str, Any, Any]]) -> str:
             said.append(verdict)
         elif _defined(red):
             beaten.append(name)
-    parts = [*said, *([f"beats {', '.join(beaten)} (interval above 0)"] if beaten else [])]
+    intervals = "every interval" if len(beaten) > 1 else "interval"
+    parts = [*said, *([f"beats {' and '.join(beaten)} ({intervals} above 0)"] if beaten else [])]
     return "; ".join(parts) or "has no reference to compare with"
 
 
@@ -309,7 +311,7 @@ def losses_section(m: dict[str, Any]) -> list[str]:
         base = t.get("baselines", {})
         refs = [("persistence", t["reduction_pct"], t.get("ci95"))]
         refs += [
-            (BASELINE_NAMES[n], b["model_reduction_pct"], b["model_ci95"])
+            (VERDICT_NAMES[n], b["model_reduction_pct"], b["model_ci95"])
             for n, b in base.items()
             if b.get("available")
         ]
@@ -317,7 +319,7 @@ def losses_section(m: dict[str, Any]) -> list[str]:
         for kind, r in (m.get("by_instruction_type") or {}).get(proto, {}).items():
             refs = [("persistence", r["model"]["reduction_pct"], r["model"]["ci95"])]
             refs += [
-                (BASELINE_NAMES[n], v["reduction_pct"], v["ci95"])
+                (VERDICT_NAMES[n], v["reduction_pct"], v["ci95"])
                 for n, v in r["model"]["vs"].items()
                 if _defined(v["reduction_pct"])
             ]
