@@ -27,7 +27,7 @@ import subprocess
 import uuid
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -286,6 +286,10 @@ class RerunSink(SinkBase):
         self._events: rr.RecordingStream | None = None
         self._event_seq = 0
         self._merge: PipedMerge | None = None
+        # A clip's stream is flushed and closed on this thread while the next clip is logged; at most
+        # one clip is in flight (:meth:`_settle` waits for it), so a crash loses at most that clip.
+        self._closer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrd-close")
+        self._closing: Future[None] | None = None
         if serve_port is not None:  # a stream that only holds the server; clip streams connect to it
             self._server = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-server")
             self._server.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_port))
@@ -365,12 +369,24 @@ class RerunSink(SinkBase):
         if means:
             stream.send_property("metrics", any_values(means))
         ClipLogger(stream, record, self.images).log_all()
-        stream.flush()
-        stream.disconnect()  # closes the part file: this clip is now safe from a crash
-        if self._merge is not None and self.path is not None:
-            self._merge.add(parts_dir(self.path) / f"{i:05d}.rrd")
+        self._settle()
+        part = parts_dir(self.path) / f"{i:05d}.rrd" if self.path is not None else None
+        self._closing = self._closer.submit(self._close_part, stream, part)
         self.count += 1
         self.flush_due()
+
+    def _close_part(self, stream: rr.RecordingStream, part: Path | None) -> None:
+        """Flush and close a clip's stream (its part file is then complete), then hand it to the merge."""
+        stream.flush()
+        stream.disconnect()
+        if self._merge is not None and part is not None:
+            self._merge.add(part)
+
+    def _settle(self) -> None:
+        """Wait until the clip in flight is on disk (re-raising its error, if any)."""
+        if self._closing is not None:
+            closing, self._closing = self._closing, None
+            closing.result()
 
     def write_event(self, event: SinkEvent) -> None:
         """Events (panel edits, ...) go to one extra recording named "events", as text logs."""
@@ -384,7 +400,15 @@ class RerunSink(SinkBase):
         if self.flush_due():
             self._events.flush()
 
-    def _disconnect(self) -> None:
+    def _disconnect(self, *, quiet: bool = False) -> None:
+        """Close every stream; ``quiet`` (an abort) does not raise for the clip in flight."""
+        try:
+            self._settle()
+        except Exception:
+            if not quiet:
+                raise
+        finally:
+            self._closer.shutdown()
         if self._events is not None:
             self._events.flush()
             self._events.disconnect()
@@ -396,7 +420,7 @@ class RerunSink(SinkBase):
         if self.closed:
             return
         super().abort()
-        self._disconnect()
+        self._disconnect(quiet=True)
         if self._merge is not None:
             self._merge.abort()
 
