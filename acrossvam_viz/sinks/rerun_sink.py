@@ -371,7 +371,10 @@ class RerunSink(SinkBase):
         ClipLogger(stream, record, self.images).log_all()
         self._settle()
         part = parts_dir(self.path) / f"{i:05d}.rrd" if self.path is not None else None
-        self._closing = self._closer.submit(self._close_part, stream, part)
+        if self.stdout:  # one byte stream for every recording: the next must not start before this ends
+            self._close_part(stream, part)
+        else:
+            self._closing = self._closer.submit(self._close_part, stream, part)
         self.count += 1
         self.flush_due()
 
