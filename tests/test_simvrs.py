@@ -62,7 +62,7 @@ def test_report_and_manifest(small: tuple[Path, GenerateReport], ds: Dataset) ->
     assert len(ds.robots) >= 3
     for split in SPLITS:
         clips = ds.split(split)
-        assert {c.protocol for c in clips} == {"standard", "counterfactual"}, split
+        assert {c.protocol for c in clips} == {"standard", "counterfactual", "redirect"}, split
     ids = ds.clip_ids
     assert ids == sorted(ids) and len(set(ids)) == len(ids)
     for c in ds:
@@ -70,7 +70,8 @@ def test_report_and_manifest(small: tuple[Path, GenerateReport], ds: Dataset) ->
         assert rec.source == "simvrs" and rec.fps == 20.0 and rec.frame_stride == 3
         assert rec.has_masks and rec.has_depth and rec.has_states and rec.task and c.instruction
         prov = rec.provenance
-        assert prov["generator"] == "acrossvam simvrs" and prov["version"] == 1 and prov["preset"] == "small"
+        assert prov["generator"] == "acrossvam simvrs" and prov["version"] == 2 and prov["preset"] == "small"
+        assert rec.has_objects and prov["phrasing"] in ("template", "heldout")
         assert np.allclose(
             np.asarray(prov["base_rotation"]) @ np.asarray(prov["base_rotation"]).T, np.eye(3), atol=1e-5
         )
@@ -106,16 +107,21 @@ def test_masks_consistent_and_visible(ds: Dataset) -> None:
     assert (frac >= 0.9).all(), frac
 
 
-def test_counterfactual_groups(ds: Dataset) -> None:
+def test_groups_share_their_context(ds: Dataset) -> None:
+    """Counterfactual groups (>= 3 clips, held-still context) and redirect groups (>= 2, the arm
+    already moving one way in the context, every branch going another way) share bit-identical
+    context frames and states and diverge in the future."""
     groups = ds.groups()
-    assert groups and len(groups) >= len(SPLITS)
+    assert {c[0].protocol for c in groups.values()} == {"counterfactual", "redirect"}
     for gid, clips in groups.items():
-        assert len(clips) >= 3, gid
+        proto = clips[0].protocol
+        assert len(clips) >= (3 if proto == "counterfactual" else 2), gid
         assert len({c.robot for c in clips}) == 1 and len({c.split for c in clips}) == 1
+        assert {c.protocol for c in clips} == {proto}
         assert len({json.dumps(c.record.task, sort_keys=True) for c in clips}) == len(clips), gid
         ref = clips[0]
         for c in clips[1:]:
-            for name in ("frames", "masks", "depth", "ee", "gripper", "joints"):
+            for name in ("frames", "masks", "depth", "ee", "gripper", "joints", "object_masks", "objects"):
                 a, b = getattr(ref, name)[:CONTEXT_FRAMES], getattr(c, name)[:CONTEXT_FRAMES]
                 assert a.tobytes() == b.tobytes(), (gid, c.clip_id, name)
         for a, b in combinations(clips, 2):
@@ -123,6 +129,32 @@ def test_counterfactual_groups(ds: Dataset) -> None:
                 a.clip_id,
                 b.clip_id,
             )
+        ctx_move = np.linalg.norm(ref.ee[A] - ref.ee[0], axis=-1).min()
+        if proto == "counterfactual":
+            assert ctx_move < 0.01, gid
+        else:
+            assert ctx_move > 0.04, gid
+            before = ref.record.provenance["motion"]["context_direction"]
+            assert all(c.record.task["direction"] != before for c in clips), gid
+
+
+def _check_move(c: object, task: dict, prov: dict) -> None:
+    """The EE went the instructed way by about the planned distance (version 2: a short move may end
+    before the future frames, then the EE holds)."""
+    R = np.asarray(prov["base_rotation"], float)
+    u = R @ np.asarray(DIRS[task["direction"]], float)
+    disp = (c.ee[B] - c.ee[A]).astype(float)  # type: ignore[attr-defined]
+    along = disp @ u
+    across = np.linalg.norm(disp - along[:, None] * u, axis=1)
+    expected = prov["checks"].get("expected", 0.1)
+    if expected < 0.02:
+        assert np.linalg.norm(disp, axis=1).max() <= 0.03, (prov["index"], task, disp)
+        return
+    assert (along > 0.5 * expected - 0.01).all(), (prov["index"], task, disp)
+    assert (across < 0.5 * np.maximum(along, 0.03) + 0.01).all(), (prov["index"], task, disp)
+    if along.min() > 0.03:
+        dominant = np.abs(disp @ R).argmax(axis=1)  # largest base-frame axis
+        assert (dominant == np.abs(DIRS[task["direction"]]).argmax()).all(), prov["index"]
 
 
 def test_instructions_true_of_future(ds: Dataset) -> None:
@@ -131,26 +163,68 @@ def test_instructions_true_of_future(ds: Dataset) -> None:
         task, prov = c.record.task, c.record.provenance
         assert task is not None
         seen.add(task["skill"])
-        R = np.asarray(prov["base_rotation"], float)
+        names = [o["name"] for o in prov["objects"]]
         if task["skill"] == "move":
-            u = R @ np.asarray(DIRS[task["direction"]], float)
-            disp = (c.ee[B] - c.ee[A]).astype(float)  # (E, 3) world
-            along = disp @ u
-            across = np.linalg.norm(disp - along[:, None] * u, axis=1)
-            assert (along > 0.05).all() and (across < 0.5 * along).all(), (c.clip_id, task, disp)
-            dominant = np.abs(disp @ R).argmax(axis=1)  # largest base-frame axis
-            assert (dominant == np.abs(DIRS[task["direction"]]).argmax()).all(), c.clip_id
+            _check_move(c, task, prov)
         elif task["skill"] == "gripper":
             change = float(np.mean(c.gripper[B] - c.gripper[A]))
             assert change > 0.1 if task["action"] == "open" else change < -0.1, (c.clip_id, change)
-        elif task["skill"] == "reach":
+        elif task["skill"] in ("reach", "reach_lift"):
             chk = prov["checks"]
-            assert chk["dist_after"] < chk["dist_before"] - 0.03, c.clip_id
-            assert task["object"] in {o["name"] for o in prov["objects"]}
+            after = chk["dist_after"] if task["skill"] == "reach" else chk["dist_min"]
+            assert after < chk["dist_before"] - 0.03, c.clip_id
+            assert task["skill"] == "reach" or chk["lift"] >= 0.04, c.clip_id
         elif task["skill"] == "push":
             assert prov["checks"]["object_along"] > 0.02, c.clip_id
-            assert task["object"] in {o["name"] for o in prov["objects"]}
+        if "object" in task:
+            assert names.count(task["object"]) == 1
+            colour, shape = task["object"].split()
+            others = [o for o in prov["objects"] if o["name"] != task["object"]]
+            # Distractors: another object of the target's colour or of its shape.
+            assert any(o["colour"] == colour or o["shape"] == shape for o in others), (c.clip_id, names)
     assert {"move", "gripper"} <= seen
+
+
+def test_object_masks_and_positions(ds: Dataset) -> None:
+    """Version 2 clips carry object label maps (disjoint from the robot, one id per object) and the
+    objects' world positions; a pushed object moves, others hold still."""
+    for c in ds:
+        om, pos, n = c.object_masks, c.objects, len(c.record.provenance["objects"])
+        assert om is not None and om.shape == (WINDOW, IMAGE_SIZE, IMAGE_SIZE) and om.dtype == np.uint8
+        assert pos is not None and pos.shape == (WINDOW, n, 3) and pos.dtype == np.float32
+        assert om.max() <= n and not ((om > 0) & c.masks[:, 0]).any()  # type: ignore[index]
+        seen = [(om == i + 1).any() for i in range(n)]
+        assert sum(seen) >= n - 1, (c.clip_id, seen)  # at most one object hidden behind the robot
+        moved = np.linalg.norm(pos[B] - pos[A], axis=-1)
+        task = c.record.task or {}
+        if task.get("skill") != "push":
+            assert moved.max() < 0.02, (c.clip_id, moved)
+
+
+def test_heldout_phrasing_only_in_test(ds: Dataset) -> None:
+    """Train and val instructions come from the templates; held-out phrasings (flagged) only in
+    test, and no held-out verb or modifier appears in any training instruction."""
+    import itertools
+
+    from acrossvam_core.data.simvrs import instructions as ins
+
+    heldout_words = {
+        w
+        for words in (*ins.HELDOUT_SPEED_WORDS.values(), *ins.HELDOUT_DISTANCE_WORDS.values())
+        for w in words
+    } | {"drift", "carry", "guide", "steer", "unclench", "clench", "hover", "press", "drive", "bump", "elevate"}
+    n_heldout = 0
+    for c in ds:
+        task, text = c.record.task, c.instruction
+        held = "heldout_phrasing" in c.record.flags
+        assert held == (c.record.provenance["phrasing"] == "heldout")
+        options = set(itertools.chain(*(ins.paraphrases(task, b, held) for b in (False, True))))
+        assert text in options, (c.clip_id, text)
+        assert ins.parse_instruction(text) == {k: v for k, v in task.items() if v not in ("normal", "medium")}
+        if c.split != "test":
+            assert not held and not any(w in text.split() or w in text for w in heldout_words), text
+        n_heldout += held
+    assert n_heldout >= 1
 
 
 def test_same_seed_same_bytes_and_resume(small: tuple[Path, GenerateReport], tmp_path: Path) -> None:
@@ -195,11 +269,15 @@ def test_plan_holdout_caps_and_ratio() -> None:
     full = plan("default", 3, "train")
     capped = plan("default", 3, "train", clips=50)
     assert capped == full[: len(capped)] and 47 <= sum(u.size for u in capped) <= 50
-    n = {"standard": 0, "counterfactual": 0}
+    n = {"standard": 0, "counterfactual": 0, "redirect": 0}
     for u in full:
         n[u.protocol] += u.size
-    assert sum(n.values()) >= 2000 and 0.3 <= n["counterfactual"] / sum(n.values()) <= 0.36
-    assert {u.robot for u in full} == set(ROBOTS) and PRESETS["default"].counts["test"] >= 100
+    total = sum(n.values())
+    assert total >= 2000 and 0.26 <= n["counterfactual"] / total <= 0.32, n
+    assert 0.3 <= n["redirect"] / total <= 0.36, n
+    assert {u.robot for u in full} == set(ROBOTS) and PRESETS["default"].counts["test"] >= 200
+    v1 = [u.protocol for u in plan("default-v1", 3, "train")]
+    assert set(v1) == {"standard", "counterfactual"}
 
 
 def test_paraphrases() -> None:
@@ -215,3 +293,31 @@ def test_paraphrases() -> None:
     assert all("red cube" in t for t in paraphrases({"skill": "reach", "object": "red cube"}))
     with pytest.raises(ValueError):
         paraphrases({"skill": "move", "direction": "sideways"})
+
+
+# sha256 over depth, ee, frames, gripper, joints, masks (.npy bytes, in that order) of the first two
+# test clips of preset `small`, seed 0, written by generator version 1 (commit be6a134, before
+# version 2 existed). Regenerate: check out that commit and hash `generate(out, "small", 0,
+# splits=["test"], clips=3)` (the first unit, a counterfactual group of three).
+V1_GOLDEN = {
+    "test-00000": "8ce9da845bbe0b7dded5b40f449c4c7910c3be6aa1c476be7954ef7d4ad00456",
+    "test-00001": "58fc7a76dedb83c67b8df33a0f8e9661f20477ff282d07bd78b6f7b44324c183",
+}
+
+
+def test_version_1_reproducible_by_name(tmp_path: Path) -> None:
+    """`small-v1` writes the arrays version 1 wrote as `small`, byte for byte."""
+    import hashlib
+
+    out = tmp_path / "v1"
+    generate(out, preset="small-v1", seed=0, workers=2, splits=["test"], clips=3, progress=False)
+    info = json.loads((out / "dataset.json").read_text())
+    assert info["generator_version"] == 1 and info["preset"] == "small-v1"
+    for cid, want in V1_GOLDEN.items():
+        folder = out / "clips" / cid
+        names = ("depth", "ee", "frames", "gripper", "joints", "masks")
+        assert sorted(p.stem for p in folder.glob("*.npy")) == list(names)
+        digest = hashlib.sha256(b"".join((folder / f"{n}.npy").read_bytes() for n in names)).hexdigest()
+        assert digest == want, cid
+        meta = json.loads((folder / "meta.json").read_text())
+        assert meta["provenance"]["version"] == 1 and not meta["has_objects"] and meta["task"]

@@ -75,7 +75,7 @@ def resampling_units(clip_ids: list[str], groups: list[str | None]) -> list[str]
 @dataclass(frozen=True)
 class WindowSet:
     """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions; and per
-    window its counterfactual group (None outside one) and its task (None when unknown)."""
+    window its group (None outside one), its task (None when unknown) and its record's flags."""
 
     clip_ids: list[str]
     robots: list[str]
@@ -84,10 +84,16 @@ class WindowSet:
     instructions: list[str]
     groups: list[str | None] = field(default_factory=list)
     tasks: list[dict[str, Any] | None] = field(default_factory=list)
+    flags: list[tuple[str, ...]] = field(default_factory=list)
 
     def units(self) -> list[str]:
         """Each window's bootstrap resampling unit (:func:`resampling_units`)."""
         return resampling_units(self.clip_ids, self.groups or [None] * len(self.clip_ids))
+
+    def phrasings(self) -> list[str]:
+        """Each window's phrasing set: ``heldout`` (flag ``heldout_phrasing``) or ``template``."""
+        flags = self.flags or [()] * len(self.clip_ids)
+        return ["heldout" if "heldout_phrasing" in f else "template" for f in flags]
 
     def task_list(self) -> list[dict[str, Any] | None]:
         """Each window's task: the stored one, else parsed from the instruction (SimVRS templates)."""
@@ -115,6 +121,7 @@ def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
         [c.instruction for c in clips],
         [c.group for c in clips],
         [c.record.task for c in clips],
+        [c.record.flags for c in clips],
     )
 
 

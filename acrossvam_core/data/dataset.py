@@ -117,6 +117,16 @@ class Clip:
     def joints(self) -> np.ndarray | None:
         return self._load("joints") if self.record.has_joints else None
 
+    @cached_property
+    def object_masks(self) -> np.ndarray | None:
+        """(T, H, W) uint8 object ids (0 none, i + 1 object i), where the source rendered them."""
+        return self._load("object_masks") if self.record.has_objects else None
+
+    @cached_property
+    def objects(self) -> np.ndarray | None:
+        """(T, N, 3) float32 world positions of the clip's N objects."""
+        return self._load("objects") if self.record.has_objects else None
+
     def load_all(self) -> None:
         """Load and check every array the record declares (what ``validate`` does)."""
         for name in expected_shapes(self.record):

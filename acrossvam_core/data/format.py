@@ -13,6 +13,8 @@ A dataset is a folder::
         ee.npy                # float32 (T, E, 3) end-effector positions, world frame, metres [has_states]
         gripper.npy           # float32 (T, E) gripper opening, 0 closed .. 1 open            [has_states]
         joints.npy            # float32 (T, J) joint positions                                [has_joints]
+        object_masks.npy      # uint8   (T, 128, 128) object ids, 0 none, i+1 object i        [has_objects]
+        objects.npy           # float32 (T, N, 3) object positions, world frame, metres       [has_objects]
 
 This module owns the constants, the record type, the checks and the atomic writer; reading lives in
 ``dataset.py``. Every expected failure raises :class:`DataError` with one line naming the file.
@@ -47,11 +49,13 @@ FRAME_STRIDE = 3
 SIM_FPS = 20.0
 FRAME_DT = FRAME_STRIDE / SIM_FPS  # seconds between two window frames (0.15 s)
 SPLITS = ("train", "val", "test")
-PROTOCOLS = ("standard", "counterfactual")
+PROTOCOLS = ("standard", "counterfactual", "redirect")
+# Protocols whose clips come in groups sharing one context (held still, or moving and then redirected).
+GROUPED_PROTOCOLS = ("counterfactual", "redirect")
 MANIFEST = "manifest.jsonl"
 DATASET_JSON = "dataset.json"
 CLIPS_DIR = "clips"
-ARRAY_FILES = ("frames", "masks", "depth", "ee", "gripper", "joints")
+ARRAY_FILES = ("frames", "masks", "depth", "ee", "gripper", "joints", "object_masks", "objects")
 # The JSON type of every record field (checked on write, open and validate; bool is never a number).
 RECORD_TYPES: dict[str, tuple[type, ...]] = {
     "clip_id": (str,),
@@ -69,6 +73,7 @@ RECORD_TYPES: dict[str, tuple[type, ...]] = {
     "has_depth": (bool,),
     "has_states": (bool,),
     "has_joints": (bool,),
+    "has_objects": (bool,),
     "task": (dict, type(None)),
     "flags": (tuple,),
     "extra": (dict,),
@@ -176,6 +181,7 @@ class ClipRecord:
     has_depth: bool = False
     has_states: bool = False
     has_joints: bool = False
+    has_objects: bool = False
     task: dict[str, Any] | None = None
     flags: tuple[str, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
@@ -226,8 +232,8 @@ class ClipRecord:
             raise DataError(f"{where}: clip {self.clip_id}: split {self.split!r} not in {SPLITS}")
         if self.protocol not in PROTOCOLS:
             raise DataError(f"{where}: clip {self.clip_id}: protocol {self.protocol!r} not in {PROTOCOLS}")
-        if self.protocol == "counterfactual" and not self.group:
-            raise DataError(f"{where}: clip {self.clip_id}: counterfactual clip without a group id")
+        if self.protocol in GROUPED_PROTOCOLS and not self.group:
+            raise DataError(f"{where}: clip {self.clip_id}: {self.protocol} clip without a group id")
         if self.num_frames < WINDOW:
             raise DataError(f"{where}: clip {self.clip_id}: {self.num_frames} frames, need at least {WINDOW}")
         if not (math.isfinite(self.fps) and self.fps > 0 and self.frame_stride >= 1):
@@ -251,6 +257,9 @@ def expected_shapes(rec: ClipRecord) -> dict[str, tuple[tuple[int | None, ...], 
         out["gripper"] = ((t, None), np.dtype(np.float32))
     if rec.has_joints:
         out["joints"] = ((t, None), np.dtype(np.float32))
+    if rec.has_objects:
+        out["object_masks"] = ((t, s, s), np.dtype(np.uint8))
+        out["objects"] = ((t, None, 3), np.dtype(np.float32))
     return out
 
 

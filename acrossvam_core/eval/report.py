@@ -249,6 +249,7 @@ TYPE_NAMES = {
     "reach": "reach object",
     "push": "push",
     "gripper": "gripper open/close",
+    "reach_lift": "reach, then lift (two-phase)",
     "other": "other (no SimVRS template)",
 }
 
@@ -274,6 +275,33 @@ def type_table(m: dict[str, Any]) -> list[str]:
                 f"{_pct_ci(r['model']['reduction_pct'], r['model']['ci95'])} | "
                 f"{_pct_ci(cv['reduction_pct'], cv['ci95'])} |"
             )
+    return lines
+
+
+def phrasing_table(m: dict[str, Any]) -> list[str]:
+    """In-template against held-out phrasing (verbs and words no training clip used): what text adds
+    over the text-free control in each, and the share of the in-template gain kept."""
+    by = m.get("by_phrasing") or {}
+    if not by:
+        return []
+    lines = [
+        "### Held-out phrasing (test instructions worded with verbs and modifiers never used in training)",
+        "",
+        "| Protocol | phrasing | windows | model | text-free | text adds [95% CI] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for proto, r in by.items():
+        for kind in ("template", "heldout"):
+            if kind in r:
+                x = r[kind]
+                lines.append(
+                    f"| {proto} | {'in-template' if kind == 'template' else 'held-out'} | {x['windows']} | "
+                    f"{_f(x['model_error'], 4)} | {_f(x['text_free_error'], 4)} | "
+                    f"{_pct_ci(x['text_adds_pct'], x['text_adds_ci95'])} |"
+                )
+    kept = [f"{p}: {_pct(r['retention_pct'])}" for p, r in by.items() if _defined(r.get("retention_pct"))]
+    if kept:
+        lines += ["", "Share of the in-template gain kept with held-out phrasing: " + "; ".join(kept) + "."]
     return lines
 
 
@@ -445,7 +473,15 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
             "this is a re-run of the same frozen model, not a new selection.",
             "",
         ]
-    tables = (video_table, trajectory_table, losses_section, baseline_table, language_table, type_table)
+    tables = (
+        video_table,
+        trajectory_table,
+        losses_section,
+        baseline_table,
+        language_table,
+        type_table,
+        phrasing_table,
+    )
     for table in (*tables, robot_table, proposal_table):
         lines += [*table(m), ""]
     lines += ["", "Definitions: docs/metrics.md. Oracles are upper bounds, not deployable methods.", ""]

@@ -32,7 +32,8 @@ from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
 
 SHUFFLE_DRAWS = 5
-INSTRUCTION_TYPES = ("move", "reach", "push", "gripper", "other")
+INSTRUCTION_TYPES = ("move", "reach", "push", "gripper", "reach_lift", "other")
+PHRASINGS = ("template", "heldout")
 TEXT_FREE_MISSING = (
     "this checkpoint has no `text_free` dynamics variant (trained before the control existed): "
     "retrain the dynamics stage (`acrossvam train --stages dynamics`) to get it"
@@ -110,9 +111,10 @@ def evaluate_trajectories(
     text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
     errs, pred = window_errors(model, ws, text, shuffle_seed, boot_seed)
     types = np.array([instruction_type(t) for t in ws.task_list()])
+    phrasing = np.array(ws.phrasings())
     protocols = np.array(ws.protocols)
     out: dict[str, Any] = {"trajectory": {}, "language": {}, "per_robot": {}, "seeds": {}}
-    out["by_instruction_type"] = {}
+    out["by_instruction_type"], out["by_phrasing"] = {}, {}
     for proto in [*sorted(set(ws.protocols)), "all"]:
         sel = protocols == proto if proto != "all" else np.ones(len(ws.y), bool)
         sub = errs.select(sel)
@@ -124,6 +126,8 @@ def evaluate_trajectories(
             for kind in INSTRUCTION_TYPES
             if (types[sel] == kind).any()
         }
+        if (phrasing[sel] == "heldout").any():
+            out["by_phrasing"][proto] = phrasing_entry(sub, phrasing[sel])
     by_robot: dict[str, list[int]] = defaultdict(list)
     for i, r in enumerate(ws.robots):
         by_robot[r].append(i)
@@ -317,4 +321,31 @@ def type_entry(e: WindowErrors) -> dict[str, Any]:
     out["model"] = baseline_row(boot, me, pe)
     out["model"]["vs"] = {n: compare(boot, me, e.baselines[n]) for n in ("constant_velocity", "text_free")}
     out["model_loses_to"] = [n for n, b in e.baselines.items() if b is not None and me.mean() > b.mean()]
+    return out
+
+
+def phrasing_entry(e: WindowErrors, phrasing: np.ndarray) -> dict[str, Any]:
+    """``by_phrasing.<protocol>``: per phrasing set (in-template, held-out) the model's and the
+    text-free control's error and what text adds (+ CI); ``retention_pct`` is the held-out gain
+    as a share of the in-template gain, 100 · adds_heldout / adds_template (null unless both exist
+    and the in-template gain is positive)."""
+    out: dict[str, Any] = {}
+    for kind in PHRASINGS:
+        sub = e.select(phrasing == kind)
+        if not len(sub.model):
+            continue
+        boot, tf = sub.bootstrap(), sub.baselines["text_free"]
+        adds = compare(boot, sub.model, tf)
+        out[kind] = {
+            "windows": len(sub.model),
+            "model_error": float(sub.model.mean()),
+            "text_free_error": None if tf is None else float(tf.mean()),
+            "persistence_error": float(sub.persistence.mean()),
+            "text_adds_pct": adds["reduction_pct"],
+            "text_adds_ci95": adds["ci95"],
+        }
+    a_t = out.get("template", {}).get("text_adds_pct")
+    a_h = out.get("heldout", {}).get("text_adds_pct")
+    ok = a_t is not None and a_h is not None and a_t > 0
+    out["retention_pct"] = 100.0 * a_h / a_t if ok else None
     return out

@@ -28,6 +28,9 @@ class TrainConfig:
 
     ``variant_steps`` is the schedule length of the leave-one-robot-out dynamics; the other extra
     dynamics (seeds, language and text-free controls) run the main ``dynamics`` schedule.
+    ``text_dropout`` is the chance a dynamics training example sees the empty instruction instead
+    of its own (every dynamics run, controls included); ``paraphrase`` trains the instruction-fed
+    dynamics on a random in-template phrasing of each clip's task per step.
     """
 
     codec: StageSchedule
@@ -42,8 +45,14 @@ class TrainConfig:
     decoder_val_clips: int = 48
     proposal_frames_per_clip: int = 3
     bf16: bool = True
+    text_dropout: float = 0.15
+    paraphrase: bool = True
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.text_dropout < 1.0:
+            raise ValueError(f"text_dropout must be in [0, 1), got {self.text_dropout}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -203,13 +203,14 @@ def _stage_dynamics(
     """The main dynamics and (``variants``) its evaluation variants, every one on the main schedule
     (steps, batch, lr): extra seeds, and the language controls with the main seed. Each run's
     schedule and seed go to ``extra["provenance"]["dynamics_runs"]``."""
-    for name, s, text_kind, tbank, vbank in _dynamics_jobs(model, train, val, cache, seed, variants):
+    jobs = _dynamics_jobs(model, train, val, cache, seed, variants, tcfg.paraphrase)
+    for name, s, text_kind, tbank, vbank in jobs:
         torch.manual_seed(s)
         net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
         path = state / f"dynamics-{name}.pt" if state else None
         run = StageRun(tcfg.dynamics, s, bf16=False, state_path=path, progress=progress)
-        res = train_dynamics(net, tbank, vbank, run)
+        res = train_dynamics(net, tbank, vbank, run, tcfg.text_dropout)
         if name != "main":
             model.variants[name] = net
         _record_run(extra, name, tcfg.dynamics.steps, tcfg.dynamics.batch, s, text_kind)
@@ -220,11 +221,18 @@ def _stage_dynamics(
 
 
 def _dynamics_jobs(
-    model: AcrossVAM, train: Dataset, val: Dataset, cache: ParticleCache, seed: int, variants: bool
+    model: AcrossVAM,
+    train: Dataset,
+    val: Dataset,
+    cache: ParticleCache,
+    seed: int,
+    variants: bool,
+    paraphrase: bool,
 ) -> list[tuple[str, int, str, Any, Any]]:
     """(name, seed, text source, train bank, val bank) for the main dynamics and its variants."""
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
-    tr, va = trajectory_bank(train, cache, text), trajectory_bank(val, cache, text)
+    tr = trajectory_bank(train, cache, text, paraphrase=paraphrase)
+    va = trajectory_bank(val, cache, text)
     jobs: list[tuple[str, int, str, Any, Any]] = [("main", seed, "instruction", tr, va)]
     if not variants:
         return jobs
@@ -253,7 +261,10 @@ def _dynamics_jobs(
 def _record_run(extra: dict[str, Any], name: str, steps: int, batch: int, seed: int, text: str) -> None:
     """Note a dynamics run's budget where evaluation reads it (``provenance.dynamics_runs``)."""
     runs = extra.setdefault("provenance", {}).setdefault("dynamics_runs", {})
-    runs[name] = {"steps": steps, "batch": batch, "seed": seed, "text": text}
+    tcfg = extra["provenance"].get("train_config", {})
+    recipe = {"text_dropout": tcfg.get("text_dropout", 0.0), "paraphrase": tcfg.get("paraphrase", False)}
+    recipe["paraphrase"] = bool(recipe["paraphrase"]) and text == "instruction"
+    runs[name] = {"steps": steps, "batch": batch, "seed": seed, "text": text, **recipe}
 
 
 def _stage_loro(
@@ -273,14 +284,14 @@ def _stage_loro(
     keep = [c for c in train if c.robot != robot]
     keep_val = [c for c in val if c.robot != robot]
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
-    tr = trajectory_bank(Dataset(train.root, keep, train.info), cache, text)
+    tr = trajectory_bank(Dataset(train.root, keep, train.info), cache, text, paraphrase=tcfg.paraphrase)
     va = trajectory_bank(Dataset(val.root, keep_val, val.info), cache, text)
     net = ParticleDynamics(model.config.dynamics)
     torch.manual_seed(seed)
     sched = dataclasses.replace(
         tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps)
     )
-    res = train_dynamics(net, tr, va, StageRun(sched, seed, bf16=False, progress=progress))
+    res = train_dynamics(net, tr, va, StageRun(sched, seed, bf16=False, progress=progress), tcfg.text_dropout)
     model.variants[f"loro_{robot}"] = net
     _record_run(extra, f"loro_{robot}", sched.steps, sched.batch, seed, "instruction")
     extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)

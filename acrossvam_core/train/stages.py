@@ -14,6 +14,7 @@ from tqdm import tqdm
 from acrossvam_core.common.cache import ParticleCache, clip_geometry
 from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Dataset
+from acrossvam_core.data.simvrs.instructions import paraphrases
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
 from acrossvam_core.model.text import TextEmbeddingCache
@@ -78,24 +79,89 @@ def train_codec(codec: ParticleCodec, train: FrameBank, val: FrameBank, run: Sta
 
 
 @dataclass
+class TextVariants:
+    """Other phrasings of each clip's instruction, for paraphrase augmentation: ``table`` (M, E)
+    embeddings of every distinct phrasing, ``index`` (N, P) rows of each clip's phrasings into it
+    (a short list padded by repeating its first), ``counts`` (N,) how many are real."""
+
+    table: torch.Tensor
+    index: torch.Tensor
+    counts: torch.Tensor
+
+    def sample(self, idx: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+        """(B,) clip rows → (B, E) embeddings of one phrasing each, drawn uniformly."""
+        pick = torch.from_numpy((rng.random(len(idx)) * self.counts[idx].numpy()).astype(np.int64))
+        return self.table[self.index[idx, pick]]
+
+
+@dataclass
 class TrajectoryBank:
-    """Cached geometry y (N, T, K, 6) and instruction embeddings e (N, E) of one split."""
+    """Cached geometry y (N, T, K, 6) and instruction embeddings e (N, E) of one split; for
+    training, optionally each clip's other phrasings (``variants``) and the tower's embedding of
+    the empty instruction ``empty`` (E,), which text dropout feeds instead of the instruction."""
 
     clip_ids: list[str]
     y: torch.Tensor
     e: torch.Tensor
+    variants: TextVariants | None = None
+    empty: torch.Tensor | None = None
+
+    def text(self, idx: torch.Tensor, rng: np.random.Generator, dropout: float = 0.0) -> torch.Tensor:
+        """(B,) clip rows → (B, E) text inputs of a training step: a random phrasing of each clip's
+        instruction (with ``variants``), replaced by the empty instruction with probability ``dropout``."""
+        e = self.e[idx] if self.variants is None else self.variants.sample(idx, rng)
+        if dropout > 0 and self.empty is not None:
+            drop = torch.from_numpy(rng.random(len(idx)) < dropout)
+            e = torch.where(drop[:, None], self.empty[None], e)
+        return e
 
 
 def trajectory_bank(
-    ds: Dataset, cache: ParticleCache, text: TextEmbeddingCache, instructions: list[str] | None = None
+    ds: Dataset,
+    cache: ParticleCache,
+    text: TextEmbeddingCache,
+    instructions: list[str] | None = None,
+    *,
+    paraphrase: bool = False,
 ) -> TrajectoryBank:
-    """Rows of the cache for the clips of ``ds`` with masks, and their (or the given) instructions."""
+    """Rows of the cache for the clips of ``ds`` with masks, and their (or the given) instructions.
+    ``paraphrase`` adds every in-template phrasing of each clip's task (:func:`phrasings`); the
+    empty instruction's embedding is always kept for text dropout."""
     clips = [c for c in ds if c.has_masks]
     ids = [c.clip_id for c in clips]
     texts = instructions if instructions is not None else [c.instruction for c in clips]
     y = torch.from_numpy(cache.geometry[cache.index(ids)]).float()
     e = torch.from_numpy(text.encode(texts)).float()
-    return TrajectoryBank(ids, y, e)
+    empty = torch.from_numpy(text.encode([""])[0]).float()
+    variants = None
+    if paraphrase and instructions is None:
+        variants = _variants([phrasings(c.instruction, c.record.task) for c in clips], text)
+    return TrajectoryBank(ids, y, e, variants, empty)
+
+
+def phrasings(instruction: str, task: dict | None) -> list[str]:
+    """Every in-template phrasing of ``task`` in the instruction's own form (single or bimanual
+    nouns), the instruction first; just the instruction when the task is unknown or the text is
+    not one of the templates (then a paraphrase could change what it says)."""
+    if not task:
+        return [instruction]
+    try:
+        for bimanual in (False, True):
+            options = paraphrases(task, bimanual)
+            if instruction in options:
+                return [instruction] + [o for o in options if o != instruction]
+    except (ValueError, KeyError):
+        pass
+    return [instruction]
+
+
+def _variants(per_clip: list[list[str]], text: TextEmbeddingCache) -> TextVariants:
+    distinct = sorted({t for options in per_clip for t in options})
+    row = {t: i for i, t in enumerate(distinct)}
+    width = max(len(o) for o in per_clip)
+    index = torch.tensor([[row[o[k % len(o)]] for k in range(width)] for o in per_clip], dtype=torch.long)
+    counts = torch.tensor([len(o) for o in per_clip], dtype=torch.long)
+    return TextVariants(torch.from_numpy(text.encode(distinct)).float(), index, counts)
 
 
 def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 256) -> float:
@@ -110,9 +176,15 @@ def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 25
 
 
 def train_dynamics(
-    model: ParticleDynamics, train: TrajectoryBank, val: TrajectoryBank, run: StageRun
+    model: ParticleDynamics,
+    train: TrajectoryBank,
+    val: TrajectoryBank,
+    run: StageRun,
+    text_dropout: float = 0.0,
 ) -> LoopResult:
-    """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error."""
+    """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error.
+    Each step's text comes from :meth:`TrajectoryBank.text` (a random phrasing where the bank has
+    them; the empty instruction with probability ``text_dropout``, so "no instruction" is learnt)."""
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
     sched = run.schedule
@@ -120,7 +192,8 @@ def train_dynamics(
 
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
         idx = torch.from_numpy(rng.integers(0, n, min(sched.batch, n)))
-        loss, parts = dynamics_loss(model, train.y[idx], train.e[idx], return_parts=True)  # type: ignore[misc]
+        e = train.text(idx, rng, text_dropout)
+        loss, parts = dynamics_loss(model, train.y[idx], e, return_parts=True)  # type: ignore[misc]
         return loss, parts
 
     return fit(model, step, lambda: -rollout_error(model, val), run, desc="stage iii: dynamics")

@@ -8,6 +8,7 @@ import logging
 import math
 from pathlib import Path
 
+from acrossvam_core.data.format import PROTOCOLS
 from acrossvam_core.sources import PARTICLE_SOURCES
 
 log = logging.getLogger("acrossvam")
@@ -25,7 +26,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument(
         "--protocol",
         default="standard",
-        choices=("standard", "counterfactual"),
+        choices=PROTOCOLS,
         help="clips for the video rows (trajectory metrics cover every protocol)",
     )
     ev.add_argument(

@@ -110,17 +110,25 @@ class Recording:
     gripper: list[np.ndarray] = field(default_factory=list)
     joints: list[np.ndarray] = field(default_factory=list)
     objects: list[np.ndarray] = field(default_factory=list)  # (n_obj, 3) world positions
+    object_masks: list[np.ndarray] = field(default_factory=list)  # (H, W) uint8: 0 none, i + 1 object i
     track_err: float = 0.0  # worst EE distance from its target after a step, m
 
     def extend(self, other: Recording) -> Recording:
         out = Recording(track_err=max(self.track_err, other.track_err))
-        for k in ("rgb", "depth", "masks", "ee", "gripper", "joints", "objects"):
+        for k in ("rgb", "depth", "masks", "ee", "gripper", "joints", "objects", "object_masks"):
             setattr(out, k, getattr(self, k) + getattr(other, k))
         return out
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The clip's array files in format dtypes."""
-        return {
+    def arrays(self, objects: bool = False) -> dict[str, np.ndarray]:
+        """The clip's array files in format dtypes; ``objects`` adds the object label maps and
+        positions (generator version 2)."""
+        extra: dict[str, np.ndarray] = {}
+        if objects:
+            extra = {
+                "object_masks": np.stack(self.object_masks).astype(np.uint8),
+                "objects": np.stack(self.objects).astype(np.float32),
+            }
+        return extra | {
             "frames": np.stack(self.rgb).astype(np.uint8),
             "masks": np.stack(self.masks).astype(bool),
             "depth": np.stack(self.depth).astype(np.float16),
@@ -216,6 +224,9 @@ class World:
         rec.gripper.append(self.emb.opening(d))
         rec.joints.append(self.emb.joints(d))
         rec.objects.append(scene.object_positions(self.model, d, self.n_objects))
+        rec.object_masks.append(
+            scene.object_labels(frame.geom, scene.object_geom_ids(self.model, self.n_objects))
+        )
 
     def snapshot(self, d: mujoco.MjData) -> mujoco.MjData:
         out = mujoco.MjData(self.model)

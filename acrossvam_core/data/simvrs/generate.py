@@ -24,7 +24,7 @@ from . import _gl
 from . import controllers as C
 from .plan import Unit, plan_split
 from .presets import get_preset
-from .simulate import GENERATOR, VERSION, simulate_unit
+from .simulate import GENERATOR, simulate_unit
 
 Job = tuple[str, Unit, int, str]  # (out folder, unit, seed, preset): what a worker is sent
 _WORLDS: dict[str, C.World] = {}  # per process: the compiled scene of the robot in use
@@ -92,10 +92,11 @@ def _check_target(out: Path, preset: str, seed: int, holdout: str | None) -> Non
         info = json.loads(meta.read_text())
     except (OSError, ValueError) as e:
         raise fmt.DataError(f"{meta}: unreadable ({e})") from e
-    have = (info.get("preset"), info.get("seed"), info.get("holdout_robot"))
-    if have != (preset, seed, holdout):
+    have = (info.get("preset"), info.get("seed"), info.get("holdout_robot"), info.get("generator_version", 1))
+    want = (preset, seed, holdout, get_preset(preset).version)
+    if have != want:
         raise fmt.DataError(
-            f"{out} holds preset/seed/holdout {have}, not {(preset, seed, holdout)}; use another folder"
+            f"{out} holds preset/seed/holdout/generator version {have}, not {want}; use another folder"
         )
 
 
@@ -164,7 +165,7 @@ def generate(
         "robots": list(p.robots),
         "holdout_robot": holdout_robot,
         "generator": GENERATOR,
-        "generator_version": VERSION,
+        "generator_version": p.version,
     }
     n_manifest = fmt.write_manifest(out, info)
     return _report(out, preset, seed, workers, units, results, seconds, n_manifest)

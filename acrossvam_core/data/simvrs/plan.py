@@ -37,15 +37,25 @@ def clip_id(split: str, index: int) -> str:
 
 
 def _key(seed: int, preset: str, split: str, *rest: int) -> list[int]:
-    return [int(seed), zlib.crc32(preset.encode()), fmt.SPLITS.index(split), *rest]
+    key = get_preset(preset).key
+    return [int(seed), zlib.crc32(key.encode()), fmt.SPLITS.index(split), *rest]
+
+
+def _cycle(version: int, g: int) -> list[tuple[int, str]]:
+    """(size, protocol) of the units of one layout cycle with counterfactual group size ``g``.
+    Version 1: the group, then 2g standard clips (1/3 counterfactual). Version 2 adds two redirect
+    pairs: the group, a pair, g + 1 standard clips, a pair (about 30 % counterfactual, 33 % redirect)."""
+    if version == 1:
+        return [(g, "counterfactual")] + [(1, "standard")] * (2 * g)
+    return [(g, "counterfactual"), (2, "redirect")] + [(1, "standard")] * (g + 1) + [(2, "redirect")]
 
 
 def plan_split(
     preset: str, seed: int, split: str, holdout_robot: str | None = None, clips: int | None = None
 ) -> list[Unit]:
-    """The split's units, in clip order. The layout repeats a cycle of one counterfactual group of
-    g in {3, 4} clips followed by 2g standard clips (1/3 counterfactual); robots rotate through
-    shuffled rounds; ``holdout_robot`` is left out of train and val."""
+    """The split's units, in clip order. The layout repeats a cycle (:func:`_cycle`) around one
+    counterfactual group of g in {3, 4} clips; robots rotate through shuffled rounds;
+    ``holdout_robot`` is left out of train and val."""
     p = get_preset(preset)
     if split not in fmt.SPLITS:
         raise ValueError(f"unknown split {split!r} (expected one of {', '.join(fmt.SPLITS)})")
@@ -53,9 +63,11 @@ def plan_split(
     robots = [r for r in p.robots if split == "test" or r != holdout_robot]
     units: list[Unit] = []
     index, cycle, n_groups = 0, 0, 0
+    tags = {"counterfactual": "cf", "redirect": "rd"}
     while index < cap:
         g = 3 + int(np.random.default_rng(_key(seed, preset, split, 0, cycle)).integers(2))
-        for size, cf in [(g, True)] + [(1, False)] * (2 * g):
+        for size, protocol in _cycle(p.version, g):
+            grouped = protocol != "standard"
             if index + size > cap:
                 return units
             u = len(units)
@@ -67,13 +79,13 @@ def plan_split(
                     split=split,
                     index=index,
                     size=size,
-                    protocol="counterfactual" if cf else "standard",
-                    group=f"{split}-cf-{n_groups:04d}" if cf else None,
+                    protocol=protocol,
+                    group=f"{split}-{tags[protocol]}-{n_groups:04d}" if grouped else None,
                     robot=robots[order[u % len(robots)]],
                     key=tuple(_key(seed, preset, split, 2, index)),
                 )
             )
-            n_groups += cf
+            n_groups += grouped
             index += size
         cycle += 1
     return units

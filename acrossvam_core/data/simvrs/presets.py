@@ -1,4 +1,6 @@
-"""SimVRS presets: how many clips each split gets and which robots they are drawn from."""
+"""SimVRS presets: how many clips each split gets, which robots they are drawn from, and the generator
+version. ``default`` and ``small`` are version 2; ``default-v1`` / ``small-v1`` reproduce version 1
+byte for byte (their random keys use the old preset names)."""
 
 from __future__ import annotations
 
@@ -6,20 +8,39 @@ from dataclasses import dataclass
 
 from .embodiments import ROBOTS
 
+VERSIONS = (1, 2)
+
 
 @dataclass(frozen=True)
 class Preset:
-    """Clips per split (a cap: a counterfactual group is never cut, so a split may end up to two
-    clips short of it) and the robots drawn from (balanced, in shuffled rounds)."""
+    """Clips per split (a cap: a group of clips sharing a context is never cut, so a split may end
+    a few clips short of it), the robots drawn from (balanced, in shuffled rounds), the generator
+    ``version`` and ``key_name``, the name the plan's random keys are derived from."""
 
     name: str
     counts: dict[str, int]
     robots: tuple[str, ...]
+    version: int = 2
+    key_name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.version not in VERSIONS:
+            raise ValueError(f"preset {self.name!r}: unknown generator version {self.version}")
+
+    @property
+    def key(self) -> str:
+        return self.key_name or self.name
 
 
+_SMALL = {"train": 12, "val": 6, "test": 9}
+_SMALL_ROBOTS = ("panda", "ur5e", "jaco", "aloha")
+_DEFAULT = {"train": 2100, "val": 105, "test": 210}
+_DEFAULT_V1 = {"train": 2100, "val": 105, "test": 105}
 PRESETS: dict[str, Preset] = {
-    "small": Preset("small", {"train": 12, "val": 6, "test": 9}, ("panda", "ur5e", "jaco", "aloha")),
-    "default": Preset("default", {"train": 2100, "val": 105, "test": 105}, ROBOTS),
+    "small": Preset("small", _SMALL, _SMALL_ROBOTS),
+    "default": Preset("default", _DEFAULT, ROBOTS),
+    "small-v1": Preset("small-v1", _SMALL, _SMALL_ROBOTS, version=1, key_name="small"),
+    "default-v1": Preset("default-v1", _DEFAULT_V1, ROBOTS, version=1, key_name="default"),
 }
 
 

@@ -199,22 +199,69 @@ def sample_objects(
     and away from the base-frame xy points in ``avoid`` (e.g. below a low start EE)."""
     n = int(rng.integers(2, MAX_OBJECTS + 1))
     colours = [list(COLOURS)[i] for i in rng.permutation(len(COLOURS))[:n]]
-    (x0, x1), (y0, y1) = cfg.object_region
     out: list[ObjectSpec] = []
     for colour in colours:
-        for _ in range(200):
-            xy = rng.uniform((x0, y0), (x1, y1))
-            if all(np.hypot(*(xy - o.xy)) >= MIN_GAP for o in out) and all(
-                np.hypot(*(xy - a[:2])) >= avoid_r for a in avoid
-            ):
-                break
-        else:
-            raise DataError("could not place the objects without overlaps")
+        xy = _free_xy(rng, cfg, out, avoid, avoid_r)
         rgb = np.clip(np.asarray(COLOURS[colour]) + rng.uniform(-0.05, 0.05, 3), 0, 1)
         out.append(
             ObjectSpec(
                 colour=colour,
                 shape=str(rng.choice(list(SHAPES))),
+                size=float(rng.uniform(*SIZE_RANGE)),
+                xy=(float(xy[0]), float(xy[1])),
+                yaw=float(rng.uniform(-np.pi, np.pi)),
+                rgb=_rgb(rgb),
+            )
+        )
+    return out
+
+
+def _free_xy(
+    rng: np.random.Generator,
+    cfg: RobotConfig,
+    placed: list[ObjectSpec],
+    avoid: list[np.ndarray],
+    avoid_r: float,
+) -> np.ndarray:
+    """A base-frame xy in the object region, MIN_GAP from every placed object and ``avoid_r`` from
+    every point of ``avoid``."""
+    (x0, x1), (y0, y1) = cfg.object_region
+    for _ in range(200):
+        xy = rng.uniform((x0, y0), (x1, y1))
+        if all(np.hypot(*(xy - o.xy)) >= MIN_GAP for o in placed) and all(
+            np.hypot(*(xy - a[:2])) >= avoid_r for a in avoid
+        ):
+            return xy
+    raise DataError("could not place the objects without overlaps")
+
+
+def sample_objects_with_distractors(
+    rng: np.random.Generator, cfg: RobotConfig, avoid: list[np.ndarray], avoid_r: float = 0.08
+) -> list[ObjectSpec]:
+    """Version 2: 3-4 objects with distinct names, the first of which has a distractor of the same
+    colour and one of the same shape, so neither word alone finds it ("red cube" beside a red sphere
+    and a blue cube); the order is shuffled and positions are random."""
+    colours, shapes = list(COLOURS), list(SHAPES)
+    c0, s0 = colours[int(rng.integers(len(colours)))], shapes[int(rng.integers(len(shapes)))]
+    other_c = [c for c in colours if c != c0]
+    other_s = [x for x in shapes if x != s0]
+    names = [
+        (c0, s0),
+        (c0, other_s[int(rng.integers(len(other_s)))]),
+        (other_c[int(rng.integers(len(other_c)))], s0),
+    ]
+    if rng.random() < 0.5:
+        free = [(c, x) for c in colours for x in shapes if (c, x) not in names]
+        names.append(free[int(rng.integers(len(free)))])
+    out: list[ObjectSpec] = []
+    for k in rng.permutation(len(names)):
+        colour, shape = names[int(k)]
+        xy = _free_xy(rng, cfg, out, avoid, avoid_r)
+        rgb = np.clip(np.asarray(COLOURS[colour]) + rng.uniform(-0.05, 0.05, 3), 0, 1)
+        out.append(
+            ObjectSpec(
+                colour=colour,
+                shape=shape,
                 size=float(rng.uniform(*SIZE_RANGE)),
                 xy=(float(xy[0]), float(xy[1])),
                 yaw=float(rng.uniform(-np.pi, np.pi)),
@@ -364,22 +411,44 @@ def fit_camera(
     raise DataError("camera could not frame the scene")
 
 
+@dataclass(frozen=True)
+class CameraRanges:
+    """How far a clip's camera pose varies beyond the robot's azimuth/elevation ranges (degrees),
+    its field of view and the push-back factor after fitting. Version 1 is the default; version 2
+    widens every range (:data:`CAMERA_V2`)."""
+
+    widen_azimuth: float = 0.0
+    widen_elevation: float = 0.0
+    fovy: tuple[float, float] = (40.0, 50.0)
+    push_back: tuple[float, float] = (1.0, 1.15)
+
+
+CAMERA_V2 = CameraRanges(widen_azimuth=8.0, widen_elevation=3.0, fovy=(36.0, 54.0), push_back=(1.0, 1.25))
+
+
 def sample_camera(
-    rng: np.random.Generator, m: mujoco.MjModel, emb: Embodiment, points: np.ndarray
+    rng: np.random.Generator,
+    m: mujoco.MjModel,
+    emb: Embodiment,
+    points: np.ndarray,
+    ranges: CameraRanges = CameraRanges(),
 ) -> CameraSpec:
     """A third-person view: azimuth (relative to the robot heading) and elevation from the robot's
-    ranges, fov 40-50 deg, distance fitted to ``points`` then pushed back 0-15 %, small look jitter."""
+    ranges (widened by ``ranges``), fov and distance (fitted to ``points``, then pushed back) from
+    ``ranges``, small look jitter."""
     heading = float(np.degrees(np.arctan2(emb.base_R[1, 0], emb.base_R[0, 0])))
-    az = float(rng.uniform(*emb.cfg.cam_azimuth)) + heading
-    el = float(rng.uniform(*emb.cfg.cam_elevation))
-    fovy = float(rng.uniform(40.0, 50.0))
+    (a0, a1), (e0, e1) = emb.cfg.cam_azimuth, emb.cfg.cam_elevation
+    wa, we = ranges.widen_azimuth, ranges.widen_elevation
+    az = float(rng.uniform(a0 - wa, a1 + wa)) + heading
+    el = float(rng.uniform(e0 - we, e1 + we))
+    fovy = float(rng.uniform(*ranges.fovy))
     look, dist = fit_camera(points, az, el, fovy)
     look = look + rng.uniform(-0.02, 0.02, 3)
     m.vis.global_.fovy = fovy
     return CameraSpec(
         azimuth=az,
         elevation=el,
-        distance=dist * float(rng.uniform(1.0, 1.15)),
+        distance=dist * float(rng.uniform(*ranges.push_back)),
         lookat=(float(look[0]), float(look[1]), float(look[2])),
         fovy=fovy,
     )
@@ -469,3 +538,16 @@ def part_masks(geom: np.ndarray, emb: Embodiment) -> np.ndarray:
     """(3, H, W) bool masks in format order (robot, arm, gripper) from a geom-id image."""
     robot, grip = emb.robot_geom[geom], emb.grip_geom[geom]
     return np.stack([robot, robot & ~grip, grip & robot])
+
+
+def object_labels(geom: np.ndarray, object_geoms: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 object ids from a geom-id image: 0 where no object is seen, i + 1 where object
+    slot i is (``object_geoms`` (n,) holds the slots' geom ids)."""
+    lut = np.zeros(max(int(geom.max()), int(object_geoms.max(initial=0))) + 2, np.uint8)
+    lut[object_geoms + 1] = np.arange(1, len(object_geoms) + 1, dtype=np.uint8)
+    return lut[geom + 1]
+
+
+def object_geom_ids(m: mujoco.MjModel, n: int) -> np.ndarray:
+    """(n,) geom ids of the first n object slots."""
+    return np.array([_id(m, mujoco.mjtObj.mjOBJ_GEOM, f"obj{i}_geom") for i in range(n)], np.int64)

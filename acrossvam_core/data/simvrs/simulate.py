@@ -14,19 +14,26 @@ import numpy as np
 
 from .. import format as fmt
 from . import controllers as C
-from . import scene
+from . import scene, skills, skills_v2
 from .instructions import sample_instruction
 from .plan import Unit, clip_id
-from .skills import Branch, Episode, Retry, sample_counterfactual, sample_standard
+from .presets import get_preset
+from .skills import Branch, Episode, Retry
 
-GENERATOR = "acrossvam simvrs"  # with VERSION, in every clip's provenance and the dataset.json
-VERSION = 1
+GENERATOR = "acrossvam simvrs"  # with the preset's version, in every clip's provenance and dataset.json
+VERSION = 2  # the newest generator version (``default``); ``default-v1`` still makes version 1
 MAX_ATTEMPTS = 8
+HELDOUT_FRACTION = 1 / 3  # version 2: test clips phrased from the held-out set
 Result = tuple[Branch, C.Recording, dict[str, float]]
 
 
 def _camera(
-    rng: np.random.Generator, world: C.World, d: mujoco.MjData, motions: list[C.Motion], n_objects: int
+    rng: np.random.Generator,
+    world: C.World,
+    d: mujoco.MjData,
+    motions: list[C.Motion],
+    n_objects: int,
+    version: int,
 ) -> scene.CameraSpec:
     """A random view that frames the robot now, the hand around every EE target of ``motions``
     and the objects."""
@@ -40,7 +47,8 @@ def _camera(
         pts += [ee + off for off in envelope]
     objs = scene.object_positions(world.model, d, n_objects)
     pts += [objs + np.array([0.0, 0.0, dz]) for dz in (-0.04, 0.04)]
-    return scene.sample_camera(rng, world.model, world.emb, np.concatenate(pts))
+    ranges = scene.CAMERA_V2 if version >= 2 else scene.CameraRanges()
+    return scene.sample_camera(rng, world.model, world.emb, np.concatenate(pts), ranges)
 
 
 def _visible(rec: C.Recording) -> bool:
@@ -51,7 +59,10 @@ def _visible(rec: C.Recording) -> bool:
 
 def _verify(world: C.World, branch: Branch, rec: C.Recording) -> tuple[bool, dict[str, float]]:
     """Whether ``rec`` shows ``branch``'s instruction done, with the robot in view; and the checks."""
-    ok, metrics = C.check_task(branch.task, rec, world.emb.base_R, branch.arm, branch.obj)
+    if branch.check is not None:
+        ok, metrics = branch.check(rec, world.emb.base_R)
+    else:
+        ok, metrics = C.check_task(branch.task, rec, world.emb.base_R, branch.arm, branch.obj)
     return ok and _visible(rec), metrics
 
 
@@ -62,12 +73,15 @@ def _reset(world: C.World, ep: Episode) -> tuple[mujoco.MjData, list[np.ndarray]
     return d, qs
 
 
-def _run_standard(rng: np.random.Generator, world: C.World) -> tuple[Episode, scene.CameraSpec, list[Result]]:
+def _run_standard(
+    rng: np.random.Generator, world: C.World, version: int
+) -> tuple[Episode, scene.CameraSpec, list[Result]]:
     """Sample one skill's episode, render it from a camera that frames it, and verify it."""
-    ep, branch = sample_standard(rng, world)
+    sample = skills_v2.sample_standard if version >= 2 else skills.sample_standard
+    ep, branch = sample(rng, world)
     d, qs = _reset(world, ep)
     motion = branch.motion(d)
-    cam = _camera(rng, world, d, [motion], len(ep.objects))
+    cam = _camera(rng, world, d, [motion], len(ep.objects), version)
     _, rec = world.rollout(d, qs, motion, cam, 0)
     ok, metrics = _verify(world, branch, rec)
     if not ok:
@@ -75,15 +89,24 @@ def _run_standard(rng: np.random.Generator, world: C.World) -> tuple[Episode, sc
     return ep, cam, [(branch, rec, metrics)]
 
 
-def _run_counterfactual(
-    rng: np.random.Generator, world: C.World, size: int
+def _run_grouped(
+    rng: np.random.Generator, world: C.World, size: int, protocol: str, version: int
 ) -> tuple[Episode, scene.CameraSpec, list[Result]]:
-    """Simulate and render the held-still context once, snapshot it, then branch: candidates are
-    tried in order until ``size`` of them verifiably did what they say."""
-    ep, candidates = sample_counterfactual(rng, world)
+    """Simulate and render the shared context once (held still for ``counterfactual``, moving for
+    ``redirect``), snapshot it, then branch: candidates are tried in order until ``size`` of them
+    verifiably did what they say."""
+    if protocol == "redirect":
+        ep, context_of, candidates = skills_v2.sample_redirect(rng, world)
+    else:
+        sample = skills_v2.sample_counterfactual if version >= 2 else skills.sample_counterfactual
+        ep, candidates = sample(rng, world)
+        grip = C.CLOSED if ep.closed else C.OPEN
+        context_of = lambda d: C.hold(world.emb.ee(d), C.CONTEXT_STEPS, grip)  # noqa: E731
     d, qs = _reset(world, ep)
-    context = C.hold(world.emb.ee(d), C.CONTEXT_STEPS, C.CLOSED if ep.closed else C.OPEN)
-    cam = _camera(rng, world, d, [context] + [b.motion(d) for b in candidates], len(ep.objects))
+    context = context_of(d)
+    shift = context.ee[-1] - context.ee[0]  # the branches start where the context motion ends
+    futures = [C.Motion(ee=m.ee + shift, grip=m.grip) for m in (b.motion(d) for b in candidates)]
+    cam = _camera(rng, world, d, [context, *futures], len(ep.objects), version)
     qs, ctx = world.rollout(d, qs, context, cam, 0)
     out: list[Result] = []
     for branch in candidates:
@@ -96,7 +119,7 @@ def _run_counterfactual(
         if ok:
             out.append((branch, rec, metrics))
     if len(out) < size:
-        raise Retry(f"only {len(out)} of {size} counterfactual branches worked")
+        raise Retry(f"only {len(out)} of {size} {protocol} branches worked")
     return ep, cam, out
 
 
@@ -117,13 +140,14 @@ def simulate_unit(world: C.World, unit: Unit, seed: int, preset: str) -> list[tu
     """All clips of ``unit`` as (record, arrays). Draws again (a new attempt, still deterministic)
     whenever a sampled episode cannot make every instruction verifiably true."""
     why = ""
+    version = get_preset(preset).version
     for attempt in range(MAX_ATTEMPTS):
         rng = np.random.default_rng([*unit.key, 1, attempt])
         try:
             if unit.protocol == "standard":
-                ep, cam, results = _run_standard(rng, world)
+                ep, cam, results = _run_standard(rng, world, version)
             else:
-                ep, cam, results = _run_counterfactual(rng, world, unit.size)
+                ep, cam, results = _run_grouped(rng, world, unit.size, unit.protocol, version)
         except Retry as e:
             why = str(e)
             continue
@@ -147,12 +171,14 @@ def _clip(
 ) -> tuple[fmt.ClipRecord, dict]:
     branch, rec, metrics = res
     emb = world.emb
+    version = get_preset(preset).version
+    heldout = _heldout(unit, k, version)
     instruction = sample_instruction(
-        np.random.default_rng([*unit.key, 2, k]), branch.task, bimanual=len(emb.chains) > 1
+        np.random.default_rng([*unit.key, 2, k]), branch.task, bimanual=len(emb.chains) > 1, heldout=heldout
     )
     prov = {
         "generator": GENERATOR,
-        "version": VERSION,
+        "version": version,
         "seed": int(seed),
         "preset": preset,
         "split": unit.split,
@@ -172,8 +198,10 @@ def _clip(
         "motion": _r(branch.info),
         "checks": _r(metrics),
     }
-    if unit.protocol == "counterfactual":
-        prov.update(branch=k, context="hold")
+    if unit.protocol in fmt.GROUPED_PROTOCOLS:
+        prov.update(branch=k, context="hold" if unit.protocol == "counterfactual" else "move")
+    if version >= 2:
+        prov["phrasing"] = "heldout" if heldout else "template"
     record = fmt.ClipRecord(
         clip_id=clip_id(unit.split, unit.index + k),
         split=unit.split,
@@ -189,6 +217,15 @@ def _clip(
         has_depth=True,
         has_states=True,
         has_joints=True,
+        has_objects=version >= 2,
         task=dict(branch.task),
+        flags=("heldout_phrasing",) if heldout else (),
     )
-    return record, rec.arrays()
+    return record, rec.arrays(objects=version >= 2)
+
+
+def _heldout(unit: Unit, k: int, version: int) -> bool:
+    """Whether clip k of ``unit`` is phrased from the held-out set (version 2 test clips only)."""
+    if version < 2 or unit.split != "test":
+        return False
+    return bool(np.random.default_rng([*unit.key, 3, k]).random() < HELDOUT_FRACTION)

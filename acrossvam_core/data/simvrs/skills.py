@@ -24,6 +24,7 @@ REACH_ABOVE = 0.05  # reach target: this far above the object's top, m
 MIN_REACH = 0.18  # standard reach: start at least this far from the target (0.12 counterfactual)
 PUSH_GAP, PUSH_DIST, PUSH_APPROACH = 0.045, 0.16, 9  # start gap, push travel (m), descent steps
 SKILL_WEIGHTS = {"move": 0.5, "gripper": 0.15, "reach": 0.17, "push": 0.18}
+ObjectSampler = Callable[[np.random.Generator, RobotConfig, list[np.ndarray]], list[scene.ObjectSpec]]
 
 
 class Retry(Exception):
@@ -51,6 +52,8 @@ class Branch:
     arm: int = 0
     obj: int = -1
     info: dict[str, Any] = field(default_factory=dict)
+    # What the recording must show, when not :func:`controllers.check_task` (version 2 samplers).
+    check: Callable[[C.Recording, np.ndarray], tuple[bool, dict[str, float]]] | None = None
 
 
 def _homes(world: C.World) -> np.ndarray:
@@ -82,14 +85,13 @@ def _episode(
     world: C.World,
     start: np.ndarray,
     closed: bool,
-    objects: list[scene.ObjectSpec] | None = None,
+    sample_objects: ObjectSampler = scene.sample_objects,
 ) -> Episode:
     cfg = world.emb.cfg
     yaw = float(rng.uniform(-cfg.yaw_range, cfg.yaw_range))
     look = scene.sample_look(rng)
-    if objects is None:
-        low = [p for p in start if p[2] - cfg.table_z < 0.16]
-        objects = scene.sample_objects(rng, cfg, low)
+    low = [p for p in start if p[2] - cfg.table_z < 0.16]
+    objects = sample_objects(rng, cfg, low)
     return Episode(yaw=yaw, look=look, objects=objects, start=start, closed=closed)
 
 
@@ -116,7 +118,9 @@ def _std_move(rng: np.random.Generator, world: C.World) -> tuple[Episode, Branch
     return _episode(rng, world, start, closed), Branch(task, motion, info={"distance": MOVE_DIST})
 
 
-def _std_gripper(rng: np.random.Generator, world: C.World) -> tuple[Episode, Branch]:
+def _std_gripper(
+    rng: np.random.Generator, world: C.World, sample_objects: ObjectSampler = scene.sample_objects
+) -> tuple[Episode, Branch]:
     """Open a closed gripper or close an open one while the arm holds still."""
     action = str(rng.choice(["open", "close"]))
     start = _homes(world) + _offset(rng, world.emb.cfg)
@@ -125,7 +129,7 @@ def _std_gripper(rng: np.random.Generator, world: C.World) -> tuple[Episode, Bra
     def motion(d: mujoco.MjData) -> C.Motion:
         return C.actuate_gripper(world.emb.ee(d), C.STEPS, a_from, a_to)
 
-    return _episode(rng, world, start, action == "open"), Branch(
+    return _episode(rng, world, start, action == "open", sample_objects), Branch(
         {"skill": "gripper", "action": action}, motion
     )
 
@@ -145,10 +149,12 @@ def _reach_target(world: C.World, d: mujoco.MjData, obj: scene.ObjectSpec, i: in
     return _object_world(world, d, i) + np.array([0.0, 0.0, obj.half_height + REACH_ABOVE])
 
 
-def _std_reach(rng: np.random.Generator, world: C.World) -> tuple[Episode, Branch]:
+def _std_reach(
+    rng: np.random.Generator, world: C.World, sample_objects: ObjectSampler = scene.sample_objects
+) -> tuple[Episode, Branch]:
     """Move the (nearest) arm's EE to just above a named object, starting at least MIN_REACH away."""
     cfg = world.emb.cfg
-    ep = _episode(rng, world, _homes(world), False)
+    ep = _episode(rng, world, _homes(world), False, sample_objects)
     i = int(rng.integers(len(ep.objects)))
     obj = ep.objects[i]
     target = _reach_goal(cfg, obj)
@@ -185,10 +191,12 @@ def _push_path_clear(objects: list[scene.ObjectSpec], i: int, v: np.ndarray) -> 
     return True
 
 
-def _std_push(rng: np.random.Generator, world: C.World) -> tuple[Episode, Branch]:
+def _std_push(
+    rng: np.random.Generator, world: C.World, sample_objects: ObjectSampler = scene.sample_objects
+) -> tuple[Episode, Branch]:
     """Descend behind an object with the gripper closed, then push it PUSH_DIST along a direction."""
     cfg = world.emb.cfg
-    ep = _episode(rng, world, _homes(world), True)
+    ep = _episode(rng, world, _homes(world), True, sample_objects)
     options = [
         (i, d)
         for i in range(len(ep.objects))
