@@ -212,7 +212,9 @@ def test_heldout_phrasing_only_in_test(ds: Dataset) -> None:
         w
         for words in (*ins.HELDOUT_SPEED_WORDS.values(), *ins.HELDOUT_DISTANCE_WORDS.values())
         for w in words
-    } | {"drift", "carry", "guide", "steer", "unclench", "clench", "hover", "press", "drive", "bump", "elevate"}
+    }
+    heldout_words |= {"drift", "carry", "guide", "steer", "unclench", "clench", "hover", "press", "drive"}
+    heldout_words |= {"bump", "elevate"}
     n_heldout = 0
     for c in ds:
         task, text = c.record.task, c.instruction
