@@ -2,7 +2,7 @@
 
 Runs the demo as a new process (as a user would, `.venv` present), into a temporary session folder,
 and polls the panel's address until it serves the page; then stops the demo. Where
-``data/simvrs-demo`` does not exist yet the demo renders its clips first, as on a fresh clone
+``data/simvrs-demo-v2`` does not exist yet the demo renders its clips first, as on a fresh clone
 (``--fresh-data`` always renders them, into a temporary folder); the JSON says which. Writes
 ``benchmarks/results/demo.json``; the target is at most 3 minutes on 2 cores.
 
@@ -43,7 +43,7 @@ def main() -> None:
     port = _free_port()
     exe = Path(sys.executable).parent / "acrossvam"
     with tempfile.TemporaryDirectory() as tmp:
-        data = Path(tmp) / "simvrs-demo" if args.fresh_data else ROOT / "data" / "simvrs-demo"
+        data = Path(tmp) / "simvrs-demo-v2" if args.fresh_data else ROOT / "data" / "simvrs-demo-v2"
         rendered = not (data / "dataset.json").is_file()
         cmd = [
             str(exe),

@@ -121,13 +121,17 @@ def test_every_dynamics_variant_runs_the_main_budget(tiny_checkpoint: Path) -> N
     from acrossvam_core.train.config import get_train_preset
 
     loaded = load_checkpoint(tiny_checkpoint)
-    dyn = get_train_preset("tiny").dynamics
+    tcfg = get_train_preset("tiny")
+    dyn = tcfg.dynamics
     runs = loaded.extra["provenance"]["dynamics_runs"]
     assert set(runs) == {"main", "seed1", "seed2", "pseudo_text", "random_label", "text_free"}
     assert "text_free" in loaded.model.variants and runs["text_free"]["text"] == "empty string"
     for name, run in runs.items():
         assert (run["steps"], run["batch"]) == (dyn.steps, dyn.batch), name
         assert run["seed"] == {"seed1": 1, "seed2": 2}.get(name, 0), name
+        # The same text recipe for every run: dropout everywhere, paraphrases where there is an instruction.
+        assert run["text_dropout"] == tcfg.text_dropout > 0, name
+        assert run["paraphrase"] == (name in ("main", "seed1", "seed2")), name
 
 
 @pytest.fixture(scope="module")

@@ -92,6 +92,27 @@ def test_rollout_agrees_with_teacher_forcing_and_grad_mode() -> None:
     )
 
 
+def test_velocity_prior_with_a_silent_head_is_constant_velocity() -> None:
+    """With ``velocity_prior`` and a zero head, a rollout extrapolates position and scale at the last
+    context velocity (the common baseline's positions exactly); teacher forcing agrees at step one."""
+    import numpy as np
+
+    from acrossvam_core.common.windows import constant_velocity
+
+    m = _model(velocity_prior=True)
+    torch.nn.init.zeros_(m.head.weight)
+    y, e = _geometry(3), torch.randn(3, 384)
+    y[..., 2:4] = 0.2  # scale constant, so clamping never acts
+    roll = m.rollout(y[:, :4], e)
+    cv = torch.from_numpy(constant_velocity(y.numpy()))
+    torch.testing.assert_close(roll[..., :2], cv[..., :2], rtol=0, atol=1e-6)
+    held = y[:, 3:4, :, 4:].expand(-1, 5, -1, -1)  # depth and presence persist
+    torch.testing.assert_close(roll[:, 4:, :, 4:], held, rtol=0, atol=0)
+    torch.testing.assert_close(m.forward_teacher(y, e)[:, 3], roll[:, 4], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(_model().rollout(y[:, :4], e)[..., :2], roll[..., :2])  # off: not CV
+    assert np.isfinite(roll.numpy()).all()
+
+
 def test_bf16_autocast_runs() -> None:
     m = _model().train()
     y, e = _geometry(4), torch.randn(4, 384)

@@ -34,6 +34,9 @@ class DynamicsConfig:
     sets the feed-forward width (``round(width * mlp_ratio)``). ``velocity_scale`` multiplies the
     first-order velocity features (per-step displacements are ~1e-2) and ``delta_scale`` the head's
     output, so both enter and leave the network at unit scale. Losses are mean absolute errors.
+    ``velocity_prior`` adds the last step's change of position and scale to every update, so the
+    network predicts a correction to constant-velocity extrapolation rather than the whole step (off
+    in the paper and in checkpoints saved before the option existed).
     """
 
     width: int = 64
@@ -52,6 +55,7 @@ class DynamicsConfig:
     lambda_tr: float = 1.0
     lambda_ro: float = 1.0
     geom_dim: int = GEOM_DIM
+    velocity_prior: bool = False
 
     def __post_init__(self) -> None:
         for name in ("width", "layers", "heads", "steps", "context", "slots", "text_dim"):
@@ -160,11 +164,12 @@ def _section(cls: type, value: Any, key: str) -> Any:
 
 
 PRESETS: dict[str, ModelConfig] = {
-    # Paper configuration (App. A): width 64, 2 layers, 4 heads, T=9, C=4, K=3.
-    "default": ModelConfig(dynamics=DynamicsConfig(), name="default"),
+    # Paper configuration (App. A): width 64, 2 layers, 4 heads, T=9, C=4, K=3; plus the velocity
+    # prior (docs/model.md, "Choices and deviations").
+    "default": ModelConfig(dynamics=DynamicsConfig(velocity_prior=True), name="default"),
     # For unit tests and smoke runs: a training loop of a few hundred steps takes seconds on a CPU.
     "tiny": ModelConfig(
-        dynamics=DynamicsConfig(width=32, layers=1, heads=2, mlp_ratio=2.0),
+        dynamics=DynamicsConfig(width=32, layers=1, heads=2, mlp_ratio=2.0, velocity_prior=True),
         codec=CodecConfig(appearance_dim=8, hidden=16, glimpse_size=16),
         decoder=DecoderConfig(prior_width=16, prior_blocks=1, refiner_widths=(8, 16, 16), mask_width=8),
         proposals=ProposalConfig(slots=4, widths=(8, 16, 16, 16), width=16, layers=1, heads=2),

@@ -11,8 +11,11 @@ learned slot embedding and a learned time embedding. Each block runs
 each as a pre-norm residual branch whose norm is FiLM-modulated, ``(1 + γ_ℓ(e_c)) ⊙ LN(h) + β_ℓ(e_c)``.
 Block ℓ has one FiLM map ``e_c -> (γ_ℓ, β_ℓ)`` shared by its three norms; it is initialised to zero,
 so an untrained model is exactly independent of the text. The head predicts ``Δy`` and the update is
-residual and autoregressive, ``ŷ_{t+1} = ŷ_t + f_θ(ŷ_{1:t}, e_c)``. Predicted presence is clamped
-to ``[0, 1]`` and scale to ``>= min_scale``.
+residual and autoregressive, ``ŷ_{t+1} = ŷ_t + f_θ(ŷ_{1:t}, e_c)``; with ``velocity_prior`` it is
+``ŷ_{t+1} = ŷ_t + v + f_θ(ŷ_{1:t}, e_c)`` where ``v`` is the last observed change of position and
+scale (``y_{C−1} − y_{C−2}`` over the future), so ``f_θ`` corrects constant-velocity extrapolation and
+a correction is not compounded; the head starts at zero, so the untrained model is exactly constant
+velocity. Predicted presence is clamped to ``[0, 1]`` and scale to ``>= min_scale``.
 """
 
 from __future__ import annotations
@@ -102,7 +105,9 @@ class ParticleDynamics(nn.Module):
         self.blocks = nn.ModuleList(_Block(config) for _ in range(config.layers))
         self.norm_out = nn.LayerNorm(w)
         self.head = nn.Linear(w, GEOM_DIM)
-        nn.init.normal_(self.head.weight, std=config.head_init_std)
+        # With the velocity prior the head starts at zero: the untrained model is exactly constant
+        # velocity, and training learns the corrections.
+        nn.init.normal_(self.head.weight, std=0.0 if config.velocity_prior else config.head_init_std)
         nn.init.zeros_(self.head.bias)
         self.register_buffer("_vel_scale", torch.full((4,), float(config.velocity_scale)), persistent=False)
 
@@ -143,6 +148,20 @@ class ParticleDynamics(nn.Module):
         q = y[..., PRESENCE : PRESENCE + 1].clamp(0.0, 1.0)
         return torch.cat([y[..., :2], scale, y[..., DEPTH : DEPTH + 1], q], dim=-1)
 
+    def _prior(self, y: torch.Tensor) -> torch.Tensor:
+        """The constant-velocity part of the update from each step of ``y: (B, L, K, 6)`` ->
+        ``(B, L, K, 6)``: the change of position and scale over the last observed step, i.e.
+        ``y_t − y_{t−1}`` while ``t`` is a context step and the last context step's change after it
+        (so a correction the network makes is never extrapolated again); zero at the first step and
+        everywhere without ``velocity_prior``."""
+        out = torch.zeros_like(y)
+        if not self.config.velocity_prior or y.shape[1] < 2:
+            return out
+        c = min(self.config.context, y.shape[1])
+        out[:, 1:c, :, :4] = y[:, 1:c, :, :4] - y[:, : c - 1, :, :4]
+        out[:, c:, :, :4] = out[:, c - 1 : c, :, :4]
+        return out
+
     def _check_y(self, y: torch.Tensor, name: str) -> None:
         c = self.config
         if y.ndim != 4 or y.shape[2] != c.slots or y.shape[3] != GEOM_DIM:
@@ -162,7 +181,7 @@ class ParticleDynamics(nn.Module):
         """
         self._check_y(y, "y")
         prefix = y[:, :-1]
-        return self._constrain(prefix + self.forward(prefix, e))
+        return self._constrain(prefix + self._prior(prefix) + self.forward(prefix, e))
 
     def rollout(
         self, y_ctx: torch.Tensor, e: torch.Tensor, steps: int = 5, *, differentiable: bool = False
@@ -182,11 +201,12 @@ class ParticleDynamics(nn.Module):
             film = self.film_params(e)
             window = self.config.steps
             feats = self._features(y_ctx)
+            prior = self._prior(y_ctx)[:, -1]  # the last observed change, held over the rollout
             seq = [y_ctx[:, i] for i in range(y_ctx.shape[1])]
             for _ in range(steps):
                 h = self._trunk(feats[:, -window:], film)
                 last = seq[-1]
-                nxt = self._constrain(last + self._head(h[:, :, -1]))
+                nxt = self._constrain(last + prior + self._head(h[:, :, -1]))
                 seq.append(nxt)
                 feats = torch.cat([feats, self._features(nxt[:, None], prev=last)], dim=1)
             return torch.stack(seq, dim=1)

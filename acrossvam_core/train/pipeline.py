@@ -113,6 +113,14 @@ def run_training(
             _save(model, ckpt_dir, extra, "cache")
     if "dynamics" in stages:
         assert cache is not None
+        # Like stage iv: a fresh dynamics of the preset's config, also when continuing from a
+        # checkpoint, so the main model and its controls start alike (same init, same budget) and
+        # no variant of an earlier run survives.
+        fresh = dataclasses.replace(get_preset(preset).dynamics, text_dim=model.config.dynamics.text_dim)
+        model.config = dataclasses.replace(model.config, dynamics=fresh)
+        torch.manual_seed(seed)
+        model.dynamics = ParticleDynamics(model.config.dynamics)
+        model.variants.clear()
         _stage_dynamics(
             model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra
         )

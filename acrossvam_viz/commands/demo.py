@@ -17,7 +17,7 @@ from pathlib import Path
 
 log = logging.getLogger("acrossvam")
 
-DEFAULT_DATA = Path("data/simvrs-demo")
+DEFAULT_DATA = Path("data/simvrs-demo-v2")
 DEFAULT_CHECKPOINT = Path("checkpoints/simvrs-default")
 DEFAULT_SESSION = Path("sessions/demo")
 PROBES = ("move the gripper to the left", "move the gripper up", "open the gripper")

@@ -20,6 +20,7 @@ import numpy as np
 
 from acrossvam_core.common.windows import per_step_error, persistence
 from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.data.simvrs.instructions import intent_key, parse_instruction
 from acrossvam_core.errors import AcrossVAMError
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
@@ -106,10 +107,16 @@ class ClipCatalog:
         return [c for c in self._groups.get(clip.group or "", []) if c.clip_id != clip.clip_id]
 
     def shuffle_pool(self, clip: Clip) -> list[str]:
-        """Distinct instructions of other clips of the same split that differ from the clip's own."""
-        own = clip.instruction.strip()
-        pool = {c.instruction for c in self.dataset.split(clip.split) if c.clip_id != clip.clip_id}
-        return sorted(t for t in pool if t.strip() and t.strip() != own)
+        """Distinct instructions of other clips of the same split whose intent differs from the
+        clip's own (the evaluation's rule: never a paraphrase of the same motion, see
+        ``instructions.intent_key``)."""
+        own = _intent(clip)
+        pool = {
+            c.instruction
+            for c in self.dataset.split(clip.split)
+            if c.clip_id != clip.clip_id and _intent(c) != own
+        }
+        return sorted(t for t in pool if t.strip())
 
     def default_shuffled(self, clip: Clip) -> str | None:
         """A fixed shuffled-text draw per clip (crc32 of its id), so every client starts the same."""
@@ -187,6 +194,12 @@ class PredictionCache:
             self._items.move_to_end(key)
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
+
+
+def _intent(clip: Clip) -> str:
+    """What the clip's instruction asks for, whatever its phrasing (stored task, else parsed)."""
+    task = clip.record.task or parse_instruction(clip.instruction)
+    return intent_key(task, clip.instruction)
 
 
 def gap_percent(correct: float, shuffled: float) -> float | None:
