@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from acrossvam_core.common import text_sources
 from acrossvam_core.common.frames import frames_tensor, to_uint8
+from acrossvam_core.common.windows import constant_velocity
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
 from acrossvam_core.model.decoder import DecoderInputs, MotionAppearanceDecoder
@@ -187,6 +189,25 @@ class InferenceSession:
         e = self.embed(texts)
         y = self.context.particles.geometry.expand(len(texts), -1, -1, -1)
         return Particles(geometry=self.model.dynamics.rollout(y, e, steps=steps))
+
+    @torch.inference_mode()
+    def baselines(self, steps: int = FUTURE_FRAMES) -> dict[str, np.ndarray]:
+        """The trajectory baselines of the current context, geometry (C + steps, K, 6) each:
+        ``constant_velocity`` (zero parameters, :func:`common.windows.constant_velocity`) and, when the
+        checkpoint has the variant, ``text_free`` (the same dynamics trained on the empty string,
+        rolled out on it)."""
+        if self.context is None:
+            raise RuntimeError("encode a clip before rolling out")
+        y = self.context.particles.geometry
+        c = y.shape[1]
+        padded = torch.cat([y, y[:, -1:].expand(-1, steps, -1, -1)], dim=1).numpy()
+        out = {"constant_velocity": constant_velocity(padded)[0].astype(np.float32)}
+        if "text_free" in self.model.variants:
+            e = self.embed([text_sources.TEXT_FREE])
+            free = self.model.dynamics_variant("text_free").rollout(y, e, steps=steps)
+            out["text_free"] = free[0].numpy()
+        assert all(g.shape[0] == c + steps for g in out.values())
+        return out
 
     @torch.inference_mode()
     def predict(self, instructions: str | Sequence[str], *, mask_seed: str = "seed0") -> list[Prediction]:

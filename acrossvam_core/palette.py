@@ -20,6 +20,8 @@ SOURCE_COLORS: dict[str, RGB] = {
     "edited": (204, 121, 167),
     "shuffled": (213, 94, 0),
     "persistence": (120, 120, 120),
+    "constant_velocity": (86, 180, 233),
+    "text_free": (0, 0, 0),
 }
 # Further series (extra probes), picked by a stable hash of the name.
 EXTRA_COLORS: tuple[RGB, ...] = (

@@ -75,6 +75,10 @@ PROPOSAL_COLORS = (  # by raw proposal index (raw view) or by track index (align
 # Metrics: Rerun /metrics/<metric>/<series>; MCAP one JSON message per future frame.
 METRICS = "/metrics"
 PERSISTENCE_SERIES = "persistence"
+# Trajectory baselines beside the model: series names, and the owners of their particles
+# (``/baselines/<name>``: Rerun boxes and trajectories, MCAP annotations + JSON geometry).
+BASELINE_SERIES = ("constant_velocity", "text_free")
+BASELINES = "/baselines"
 
 # Text.
 INSTRUCTIONS = "/instructions"  # Rerun TextDocument; MCAP JSON (instruction, shuffled, each rollout's text)
@@ -102,6 +106,11 @@ def overlay(owner: str, leaf: str) -> str:
 def metric(name: str, series: str) -> str:
     """``/metrics/<metric>/<series>``: one plot per metric, one line per series."""
     return f"{METRICS}/{name}/{series}"
+
+
+def baseline(name: str) -> str:
+    """``/baselines/<name>``: owner of a trajectory baseline's particles."""
+    return f"{BASELINES}/{name}"
 
 
 def track_confidence(part: str) -> str:

@@ -27,6 +27,7 @@ from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.model.tracking import Proposals, Tracks, identity_scores
 from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source, source_particles
+from acrossvam_viz.names import PERSISTENCE_SERIES
 
 METRIC_NAMES = ("psnr", "ssim", "lpips", "motion_psnr", "trajectory_error")
 LABEL_NAMES = (*PART_NAMES, "none")  # a proposal's label distribution, in this order
@@ -66,6 +67,11 @@ class DiagnosticRecord:
 
     ``part_masks`` uint8 (T, H, W): the ground-truth part masks as one class id per pixel
     (:func:`part_class_map`), or None for a clip without masks.
+
+    ``baselines``: the trajectory baselines that could explain the model's figure, geometry float32
+    (T, K, 6) by name (``constant_velocity``; ``text_free`` when the checkpoint has that control),
+    rolled out from the same context particles; ``baseline_metrics`` their per-step
+    ``trajectory_error`` (F,) by name (NaN without ground truth).
     """
 
     clip_id: str
@@ -95,6 +101,13 @@ class DiagnosticRecord:
     identity_label_accuracy: float | None = None
     identity_mean_iou: float | None = None
     part_masks: np.ndarray | None = None
+    baselines: dict[str, np.ndarray] = field(default_factory=dict)
+    baseline_metrics: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+    def metric_series(self) -> dict[str, dict[str, np.ndarray]]:
+        """Every per-step metric series: persistence, the trajectory baselines, then each rollout."""
+        out = {PERSISTENCE_SERIES: self.persistence_metrics, **self.baseline_metrics}
+        return out | {label: ro.metrics for label, ro in self.rollouts.items()}
 
     @classmethod
     def of_clip(cls, clip: Clip, **fields: Any) -> DiagnosticRecord:
@@ -263,6 +276,9 @@ def build_record(
         m = frame_scores(pred.delivered, future, region, lpips)
         m["trajectory_error"] = per_step_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, m)
+    for name, geom in session.baselines().items():
+        rec.baselines[name] = geom
+        rec.baseline_metrics[name] = {"trajectory_error": per_step_error(geom, rec.gt_geometry)}
     if source == "proposals":  # after prediction: every frame may be read now
         with torch.inference_mode():
             whole = source_particles(session.model, clip, frames.shape[0], "proposals")

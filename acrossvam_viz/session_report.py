@@ -61,9 +61,7 @@ class ClipSummary:
 
     @staticmethod
     def of(rec: DiagnosticRecord) -> ClipSummary:
-        series = {PERSISTENCE_SERIES: rec.persistence_metrics}
-        series |= {k: r.metrics for k, r in rec.rollouts.items()}
-        means = {s: {m: _mean(v) for m, v in vals.items()} for s, vals in series.items()}
+        means = {s: {m: _mean(v) for m, v in vals.items()} for s, vals in rec.metric_series().items()}
         return ClipSummary(
             rec.clip_id,
             rec.robot,

@@ -26,8 +26,10 @@ class TrainConfig:
     """Schedules for stages (i) codec, (iii) dynamics, (iv) decoder, (v) mask and the mask-free
     proposal encoder (not a stage of the paper: the path for clips without masks); (ii) has none.
 
-    ``variant_steps`` is the schedule length of the leave-one-robot-out dynamics; the other extra
-    dynamics (seeds, language and text-free controls) run the main ``dynamics`` schedule.
+    ``variant_steps`` is the schedule length of the leave-one-robot-out dynamics; the language and
+    text-free controls always run the main ``dynamics`` schedule (the same budget and seed as the
+    main model); the extra seeds 1–2 run it too unless ``seed_steps`` sets a shorter one (a seed
+    spread that the report marks as not like-for-like).
     ``text_dropout`` is the chance a dynamics training example sees the empty instruction instead
     of its own (every dynamics run, controls included); ``paraphrase`` trains the instruction-fed
     dynamics on a random in-template phrasing of each clip's task per step.
@@ -39,6 +41,7 @@ class TrainConfig:
     mask: StageSchedule
     proposals: StageSchedule
     variant_steps: int
+    seed_steps: int | None = None
     codec_frames_per_clip: int = 3
     mask_seeds: int = 3
     mask_train_clips: int = 400
@@ -79,6 +82,7 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         mask=StageSchedule(steps=400, batch=16, lr=2e-3, eval_every=100, warmup=20),
         proposals=StageSchedule(steps=2000, batch=32, lr=1e-3, eval_every=250, warmup=100),
         variant_steps=1000,
+        seed_steps=1000,
         name="default",
     ),
 }

@@ -208,20 +208,26 @@ def _stage_dynamics(
     progress: bool,
     extra: dict[str, Any],
 ) -> None:
-    """The main dynamics and (``variants``) its evaluation variants, every one on the main schedule
-    (steps, batch, lr): extra seeds, and the language controls with the main seed. Each run's
-    schedule and seed go to ``extra["provenance"]["dynamics_runs"]``."""
+    """The main dynamics and (``variants``) its evaluation variants: the language and text-free
+    controls on the main schedule (steps, batch, lr) and seed, the extra seeds on it too unless
+    ``seed_steps`` shortens them. Each run's schedule and seed go to
+    ``extra["provenance"]["dynamics_runs"]``."""
     jobs = _dynamics_jobs(model, train, val, cache, seed, variants, tcfg.paraphrase)
     for name, s, text_kind, tbank, vbank in jobs:
         torch.manual_seed(s)
         net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
         path = state / f"dynamics-{name}.pt" if state else None
-        run = StageRun(tcfg.dynamics, s, bf16=False, state_path=path, progress=progress)
+        sched = tcfg.dynamics
+        if name.startswith("seed") and tcfg.seed_steps is not None:
+            sched = dataclasses.replace(
+                sched, steps=tcfg.seed_steps, eval_every=min(sched.eval_every, tcfg.seed_steps)
+            )
+        run = StageRun(sched, s, bf16=False, state_path=path, progress=progress)
         res = train_dynamics(net, tbank, vbank, run, tcfg.text_dropout)
         if name != "main":
             model.variants[name] = net
-        _record_run(extra, name, tcfg.dynamics.steps, tcfg.dynamics.batch, s, text_kind)
+        _record_run(extra, name, sched.steps, sched.batch, s, text_kind)
         extra["metrics"][f"dynamics_{name}_val_traj_error"] = round(-res.best_score, 5)
         extra["metrics"][f"dynamics_{name}_seconds"] = round(res.seconds, 1)
         extra["history"][f"dynamics_{name}"] = res.history

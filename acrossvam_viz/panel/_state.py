@@ -147,8 +147,10 @@ class RolloutRequest:
 @dataclass(frozen=True)
 class PanelResult:
     """A computed request: predictions and per-step trajectory errors (F,) by label (plus
-    ``persistence``, and ``sibling``: the edited text against the future of the counterfactual sibling
-    whose instruction it is), the ground-truth particles (T, K, 6), the correct–shuffled gap in percent,
+    ``persistence``, the trajectory baselines ``constant_velocity`` and ``text_free`` (when the
+    checkpoint has that control; their particles in ``baselines``), and ``sibling``: the edited text
+    against the future of the counterfactual sibling whose instruction it is), the ground-truth
+    particles (T, K, 6), the correct–shuffled gap in percent,
     the server-side compute time, where the particles came from (``masks`` or ``proposals``) and a
     note saying so."""
 
@@ -161,6 +163,7 @@ class PanelResult:
     sibling: str | None = None
     source: str = "masks"
     note: str = ""
+    baselines: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def seq(self) -> int:
@@ -267,8 +270,10 @@ def compute_result(
             note = f"{note} {compare.name}: {err}".strip()
     gt = catalog.ground_truth(clip)
     errors = {} if gt is None else {k: per_step_error(p.geometry, gt) for k, p in by_label.items()}
+    baselines = session.baselines()
     if gt is not None:
         errors["persistence"] = per_step_error(persistence(gt), gt)
+        errors.update({name: per_step_error(geom, gt) for name, geom in baselines.items()})
     gap = None
     if "correct" in errors and "shuffled" in errors:
         gap = gap_percent(float(errors["correct"].mean()), float(errors["shuffled"].mean()))
@@ -279,7 +284,7 @@ def compute_result(
         errors["sibling"] = per_step_error(by_label["edited"].geometry, sib_gt)
     sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
     ms = (time.perf_counter() - t0) * 1e3
-    return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note)
+    return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note, baselines)
 
 
 @dataclass

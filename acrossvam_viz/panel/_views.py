@@ -216,14 +216,16 @@ def clip_info_html(clip: Clip, source: str | None) -> str:
 def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
                  sibling: str | None = None) -> str:  # fmt: skip
     """The numbers of one rollout as HTML: mean trajectory error over the 5 future steps per text
-    (and persistence) with the change against the correct text, then the correct–shuffled gap.
+    (and persistence, constant velocity and the text-free control: the baselines that could explain
+    the figure) with the change against the correct text, then the correct–shuffled gap.
     HTML rather than markdown: the browser sets it as is, with no markdown pipeline per edit."""
     if not errors:
         return paragraph("No ground-truth particles: trajectory errors do not exist for this clip.")
     ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
     left, right = _CELL.format("left"), _CELL.format("right;white-space:nowrap")
     rows = [f"<tr><th {left}>text</th><th {right}>trajectory error ↓</th><th {right}>vs correct</th></tr>"]
-    for label in ("correct", "compare", "edited", "shuffled", "persistence", "sibling"):
+    names = {"constant_velocity": "constant velocity", "text_free": "text-free control"}
+    for label in ("correct", "compare", "edited", "shuffled", "persistence", *names, "sibling"):
         if label not in errors:
             continue
         e = float(np.mean(errors[label]))
@@ -231,6 +233,7 @@ def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap
         shown = f" “{html_text(_short(texts[label]))}”" if label in texts else ""
         if label == "sibling":
             label, shown = "edited", f" vs the future of sibling <code>{html_text(sibling or '')}</code>"
+        label = names.get(label, label)
         rows.append(
             f"<tr><td {left}><b>{label}</b>{shown}</td><td {right}>{e:.4f}</td><td {right}>{rel}</td></tr>"
         )

@@ -384,6 +384,7 @@ class McapSink(SinkBase):
         if r.gt_geometry is not None:
             owners.append((n.GROUND_TRUTH, r.gt_geometry))
         owners += [(f"{n.PREDICTION}/{lab}", ro.prediction.geometry) for lab, ro in r.rollouts.items()]
+        owners += [(n.baseline(name), geom) for name, geom in r.baselines.items()]
         if r.observed_geometry is not None:
             owners.append((n.TRACKS, r.observed_geometry))
         so_far = switches_so_far(r.identity_matched) if r.identity_matched is not None else None
@@ -455,8 +456,7 @@ class McapSink(SinkBase):
         for lab, ro in r.rollouts.items():
             for leaf, arr in prediction_images(ro.prediction):
                 self._image(n.prediction(lab, leaf), arr[i], i, ns)
-        series = {n.PERSISTENCE_SERIES: r.persistence_metrics}
-        series |= {lab: ro.metrics for lab, ro in r.rollouts.items()}
+        series = r.metric_series()
         self._json(
             n.METRICS,
             "Metrics",

@@ -212,6 +212,7 @@ class _ClipBuilder:
             gt_geometry=gt_geom,
             persistence=pers,
             persistence_metrics=metrics.pop(n.PERSISTENCE_SERIES, {}),
+            baseline_metrics={b: metrics.pop(b) for b in n.BASELINE_SERIES if b in metrics},
             lpips_backbone=info["lpips_backbone"],
             notes=list(info["notes"]),
             particle_source=info.get("particle_source"),
@@ -219,6 +220,10 @@ class _ClipBuilder:
         )
         if info.get("has_proposals") and not self._proposals(rec, t):
             return None
+        for name in rec.baseline_metrics:
+            geom = self._geometry(n.baseline(name), t)
+            if geom is not None:
+                rec.baselines[name] = geom
         for label, text in self.instr["rollouts"].items():
             arrays = {
                 attr: self._stack(n.prediction(label, leaf), t - c) for leaf, attr in _PRED_FIELDS.items()

@@ -468,3 +468,6 @@ class ClipLogger:
             )
             self.particles(f"{n.PREDICTION}/{label}", p.geometry)
             self.metrics(label, ro.metrics)
+        for name, geom in r.baselines.items():  # trajectory baselines: particles and their error
+            self.particles(n.baseline(name), geom)
+            self.metrics(name, r.baseline_metrics.get(name, {}))

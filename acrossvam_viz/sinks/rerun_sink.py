@@ -199,10 +199,8 @@ def any_values(values: Mapping[str, Any]) -> rr.AnyValues:
 def clip_means(record: DiagnosticRecord) -> dict[str, float]:
     """``psnr_correct``, ``lpips_persistence``, ...: per-clip means, shown as columns of the viewer's clip
     table (a multi-recording .rrd opens as a dataset whose segments are the clips)."""
-    series = {n.PERSISTENCE_SERIES: record.persistence_metrics}
-    series |= {lab: ro.metrics for lab, ro in record.rollouts.items()}
     out = {}
-    for s, vals in series.items():
+    for s, vals in record.metric_series().items():
         for m, v in vals.items():
             v = np.asarray(v, np.float64)
             if np.isfinite(v).any():
