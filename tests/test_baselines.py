@@ -113,7 +113,7 @@ def test_other_intent_never_draws_the_same_intent_and_siblings() -> None:
 def test_stored_tasks_match_their_instructions(simvrs_small: Path) -> None:
     records = [json.loads(line) for line in (simvrs_small / "manifest.jsonl").read_text().splitlines()]
     assert records and all(r["task"] for r in records)
-    assert all(ins.parse_instruction(r["instruction"]) == r["task"] for r in records)
+    assert all(ins.parse_instruction(r["instruction"]) == ins.canonical_task(r["task"]) for r in records)
 
 
 def test_every_dynamics_variant_runs_the_main_budget(tiny_checkpoint: Path) -> None:

@@ -27,7 +27,9 @@ def write_spec(folder: Path, body: str, name: str = "s.toml") -> Path:
 def test_example_specs_parse() -> None:
     spec = load_spec(REPO / "sessions" / "example-test.toml")
     assert spec.name == "example-test" and spec.split == "test" and spec.clips == 4
-    assert spec.data == REPO / "data" / "simvrs-demo-v2" and spec.out_dir == REPO / "sessions" / "example-test"
+    assert (
+        spec.data == REPO / "data" / "simvrs-demo-v2" and spec.out_dir == REPO / "sessions" / "example-test"
+    )
     assert spec.checkpoint == REPO / "checkpoints" / "simvrs-default"
     assert (spec.checkpoint / "config.json").is_file(), "the example specs use the committed checkpoint"
     probe = load_spec(REPO / "sessions" / "probe-language.toml")

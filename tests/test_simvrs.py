@@ -222,7 +222,7 @@ def test_heldout_phrasing_only_in_test(ds: Dataset) -> None:
         assert held == (c.record.provenance["phrasing"] == "heldout")
         options = set(itertools.chain(*(ins.paraphrases(task, b, held) for b in (False, True))))
         assert text in options, (c.clip_id, text)
-        assert ins.parse_instruction(text) == {k: v for k, v in task.items() if v not in ("normal", "medium")}
+        assert ins.parse_instruction(text) == ins.canonical_task(task)
         if c.split != "test":
             assert not held and not any(w in text.split() or w in text for w in heldout_words), text
         n_heldout += held

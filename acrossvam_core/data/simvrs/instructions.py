@@ -237,6 +237,15 @@ def parse_instruction(text: str) -> dict[str, Any] | None:
     return found[0] if len(found) == 1 else None
 
 
+def canonical_task(task: dict[str, Any] | None) -> dict[str, Any] | None:
+    """``task`` without the modifier values that say nothing (speed ``normal``, distance ``medium``),
+    which is what :func:`parse_instruction` reads back from a text."""
+    if task is None:
+        return None
+    silent = {("speed", "normal"), ("distance", "medium")}
+    return {k: v for k, v in task.items() if (k, v) not in silent}
+
+
 def intent_key(task: dict[str, Any] | None, instruction: str = "") -> str:
     """``skill:object:direction:action`` (the fields the task has), e.g. ``push:red cube:left``;
     without a task, the normalised instruction text itself (``text:...``)."""
