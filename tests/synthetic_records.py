@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from acrossvam_core.common.metrics import frame_scores, motion_psnr, motion_region, psnr
-from acrossvam_core.common.windows import per_step_error, persistence, persistence_frames
+from acrossvam_core.common.windows import constant_velocity, per_step_error, persistence, persistence_frames
 from acrossvam_core.data.format import CONTEXT_FRAMES, WINDOW
 from acrossvam_core.inference import Prediction
 from acrossvam_core.model.geometry import mask_geometry
@@ -187,4 +187,11 @@ def synthetic_record(
         metrics = score(pred.delivered, future, region)
         metrics["trajectory_error"] = per_step_error(pred.geometry, rec.gt_geometry)
         rec.rollouts[label] = Rollout(label, pred, metrics)
+    # The trajectory baselines, as build_record adds them (constant velocity of the context particles,
+    # a text-free rollout: here a jittered copy).
+    ctx = rec.rollouts["correct"].prediction.geometry
+    free = (ctx + rng.normal(0, 0.005, ctx.shape)).astype(np.float32)
+    for name, geom in (("constant_velocity", constant_velocity(ctx).astype(np.float32)), ("text_free", free)):
+        rec.baselines[name] = geom
+        rec.baseline_metrics[name] = {"trajectory_error": per_step_error(geom, rec.gt_geometry)}
     return rec

@@ -38,6 +38,15 @@ def assert_same(a: DiagnosticRecord, b: DiagnosticRecord) -> None:
                 assert_metrics(x[label].metrics, y[label].metrics)
         elif f.name == "persistence_metrics":
             assert_metrics(x, y)
+        elif f.name == "baseline_metrics":
+            assert sorted(x) == sorted(y), f.name
+            for k in x:
+                assert_metrics(x[k], y[k])
+        elif f.name == "baselines":
+            assert sorted(x) == sorted(y), f.name
+            for k in x:
+                assert x[k].dtype == y[k].dtype, k
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
         elif isinstance(x, np.ndarray):
             assert x.dtype == y.dtype, f.name
             np.testing.assert_array_equal(x, y, err_msg=f.name)

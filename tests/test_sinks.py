@@ -79,6 +79,10 @@ def test_rerun_entity_paths(rrd: Path, records: list) -> None:
             assert {n.prediction(label, leaf) for leaf in PER_ROLLOUT} <= paths
             assert {n.metric(m, label) for m in ("psnr", "ssim", "motion_psnr", "trajectory_error")} <= paths
         assert (particles <= paths) == rec.has_masks
+        for name in rec.baselines:  # the trajectory baselines beside the model: particles and error
+            assert (
+                n.overlay(n.baseline(name), n.BOXES) in paths and n.metric("trajectory_error", name) in paths
+            )
         assert not any(p.startswith(n.PREDICTION) for p in paths) or rec.has_particles
         assert not any(p.startswith((n.PROPOSALS_RAW, n.PROPOSALS_ALIGNED, n.TRACKS)) for p in paths)
     assert n.prediction("probe_1", n.DELIVERED) in content["t-00001"]
