@@ -399,13 +399,23 @@ def _saved(tmp_path: Path, fill: float | None = None) -> Path:
     return save_checkpoint(tmp_path / "ck", {"dynamics": model}, config, {})
 
 
-def test_committed_checkpoint_still_loads() -> None:
+def test_committed_checkpoint_loads_and_a_legacy_one_too(tmp_path: Path) -> None:
+    """The committed checkpoint records and passes its weights hash; a folder written before the
+    hash existed (the same files without it) is still accepted."""
+    import shutil
+
     from acrossvam_core.model.world_model import load_checkpoint
 
     _, doc = read_config(COMMITTED)
-    assert "weights_sha256" not in doc, "written before the hash was recorded: accepted without it"
+    assert len(doc["weights_sha256"]) == 64
     loaded = load_checkpoint(COMMITTED)
     assert loaded.model.config.name == "default" and len(loaded.hash) == 64
+    legacy = tmp_path / "legacy"
+    shutil.copytree(COMMITTED, legacy)
+    config = json.loads((legacy / "config.json").read_text())
+    del config["weights_sha256"]
+    (legacy / "config.json").write_text(json.dumps(config))
+    assert load_checkpoint(legacy).model.config == loaded.model.config  # its hash covers the config file
 
 
 def test_flipped_weight_bytes_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -197,7 +197,13 @@ def test_compute_result_scores_and_caches(session: InferenceSession, catalog: Cl
     table = views.metrics_html(
         {**res2.request.texts, "edited": "<b>move</b> & lift"}, res2.errors, res2.gap_percent
     )
-    assert "Correct–shuffled gap" in table and table.count("<tr>") == 5  # header, 3 texts, persistence
+    # header, 3 texts, persistence and the trajectory baselines (the tiny checkpoint has text-free)
+    assert "Correct–shuffled gap" in table and table.count("<tr>") == 7
+    assert {"constant_velocity", "text_free"} <= set(res2.errors) and set(res2.baselines) == {
+        "constant_velocity",
+        "text_free",
+    }
+    assert "constant velocity" in table and "text-free control" in table
     assert "&lt;b&gt;move&lt;/b&gt; &amp; lift" in table  # typed text is escaped, never markup
 
 
