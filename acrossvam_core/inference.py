@@ -147,7 +147,9 @@ class InferenceSession:
         """Encode (and remember) a clip's context frames; ``particles`` is ``auto`` (masks when the
         clip has them, else proposals), ``masks`` or ``proposals`` (see :mod:`acrossvam_core.sources`)."""
         source = resolve_source(self.model, clip, particles)
-        key = f"{clip.clip_id}|{source}"
+        # Keyed by dataset folder too: two folders may hold clips of the same id (clip ids are unique
+        # within a folder only; a DROID view is part of the id, so views never share a key).
+        key = f"{clip.root.resolve()}|{clip.clip_id}|{source}"
         if key in self._contexts:
             self._contexts.move_to_end(key)
             self.context = self._contexts[key]

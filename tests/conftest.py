@@ -32,6 +32,31 @@ def droid_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def droid_three_views(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two fixture episodes (train/0: 56 frames, val/199: 33) in DROID's layout with three views:
+    view 0 as recorded, view 1 mirrored, view 2 (the wrist camera in DROID's order) upside down,
+    each re-encoded at the source's 5 fps."""
+    import shutil
+
+    import numpy as np
+
+    from tests.lerobot_fixture import decode_all, encode_mp4
+
+    src = tmp_path_factory.mktemp("droid3") / "src"
+    for split, ep in (("train", "0"), ("val", "199")):
+        ann = Path("annotation") / split / f"{ep}.json"
+        (src / ann).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(DROID_FIXTURE / ann, src / ann)
+        folder = src / "videos" / split / ep
+        folder.mkdir(parents=True)
+        shutil.copyfile(DROID_FIXTURE / "videos" / split / ep / "0.mp4", folder / "0.mp4")
+        frames = decode_all(folder / "0.mp4")
+        encode_mp4(folder / "1.mp4", np.ascontiguousarray(frames[:, :, ::-1]), 5)
+        encode_mp4(folder / "2.mp4", np.ascontiguousarray(frames[:, ::-1]), 5)
+    return src
+
+
+@pytest.fixture(scope="session")
 def simvrs_small(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """SimVRS preset ``small`` (27 clips, 4 robots, both protocols), rendered once per session."""
     from acrossvam_core.data.simvrs import generate

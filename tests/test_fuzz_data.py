@@ -351,16 +351,21 @@ def test_failed_droid_import_leaves_an_existing_dataset_as_it_was(
     video = src / "videos" / "val" / "899" / "0.mp4"  # the last episode fails, after five were written
     video.write_bytes(video.read_bytes()[:300])
     with pytest.raises(DataError, match=r"val/899/0\.mp4"):
-        import_droid(src, out, split="test", progress=False)
+        import_droid(src, out, split="test", replace=True, progress=False)
     assert _snapshot(out) == before
     assert sorted(os.listdir(tmp_path)) == ["out", "src"], "no staging folder is left behind"
-    # A successful import into the same folder extends it and keeps what was there.
+    # The same clips again: refused (nothing is overwritten silently), the folder as it was.
     shutil.rmtree(src / "videos" / "val" / "899")
     (src / "annotation" / "val" / "899.json").unlink()
-    report = import_droid(src, out, split="test", max_windows=1, progress=False)
+    with pytest.raises(DataError, match=r"already holds clip 'droid-train-0-v0-w00'.*--replace"):
+        import_droid(src, out, split="test", max_windows=1, progress=False)
+    assert _snapshot(out) == before
+    # With replace, a successful import into the same folder extends it and keeps what was there.
+    report = import_droid(src, out, split="test", max_windows=1, replace=True, progress=False)
     ds = open_dataset(out)
     assert report.episodes == 5 and len(ds) == len(open_dataset(droid_dataset))
-    assert (out / ".cache" / "note").read_text() == "kept" and ds["droid-val-899-w00"].split == "val"
+    assert (out / ".cache" / "note").read_text() == "kept" and ds["droid-val-899-v0-w00"].split == "val"
+    assert ds["droid-train-0-v0-w00"].split == "test"
     assert sorted(os.listdir(tmp_path)) == ["out", "src"]
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from acrossvam_core.common.metrics import psnr
 from acrossvam_core.data import open_dataset
-from acrossvam_core.data.importing import square_resize
+from acrossvam_core.data.importing import fit_frames
 from acrossvam_core.data.validate import validate_dataset
 from acrossvam_viz.cli import main
 from tests.lerobot_fixture import decode_all, encode_mp4, moving_shapes
@@ -48,8 +48,8 @@ def test_round_trip(videos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[
             assert clip.instruction == TEXTS[name].strip()
             assert ("empty_instruction" in rec.flags) == (name == "wave")
             # the importer decodes with OpenCV (as the DROID import); PyAV's decode is the reference
-            assert np.min(psnr(clip.frames, square_resize(reference[idx]))) > 40
-            assert np.min(psnr(clip.frames, square_resize(written[idx]))) > 30
+            assert np.min(psnr(clip.frames, fit_frames(reference[idx]))) > 40
+            assert np.min(psnr(clip.frames, fit_frames(written[idx]))) > 30
     assert validate_dataset(out, progress=False).clips == 3
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from acrossvam_core.common.metrics import psnr
 from acrossvam_core.data import open_dataset
-from acrossvam_core.data.importing import square_resize
+from acrossvam_core.data.importing import fit_frames
 from acrossvam_core.data.validate import validate_dataset
 from acrossvam_viz.cli import main
 from tests.lerobot_fixture import (
@@ -52,7 +52,11 @@ def broken(lerobot_root: Path, tmp_path: Path) -> Path:
 
 def test_round_trip_frames_states_and_instructions(lerobot_root: Path, imported: Path) -> None:
     ds = open_dataset(imported)
-    assert [c.clip_id for c in ds] == ["so100_demo-ep0-w00", "so100_demo-ep0-w01", "so100_demo-ep1-w00"]
+    assert [c.clip_id for c in ds] == [
+        "so100_demo-front-ep0-w00",
+        "so100_demo-front-ep0-w01",
+        "so100_demo-front-ep1-w00",
+    ]
     shard = decode_all(lerobot_root / f"videos/{FRONT}/chunk-000/file-000.mp4")
     assert len(shard) == sum(LENGTHS)
     for clip in ds:
@@ -66,9 +70,9 @@ def test_round_trip_frames_states_and_instructions(lerobot_root: Path, imported:
         assert rec.provenance["view"] == FRONT and rec.provenance["video"].endswith("file-000.mp4")
         # the same frames decoded with PyAV from the whole shard, resized the same way: identical
         start = sum(LENGTHS[:ep])
-        np.testing.assert_array_equal(clip.frames, square_resize(shard[[start + i for i in idx]]))
+        np.testing.assert_array_equal(clip.frames, fit_frames(shard[[start + i for i in idx]]))
         # and close to what was encoded (H.264 CRF 12)
-        written = square_resize(camera_frames(0, ep)[idx])
+        written = fit_frames(camera_frames(0, ep)[idx])
         assert np.min(psnr(clip.frames, written)) > 30
         assert clip.joints is not None
         np.testing.assert_array_equal(clip.joints, states(ep, LENGTHS[ep])[idx])
@@ -89,11 +93,12 @@ def test_episode_subset_from_a_second_shard(lerobot_root: Path, tmp_path: Path) 
     argv = ["-q", "data", "import-lerobot", str(lerobot_root), "--out", str(out), "--camera", WRIST]
     assert main([*argv, "--episodes", "1"]) == 0
     ds = open_dataset(out)
-    assert [c.clip_id for c in ds] == ["so100_demo-ep1-w00"]
-    clip = ds["so100_demo-ep1-w00"]
+    assert [c.clip_id for c in ds] == ["so100_demo-wrist-ep1-w00"]
+    clip = ds["so100_demo-wrist-ep1-w00"]
+    assert clip.record.provenance["camera"] == "wrist" and "wrist_camera" in clip.record.flags
     assert clip.record.provenance["video"] == f"videos/{WRIST}/chunk-000/file-001.mp4"
     shard = decode_all(lerobot_root / clip.record.provenance["video"])
-    np.testing.assert_array_equal(clip.frames, square_resize(shard[clip.record.provenance["source_frames"]]))
+    np.testing.assert_array_equal(clip.frames, fit_frames(shard[clip.record.provenance["source_frames"]]))
     assert clip.instruction == TASKS[1]
 
 
@@ -151,4 +156,4 @@ def test_uneven_rate_is_warned(broken: Path, tmp_path: Path, capsys: pytest.Capt
     assert main(argv) == 0
     err = capsys.readouterr().err
     assert "acrossvam: warning:" in err and "stride 4" in err
-    assert open_dataset(tmp_path / "out")["so100_demo-ep0-w00"].record.frame_stride == 4
+    assert open_dataset(tmp_path / "out")["so100_demo-front-ep0-w00"].record.frame_stride == 4

@@ -5,14 +5,21 @@ Source layout (as in DROID's ``droid_subset`` example)::
     SRC/videos/{split}/{episode}/{view}.mp4
     SRC/annotation/{split}/{episode}.json   # texts, states (T, 7), optional joints (T, 8)
 
-Each episode becomes non-overlapping 9-frame windows: centre-cropped to a square, resized to 128²,
-sampled at the stride whose time step is closest to SimVRS's 0.15 s. There are no part masks: every
-clip carries the explicit "no masks" flag. The instruction is kept verbatim; an empty one stays empty
-and is flagged ``empty_instruction``, never invented.
+Every view of every episode (``views``: all the source has, by default) becomes non-overlapping
+9-frame windows: letterboxed into 128² (``fit="crop"``: centre-cropped instead), sampled at the whole
+stride whose time step is closest to SimVRS's 0.15 s (DROID's 5 fps: stride 1, 0.20 s per step,
+warned about and kept in each record's ``extra.frame_step_s``; frames are not interpolated in time).
+Clip ids carry the view (``droid-{split}-{episode}-v{view}-w{NN}``), so views never share an id and
+importing a second view into a folder never touches the first. DROID's view 2 is the wrist camera:
+its clips are flagged ``wrist_camera`` with ``camera: wrist`` in their provenance, and figures that
+assume a still camera keep them apart. There are no part masks: every clip carries the explicit
+"no masks" flag. The instruction is kept verbatim; an empty one stays empty and is flagged
+``empty_instruction``, never invented. The import is atomic (:class:`StagedImport`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,17 +37,24 @@ from acrossvam_core.data.format import (
     read_json,
 )
 from acrossvam_core.data.importing import (
+    WRIST,
     ImportReport,
     StagedImport,
+    check_fit,
+    fit_frames,
+    fit_provenance,
+    frame_step,
     instruction_flags,
     matching_stride,
-    square_resize,
+    warn_uneven_rate,
     window_indices,
 )
 
 DROID_CITATION = (
     "DROID: A Large-Scale In-the-Wild Robot Manipulation Dataset (Khazatsky et al., RSS 2024), CC-BY-4.0"
 )
+# DROID's camera order: two exterior (static) cameras, then the wrist camera.
+DROID_WRIST_VIEWS = (2,)
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,51 @@ class DroidEpisode:
     episode: str
     annotation: Path
     video: Path
+    view: int = 0
+
+
+@dataclass(frozen=True)
+class DroidOptions:
+    """How episodes become clips: ``split`` (None: the source's), at most ``max_windows`` per
+    episode and view, the ``fit`` into 128² (``letterbox`` or ``crop``) and which views are wrist
+    cameras."""
+
+    split: str | None = None
+    max_windows: int | None = None
+    fit: str = "letterbox"
+    wrist_views: tuple[int, ...] = DROID_WRIST_VIEWS
+
+    def __post_init__(self) -> None:
+        check_fit(self.fit)
+        if self.split is not None and self.split not in SPLITS:
+            raise DataError(f"split must be one of {', '.join(SPLITS)}, got {self.split!r}")
+        if self.max_windows is not None and self.max_windows < 1:
+            raise DataError(f"max_windows must be at least 1, got {self.max_windows}")
+
+    def camera(self, view: int) -> str:
+        """``wrist`` or ``exterior``: the kind of camera a view is."""
+        return WRIST if view in self.wrist_views else "exterior"
+
+
+def find_views(src: Path) -> list[int]:
+    """Every view (integer video stem) under ``src/videos/{split}/{episode}/``, sorted."""
+    views = {int(v.stem) for v in (src / "videos").glob("*/*/*.mp4") if v.stem.isdigit()}
+    if not views:
+        raise DataError(f"{src / 'videos'}: no {{split}}/{{episode}}/{{view}}.mp4 videos found")
+    return sorted(views)
+
+
+def source_views(src: Path, views: Sequence[int] | None) -> list[int]:
+    """``views`` (default: all of :func:`find_views`), each checked to have a video for every
+    episode before anything is decoded; DataError naming the first missing file otherwise."""
+    chosen = sorted(dict.fromkeys(views)) if views is not None else find_views(src)
+    if not chosen:
+        raise DataError(f"{src}: no views asked for")
+    for view in chosen:
+        for ep in find_episodes(src, view):
+            if not ep.video.is_file():
+                raise DataError(f"{ep.video}: missing video (view {view} of episode {ep.split}/{ep.episode})")
+    return chosen
 
 
 def find_episodes(src: Path, view: int) -> list[DroidEpisode]:
@@ -59,7 +118,7 @@ def find_episodes(src: Path, view: int) -> list[DroidEpisode]:
     episodes = []
     for ann in sorted(ann_root.glob("*/*.json"), key=lambda p: (p.parent.name, _num(p.stem))):
         video = src / "videos" / ann.parent.name / ann.stem / f"{view}.mp4"
-        episodes.append(DroidEpisode(ann.parent.name, ann.stem, ann, video))
+        episodes.append(DroidEpisode(ann.parent.name, ann.stem, ann, video, view))
     if not episodes:
         raise DataError(f"{ann_root}: no episode annotations found")
     return episodes
@@ -87,10 +146,8 @@ def read_video(path: Path, fps_hint: float | None = None) -> tuple[np.ndarray, f
     return np.stack(frames), fps
 
 
-def episode_clips(
-    ep: DroidEpisode, *, view: int, split: str | None, max_windows: int | None
-) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
-    """Cut one episode into 9-frame windows with their records."""
+def episode_clips(ep: DroidEpisode, opts: DroidOptions) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
+    """Cut one episode's view into 9-frame windows with their records."""
     ann = read_annotation(ep.annotation)
     frames, fps = read_video(ep.video)
     states, joints = ann["states"], ann["joints"]
@@ -99,13 +156,16 @@ def episode_clips(
         counts["joint rows"] = len(joints)
     if len(set(counts.values())) > 1:
         got = ", ".join(f"{v} {k}" for k, v in counts.items())
-        raise DataError(f"{ep.annotation}: episode {ep.split}/{ep.episode} has {got}; they must match")
-    windows = window_indices(len(frames), fps, str(ep.video), max_windows)
-    stride = matching_stride(fps)
-    frames = square_resize(frames)
+        raise DataError(
+            f"{ep.annotation}: episode {ep.split}/{ep.episode} has {got}; they must match (view {ep.view})"
+        )
+    windows = window_indices(len(frames), fps, str(ep.video), opts.max_windows)
+    fit = fit_provenance(frames.shape, opts.fit)
+    frames = fit_frames(frames, opts.fit)
     instruction = ann["texts"][0] if ann["texts"] else ""
-    flags = instruction_flags(instruction)
-    out_split = split or (ep.split if ep.split in SPLITS else "test")
+    camera = opts.camera(ep.view)
+    flags = instruction_flags(instruction, wrist=camera == WRIST)
+    out_split = opts.split or (ep.split if ep.split in SPLITS else "test")
     clips = []
     for w, idx in enumerate(windows):
         arrays: dict[str, np.ndarray] = {
@@ -117,14 +177,14 @@ def episode_clips(
         if joints is not None:
             arrays["joints"] = joints[idx].copy()
         rec = ClipRecord(
-            clip_id=f"droid-{ep.split}-{ep.episode}-w{w:02d}",
+            clip_id=droid_clip_id(ep, w),
             split=out_split,
             robot="franka",
             instruction=instruction,
             protocol="standard",
             group=None,
             fps=fps,
-            frame_stride=stride,
+            frame_stride=matching_stride(fps),
             source="droid",
             has_masks=False,
             has_depth=False,
@@ -137,36 +197,68 @@ def episode_clips(
                 "licence": "CC-BY-4.0",
                 "episode_id": ann.get("episode_id", ep.episode),
                 "source_split": ep.split,
-                "view": view,
+                "view": ep.view,
+                "camera": camera,
+                **fit,
                 "source_frames": [int(i) for i in idx],
                 "success": ann.get("success"),
-                "video": str(Path("videos") / ep.split / ep.episode / f"{view}.mp4"),
+                "video": str(Path("videos") / ep.split / ep.episode / f"{ep.view}.mp4"),
             },
-            extra={"states_fields": ["x", "y", "z", "roll", "pitch", "yaw", "gripper_closed"]},
+            extra={
+                "states_fields": ["x", "y", "z", "roll", "pitch", "yaw", "gripper_closed"],
+                "frame_step_s": round(frame_step(fps), 6),
+            },
         )
         clips.append((rec, arrays))
     return clips
+
+
+def droid_clip_id(ep: DroidEpisode, window: int) -> str:
+    """``droid-{split}-{episode}-v{view}-w{NN}``: unique per view, so views never overwrite each
+    other and a session caching by clip id never hands back another view's context."""
+    return f"droid-{ep.split}-{ep.episode}-v{ep.view}-w{window:02d}"
 
 
 def import_droid(
     src: str | Path,
     out: str | Path,
     *,
-    view: int = 0,
+    views: Sequence[int] | None = None,
     split: str | None = None,
     max_windows: int | None = None,
+    fit: str = "letterbox",
+    wrist_views: Sequence[int] = DROID_WRIST_VIEWS,
+    replace: bool = False,
     progress: bool = True,
 ) -> ImportReport:
-    """Import every episode of ``src`` into the dataset folder ``out`` (created or extended)."""
+    """Import ``views`` (default: every view the source has) of every episode of ``src`` into the
+    dataset folder ``out`` (created or extended, atomically; an existing clip id is an error unless
+    ``replace``). ``split``, ``max_windows``, ``fit`` and ``wrist_views``: :class:`DroidOptions`."""
     src = Path(src)
-    episodes = find_episodes(src, view)
-    with StagedImport(out) as stage:
-        for ep in tqdm(episodes, desc="import-droid", unit="episode", disable=not progress):
-            for rec, arrays in episode_clips(ep, view=view, split=split, max_windows=max_windows):
-                stage.add(rec, arrays, f"{ep.split}/{ep.episode}")
+    opts = DroidOptions(split=split, max_windows=max_windows, fit=fit, wrist_views=tuple(wrist_views))
+    chosen = source_views(src, views)
+    jobs = [ep for view in chosen for ep in find_episodes(src, view)]
+    steps: dict[float, float] = {}
+    with StagedImport(out, replace=replace) as stage:
+        for ep in tqdm(jobs, desc="import-droid", unit="episode-view", disable=not progress):
+            clips = episode_clips(ep, opts)
+            fps = clips[0][0].fps
+            if fps not in steps:
+                steps[fps] = warn_uneven_rate(fps, str(src))
+            for rec, arrays in clips:
+                stage.add(rec, arrays, f"{ep.split}/{ep.episode} view {ep.view}")
         info = {"name": stage.out.name, "created_by": "acrossvam data import-droid", "source": str(src)}
-        stage.commit({**info, "view": view, "attribution": DROID_CITATION})
-    return stage.report(len(episodes))
+        stage.commit(
+            {
+                **info,
+                "views": chosen,
+                "cameras": {str(v): opts.camera(v) for v in chosen},
+                "fit": opts.fit,
+                "frame_step_s": sorted({round(s, 6) for s in steps.values()}),
+                "attribution": DROID_CITATION,
+            }
+        )
+    return stage.report(len({(ep.split, ep.episode) for ep in jobs}))
 
 
 def read_annotation(path: Path) -> dict[str, Any]:

@@ -43,12 +43,16 @@ from acrossvam_core.data.format import (
     read_json,
 )
 from acrossvam_core.data.importing import (
+    WRIST,
     ImportReport,
     StagedImport,
+    check_fit,
     clip_name,
+    fit_frames,
+    fit_provenance,
+    frame_step,
     instruction_flags,
     matching_stride,
-    square_resize,
     warn_uneven_rate,
     window_indices,
 )
@@ -235,14 +239,28 @@ def window_instruction(src: LeRobotSource, task_index: np.ndarray, where: str) -
     return "; ".join(texts)
 
 
+def is_wrist_camera(camera: str) -> bool:
+    """A LeRobot camera key naming the wrist (``observation.images.wrist``, ``...wrist_left``) is a
+    camera on the arm: its view moves with the gripper."""
+    return "wrist" in camera.lower()
+
+
+def camera_tag(camera: str) -> str:
+    """The camera's part of a clip id (``observation.images.front`` → ``front``): clips of two
+    cameras of one episode never share an id, so importing a second camera never overwrites."""
+    return camera.removeprefix("observation.images.")
+
+
 def episode_clips(
-    src: LeRobotSource, index: int, *, split: str | None, max_windows: int | None
+    src: LeRobotSource, index: int, *, split: str | None, max_windows: int | None, fit: str = "letterbox"
 ) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
-    """Cut one episode into 9-frame windows with their records."""
+    """Cut one episode into 9-frame windows with their records, fitted into 128² by ``fit``."""
     rows = episode_data(src, index)
     where = f"{src.root}: episode {index}"
     windows = window_indices(len(rows["timestamp"]), src.fps, where, max_windows)
-    frames = square_resize(episode_frames(src, index, rows["timestamp"][np.concatenate(windows)]))
+    raw = episode_frames(src, index, rows["timestamp"][np.concatenate(windows)])
+    fitted, frames = fit_provenance(raw.shape, fit), fit_frames(raw, fit)
+    wrist = is_wrist_camera(src.camera)
     ep = src.episodes[index]
     video = src.shard("video_path", ep, f"videos/{src.camera}").relative_to(src.root)
     names = src.info["features"].get(STATE, {}).get("names") if STATE in rows else None
@@ -253,7 +271,7 @@ def episode_clips(
         if STATE in rows:
             arrays["joints"] = np.ascontiguousarray(rows[STATE][idx])
         rec = ClipRecord(
-            clip_id=clip_name(src.root.name, f"ep{index}", f"w{w:02d}"),
+            clip_id=clip_name(src.root.name, camera_tag(src.camera), f"ep{index}", f"w{w:02d}"),
             split=split or split_of(src.info, index),
             robot=str(src.info.get("robot_type") or "unknown"),
             instruction=instruction,
@@ -264,17 +282,20 @@ def episode_clips(
             source="lerobot",
             has_masks=False,
             has_joints=STATE in rows,
-            flags=instruction_flags(instruction),
+            flags=instruction_flags(instruction, wrist=wrist),
             provenance={
                 "dataset": "LeRobotDataset",
                 "codebase_version": src.info["codebase_version"],
                 "episode_index": index,
                 "view": src.camera,
+                "camera": WRIST if wrist else "exterior",
+                **fitted,
                 "source_frames": [int(i) for i in idx],
                 "video": video.as_posix(),
                 "from_timestamp": float(ep[f"videos/{src.camera}/from_timestamp"]),
             },
-            extra={"joints_from": STATE, "joint_names": names} if STATE in rows else {},
+            extra={"frame_step_s": round(frame_step(src.fps), 6)}
+            | ({"joints_from": STATE, "joint_names": names} if STATE in rows else {}),
         )
         clips.append((rec, arrays))
     return clips
@@ -288,9 +309,13 @@ def import_lerobot(
     episodes: Sequence[int] | None = None,
     split: str | None = None,
     max_windows: int | None = None,
+    fit: str = "letterbox",
+    replace: bool = False,
     progress: bool = True,
 ) -> ImportReport:
-    """Import ``episodes`` (default: all) of the LeRobot v3 dataset ``root`` into ``out`` (atomically)."""
+    """Import ``episodes`` (default: all) of the LeRobot v3 dataset ``root`` into ``out`` (atomically;
+    an existing clip id is an error unless ``replace``)."""
+    check_fit(fit)
     src = open_lerobot(root, camera)
     wanted = sorted(src.episodes) if episodes is None else list(episodes)
     unknown = [i for i in wanted if i not in src.episodes]
@@ -299,15 +324,19 @@ def import_lerobot(
         raise DataError(
             f"{src.root / EPISODES_DIR}: episode {unknown[0]} not in the dataset (episodes {have})"
         )
-    warn_uneven_rate(src.fps, str(src.root / INFO_PATH))
-    with StagedImport(out) as stage:
+    step = warn_uneven_rate(src.fps, str(src.root / INFO_PATH))
+    with StagedImport(out, replace=replace) as stage:
         for index in tqdm(wanted, desc="import-lerobot", unit="episode", disable=not progress):
-            for rec, arrays in episode_clips(src, index, split=split, max_windows=max_windows):
+            for rec, arrays in episode_clips(src, index, split=split, max_windows=max_windows, fit=fit):
                 stage.add(rec, arrays, f"episode {index}")
         info = {
             "name": stage.out.name,
             "created_by": "acrossvam data import-lerobot",
             "source": str(src.root),
         }
-        stage.commit({**info, "view": camera, "fps": src.fps, "frame_stride": matching_stride(src.fps)})
+        stride = matching_stride(src.fps)
+        stage.commit(
+            {**info, "view": camera, "fps": src.fps, "frame_stride": stride, "frame_step_s": round(step, 6)}
+            | {"fit": fit, "camera": WRIST if is_wrist_camera(camera) else "exterior"}
+        )
     return stage.report(len(wanted))

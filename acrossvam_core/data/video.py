@@ -23,10 +23,12 @@ from acrossvam_core.data.format import ClipRecord, DataError, check_text, read_j
 from acrossvam_core.data.importing import (
     ImportReport,
     StagedImport,
+    check_fit,
     clip_name,
+    fit_frames,
+    fit_provenance,
     instruction_flags,
     matching_stride,
-    square_resize,
     warn_uneven_rate,
     window_indices,
 )
@@ -92,13 +94,20 @@ def find_videos(src: Path, instructions: Path | None) -> list[tuple[Path, str]]:
 
 
 def video_clips(
-    video: Path, instruction: str, *, split: str, robot: str, max_windows: int | None
+    video: Path,
+    instruction: str,
+    *,
+    split: str,
+    robot: str,
+    max_windows: int | None,
+    fit: str = "letterbox",
 ) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
-    """Cut one video into 9-frame windows (no masks, no states)."""
+    """Cut one video into 9-frame windows (no masks, no states), fitted into 128² by ``fit``."""
     frames, fps = read_video(video)
-    warn_uneven_rate(fps, str(video))
+    step = warn_uneven_rate(fps, str(video))
     windows = window_indices(len(frames), fps, str(video), max_windows)
-    frames = square_resize(frames)
+    fitted = fit_provenance(frames.shape, fit)
+    frames = fit_frames(frames, fit)
     clips = []
     for w, idx in enumerate(windows):
         rec = ClipRecord(
@@ -113,7 +122,8 @@ def video_clips(
             source="video",
             has_masks=False,
             flags=instruction_flags(instruction),
-            provenance={"video": video.name, "source_frames": [int(i) for i in idx]},
+            provenance={"video": video.name, **fitted, "source_frames": [int(i) for i in idx]},
+            extra={"frame_step_s": round(step, 6)},
         )
         clips.append((rec, {"frames": np.ascontiguousarray(frames[idx])}))
     return clips
@@ -127,16 +137,20 @@ def import_videos(
     split: str = "test",
     robot: str = "unknown",
     max_windows: int | None = None,
+    fit: str = "letterbox",
+    replace: bool = False,
     progress: bool = True,
 ) -> ImportReport:
-    """Import every video of ``src`` into the dataset folder ``out`` (created or extended, atomically)."""
+    """Import every video of ``src`` into the dataset folder ``out`` (created or extended, atomically;
+    an existing clip id is an error unless ``replace``)."""
     src = Path(src)
+    check_fit(fit)
     videos = find_videos(src, Path(instructions) if instructions is not None else None)
-    with StagedImport(out) as stage:
+    with StagedImport(out, replace=replace) as stage:
         for video, text in tqdm(videos, desc="import-video", unit="video", disable=not progress):
-            for rec, arrays in video_clips(video, text, split=split, robot=robot, max_windows=max_windows):
+            clips = video_clips(video, text, split=split, robot=robot, max_windows=max_windows, fit=fit)
+            for rec, arrays in clips:
                 stage.add(rec, arrays, video.name)
-        stage.commit(
-            {"name": stage.out.name, "created_by": "acrossvam data import-video", "source": str(src)}
-        )
+        info = {"name": stage.out.name, "created_by": "acrossvam data import-video", "source": str(src)}
+        stage.commit({**info, "fit": fit})
     return stage.report(len(videos))

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from acrossvam_core.data.format import SPLITS
+from acrossvam_core.data.importing import FITS
 from acrossvam_core.errors import UsageError
 
 log = logging.getLogger("acrossvam")
@@ -42,9 +43,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     imp = dsub.add_parser("import-droid", help="import DROID-style episodes (no masks)")
     imp.add_argument("src", type=Path, help="folder with videos/ and annotation/")
     imp.add_argument("--out", required=True, type=Path, help="dataset folder to write (made atomically)")
-    imp.add_argument("--view", type=int, default=0, help="camera view (video file stem)")
+    imp.add_argument(
+        "--views", default=None, help="comma-separated camera views (video file stems; default: all)"
+    )
+    imp.add_argument("--wrist-views", default="2", help="views that are wrist cameras (flagged; '' for none)")
     imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
     imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
+    _fit_and_replace(imp)
     imp.set_defaults(func=_import_droid)
 
     ler = dsub.add_parser("import-lerobot", help="import LeRobotDataset v3 episodes, one camera (no masks)")
@@ -54,6 +59,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ler.add_argument("--episodes", default=None, help="comma-separated episode indices (default: all)")
     ler.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
     ler.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
+    _fit_and_replace(ler)
     ler.set_defaults(func=_import_lerobot)
 
     vid = dsub.add_parser("import-video", help="import a folder of .mp4 files with instructions (no masks)")
@@ -68,6 +74,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     vid.add_argument("--split", default="test", choices=SPLITS, help="split of every clip")
     vid.add_argument("--robot", default="unknown", help="embodiment name recorded in every clip")
     vid.add_argument("--max-windows", type=int, default=None, help="at most this many windows per video")
+    _fit_and_replace(vid)
     vid.set_defaults(func=_import_video)
 
     val = dsub.add_parser("validate", help="check every clip of a dataset")
@@ -79,6 +86,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     show.add_argument("--clip", required=True, help="clip id")
     show.add_argument("--out", required=True, type=Path, help="PNG file to write")
     show.set_defaults(func=_show)
+
+
+def _fit_and_replace(parser: argparse.ArgumentParser) -> None:
+    """The options every importer shares: how frames fit 128², and whether clips may be replaced."""
+    parser.add_argument(
+        "--fit",
+        default="letterbox",
+        choices=FITS,
+        help="letterbox: scale the whole frame and pad; crop: centre-crop a square (drops the sides)",
+    )
+    parser.add_argument(
+        "--replace", action="store_true", help="overwrite clips already in --out (default: refuse)"
+    )
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -111,7 +131,16 @@ def print_generate_report(report: GenerateReport) -> None:
 def _import_droid(args: argparse.Namespace) -> int:
     from acrossvam_core.data.droid import import_droid
 
-    rep = import_droid(args.src, args.out, view=args.view, split=args.split, max_windows=args.max_windows)
+    rep = import_droid(
+        args.src,
+        args.out,
+        views=_int_list(args.views, "--views") if args.views is not None else None,
+        split=args.split,
+        max_windows=args.max_windows,
+        fit=args.fit,
+        wrist_views=_int_list(args.wrist_views, "--wrist-views"),
+        replace=args.replace,
+    )
     _log_import(rep, args.out, "episodes")
     return 0
 
@@ -127,6 +156,8 @@ def _import_lerobot(args: argparse.Namespace) -> int:
         episodes=episodes,
         split=args.split,
         max_windows=args.max_windows,
+        fit=args.fit,
+        replace=args.replace,
     )
     _log_import(rep, args.out, f"episodes of camera {args.camera}")
     return 0
@@ -142,6 +173,8 @@ def _import_video(args: argparse.Namespace) -> int:
         split=args.split,
         robot=args.robot,
         max_windows=args.max_windows,
+        fit=args.fit,
+        replace=args.replace,
     )
     _log_import(rep, args.out, "videos")
     return 0
