@@ -97,12 +97,13 @@ def main() -> None:
         from acrossvam_core.eval.real_tracking import gripper_speed_correlation
 
         t = time.perf_counter()
-        d = gripper_speed_correlation(session.model, args.droid, progress=False)
+        d = gripper_speed_correlation(session.model, args.droid, views=[0], progress=False)["views"]["0"]
         result["droid_tracking"] = {
             "seconds": round(time.perf_counter() - t, 1),
             "episode_rho": {k: e["spearman_rho"] for k, e in d["episodes"].items()},
-            "pooled_rho": d["pooled_spearman_rho"],
-            "pooled_within_episode_rank_rho": d["pooled_within_episode_rank_rho"],
+            "pooled_rho": d["pooled_rho"],
+            "pooled_within_episode_rank_rho": d["within_episode_rank_rho"],
+            "frame_difference_within_episode_rank_rho": d["frame_difference_within_episode_rank_rho"],
         }
     from acrossvam_core.model.summary import model_summary
 

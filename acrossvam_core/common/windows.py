@@ -75,7 +75,9 @@ def resampling_units(clip_ids: list[str], groups: list[str | None]) -> list[str]
 @dataclass(frozen=True)
 class WindowSet:
     """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions; and per
-    window its counterfactual group (None outside one) and its task (None when unknown)."""
+    window its counterfactual group (None outside one), its task (None when unknown) and, where
+    windows are cut from longer episodes (real video), its resampling unit (``unit_ids``: the
+    episode, as windows of one episode are not independent)."""
 
     clip_ids: list[str]
     robots: list[str]
@@ -84,10 +86,31 @@ class WindowSet:
     instructions: list[str]
     groups: list[str | None] = field(default_factory=list)
     tasks: list[dict[str, Any] | None] = field(default_factory=list)
+    unit_ids: list[str] = field(default_factory=list)
 
     def units(self) -> list[str]:
-        """Each window's bootstrap resampling unit (:func:`resampling_units`)."""
+        """Each window's bootstrap resampling unit: ``unit_ids`` where given, else
+        :func:`resampling_units` (the counterfactual group, else the clip)."""
+        if self.unit_ids:
+            return list(self.unit_ids)
         return resampling_units(self.clip_ids, self.groups or [None] * len(self.clip_ids))
+
+    def subset(self, idx: list[int]) -> WindowSet:
+        """The windows ``idx``, in that order."""
+
+        def pick(xs: list[Any]) -> list[Any]:
+            return [xs[i] for i in idx] if xs else []
+
+        return WindowSet(
+            pick(self.clip_ids),
+            pick(self.robots),
+            pick(self.protocols),
+            self.y[idx],
+            pick(self.instructions),
+            pick(self.groups),
+            pick(self.tasks),
+            pick(self.unit_ids),
+        )
 
     def task_list(self) -> list[dict[str, Any] | None]:
         """Each window's task: the stored one, else parsed from the instruction (SimVRS templates)."""

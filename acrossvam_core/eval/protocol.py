@@ -17,6 +17,7 @@ training, and every test row is computed once from the frozen checkpoint.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -42,8 +43,17 @@ from acrossvam_core.common.windows import (
     window_set,
 )
 from acrossvam_core.data.dataset import Clip, Dataset, open_dataset
-from acrossvam_core.data.format import CONTEXT_FRAMES
+from acrossvam_core.data.format import CONTEXT_FRAMES, FRAME_DT
+from acrossvam_core.data.importing import STEP_TOLERANCE
 from acrossvam_core.errors import DataError, UsageError
+from acrossvam_core.eval.mask_free import (
+    camera_groups,
+    compact_rows,
+    compact_trajectory,
+    mask_free_summary,
+    proposal_windows,
+    view_groups,
+)
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
 from acrossvam_core.eval.trajectory import evaluate_trajectories
 from acrossvam_core.inference import DecodeStack, decode_future, encode_context
@@ -51,10 +61,12 @@ from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
 from acrossvam_core.sources import check_particles
 
+log = logging.getLogger("acrossvam")
 C = CONTEXT_FRAMES
 ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
 PARTICLE_FIELDS = ("px", "py", "sx", "sy", "d", "q")  # D = 6 in predictions.npz
 METRICS_SCHEMA_VERSION = 1
+SCORE_FIELDS = ("psnr", "ssim", "lpips", "motion_psnr")
 
 
 @dataclass
@@ -71,7 +83,7 @@ class FrameScores:
             getattr(self, k).append(v)
 
     def summary(self, lpips_available: bool) -> dict[str, Any]:
-        per_clip = {k: np.stack(getattr(self, k)) for k in ("psnr", "ssim", "lpips", "motion_psnr")}
+        per_clip = {k: np.stack(getattr(self, k)) for k in SCORE_FIELDS}
         out: dict[str, Any] = {}
         for k, v in per_clip.items():
             clip_means = np.nanmean(v, axis=1) if k == "motion_psnr" else v.mean(axis=1)
@@ -87,6 +99,40 @@ class FrameScores:
         return out
 
 
+@dataclass
+class VideoScores:
+    """Every video row's per-clip scores (and each learned-mask seed's), in clip order, with each
+    clip's bootstrap resampling unit: summarised over any subset of the clips (a view, a camera)."""
+
+    rows: dict[str, FrameScores]
+    seeds: dict[str, FrameScores]
+    units: list[str]
+    lpips_available: bool
+
+    def select(self, idx: list[int]) -> VideoScores:
+        """The scores of clips ``idx``."""
+
+        def pick(sc: FrameScores) -> FrameScores:
+            return FrameScores(*([getattr(sc, k)[i] for i in idx] for k in SCORE_FIELDS))
+
+        return VideoScores(
+            {k: pick(v) for k, v in self.rows.items()},
+            {k: pick(v) for k, v in self.seeds.items()},
+            [self.units[i] for i in idx],
+            self.lpips_available,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Each row's means over the clips, and its PSNR gain over persistence with a bootstrap CI;
+        ``learned_mask``: the mean ± s.d. over the seeds, each seed's row under ``seeds``."""
+        summary = {name: sc.summary(self.lpips_available) for name, sc in self.rows.items()}
+        per_seed = {s: sc.summary(self.lpips_available) for s, sc in self.seeds.items()}
+        summary["learned_mask"] = _mean_std(per_seed)
+        summary["learned_mask"]["seeds"] = per_seed
+        _psnr_gains(summary, self.rows, self.seeds, self.units)
+        return {r: summary[r] for r in ROWS}
+
+
 def evaluate_video(
     model: AcrossVAM,
     clips: list[Clip],
@@ -97,28 +143,52 @@ def evaluate_video(
     *,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Every video row over ``clips``; also returns the arrays for predictions.npz."""
+    """Every video row over ``clips`` (motion region: the clips' robot masks); also returns the
+    arrays for predictions.npz."""
+    regions = [motion_region(c.masks[:, 0]) for c in clips]  # type: ignore[index]
+    inputs = VideoInputs(cache, geometry_pred, geometry_gt, regions, mask_seeds)
+    scores, arrays = score_video(model, clips, inputs, progress=progress)
+    return {"rows": scores.summary(), "arrays": arrays}
+
+
+@dataclass(frozen=True)
+class VideoInputs:
+    """What the video rows read besides the clips: the particle cache (context appearance and
+    background), predicted and true geometry (N, T, K, 6), each clip's motion region (H, W) bool,
+    the learned-mask seeds and, optionally, each clip's resampling unit (default: clip or group)."""
+
+    cache: Any
+    geometry_pred: np.ndarray
+    geometry_gt: np.ndarray
+    regions: list[np.ndarray]
+    mask_seeds: list[str]
+    units: list[str] | None = None
+
+
+def score_video(
+    model: AcrossVAM, clips: list[Clip], inputs: VideoInputs, *, progress: bool = True
+) -> tuple[VideoScores, dict[str, np.ndarray]]:
+    """Per-clip scores of every video row over ``clips``, and the arrays for predictions.npz."""
     lp = load_lpips("alex")
     stack = DecodeStack.from_model(model)
+    mask_seeds, cache = inputs.mask_seeds, inputs.cache
     rows: dict[str, FrameScores] = {r: FrameScores() for r in ROWS if r != "learned_mask"}
     seeds = {s: FrameScores() for s in mask_seeds}
     arrays: dict[str, list[np.ndarray]] = {"gt": [], "delivered": [], "raw": [], "persistence": []}
     rows_idx = cache.index([c.clip_id for c in clips])
     for i, clip in enumerate(tqdm(clips, desc="eval video", unit="clip", disable=not progress)):
-        gt = clip.frames[C:]
-        region = motion_region(clip.masks[:, 0])  # type: ignore[index]
+        gt, region = clip.frames[C:], inputs.regions[i]
         ctx = encode_context(
             model,
             stack,
             clip_id=clip.clip_id,
             frames=clip.frames[:C],
-            geometry=torch.from_numpy(geometry_pred[i, :C])[None].float(),  # context rows: context masks only
+            geometry=torch.from_numpy(inputs.geometry_pred[i, :C])[None].float(),  # context rows only
             appearance=torch.from_numpy(cache.appearance[rows_idx[i], :C])[None].float(),
             background=torch.from_numpy(cache.background[rows_idx[i], :C])[None].float(),
         )
-        out = decode_future(
-            model, stack, ctx, torch.from_numpy(geometry_pred[i, C:])[None].float(), mask_seeds=mask_seeds
-        )
+        future = torch.from_numpy(inputs.geometry_pred[i, C:])[None].float()
+        out = decode_future(model, stack, ctx, future, mask_seeds=mask_seeds)
         pers = persistence_frames(clip.frames)
         raw = to_uint8(out["raw"])
         rows["persistence"].add(pers, gt, region, lp)
@@ -126,9 +196,8 @@ def evaluate_video(
         rows["fixed_alpha"].add(to_uint8(out["fixed_alpha"]), gt, region, lp)
         for s in mask_seeds:
             seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
-        oracle = decode_future(
-            model, stack, ctx, torch.from_numpy(geometry_gt[i, C:])[None].float(), mask_seeds=mask_seeds[:1]
-        )
+        true_future = torch.from_numpy(inputs.geometry_gt[i, C:])[None].float()
+        oracle = decode_future(model, stack, ctx, true_future, mask_seeds=mask_seeds[:1])
         rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
         rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp)
@@ -139,28 +208,30 @@ def evaluate_video(
             ("persistence", pers),
         ):
             arrays[k].append(v)
-    available = lp is not None
-    summary = {name: sc.summary(available) for name, sc in rows.items()}
-    per_seed = {s: sc.summary(available) for s, sc in seeds.items()}
-    summary["learned_mask"] = _mean_std(per_seed)
-    summary["learned_mask"]["seeds"] = per_seed
-    _psnr_gains(summary, rows, seeds, resampling_units([c.clip_id for c in clips], [c.group for c in clips]))
-    return {"rows": {r: summary[r] for r in ROWS}, "arrays": {k: np.stack(v) for k, v in arrays.items()}}
+    units = inputs.units or resampling_units([c.clip_id for c in clips], [c.group for c in clips])
+    scores = VideoScores(rows, seeds, units, lp is not None)
+    return scores, {k: np.stack(v) for k, v in arrays.items()}
 
 
 def _psnr_gains(
     summary: dict[str, Any], rows: dict[str, FrameScores], seeds: dict[str, FrameScores], units: list[str]
 ) -> None:
-    """Each row's PSNR difference over persistence (``psnr_vs_persistence``, the mean over clips of the
-    clip differences) and its bootstrap ``psnr_vs_persistence_ci95``; learned_mask: seeds averaged."""
-    per_clip = {name: np.stack(sc.psnr).mean(axis=1) for name, sc in rows.items()}
-    per_clip["learned_mask"] = np.mean([np.stack(sc.psnr).mean(axis=1) for sc in seeds.values()], axis=0)
-    base = per_clip["persistence"]
+    """Each row's PSNR and SSIM difference over persistence (``psnr_vs_persistence``, the mean over
+    clips of the clip differences; ``ssim_vs_persistence`` alike), their bootstrap ``…_ci95`` and the
+    share of clips where the row's PSNR is above persistence's; learned_mask: seeds averaged."""
     boot = Bootstrap.over(units)
-    for name, v in per_clip.items():
-        if name != "persistence":
-            summary[name]["psnr_vs_persistence"] = float((v - base).mean())
-            summary[name]["psnr_vs_persistence_ci95"] = boot.ci(difference, v, base)
+    for metric in ("psnr", "ssim"):
+        per_clip = {name: np.stack(getattr(sc, metric)).mean(axis=1) for name, sc in rows.items()}
+        per_clip["learned_mask"] = np.mean(
+            [np.stack(getattr(sc, metric)).mean(axis=1) for sc in seeds.values()], axis=0
+        )
+        base = per_clip["persistence"]
+        for name, v in per_clip.items():
+            if name != "persistence":
+                summary[name][f"{metric}_vs_persistence"] = float((v - base).mean())
+                summary[name][f"{metric}_vs_persistence_ci95"] = boot.ci(difference, v, base)
+                if metric == "psnr":
+                    summary[name]["psnr_above_persistence_share"] = float((v > base).mean())
 
 
 def _mean_std(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -180,6 +251,21 @@ def _mean_std(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+@dataclass
+class Scored:
+    """One evaluation's figures before they become metrics.json: the headline windows ``ws`` and
+    their trajectory figures, the headline video rows, what predictions.npz saves (``saved``: cache,
+    windows, rollouts, video-clip indices, arrays) and further metrics keys (``extra``)."""
+
+    ws: WindowSet
+    traj: dict[str, Any]
+    rows: dict[str, Any]
+    video_clips: int
+    video_protocol: str
+    saved: tuple[ParticleCache, WindowSet, np.ndarray, list[int], dict[str, np.ndarray]]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
 def run_evaluation(
     data: str | Path,
     checkpoint: str | Path,
@@ -197,58 +283,162 @@ def run_evaluation(
     metrics and language controls are reported for every protocol. The main table uses mask
     particles; ``particles`` ``auto`` (with a proposal encoder in the checkpoint) or ``proposals``
     adds the mask-free path with the masks withheld (``proposal_path``), ``masks`` leaves it out.
+    A split whose clips have no masks (real video) is scored on the proposal path against a
+    stand-in truth (:mod:`acrossvam_core.eval.mask_free`).
     """
     t0 = time.perf_counter()
     # Every input is checked before anything is computed or written.
     full = open_dataset(data)
     ds: Dataset = full.split(split)
-    if not any(c.has_masks for c in ds):
-        raise DataError(f"{data}: split {split!r} has {len(ds)} clips and none with masks: nothing to score")
+    masked = any(c.has_masks for c in ds)
+    _check_something_to_score(full, ds, split, particles)
     loaded = load_checkpoint(checkpoint)
     model = loaded.model
     missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
     if missing:
         raise UsageError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
     check_particles(model, particles)
+    if not masked and model.proposals is None:
+        raise UsageError(
+            f"{data}: split {split!r} has {len(ds)} clips and none with masks, and checkpoint "
+            f"{checkpoint} has no proposal encoder: nothing to score"
+        )
+    step = frame_step_check(loaded.extra, list(ds))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    mask_seeds = [f"seed{s}" for s in seeds]
+    if masked:
+        sc = _score_masked(
+            model, full, ds, mask_seeds, protocol=protocol, particles=particles, progress=progress
+        )
+    else:
+        sc = _score_mask_free(model, list(ds), mask_seeds, protocol=protocol, progress=progress)
+    lp = load_lpips("alex")
+    metrics: dict[str, Any] = {
+        "schema_version": METRICS_SCHEMA_VERSION,
+        "split": split,
+        "n_clips": len(sc.ws.clip_ids),
+        "video_protocol": sc.video_protocol,
+        "video_clips": sc.video_clips,
+        "checkpoint": loaded.hash,
+        "checkpoint_path": str(checkpoint),
+        "data": str(data),
+        "lpips_backbone": lp.backbone if lp is not None else None,
+        "lpips_unavailable": lpips_unavailable_reason("alex"),
+        "rows": sc.rows,
+        **sc.traj,
+        "dynamics_budgets": dynamics_budgets(loaded.extra, sorted(model.variants)),
+        "seconds": None,
+        "particles_fields": list(PARTICLE_FIELDS),
+        "frame_step": step,
+    }
+    metrics["leave_one_robot_out"] = _leave_one_robot_out(model, sc.ws)
+    metrics.update(sc.extra)
+    _save_predictions(out / "predictions.npz", *sc.saved)
+    metrics["seconds"] = round(time.perf_counter() - t0, 1)
+    _ledger(full.root, loaded.hash, split, metrics)
+    _write_outputs(metrics, out)
+    return metrics
+
+
+def _check_something_to_score(full: Dataset, ds: Dataset, split: str, particles: str) -> None:
+    """One clear line (DataError / UsageError) for a split with nothing to score."""
+    if not len(ds):
+        counts = ", ".join(f"{s} {len(full.split(s))}" for s in ("train", "val", "test"))
+        raise DataError(f"{full.root}: split {split!r} has 0 clips: nothing to score (clips: {counts})")
+    if particles == "masks" and not any(c.has_masks for c in ds):
+        raise UsageError(
+            f"{full.root}: split {split!r} has {len(ds)} clips and none with masks, so --particles "
+            "masks has nothing to score (use --particles proposals)"
+        )
+
+
+def frame_step_check(extra: dict[str, Any], clips: list[Clip]) -> dict[str, Any]:
+    """The clips' step between window frames against the checkpoint's (its provenance's
+    ``frame_step_s``, else the SimVRS 0.15 s every checkpoint so far was trained at); a mismatch is
+    logged as a warning and noted in metrics.json and report.md. Frames are never resampled."""
+    ckpt = float(extra.get("provenance", {}).get("frame_step_s") or FRAME_DT)
+    steps = sorted({round(c.record.frame_stride / c.record.fps, 4) for c in clips})
+    matches = all(abs(s - ckpt) <= STEP_TOLERANCE for s in steps)
+    out: dict[str, Any] = {"clips_s": steps, "checkpoint_s": ckpt, "matches": matches}
+    if not matches:
+        shown = ", ".join(f"{s:.3f}" for s in steps)
+        out["note"] = (
+            f"clips step {shown} s between window frames; the checkpoint was trained at {ckpt:.3f} s "
+            "(the frames are not resampled: each predicted step spans a different time than in training)"
+        )
+        log.warning(out["note"])
+    return out
+
+
+def _score_masked(
+    model: AcrossVAM,
+    full: Dataset,
+    ds: Dataset,
+    mask_seeds: list[str],
+    *,
+    protocol: str,
+    particles: str,
+    progress: bool,
+) -> Scored:
+    """The main table on mask particles (and the proposal path with the masks withheld)."""
     cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
     ws = window_set(ds, cache)
     traj = evaluate_trajectories(model, ws)
     pred = traj.pop("predictions")
     sel = [i for i, p in enumerate(ws.protocols) if p == protocol] or list(range(len(ws.clip_ids)))
     clips = [ds[ws.clip_ids[i]] for i in sel]
-    video = evaluate_video(
-        model, clips, cache, pred[sel], ws.y[sel], [f"seed{s}" for s in seeds], progress=progress
-    )
-    lp = load_lpips("alex")
-    metrics: dict[str, Any] = {
-        "schema_version": METRICS_SCHEMA_VERSION,
-        "split": split,
-        "n_clips": len(ws.clip_ids),
-        "video_protocol": protocol if len(sel) < len(ws.clip_ids) or protocol in ws.protocols else "all",
-        "video_clips": len(clips),
-        "checkpoint": loaded.hash,
-        "checkpoint_path": str(checkpoint),
-        "data": str(data),
-        "lpips_backbone": lp.backbone if lp is not None else None,
-        "lpips_unavailable": lpips_unavailable_reason("alex"),
-        "rows": video["rows"],
-        **traj,
-        "dynamics_budgets": dynamics_budgets(loaded.extra, sorted(model.variants)),
-        "seconds": None,
-        "particles_fields": list(PARTICLE_FIELDS),
-    }
-    metrics["leave_one_robot_out"] = _leave_one_robot_out(model, ws)
+    video = evaluate_video(model, clips, cache, pred[sel], ws.y[sel], mask_seeds, progress=progress)
+    extra: dict[str, Any] = {}
     if particles == "proposals" or (particles == "auto" and model.proposals is not None):
-        metrics["proposal_path"] = evaluate_proposal_path(
+        extra["proposal_path"] = evaluate_proposal_path(
             model, [ds[i] for i in ws.clip_ids], ws, progress=progress
         )
-    _save_predictions(out / "predictions.npz", cache, ws, pred, sel, video["arrays"])
-    metrics["seconds"] = round(time.perf_counter() - t0, 1)
-    _ledger(full.root, loaded.hash, split, metrics)
-    _write_outputs(metrics, out)
-    return metrics
+    vp = protocol if len(sel) < len(ws.clip_ids) or protocol in ws.protocols else "all"
+    return Scored(ws, traj, video["rows"], len(clips), vp, (cache, ws, pred, sel, video["arrays"]), extra)
+
+
+def _score_mask_free(
+    model: AcrossVAM, clips: list[Clip], mask_seeds: list[str], *, protocol: str, progress: bool
+) -> Scored:
+    """Every clip on the proposal path against the stand-in truth; the headline over static-camera
+    clips, the wrist camera apart, every view's rows in ``by_view``."""
+    from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
+
+    pw = proposal_windows(model, clips, progress=progress)
+    head, wrist = camera_groups(pw)
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    pred = np.empty_like(pw.ws.y)
+    trajs = {}
+    for name, idx in (("headline", head), ("wrist", wrist)):
+        if idx:
+            trajs[name] = evaluate_trajectories(model, pw.ws.subset(idx), text=text)
+            pred[idx] = trajs[name].pop("predictions")
+    inputs = VideoInputs(pw.cache, pred, pw.ws.y, pw.regions, mask_seeds, units=pw.ws.units())
+    scores, arrays = score_video(model, clips, inputs, progress=progress)
+    extra = mask_free_summary(pw, head)
+    if wrist:
+        extra["wrist_camera"] = {
+            "clips": len(wrist),
+            "rows": compact_rows(scores.select(wrist).summary()),
+            "trajectory": compact_trajectory(trajs["wrist"]),
+        }
+    extra["by_view"] = {}
+    for view, idx in view_groups(pw).items():
+        t = evaluate_trajectories(model, pw.ws.subset(idx), text=text)
+        extra["by_view"][view] = {
+            "camera": pw.cameras[idx[0]],
+            "in_headline": idx[0] in head,
+            "clips": len(idx),
+            "rows": compact_rows(scores.select(idx).summary()),
+            "trajectory": compact_trajectory(t),
+        }
+    vp = protocol if protocol in pw.ws.protocols else "all"
+    every = list(range(len(clips)))
+    saved = (pw.cache, pw.ws, pred, every, arrays)
+    return Scored(
+        pw.ws.subset(head), trajs["headline"], scores.select(head).summary(), len(head), vp, saved, extra
+    )
 
 
 def dynamics_budgets(extra: dict[str, Any], variants: list[str]) -> dict[str, Any]:

@@ -12,6 +12,8 @@ from typing import Any
 
 import matplotlib
 
+from acrossvam_core.eval import mask_free_report
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
@@ -435,9 +437,11 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
     lines = [
         f"# AcrossVAM evaluation — {m['data']} ({m['split']})",
         "",
-        f"Checkpoint `{m['checkpoint_path']}` (hash `{m['checkpoint']}`); {m['n_clips']} windows with masks; "
+        f"Checkpoint `{m['checkpoint_path']}` (hash `{m['checkpoint']}`); {m['n_clips']} windows "
+        f"{'without masks (stand-in truth, below)' if 'truth' in m else 'with masks'}; "
         f"evaluated in {m['seconds']} s.",
         "",
+        *mask_free_report.report_lines(m),
     ]
     if te and not te.get("first"):
         lines += [

@@ -8,6 +8,8 @@ import logging
 import math
 from pathlib import Path
 
+from acrossvam_core.data.importing import FITS
+from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
 
 log = logging.getLogger("acrossvam")
@@ -44,7 +46,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     dr.add_argument("--src", required=True, type=Path, help="DROID-style folder (annotation/, videos/)")
     dr.add_argument("--out", required=True, type=Path, help="folder for droid_tracking.json and .png")
-    dr.add_argument("--view", type=int, default=0, help="camera view (video file stem)")
+    dr.add_argument(
+        "--views", default=None, help="comma-separated camera views (video file stems; default: all)"
+    )
+    dr.add_argument(
+        "--wrist-views", default="2", help="views that are wrist cameras (reported apart; '' for none)"
+    )
+    dr.add_argument(
+        "--fit",
+        default="letterbox",
+        choices=FITS,
+        help="how frames fit 128², as at import: letterbox (pad) or crop (centre square)",
+    )
     dr.set_defaults(func=_eval_droid)
 
     pr = sub.add_parser("predict", help="predict one clip's future frames, masks and particles")
@@ -113,17 +126,41 @@ def _eval_droid(args: argparse.Namespace) -> int:
     from acrossvam_core.eval.real_tracking import gripper_speed_correlation, write_tracking_report
     from acrossvam_core.model.world_model import load_checkpoint
 
-    result = gripper_speed_correlation(load_checkpoint(args.checkpoint).model, args.src, view=args.view)
-    path = write_tracking_report(result, args.out)
-    for name, e in result["episodes"].items():
-        log.info(f"  {name:12s} {e['frames']:4d} frames  Spearman rho {e['spearman_rho']:+.3f}")
-    log.info(
-        f"  pooled rho {result['pooled_spearman_rho']:+.3f}  (within-episode ranks "
-        f"{result['pooled_within_episode_rank_rho']:+.3f}; "
-        f"median episode {result['median_episode_rho']:+.3f})"
+    result = gripper_speed_correlation(
+        load_checkpoint(args.checkpoint).model,
+        args.src,
+        views=_ints(args.views, "--views") if args.views is not None else None,
+        fit=args.fit,
+        wrist_views=_ints(args.wrist_views, "--wrist-views"),
     )
+    path = write_tracking_report(result, args.out)
+    for view, v in result["views"].items():
+        where = "headline" if v["in_headline"] else "reported apart: the gripper moves with this camera"
+        log.info(f"view {view} ({v['camera']} camera; {where})")
+        for name, e in v["episodes"].items():
+            log.info(
+                f"  {name:10s} {e['frames']:4d} frames, gripper seen {e['seen_steps']:3d}/{e['steps']:3d} "
+                f"steps  rho track {_num(e['spearman_rho'], '+.3f')}  frame difference "
+                f"{_num(e['frame_difference_rho'], '+.3f')} (all steps "
+                f"{_num(e['frame_difference_rho_all_steps'], '+.3f')})"
+            )
+        log.info(
+            f"  within-episode ranks: track {_num(v['within_episode_rank_rho'], '+.3f')}, frame difference "
+            f"{_num(v['frame_difference_within_episode_rank_rho'], '+.3f')} (all steps "
+            f"{_num(v['frame_difference_within_episode_rank_rho_all_steps'], '+.3f')}); track ahead in "
+            f"{v['episodes_track_beats_frame_difference']} of {v['episodes_compared']} episodes; "
+            f"pooled raw: track {_num(v['pooled_rho'], '+.3f')}, "
+            f"frame difference {_num(v['frame_difference_pooled_rho'], '+.3f')}"
+        )
     log.info(f"  wrote {path} and {path.with_suffix('.png')}")
     return 0
+
+
+def _ints(text: str, option: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{option} takes comma-separated integers, got {text!r}") from None
 
 
 def _predict(args: argparse.Namespace) -> int:
