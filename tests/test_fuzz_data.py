@@ -156,7 +156,7 @@ def test_eval_of_an_empty_split_is_one_line(
         _edit_record(ds, clip, split="train")
     argv = ["eval", "--data", str(ds), "--checkpoint", str(COMMITTED), "--out", str(tmp_path / "out")]
     code, line = _cli([*argv, "--split", "val"], capsys)
-    assert code == 2 and "split 'val' has 0 clips and none with masks: nothing to score" in line
+    assert code == 2 and "split 'val' has 0 clips: nothing to score (clips: train 2, val 0, test 1)" in line
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
