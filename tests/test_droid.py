@@ -155,7 +155,9 @@ def test_frame_step_is_recorded_and_warned_about(
 ) -> None:
     out = tmp_path / "ds"
     assert main(["data", "import-droid", str(droid_three_views), "--out", str(out), "--views", "0"]) == 0
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
+    assert "views 0; letterbox into 128²; 0.200 s per step at 5 fps" in captured.out
     assert err.count("acrossvam: warning:") == 1, "one warning per frame rate, not per episode"
     assert "5 fps has no whole stride for 0.15 s; using stride 1 (0.200 s between window frames" in err
     ds = open_dataset(out)

@@ -258,7 +258,15 @@ def import_droid(
                 "attribution": DROID_CITATION,
             }
         )
-    return stage.report(len({(ep.split, ep.episode) for ep in jobs}))
+    report = stage.report(len({(ep.split, ep.episode) for ep in jobs}))
+    wrist = [v for v in chosen if opts.camera(v) == WRIST]
+    report.notes.append(
+        f"views {', '.join(map(str, chosen))}"
+        + (f" (wrist camera: {', '.join(map(str, wrist))}, flagged wrist_camera)" if wrist else "")
+        + f"; {opts.fit} into 128²; "
+        + ", ".join(f"{step:.3f} s per step at {fps:g} fps" for fps, step in sorted(steps.items()))
+    )
+    return report
 
 
 def read_annotation(path: Path) -> dict[str, Any]:

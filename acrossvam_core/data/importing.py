@@ -56,6 +56,7 @@ class ImportReport:
     episodes: int
     clips: int
     empty_instructions: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # one line each: views, cameras, fit, frame step
 
 
 def square_resize(frames: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:

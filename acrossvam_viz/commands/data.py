@@ -182,6 +182,8 @@ def _import_video(args: argparse.Namespace) -> int:
 
 def _log_import(rep: ImportReport, out: Path, what: str) -> None:
     log.info(f"imported {rep.clips} clips from {rep.episodes} {what} into {out} (no masks)")
+    for note in rep.notes:
+        log.info(f"  {note}")
     for name in rep.empty_instructions:
         log.info(f"  {name}: empty instruction, kept empty and flagged 'empty_instruction'")
 
