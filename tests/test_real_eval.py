@@ -144,3 +144,14 @@ def test_eval_droid_puts_frame_differencing_beside_every_rho(
             else:
                 assert e["spearman_rho"] is None and e["frame_difference_rho"] is None
         assert v["episodes_compared"] <= 2 and v["camera"] == ("wrist" if view == "2" else "exterior")
+
+
+def test_the_mask_particle_cache_of_mask_free_clips_is_one_line(droid_dataset: Path, tmp_path: Path) -> None:
+    from acrossvam_core.common.cache import build_particle_cache
+    from acrossvam_core.data import DataError
+    from acrossvam_core.model.config import get_preset
+    from acrossvam_core.model.world_model import build_model
+
+    codec = build_model(get_preset("tiny")).codec
+    with pytest.raises(DataError, match=r"none of the 54 clips has masks.*--particles proposals"):
+        build_particle_cache(open_dataset(droid_dataset), codec, "h", tmp_path, progress=False)

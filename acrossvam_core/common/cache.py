@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.errors import DataError
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.model.particles import Particles
@@ -84,8 +85,15 @@ def cache_path(folder: Path, codec_hash: str, clip_ids: list[str]) -> Path:
 def build_particle_cache(
     dataset: Dataset, codec: ParticleCodec, codec_hash: str, folder: Path, *, progress: bool = True
 ) -> ParticleCache:
-    """Load the cache for (dataset, codec) from ``folder`` if it is current, else build and save it."""
+    """Load the cache for (dataset, codec) from ``folder`` if it is current, else build and save it.
+    Only clips with masks have mask particles: a dataset with none is a DataError (one line), not
+    an empty concatenation deep inside (mask-free clips go through the proposal path instead)."""
     clips = [c for c in dataset if c.has_masks]
+    if not clips:
+        raise DataError(
+            f"{dataset.root}: none of the {len(dataset)} clips has masks, so there are no mask "
+            "particles to cache (mask-free clips take the proposal path: --particles proposals)"
+        )
     ids = [c.clip_id for c in clips]
     path = cache_path(folder, codec_hash, ids)
     content = content_key(clips)
