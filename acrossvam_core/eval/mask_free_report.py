@@ -15,7 +15,7 @@ def report_lines(m: dict[str, Any]) -> list[str]:
     lines = [
         "### Mask-free clips (stand-in truth)",
         "",
-        f"Stand-in truth: {m['truth']['note']}. Bootstrap intervals resample whole episodes.",
+        f"{m['truth']['note'].capitalize()}. Bootstrap intervals resample whole episodes.",
         "",
         f"Headline rows: {cams['headline']}-camera clips ({cams['headline_clips']}); "
         f"{cams['wrist_clips']} wrist-camera clip(s). {cams['note']}.",
