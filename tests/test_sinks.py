@@ -16,6 +16,7 @@ from synthetic_records import synthetic_record
 from acrossvam_viz import names as n
 from acrossvam_viz.record import build_record
 from acrossvam_viz.sinks import MultiSink, Sink, SinkEvent
+from acrossvam_viz.sinks import rerun_columns as cols
 from acrossvam_viz.sinks.mcap_sink import McapSink
 from acrossvam_viz.sinks.rerun_sink import RerunSink, merge_rrd, parts_dir, read_rrd, rerun_cli, verify_rrd
 from tests.conftest import mcap_counts
@@ -364,3 +365,53 @@ def test_joined_rrd_equals_the_full_merge(mode: str, records: list, tmp_path: Pa
     assert sorted({k[0] for k in joined}) == ["blueprint", "j-00000", "j-00001", "j-00002", "j-00003"]
     assert joined.keys() == merged.keys()
     assert all(joined[k].equals(merged[k]) for k in joined)
+
+
+def _by_descriptor(columns: Any) -> dict[str, Any]:
+    """Component columns as sent: descriptor → the partitioned arrow array (one list per row)."""
+    return {str(c.component_descriptor()): c.as_arrow_array() for c in columns}
+
+
+@pytest.mark.parametrize("colour", ["class_ids", "colors"])
+def test_fast_columns_equal_the_archetype_columns(colour: str) -> None:
+    """:mod:`rerun_columns` sends what the archetypes' own ``columns()`` give: the same descriptors,
+    arrow types, values and rows, for the overlays (boxes, points, growing trajectories, coloured by
+    class or by colour), scalars and image buffers."""
+    rng = np.random.default_rng(0)
+    t, k = 4, 3
+    xy = rng.uniform(0, 128, (t, k, 2)).astype(np.float32)
+    centers, half = xy.reshape(t * k, 2), rng.uniform(1, 9, (t * k, 2)).astype(np.float32)
+    labels = [f"part {i} q={i / 7:.2f}" for i in range(t * k)]
+    paint = {"class_ids": np.tile(np.arange(1, k + 1), t)} if colour == "class_ids" else {}
+    paint |= {"colors": rng.integers(0, 256, (t * k, 3), dtype=np.uint8)} if colour == "colors" else {}
+    inst, offsets, hidden = cols.Instances.of(labels, **paint), cols.row_offsets(t, k), [False] * (t * k)
+    strips = [xy[: i + 1, j] for i in range(t) for j in range(k)]
+    pairs = [
+        (
+            cols.boxes_columns(centers, half, inst, offsets),
+            rr.Boxes2D.columns(centers=centers, half_sizes=half, labels=labels, show_labels=hidden, **paint),
+        ),
+        (
+            cols.points_columns(centers, 1.5, inst, offsets),
+            rr.Points2D.columns(
+                positions=centers,
+                labels=labels,
+                radii=np.full(t * k, 1.5, np.float32),
+                show_labels=hidden,
+                **paint,
+            ),
+        ),
+        (cols.strips_columns(xy, inst, offsets), rr.LineStrips2D.columns(strips=strips, **paint)),
+    ]
+    for fast, ref in pairs:
+        fast_cols, ref_cols = _by_descriptor(fast), _by_descriptor(ref.partition([k] * t))
+        assert fast_cols.keys() == ref_cols.keys()
+        assert all(fast_cols[d].equals(ref_cols[d]) for d in ref_cols), [
+            d for d in ref_cols if not fast_cols[d].equals(ref_cols[d])
+        ]
+    values = np.array([1.5, np.pi, -2.0])
+    assert _by_descriptor([cols.scalars_column(values)]) == _by_descriptor(rr.Scalars.columns(scalars=values))
+    frames = rng.integers(0, 256, (3, 8 * 8 * 3), dtype=np.uint8)
+    fast_buf = _by_descriptor(cols.buffer_column(rr.Image.descriptor_buffer(), frames))
+    assert fast_buf.keys() == (ref_buf := _by_descriptor(rr.Image.columns(buffer=frames))).keys()
+    assert all(fast_buf[d].equals(ref_buf[d]) for d in ref_buf)

@@ -12,7 +12,7 @@ same colour maps.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -29,6 +29,7 @@ from acrossvam_viz.record import (
     switches_so_far,
     track_caption,
 )
+from acrossvam_viz.sinks import rerun_columns as cols
 from acrossvam_viz.sinks.images import ImageMode, check_mode, encode_h264, encode_jpeg, quantize
 
 OVERLAYS = (n.BOXES, n.POINTS, n.TRAJECTORIES)
@@ -259,6 +260,15 @@ def _depth_static(
     return rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=(0.0, 255.0), meter=meter)
 
 
+@functools.cache
+def _segmentation_static(w: int, h: int) -> rr.SegmentationImage:
+    """The part masks' static fields: uint8 class ids, drawn half-transparent over the frames."""
+    fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="U8")
+    return rr.SegmentationImage.from_fields(
+        format=fmt, opacity=SEGMENTATION_OPACITY, draw_order=SEGMENTATION_DRAW_ORDER
+    )
+
+
 class ClipLogger:
     """Logs one record into one ``RecordingStream`` (the clip's own recording)."""
 
@@ -270,22 +280,34 @@ class ClipLogger:
         self.images = check_mode(images)
         h, w = record.frames.shape[1:3]
         self.size = np.array([w, h], np.float32)
+        self._spans: dict[tuple[int, int], list[rr.TimeColumn]] = {}
 
     def _times(self, frames: np.ndarray) -> list[rr.TimeColumn]:
         return [rr.TimeColumn(n.FRAME, sequence=frames), rr.TimeColumn(n.TIME, duration=frames / self.r.fps)]
+
+    def _times_of(self, first: int, num: int) -> list[rr.TimeColumn]:
+        """Frames first..first+num-1 on both timelines (built once per span: most entities share one)."""
+        key = (first, num)
+        if key not in self._spans:
+            self._spans[key] = self._times(np.arange(first, first + num))
+        return self._spans[key]
+
+    def _send(self, path: str, times: list[rr.TimeColumn], columns: Iterable[rr.ComponentColumn]) -> None:
+        self.s.send_columns(path, indexes=times, columns=columns)
 
     def rgb(self, path: str, images: np.ndarray, first: int, draw_order: float | None = None) -> None:
         """uint8 (N, H, W, 3) at frames first..first+N-1, stored as the ``images`` mode says."""
         num, h, w = images.shape[:3]
         self.s.log(path, _rgb_static(self.images, w, h, draw_order), static=True)
+        columns: Iterable[rr.ComponentColumn]
         if self.images == "jpeg":
             columns = rr.EncodedImage.columns(blob=[encode_jpeg(im) for im in images])
         elif self.images == "h264":
             samples = encode_h264(images, self.r.fps)
             columns = rr.VideoStream.columns(sample=samples, is_keyframe=[i == 0 for i in range(num)])
         else:
-            columns = rr.Image.columns(buffer=np.ascontiguousarray(images).reshape(num, -1))
-        self.s.send_columns(path, indexes=self._times(np.arange(first, first + num)), columns=columns)
+            columns = cols.buffer_column(rr.Image.descriptor_buffer(), images.reshape(num, -1))
+        self.s.send_columns(path, indexes=self._times_of(first, num), columns=columns)
 
     def scalar_image(
         self,
@@ -307,22 +329,18 @@ class ClipLogger:
             buf = quantize(images, depth_range).reshape(num, -1)
         self.s.send_columns(
             path,
-            indexes=self._times(np.arange(first, first + num)),
-            columns=rr.DepthImage.columns(buffer=buf),
+            indexes=self._times_of(first, num),
+            columns=cols.buffer_column(rr.DepthImage.descriptor_buffer(), buf),
         )
 
     def segmentation(self, path: str, classes: np.ndarray) -> None:
         """uint8 (T, H, W) class ids at frames 0..T-1, coloured and named by the annotation context."""
         num, h, w = classes.shape
-        fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="U8")
-        seg = rr.SegmentationImage.from_fields(
-            format=fmt, opacity=SEGMENTATION_OPACITY, draw_order=SEGMENTATION_DRAW_ORDER
-        )
-        self.s.log(path, seg, static=True)
+        self.s.log(path, _segmentation_static(w, h), static=True)
         self.s.send_columns(
             path,
-            indexes=self._times(np.arange(num)),
-            columns=rr.SegmentationImage.columns(buffer=np.ascontiguousarray(classes).reshape(num, -1)),
+            indexes=self._times_of(0, num),
+            columns=cols.buffer_column(rr.SegmentationImage.descriptor_buffer(), classes.reshape(num, -1)),
         )
 
     def particles(self, owner: str, geometry: np.ndarray) -> None:
@@ -345,44 +363,15 @@ class ClipLogger:
         label per row of ``geometry`` flattened, coloured by ``class_ids`` (T · N,) or ``colors``
         (T · N, 3)."""
         t, k = geometry.shape[:2]
-        centers = (geometry[..., :2] * self.size).reshape(t * k, 2)
-        half = (geometry[..., 2:4] * self.size / 2).reshape(t * k, 2)
-        times = self._times(np.arange(t))
-        self.s.send_columns(
-            n.overlay(owner, n.BOXES),
-            indexes=times,
-            columns=rr.Boxes2D.columns(
-                centers=centers,
-                half_sizes=half,
-                labels=labels,
-                show_labels=[False] * (t * k),
-                class_ids=class_ids,
-                colors=colors,
-            ).partition([k] * t),
-        )  # labels on hover: they overlap on screen
-        self.s.send_columns(
-            n.overlay(owner, n.POINTS),
-            indexes=times,
-            columns=rr.Points2D.columns(
-                positions=centers,
-                labels=labels,
-                radii=np.full(t * k, 1.5, np.float32),
-                show_labels=[False] * (t * k),
-                class_ids=class_ids,
-                colors=colors,
-            ).partition([k] * t),
-        )
-        if not trajectories:
-            return
         xy = geometry[..., :2] * self.size
-        strips = [xy[: i + 1, j] for i in range(t) for j in range(k)]
-        self.s.send_columns(
-            n.overlay(owner, n.TRAJECTORIES),
-            indexes=times,
-            columns=rr.LineStrips2D.columns(strips=strips, class_ids=class_ids, colors=colors).partition(
-                [k] * t
-            ),
-        )
+        centers = xy.reshape(t * k, 2)
+        half = (geometry[..., 2:4] * self.size / 2).reshape(t * k, 2)
+        times, offsets = self._times_of(0, t), cols.row_offsets(t, k)
+        inst = cols.Instances.of(labels, class_ids, colors)
+        self._send(n.overlay(owner, n.BOXES), times, cols.boxes_columns(centers, half, inst, offsets))
+        self._send(n.overlay(owner, n.POINTS), times, cols.points_columns(centers, 1.5, inst, offsets))
+        if trajectories:
+            self._send(n.overlay(owner, n.TRAJECTORIES), times, cols.strips_columns(xy, inst, offsets))
 
     def proposals(self) -> None:
         """The mask-free path's diagnostics over all T frames: raw proposals coloured by their index
@@ -401,7 +390,7 @@ class ClipLogger:
         caps = [track_caption(j, int(perms[i, j]), parts) for i in range(t) for j in range(p)]
         self.overlays(n.PROPOSALS_ALIGNED, aligned, caps, colors=colors)
         self.particles(n.TRACKS, r.observed_geometry)
-        times = self._times(np.arange(t))
+        times = self._times_of(0, t)
         for k, part in enumerate(PART_NAMES):
             path = n.track_confidence(part)
             self.s.log(path, series_lines(part, tuple(n.PART_COLORS[k])), static=True)
@@ -415,17 +404,18 @@ class ClipLogger:
 
     def metrics(self, series: str, values: dict[str, np.ndarray]) -> None:
         """Per-future-step scalars; NaN (not applicable) steps are left out rather than plotted."""
+        style = series_lines(series, tuple(palette.series_color(series)))
         for name, arr in values.items():
             path = n.metric(name, series)
-            frames = CONTEXT_FRAMES + np.arange(len(arr))
             ok = np.isfinite(arr)
-            self.s.log(path, series_lines(series, tuple(palette.series_color(series))), static=True)
-            if ok.any():
-                self.s.send_columns(
-                    path,
-                    indexes=self._times(frames[ok]),
-                    columns=rr.Scalars.columns(scalars=np.asarray(arr, np.float64)[ok]),
-                )
+            self.s.log(path, style, static=True)
+            if ok.all():
+                times = self._times_of(CONTEXT_FRAMES, len(arr))
+            elif ok.any():
+                times = self._times(CONTEXT_FRAMES + np.flatnonzero(ok))
+            else:
+                continue
+            self._send(path, times, [cols.scalars_column(np.asarray(arr, np.float64)[ok])])
 
     def log_all(self) -> None:
         r, c = self.r, CONTEXT_FRAMES

@@ -6,24 +6,31 @@ would resolve every entity to whichever clip was logged last at that frame, and 
 would show only each clip's last frame; separate recordings keep frames, particles and plots of one
 clip together, and the viewer's recording list becomes the clip browser (named "003 · clip-id · robot").
 
-Crash safety: each clip is written to its own complete part file (``OUT.rrd.parts/00003.rrd``, flushed
-and closed right after the clip), the default blueprint to ``OUT.rrd.parts/blueprint.rrd``; the parts
-are joined into ``OUT.rrd`` with ``rerun rrd route`` (messages copied without decoding them, the
-recordings' footers joined, so ``rerun rrd verify`` passes; written under a temporary name and renamed)
-and removed. The join runs beside the logging (:class:`PipedMerge`: each finished part is piped into one
-``rerun rrd route`` process as soon as it is closed), so ``close()`` only waits for its tail; should it
-fail, the parts are merged with ``rerun rrd merge`` instead (which decodes and re-encodes every chunk).
-``abort()`` (an exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as they were,
-losing at most the clip being written: :func:`recover_rrd` merges what is left, and
-:func:`leftover_parts` says how many clips a later run can keep (``resume_parts``).
+Crash safety: each clip is written to its own complete part file (``OUT.rrd.parts/00003.rrd``, closed
+on a background thread while the next clip is logged, at most one clip in flight), the default
+blueprint to ``OUT.rrd.parts/blueprint.rrd``; the parts are joined into ``OUT.rrd`` with ``rerun rrd
+route`` (messages copied without decoding them, the recordings' footers joined, so ``rerun rrd verify``
+passes; written under a temporary name and renamed) and removed. The join runs beside the logging
+(:class:`PipedMerge`: each finished part is piped into one ``rerun rrd route`` process by a feeder
+process as soon as it is closed), so ``close()`` only waits for its tail; should it fail, the parts are
+merged with ``rerun rrd merge`` instead (which decodes and re-encodes every chunk). ``abort()`` (an
+exception) and a SIGKILL leave the parts and an earlier ``OUT.rrd`` as they were, losing at most the
+clip being logged and the one being closed (a few tens of milliseconds of logging):
+:func:`recover_rrd` merges what is left, and :func:`leftover_parts` says how many clips a later run can
+keep (``resume_parts``).
+
+Speed: the logging itself is :mod:`.rerun_layout` (columns built by :mod:`.rerun_columns`); the sink
+adds one stream per clip and the join, whose copying runs in other processes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import shutil
 import subprocess
+import sys
 import uuid
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -71,9 +78,30 @@ def merge_rrd(parts: Sequence[Path], out: Path, *, continue_on_error: bool = Fal
             raise RuntimeError(f"rerun rrd merge failed for {out}: {tail[0]}")
 
 
+PIPE_BYTES = 1 << 20  # the merge's input pipe (Linux's default pipe-max-size): one wake-up per MiB
+# The feeder: a small child process that copies each part named on its stdin (one file name a line,
+# relative to the parts folder in argv[1]) to its stdout, the merge's input: with sendfile on Linux (in
+# the kernel), a plain copy elsewhere. A child, not a thread, so the copying never waits for the GIL
+# of the process that logs (nor makes it wait).
+FEEDER = """\
+import os, shutil, sys
+out = sys.stdout.buffer
+for name in sys.stdin:
+    with open(os.path.join(sys.argv[1], name.strip()), "rb") as part:
+        if sys.platform != "linux":
+            shutil.copyfileobj(part, out, 1 << 20)
+            out.flush()
+            continue
+        size, sent = os.fstat(part.fileno()).st_size, 0
+        while sent < size:
+            sent += os.sendfile(1, part.fileno(), sent, size - sent)
+"""
+
+
 class PipedMerge:
-    """One ``rerun rrd route`` reading concatenated .rrd files from its stdin, fed part by part (by a
-    thread, in order) while the logging goes on; :meth:`finish` renames its output onto ``out``.
+    """One ``rerun rrd route`` reading concatenated .rrd files from its stdin, fed part by part (in
+    order, by a feeder process: :data:`FEEDER`) while the logging goes on; :meth:`finish` renames its
+    output onto ``out``.
 
     ``route`` copies the messages as they are and joins the parts' footers, which needs each part's
     stores to follow one another (a part holds one recording, or only the blueprint: see
@@ -86,8 +114,9 @@ class PipedMerge:
 
     def __init__(self, out: Path) -> None:
         self.out = out
-        self.tmp = parts_dir(out) / "merged.tmp"
-        self._log_path = parts_dir(out) / "merge.log"
+        self.folder = parts_dir(out)
+        self.tmp = self.folder / "merged.tmp"
+        self._log_path = self.folder / "merge.log"
         self._log = open(self._log_path, "w+b")  # noqa: SIM115 (closed in finish/abort)
         self.proc = subprocess.Popen(
             [str(rerun_cli()), "rrd", "route", "-o", str(self.tmp)],
@@ -95,28 +124,31 @@ class PipedMerge:
             stdout=subprocess.DEVNULL,
             stderr=self._log,
         )
-        self._feeder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrd-merge")
-        self._fed: list[Any] = []
+        assert self.proc.stdin is not None
+        with contextlib.suppress(OSError):  # a bigger pipe where the system allows it
+            fcntl.fcntl(self.proc.stdin.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        self.feeder = subprocess.Popen(
+            [sys.executable, "-I", "-S", "-c", FEEDER, str(self.folder)],
+            stdin=subprocess.PIPE,
+            stdout=self.proc.stdin,
+            stderr=self._log,
+        )
+        self.proc.stdin.close()  # the feeder holds the merge's input now: its exit ends that input
         self._parts: list[Path] = []
 
     def add(self, part: Path) -> None:
-        """Queue a finished part file; it is piped to the merge in the order added."""
+        """Queue a finished part file (in the parts folder); it is piped to the merge in the order added."""
+        assert part.parent == self.folder and self.feeder.stdin is not None
         self._parts.append(part)
-        self._fed.append(self._feeder.submit(self._pipe, part))
-
-    def _pipe(self, part: Path) -> None:
-        assert self.proc.stdin is not None
-        with open(part, "rb") as f:
-            shutil.copyfileobj(f, self.proc.stdin, 1 << 20)
+        with contextlib.suppress(OSError):  # the feeder or the merge died: finish() says so
+            self.feeder.stdin.write(f"{part.name}\n".encode())
+            self.feeder.stdin.flush()
 
     def finish(self) -> None:
         """End the input, wait for the merge and move its output onto ``out`` (fsynced, atomically)."""
-        self._feeder.shutdown(wait=True)
-        with contextlib.suppress(OSError):  # the merge died early: its exit status says why
-            for fed in self._fed:
-                fed.result()
         self._close_input()
-        ok = self.proc.wait() == 0
+        fed = self.feeder.wait() == 0
+        ok = self.proc.wait() == 0 and fed
         self._close_log()
         if not ok:  # ``route`` refuses parts whose stores interleave (as earlier versions wrote them)
             self.tmp.unlink(missing_ok=True)
@@ -125,16 +157,16 @@ class PipedMerge:
         AtomicOutput(self.out, self.tmp).commit()
 
     def _close_input(self) -> None:
-        assert self.proc.stdin is not None
-        with contextlib.suppress(OSError):  # a broken pipe: the merge has gone
-            self.proc.stdin.close()
+        assert self.feeder.stdin is not None
+        with contextlib.suppress(OSError):  # a broken pipe: the feeder has gone
+            self.feeder.stdin.close()
 
     def abort(self) -> None:
         """Stop the merge without output (the parts stay where they are)."""
-        self._feeder.shutdown(wait=False, cancel_futures=True)
+        self.feeder.kill()
         self.proc.kill()
-        self._feeder.shutdown(wait=True)  # a pipe write in flight fails now that the merge is gone
         self._close_input()
+        self.feeder.wait()
         self.proc.wait()
         self._close_log()
         self.tmp.unlink(missing_ok=True)
@@ -169,11 +201,14 @@ def _clip_parts(path: Path) -> list[Path]:
 
 def leftover_parts(path: str | Path) -> tuple[str | None, int]:
     """After a crash: (session id, how many leading clip parts ``00000.rrd``, ``00001.rrd``, ... are
-    complete). Parts are numbered by clip; only the one being written at the crash can be cut off."""
+    complete). Parts are numbered by clip; only the last two can be cut off (the one being logged at
+    the crash and the one still being closed beside it)."""
     parts = _clip_parts(Path(path))
     count = next((i for i, p in enumerate(parts) if p.stem != f"{i:05d}"), len(parts))
-    if count and not verify_rrd(parts[count - 1])[0]:
-        count -= 1
+    for last in (count - 2, count - 1):
+        if last >= 0 and not verify_rrd(parts[last])[0]:
+            count = last
+            break
     if not count:
         return None, 0
     with warnings.catch_warnings():
@@ -277,6 +312,9 @@ class RerunSink(SinkBase):
         self.session_id = session_id or uuid.uuid4().hex[:12]
         self.provenance = dict(provenance or {})
         self.run_name = self.provenance.get("run_name")
+        # The same in every recording: converted once.
+        self._properties = {"session": any_values(self.provenance)} if self.provenance else {}
+        self._properties |= {k: any_values(v) for k, v in run_properties(self.provenance).items()}
         self.blueprint = blueprint([n.check_label(lab) for lab in labels])
         self.keep_parts = keep_parts
         self.images = check_mode(images)
@@ -286,10 +324,11 @@ class RerunSink(SinkBase):
         self._events: rr.RecordingStream | None = None
         self._event_seq = 0
         self._merge: PipedMerge | None = None
-        # A clip's stream is flushed and closed on this thread while the next clip is logged; at most
-        # one clip is in flight (:meth:`_settle` waits for it), so a crash loses at most that clip.
+        # A clip's stream is closed (flushed, its part file completed) on this thread while the next
+        # clip is logged; at most one clip is in flight (:meth:`_settle` waits for it, then hands its
+        # part to the merge), so a crash loses at most that clip and the one being logged.
         self._closer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rrd-close")
-        self._closing: Future[None] | None = None
+        self._closing: tuple[Future[None], Path | None] | None = None
         if serve_port is not None:  # a stream that only holds the server; clip streams connect to it
             self._server = rr.RecordingStream(n.APPLICATION_ID, recording_id=f"{self.session_id}-server")
             self._server.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_port))
@@ -333,10 +372,8 @@ class RerunSink(SinkBase):
                 sinks.insert(0, rr.FileSink(str(parts_dir(self.path) / part)))
             stream.set_sinks(*sinks, default_blueprint=default)
         stream.send_recording_name(f"{name} · {self.run_name}" if self.run_name else name)
-        if self.provenance:
-            stream.send_property("session", any_values(self.provenance))
-        for key, values in run_properties(self.provenance).items():
-            stream.send_property(key, any_values(values))
+        for key, values in self._properties.items():
+            stream.send_property(key, values)
         return stream
 
     def write(self, record: DiagnosticRecord) -> None:
@@ -371,25 +408,23 @@ class RerunSink(SinkBase):
         ClipLogger(stream, record, self.images).log_all()
         self._settle()
         part = parts_dir(self.path) / f"{i:05d}.rrd" if self.path is not None else None
-        if self.stdout:  # one byte stream for every recording: the next must not start before this ends
-            self._close_part(stream, part)
-        else:
-            self._closing = self._closer.submit(self._close_part, stream, part)
+        # stdout is one byte stream for every recording: the next must not start before this one ends.
+        # Elsewhere the close is one call on the closer thread (one GIL hand-over per clip).
+        closing = self._closer.submit(stream.disconnect)  # disconnect() flushes first
+        self._closing = (closing, part)
+        if self.stdout:
+            self._settle()
         self.count += 1
         self.flush_due()
 
-    def _close_part(self, stream: rr.RecordingStream, part: Path | None) -> None:
-        """Flush and close a clip's stream (its part file is then complete), then hand it to the merge."""
-        stream.flush()
-        stream.disconnect()
-        if self._merge is not None and part is not None:
-            self._merge.add(part)
-
     def _settle(self) -> None:
-        """Wait until the clip in flight is on disk (re-raising its error, if any)."""
+        """Wait until the clip in flight is on disk (re-raising its error, if any), then hand its part
+        to the merge."""
         if self._closing is not None:
-            closing, self._closing = self._closing, None
+            (closing, part), self._closing = self._closing, None
             closing.result()
+            if self._merge is not None and part is not None:
+                self._merge.add(part)
 
     def write_event(self, event: SinkEvent) -> None:
         """Events (panel edits, ...) go to one extra recording named "events", as text logs."""
