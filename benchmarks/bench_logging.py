@@ -8,7 +8,9 @@ Records are ready before timing starts (model inference is not timed): built fro
 with ``--data``/``--checkpoint``, or read back (bit-exact) from a session's archive with ``--from-mcap``;
 when there are fewer than ``--clips``, they are repeated under new clip ids (the JSON says so).
 Without either, synthetic records stand in. Each sink is timed once per repeat
-(best of ``--repeats``) on the same in-memory records, so the ratio sink / bare loop is the figure:
+(best of ``--repeats``; the repeats interleave the bare loop and every sink, and each repeat's own
+ratios are kept too, so a shared machine's load shows as their spread) on the same in-memory records,
+so the ratio sink / bare loop is the figure:
 ``ratio_rerun_sink_to_bare`` is the Rerun sink's images/s (``raw``, the default) over the bare loop's
 (target ≥ 0.8). Each image mode (``raw``, ``jpeg``, ``h264``) is also timed through both sinks, with
 the .rrd / .mcap size per clip and the viewer-side decoded size per clip (see ``decoded_size_note``).
@@ -129,19 +131,18 @@ def decoded_bytes(images: list[tuple[str, int, np.ndarray]], mode: str) -> int:
     return sum(im.shape[0] * im.shape[1] * (3 if im.ndim == 3 else float_bytes) for _, _, im in images)
 
 
-def _best(fn: Callable[[], Any], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+def _timed(fn: Callable[[], Any]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def time_sinks(
     records: list[DiagnosticRecord], images: list[list[tuple[str, int, np.ndarray]]], repeats: int, tmp: Path
 ) -> dict[str, Any]:
-    """The bare loop, then each sink in each image mode: wall, images/s, file size per clip."""
+    """The bare loop, then each sink in each image mode, interleaved: each repeat runs all of them once
+    (so a load change on the shared machine hits bare and sinks alike); wall (best of the repeats),
+    images/s, file size per clip, and each repeat's own sink-to-bare ratios."""
     n_images, clips = sum(len(x) for x in images), len(records)
     close_s: dict[str, list[float]] = {m: [] for m in IMAGE_MODES}
 
@@ -167,22 +168,29 @@ def time_sinks(
             "file_mb_per_clip": round(file.stat().st_size / 1e6 / clips, 3),
         }
 
-    res: dict[str, Any] = {
-        "bare_rr_log": entry(_best(lambda: bare_loop(tmp / "bare.rrd", images), repeats), tmp / "bare.rrd")
-    }
+    runs: dict[str, Callable[[], Any]] = {"bare_rr_log": lambda: bare_loop(tmp / "bare.rrd", images)}
     for mode in IMAGE_MODES:
-        res[f"rerun_sink_{mode}"] = entry(
-            _best(functools.partial(rerun_sink, mode), repeats), tmp / f"{mode}.rrd"
-        )
+        runs[f"rerun_sink_{mode}"] = functools.partial(rerun_sink, mode)
+        runs[f"mcap_sink_{mode}"] = functools.partial(mcap_sink, mode)
+    walls: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(repeats):
+        for key, fn in runs.items():
+            walls[key].append(_timed(fn))
+    files = {"bare_rr_log": tmp / "bare.rrd"}
+    files |= {f"{kind}_sink_{m}": tmp / f"{m}.{ext}" for m in IMAGE_MODES for kind, ext in RUN_FILES}
+    res: dict[str, Any] = {key: entry(min(walls[key]), files[key]) for key in runs}
+    for mode in IMAGE_MODES:
         res[f"rerun_sink_{mode}"]["of_which_close_s"] = round(min(close_s[mode]), 3)
         res[f"rerun_sink_{mode}"]["rrd_verify"] = verify_rrd(tmp / f"{mode}.rrd")[1]
         res[f"rerun_sink_{mode}"]["viewer_decoded_mb_per_clip"] = round(
             sum(decoded_bytes(x, mode) for x in images) / 1e6 / clips, 3
         )
-        res[f"mcap_sink_{mode}"] = entry(
-            _best(functools.partial(mcap_sink, mode), repeats), tmp / f"{mode}.mcap"
-        )
+        pairs = zip(walls["bare_rr_log"], walls[f"rerun_sink_{mode}"], strict=True)
+        res[f"rerun_sink_{mode}"]["ratio_per_repeat"] = [round(b / s, 2) for b, s in pairs]
     return res
+
+
+RUN_FILES = (("rerun", "rrd"), ("mcap", "mcap"))
 
 
 def main() -> None:
@@ -191,7 +199,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=None, help="checkpoint folder (with --data)")
     ap.add_argument("--from-mcap", type=Path, default=None, help="read the records from a session archive")
     ap.add_argument("--clips", type=int, default=108, help="how many clips are logged")
-    ap.add_argument("--repeats", type=int, default=2, help="timed runs of each sink (the best is kept)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs of each sink (the best is kept)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where the JSON is written")
     args = ap.parse_args()
 
@@ -205,6 +213,7 @@ def main() -> None:
     images = [images_of(r) for r in records]
     n_images = sum(len(x) for x in images)
     reference = speed_reference()
+    load_before = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="bench-logging-"))
     try:
         res = time_sinks(records, images, args.repeats, tmp)
@@ -230,11 +239,12 @@ def main() -> None:
         "ratio_note": "images/s of the Rerun sink (raw, the default) over those of the bare loop; target 0.8",
         "ratio_per_mode": {m: round(bare / res[f"rerun_sink_{m}"]["wall_s"], 2) for m in IMAGE_MODES},
         "ratio_mcap_sink_to_bare": round(bare / res["mcap_sink_raw"]["wall_s"], 2),
-        "statistic": f"min wall seconds over {args.repeats} repeats (records already in memory)",
+        "statistic": f"min wall seconds over {args.repeats} interleaved repeats (records already in memory); "
+        "ratio_per_repeat: each repeat's bare wall over that repeat's sink wall",
         "speed_reference": reference,
         "machine": {
             "cpus": os.cpu_count(),
-            "load_avg_1m": round(os.getloadavg()[0], 2),
+            "load_avg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
             "python": platform.python_version(),
             "rerun_sdk": rr.__version__,
         },

@@ -178,16 +178,21 @@ def mcap_blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Bluep
     )
 
 
+Batches = tuple[rr.DescribedComponentBatch, ...]
+
+
+def _batches(archetype: Any) -> Batches:
+    """An archetype's component batches (what ``log`` turns it into): the cached statics below are
+    converted once, not once per clip."""
+    return tuple(archetype.as_component_batches())
+
+
 @functools.cache
-def annotation_context() -> rr.AnnotationContext:
+def annotation_context() -> Batches:
     """Class ids → part names and colours for every particle overlay (logged once per clip, at the root;
     built once)."""
-    return rr.AnnotationContext(
-        [
-            (cid, name, color)
-            for cid, name, color in zip(n.PART_CLASS_IDS, PART_NAMES, n.PART_COLORS, strict=True)
-        ]
-    )
+    parts = zip(n.PART_CLASS_IDS, PART_NAMES, n.PART_COLORS, strict=True)
+    return _batches(rr.AnnotationContext([(cid, name, color) for cid, name, color in parts]))
 
 
 def error_map(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -230,42 +235,46 @@ def instructions_markdown(record: DiagnosticRecord) -> str:
 
 
 @functools.cache
-def series_lines(name: str, color: tuple[int, ...]) -> rr.SeriesLines:
+def series_lines(name: str, color: tuple[int, ...]) -> Batches:
     """A plot series' static style (name and colour), built once."""
-    return rr.SeriesLines(names=name, colors=[color])
+    return _batches(rr.SeriesLines(names=name, colors=[color]))
 
 
 @functools.cache
-def _rgb_static(images: ImageMode, w: int, h: int, draw_order: float | None) -> Any:
+def _rgb_static(images: ImageMode, w: int, h: int, draw_order: float | None) -> Batches:
     """What an RGB entity logs once: its archetype's static fields (cached: the same for every clip)."""
     if images == "jpeg":
-        return rr.EncodedImage.from_fields(media_type="image/jpeg", draw_order=draw_order)
+        return _batches(rr.EncodedImage.from_fields(media_type="image/jpeg", draw_order=draw_order))
     if images == "h264":
-        return rr.VideoStream.from_fields(codec=rr.VideoCodec.H264, draw_order=draw_order)
+        return _batches(rr.VideoStream.from_fields(codec=rr.VideoCodec.H264, draw_order=draw_order))
     fmt = rr.components.ImageFormat(width=w, height=h, color_model="RGB", channel_datatype="U8")
-    return rr.Image.from_fields(format=fmt, draw_order=draw_order)
+    return _batches(rr.Image.from_fields(format=fmt, draw_order=draw_order))
 
 
 @functools.cache
 def _depth_static(
     lossless: bool, w: int, h: int, colormap: rr.components.Colormap, depth_range: tuple[float, float]
-) -> rr.DepthImage:
+) -> Batches:
     """A float map's static fields: float32 over ``depth_range``, or uint8 levels 0..255 of that range
     with ``meter`` set so the viewer shows the values (only for ranges starting at 0)."""
     if lossless:
         fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="F32")
-        return rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range)
+        return _batches(rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=depth_range))
     fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="U8")
     meter = 255.0 / (depth_range[1] - depth_range[0])
-    return rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=(0.0, 255.0), meter=meter)
+    return _batches(
+        rr.DepthImage.from_fields(format=fmt, colormap=colormap, depth_range=(0.0, 255.0), meter=meter)
+    )
 
 
 @functools.cache
-def _segmentation_static(w: int, h: int) -> rr.SegmentationImage:
+def _segmentation_static(w: int, h: int) -> Batches:
     """The part masks' static fields: uint8 class ids, drawn half-transparent over the frames."""
     fmt = rr.components.ImageFormat(width=w, height=h, channel_datatype="U8")
-    return rr.SegmentationImage.from_fields(
-        format=fmt, opacity=SEGMENTATION_OPACITY, draw_order=SEGMENTATION_DRAW_ORDER
+    return _batches(
+        rr.SegmentationImage.from_fields(
+            format=fmt, opacity=SEGMENTATION_OPACITY, draw_order=SEGMENTATION_DRAW_ORDER
+        )
     )
 
 
