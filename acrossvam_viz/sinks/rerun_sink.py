@@ -82,10 +82,12 @@ PIPE_BYTES = 1 << 20  # the merge's input pipe (Linux's default pipe-max-size): 
 # The feeder: a small child process that copies each part named on its stdin (one file name a line,
 # relative to the parts folder in argv[1]) to its stdout, the merge's input: with sendfile on Linux (in
 # the kernel), a plain copy elsewhere. A child, not a thread, so the copying never waits for the GIL
-# of the process that logs (nor makes it wait).
+# of the process that logs (nor makes it wait). After each part it starts the disk writes of what the
+# merge has written so far (argv[2]; POSIX_FADV_DONTNEED starts them without waiting), so the fsync
+# in :meth:`PipedMerge.finish` has only the tail left to wait for.
 FEEDER = """\
 import os, shutil, sys
-out = sys.stdout.buffer
+out, merged = sys.stdout.buffer, None
 for name in sys.stdin:
     with open(os.path.join(sys.argv[1], name.strip()), "rb") as part:
         if sys.platform != "linux":
@@ -95,6 +97,11 @@ for name in sys.stdin:
         size, sent = os.fstat(part.fileno()).st_size, 0
         while sent < size:
             sent += os.sendfile(1, part.fileno(), sent, size - sent)
+    try:
+        merged = os.open(sys.argv[2], os.O_RDONLY) if merged is None else merged
+        os.posix_fadvise(merged, 0, 0, os.POSIX_FADV_DONTNEED)
+    except OSError:  # not created yet: next time
+        pass
 """
 
 
@@ -128,7 +135,7 @@ class PipedMerge:
         with contextlib.suppress(OSError):  # a bigger pipe where the system allows it
             fcntl.fcntl(self.proc.stdin.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
         self.feeder = subprocess.Popen(
-            [sys.executable, "-I", "-S", "-c", FEEDER, str(self.folder)],
+            [sys.executable, "-I", "-S", "-c", FEEDER, str(self.folder), str(self.tmp)],
             stdin=subprocess.PIPE,
             stdout=self.proc.stdin,
             stderr=self._log,
