@@ -73,7 +73,15 @@ def summary() -> dict[str, Any]:
         "droid_tracking": _get(inference, "droid_tracking"),
         "parameters": _get(inference, "parameters"),
         "logging": {
-            k: logging.get(k) for k in ("bare_rr_log", "rerun_sink", "mcap_sink", "ratio") if k in logging
+            k: logging.get(k)
+            for k in (
+                "bare_rr_log",
+                "rerun_sink_raw",
+                "mcap_sink_raw",
+                "ratio_rerun_sink_to_bare",
+                "ratio_per_mode",
+            )
+            if k in logging
         },
         "panel": {
             k: panel.get(k)
