@@ -9,6 +9,7 @@ leakage audit, on both paths).
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -25,6 +26,7 @@ from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
 from acrossvam_core.model.decoder import DecoderInputs, MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask, deliver, fixed_alpha_mask, mask_features
+from acrossvam_core.model.objects import ObjectInputs, clip_objects
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
@@ -68,7 +70,8 @@ class EncodedContext:
     the last context frame ``x_C`` (H, W, 3) and (1, 3, H, W), its residual code ``h_C``, the
     render ``r_C, α_C`` of the context particles, the decoded background (1, 3, H, W) and the
     particles' decoded glimpses (1, K, 4, g, g); ``sourced`` says whether the particles came from
-    masks or proposals (and holds the proposals and tracks)."""
+    masks or proposals (and holds the proposals and tracks); ``objects`` the scene's object slots
+    from the context frames' label maps (1, C, N, ·), with their names, where the clip has them."""
 
     clip_id: str
     particles: Particles
@@ -81,6 +84,8 @@ class EncodedContext:
     background_rgb: torch.Tensor
     glimpses: torch.Tensor
     sourced: SourcedParticles | None = None
+    objects: ObjectInputs | None = None
+    object_names: tuple[str, ...] = ()
 
     @property
     def source(self) -> str | None:
@@ -92,7 +97,8 @@ class EncodedContext:
 class Prediction:
     """One instruction's rollout: geometry (T, K, 6) with the context rows; per future step (F = 5):
     ``delivered``, ``raw`` (g_t), ``fixed_alpha`` and ``proposal`` (r_t) uint8 (F, H, W, 3); ``mask``
-    (m_t) and ``alpha`` (α_t) float32 (F, H, W); ``persistence`` uint8 (H, W, 3)."""
+    (m_t) and ``alpha`` (α_t) float32 (F, H, W); ``persistence`` uint8 (H, W, 3); ``objects`` the
+    object slots' rollout (T, N, 6) where the context has objects (padding slots have presence 0)."""
 
     instruction: str
     geometry: np.ndarray
@@ -103,6 +109,7 @@ class Prediction:
     mask: np.ndarray
     alpha: np.ndarray
     persistence: np.ndarray
+    objects: np.ndarray | None = None
 
     @property
     def particles(self) -> Particles:
@@ -172,6 +179,8 @@ class InferenceSession:
             background=background,
             sourced=sourced,
         )
+        if source == "masks" and clip.record.has_objects:
+            self.context = dataclasses.replace(self.context, **context_objects(clip, c))
         self._contexts[key] = self.context
         while len(self._contexts) > CONTEXT_CACHE_CLIPS:
             self._contexts.popitem(last=False)
@@ -185,12 +194,28 @@ class InferenceSession:
     def rollout(self, instructions: str | Sequence[str], steps: int = FUTURE_FRAMES) -> Particles:
         """The particles rolled out under each instruction: geometry (N, C + steps, K, 6), context
         rows included. No appearance: the renderer pastes the context's (frame C) into every step."""
+        texts = [instructions] if isinstance(instructions, str) else list(instructions)
+        return Particles(
+            geometry=self.rollout_with_objects(texts, steps)[:, :, : self.model.config.dynamics.slots]
+        )
+
+    @torch.inference_mode()
+    def rollout_with_objects(
+        self, texts: Sequence[str], steps: int = FUTURE_FRAMES, variant: str = "main"
+    ) -> torch.Tensor:
+        """(N, C + steps, K + M, 6): the parts, then the context's object slots (M = 0 without
+        objects or for a parts-only model), rolled out by the dynamics ``variant``."""
         if self.context is None:
             raise RuntimeError("encode a clip before rolling out")
-        texts = [instructions] if isinstance(instructions, str) else list(instructions)
-        e = self.embed(texts)
-        y = self.context.particles.geometry.expand(len(texts), -1, -1, -1)
-        return Particles(geometry=self.model.dynamics.rollout(y, e, steps=steps))
+        net = self.model.dynamics if variant == "main" else self.model.dynamics_variant(variant)
+        e = self.embed(list(texts))
+        n = len(texts)
+        y = self.context.particles.geometry.expand(n, -1, -1, -1)
+        objs = self.context.objects
+        if objs is None or not net.config.object_slots:
+            return net.rollout(y, e, steps=steps)
+        batch = ObjectInputs(objs.geometry.expand(n, -1, -1, -1), objs.appearance.expand(n, -1, -1))
+        return net.rollout(y, e, steps=steps, objects=batch, return_objects=True)
 
     @torch.inference_mode()
     def baselines(self, steps: int = FUTURE_FRAMES) -> dict[str, np.ndarray]:
@@ -205,9 +230,8 @@ class InferenceSession:
         padded = torch.cat([y, y[:, -1:].expand(-1, steps, -1, -1)], dim=1).numpy()
         out = {"constant_velocity": constant_velocity(padded)[0].astype(np.float32)}
         if "text_free" in self.model.variants:
-            e = self.embed([text_sources.TEXT_FREE])
-            free = self.model.dynamics_variant("text_free").rollout(y, e, steps=steps)
-            out["text_free"] = free[0].numpy()
+            free = self.rollout_with_objects([text_sources.TEXT_FREE], steps, variant="text_free")
+            out["text_free"] = free[0, :, : y.shape[2]].numpy()
         assert all(g.shape[0] == c + steps for g in out.values())
         return out
 
@@ -215,7 +239,12 @@ class InferenceSession:
     def predict(self, instructions: str | Sequence[str], *, mask_seed: str = "seed0") -> list[Prediction]:
         """Roll out each instruction and decode its 5 future frames (one batch for all of them)."""
         texts = [instructions] if isinstance(instructions, str) else list(instructions)
-        return self.decode(texts, self.rollout(texts), mask_seed=mask_seed)
+        full = self.rollout_with_objects(texts)
+        k = self.model.config.dynamics.slots
+        preds = self.decode(texts, Particles(geometry=full[:, :, :k]), mask_seed=mask_seed)
+        if full.shape[2] == k:
+            return preds
+        return [dataclasses.replace(p, objects=full[i, :, k:].numpy()) for i, p in enumerate(preds)]
 
     @torch.inference_mode()
     def decode(
@@ -254,6 +283,20 @@ class InferenceSession:
                 )
             )
         return preds
+
+
+def context_objects(clip: Clip, context: int = CONTEXT_FRAMES) -> dict[str, Any]:
+    """``objects`` and ``object_names`` of :class:`EncodedContext` from the clip's first ``context``
+    frames and label maps only (nothing of the future is read)."""
+    labels = clip.object_masks
+    assert labels is not None
+    depth = clip.depth
+    geometry, app = clip_objects(
+        clip.frames[:context], labels[:context], None if depth is None else depth[:context], context
+    )
+    named = [o.get("name", f"object {i}") for i, o in enumerate(clip.record.provenance.get("objects", []))]
+    names = tuple(named[i] if i < len(named) else f"object {i}" for i in range(geometry.shape[1]))
+    return {"objects": ObjectInputs.from_numpy(geometry[None], app[None]), "object_names": names}
 
 
 @torch.inference_mode()

@@ -79,6 +79,11 @@ PERSISTENCE_SERIES = "persistence"
 # (``/baselines/<name>``: Rerun boxes and trajectories, MCAP annotations + JSON geometry).
 BASELINE_SERIES = ("constant_velocity", "text_free")
 BASELINES = "/baselines"
+# The scene's objects (object particles, SimVRS v2): ground truth from every frame's label maps under
+# ``/objects/ground_truth``, each rollout's under ``/prediction/<label>/objects``; boxes labelled with
+# the object's name and drawn in its own colour (Rerun boxes; MCAP annotations + JSON geometry).
+GT_OBJECTS = "/objects/ground_truth"
+OBJECTS = "objects"
 
 # Text.
 INSTRUCTIONS = "/instructions"  # Rerun TextDocument; MCAP JSON (instruction, shuffled, each rollout's text)
@@ -106,6 +111,11 @@ def overlay(owner: str, leaf: str) -> str:
 def metric(name: str, series: str) -> str:
     """``/metrics/<metric>/<series>``: one plot per metric, one line per series."""
     return f"{METRICS}/{name}/{series}"
+
+
+def prediction_objects(label: str) -> str:
+    """``/prediction/<label>/objects``: owner of one rollout's object particles."""
+    return f"{PREDICTION}/{label}/{OBJECTS}"
 
 
 def baseline(name: str) -> str:

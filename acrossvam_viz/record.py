@@ -12,6 +12,7 @@ masks where the clip has them.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,8 +24,9 @@ from acrossvam_core.common.metrics import frame_scores, motion_region
 from acrossvam_core.common.windows import per_step_error, persistence, persistence_frames
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
-from acrossvam_core.inference import InferenceSession, Prediction
+from acrossvam_core.inference import EncodedContext, InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_core.model.objects import object_masks_onehot
 from acrossvam_core.model.tracking import Proposals, Tracks, identity_scores
 from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source, source_particles
 from acrossvam_viz.names import PERSISTENCE_SERIES
@@ -72,6 +74,11 @@ class DiagnosticRecord:
     (T, K, 6) by name (``constant_velocity``; ``text_free`` when the checkpoint has that control),
     rolled out from the same context particles; ``baseline_metrics`` their per-step
     ``trajectory_error`` (F,) by name (NaN without ground truth).
+
+    Objects (clips with object label maps, masks path): ``object_names`` of the N objects seen in the
+    context, ``object_colors`` uint8 (N, 3) their mean context colour, ``gt_objects`` float32
+    (T, N, 6) their geometry from every frame's label maps; each rollout's ``prediction.objects`` is
+    then (T, N, 6) for the same objects.
     """
 
     clip_id: str
@@ -103,6 +110,9 @@ class DiagnosticRecord:
     part_masks: np.ndarray | None = None
     baselines: dict[str, np.ndarray] = field(default_factory=dict)
     baseline_metrics: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    object_names: list[str] = field(default_factory=list)
+    object_colors: np.ndarray | None = None
+    gt_objects: np.ndarray | None = None
 
     def metric_series(self) -> dict[str, dict[str, np.ndarray]]:
         """Every per-step metric series: persistence, the trajectory baselines, then each rollout."""
@@ -202,6 +212,20 @@ def add_proposal_diagnostics(
     )
 
 
+def add_objects(
+    rec: DiagnosticRecord, clip: Clip, ctx: EncodedContext, preds: list[Prediction]
+) -> list[Prediction]:
+    """The objects seen in the context: names, colours, ground truth from every frame's label maps
+    (read after prediction), and each prediction's object rows cut to those objects."""
+    assert ctx.objects is not None and clip.object_masks is not None
+    seen = np.flatnonzero(ctx.objects.valid[0].numpy())
+    rec.object_names = [ctx.object_names[i] for i in seen]
+    rec.object_colors = (ctx.objects.appearance[0, seen, :3].numpy() * 255).round().astype(np.uint8)
+    labels = object_masks_onehot(clip.object_masks, ctx.objects.geometry.shape[2])
+    rec.gt_objects = mask_geometry(labels, clip.depth)[:, seen]
+    return [p if p.objects is None else dataclasses.replace(p, objects=p.objects[:, seen]) for p in preds]
+
+
 def record_source(session: InferenceSession | None, clip: Clip, particles: str = "auto") -> str | None:
     """The particle source of a clip's record, or None when it has none: a clip without masks under
     ``masks``, or under ``auto`` with a checkpoint that has no proposal encoder. ``proposals``
@@ -272,6 +296,8 @@ def build_record(
         texts["shuffled"] = shuffled_instruction
     texts.update(extra_texts or {})
     preds = session.predict(list(texts.values()))
+    if ctx.objects is not None:
+        preds = add_objects(rec, clip, ctx, preds)
     for (label, _), pred in zip(texts.items(), preds, strict=True):
         m = frame_scores(pred.delivered, future, region, lpips)
         m["trajectory_error"] = per_step_error(pred.geometry, rec.gt_geometry)

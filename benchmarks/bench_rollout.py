@@ -3,7 +3,9 @@
 Writes ``benchmarks/results/rollout.json``:
 
 * 5-step autoregressive rollout (C=4 -> T=9) at batch 1 and batch 16, text embedding from a warm
-  :class:`TextEmbeddingCache` (the lookup is inside the timed region): p50/p95 ms over ``--runs``;
+  :class:`TextEmbeddingCache` (the lookup is inside the timed region): p50/p95 ms over ``--runs``,
+  with the scene's objects (4 object slots, 3 of them holding an object: the default preset as the
+  demo runs it; target p50 <= 10 ms at batch 1) and without (the parts-only path);
 * training steps/s at batch 64 (``dynamics_loss`` + backward + AdamW) in fp32 and with
   ``torch.autocast("cpu", dtype=torch.bfloat16)``.
 
@@ -24,9 +26,11 @@ import time
 from pathlib import Path
 
 import torch
+from _machine import speed_reference
 
 from acrossvam_core.model.config import get_preset
 from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable, dynamics_loss
+from acrossvam_core.model.objects import APPEARANCE_DIM, ObjectInputs
 from acrossvam_core.model.text import RandomLabelTower, TextEmbeddingCache, TextTower
 
 INSTRUCTIONS = ["move the gripper left", "move the gripper right", "open the gripper", "lift the arm"] * 4
@@ -51,6 +55,15 @@ def _geometry(b: int, t: int) -> torch.Tensor:
     return y
 
 
+def _objects(b: int, t: int, slots: int) -> ObjectInputs:
+    """``slots`` object slots of which all but the last hold an object."""
+    app = torch.rand(b, slots, APPEARANCE_DIM)
+    app[..., -1] = 1.0
+    app[:, -1, -1] = 0.0
+    geometry = _geometry(b * slots, t).view(b, slots, t, 3, 6)[:, :, :, 0].transpose(1, 2)
+    return ObjectInputs(geometry.contiguous(), app)
+
+
 def _percentiles(samples: list[float]) -> dict[str, float]:
     s = sorted(samples)
     pick = lambda q: s[min(len(s) - 1, round(q * (len(s) - 1)))] * 1e3  # noqa: E731
@@ -58,17 +71,18 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 
 
 def bench_rollout(
-    model: ParticleDynamics, cache: TextEmbeddingCache, batch: int, runs: int
+    model: ParticleDynamics, cache: TextEmbeddingCache, batch: int, runs: int, *, objects: bool = False
 ) -> dict[str, float]:
     texts = INSTRUCTIONS[:batch] if batch <= len(INSTRUCTIONS) else (INSTRUCTIONS * batch)[:batch]
     cache.encode(texts)  # warm the cache: the timed region only looks embeddings up
     y_ctx = _geometry(batch, model.config.context)
+    objs = _objects(batch, model.config.context, model.config.object_slots) if objects else None
     for _ in range(20):
-        model.rollout(y_ctx, cache.encode_tensor(texts), steps=5)
+        model.rollout(y_ctx, cache.encode_tensor(texts), steps=5, objects=objs, return_objects=objects)
     samples = []
     for _ in range(runs):
         start = time.perf_counter()
-        model.rollout(y_ctx, cache.encode_tensor(texts), steps=5)
+        model.rollout(y_ctx, cache.encode_tensor(texts), steps=5, objects=objs, return_objects=objects)
         samples.append(time.perf_counter() - start)
     return _percentiles(samples)
 
@@ -119,6 +133,8 @@ def main() -> None:
             "loadavg_start": os.getloadavg(),
         },
         "preset": "default",
+        "speed_reference": speed_reference(),
+        "target": "rollout_5_steps_with_objects.batch_1.p50_ms <= 10",
         "by_text_dim": {},
     }
     for dim in (384, 768):
@@ -128,6 +144,10 @@ def main() -> None:
         entry: dict[str, object] = {
             "text_tower": cache.tower_id,
             "trainable_parameters": count_trainable(model),
+            "object_slots": cfg.object_slots,
+            "rollout_5_steps_with_objects": {
+                f"batch_{b}": bench_rollout(model, cache, b, args.runs, objects=True) for b in (1, 16)
+            },
             "rollout_5_steps": {f"batch_{b}": bench_rollout(model, cache, b, args.runs) for b in (1, 16)},
             "training_batch_64": {
                 "fp32": bench_training(model, bf16=False, batch=64, steps=args.train_steps),

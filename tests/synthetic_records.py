@@ -9,6 +9,8 @@ real :func:`~acrossvam_core.model.tracking.track`, as the mask-free path would.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from acrossvam_core.common.metrics import frame_scores, motion_psnr, motion_region, psnr
@@ -129,12 +131,14 @@ def synthetic_record(
     probes: dict[str, str] | None = None,
     real_metrics: bool = False,
     proposals: bool = False,
+    objects: bool = False,
 ) -> DiagnosticRecord:
     """One clip's record; ``masks=False`` gives a DROID-like clip (frames, persistence, instruction only).
 
     ``proposals`` takes the particles from the mask-free path instead (with proposal diagnostics and,
     with masks, identity scores); ``masks=False, proposals=True`` is a DROID clip on that path.
     ``real_metrics`` scores with :func:`~acrossvam_core.common.metrics.frame_scores` (real SSIM, slower).
+    ``objects`` adds two object particles (ground truth and a jittered copy per rollout).
     """
     score = (lambda p, g, r: frame_scores(p, g, r, None)) if real_metrics else _cheap_metrics
     rng = np.random.default_rng([seed, index])
@@ -194,4 +198,18 @@ def synthetic_record(
     for name, geom in (("constant_velocity", constant_velocity(ctx).astype(np.float32)), ("text_free", free)):
         rec.baselines[name] = geom
         rec.baseline_metrics[name] = {"trajectory_error": per_step_error(geom, rec.gt_geometry)}
+    if objects:
+        _add_objects(rec, rng)
     return rec
+
+
+def _add_objects(rec: DiagnosticRecord, rng: np.random.Generator) -> None:
+    """Two still objects ("red cube", "blue sphere") and each rollout's prediction of them."""
+    t = len(rec.frames)
+    rows = np.array([[0.3, 0.7, 0.08, 0.08, 1.5, 1.0], [0.7, 0.75, 0.06, 0.06, 1.4, 1.0]], np.float32)
+    rec.object_names = ["red cube", "blue sphere"]
+    rec.object_colors = np.array([[220, 30, 30], [30, 70, 230]], np.uint8)
+    rec.gt_objects = np.repeat(rows[None], t, axis=0)
+    for ro in rec.rollouts.values():
+        jitter = rng.normal(0, 0.003, rec.gt_objects.shape).astype(np.float32)
+        ro.prediction = dataclasses.replace(ro.prediction, objects=rec.gt_objects + jitter)

@@ -9,6 +9,7 @@ import torch
 
 from acrossvam_core.model.config import DynamicsConfig, get_preset
 from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable, dynamics_loss
+from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs
 from acrossvam_core.model.text import RandomLabelTower
 
 DIRECTIONS = {
@@ -37,7 +38,9 @@ def test_parameter_count_matches_paper() -> None:
     n384 = count_trainable(_model(384))
     assert 252_000 <= n768 <= 308_000, n768
     assert n384 < n768
-    assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384
+    # The default preset adds the object slots: one shared embedding and the appearance projection.
+    objects = 64 + (APPEARANCE_DIM + 1) * 64
+    assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384 + objects
 
 
 def test_shapes_and_constraints() -> None:
@@ -50,9 +53,32 @@ def test_shapes_and_constraints() -> None:
     assert bool((out[..., 5] >= 0).all() & (out[..., 5] <= 1).all())
     assert bool((out[..., 2:4] > 0).all())
     longer = m.rollout(y[:, :4], e, steps=12)  # beyond T: sliding window over the last T steps
-    assert longer.shape == (2, 16, 3, 6) and torch.equal(longer[:, :9], out)
+    assert longer.shape == (2, 16, 3, 6) and torch.allclose(longer[:, :9], out, atol=1e-6)
     with pytest.raises(ValueError):
         m.rollout(y[:, :4], torch.randn(2, 100))
+
+
+@pytest.mark.parametrize("with_objects", [False, True])
+def test_cached_rollout_and_shared_loss_pass_equal_the_reference(with_objects: bool) -> None:
+    """The rollout's key/value cache and the loss's shared teacher-forced/rollout pass are exact
+    rewrites: they match recomputing the window at every step (all weights random, FiLM included)."""
+    m = _model(object_slots=MAX_OBJECTS)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0.0, 0.2)
+    y, e = _geometry(3), torch.randn(3, 384)
+    objects = None
+    if with_objects:
+        app = torch.rand(3, MAX_OBJECTS, APPEARANCE_DIM)
+        app[..., -1] = torch.tensor([1.0, 0.0, 1.0, 1.0])
+        objects = ObjectInputs(_geometry(3, k=MAX_OBJECTS, seed=1), app)
+    kw = {"objects": objects, "return_objects": True}
+    ref = m.rollout(y[:, :4], e, steps=5, cached=False, **kw)  # type: ignore[arg-type]
+    assert torch.allclose(m.rollout(y[:, :4], e, steps=5, **kw), ref, atol=1e-5)  # type: ignore[arg-type]
+    tf, roll = m.teacher_and_rollout(y, e, objects)
+    assert torch.allclose(tf, m.forward_teacher(y, e, objects), atol=1e-5)
+    assert torch.allclose(roll, ref, atol=1e-5)
+    assert (ref[:, 4:, :3] - y[:, 3:4]).abs().max() > 1e-2  # the rollout moved: the comparison is not vacuous
 
 
 def test_zero_init_film_makes_output_independent_of_text() -> None:
@@ -210,5 +236,7 @@ def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert 252_000 <= out["modules"]["dynamics"]["trainable"] <= 308_000  # the paper's 0.28M ± 10%
     assert out["modules"]["text_tower:openclip-convnext_large_d_320"]["frozen"] > 100_000_000
     assert out["modules"]["codec"]["trainable"] == 0 and out["modules"]["codec"]["frozen"] > 0
+    assert out["dynamics_object_slots"] == MAX_OBJECTS
+    assert out["dynamics_object_trainable"] == 64 + (APPEARANCE_DIM + 1) * 64
     parts = ("dynamics", "decoder.app_encoder", "decoder.prior", "decoder.refiner", "mask")
     assert out["total_trainable"] == sum(out["modules"][p]["trainable"] for p in parts)

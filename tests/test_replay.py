@@ -63,6 +63,7 @@ def assert_metrics(x: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> None:
 @pytest.fixture(scope="module")
 def records() -> list[DiagnosticRecord]:
     recs = [synthetic_record(i) for i in range(3)] + [synthetic_record(3, masks=False)]
+    recs[0] = synthetic_record(0, objects=True)  # object particles round-trip too
     recs[1] = synthetic_record(1, probes={"probe_1": "move the gripper left"})
     recs[2].notes.append("a note with unicode: α_t → m_t")
     # The mask-free path: proposals, tracks and identity (with masks), and a DROID-like clip without.
@@ -88,6 +89,7 @@ def test_round_trip_is_bit_exact(archive: Path, records: list[DiagnosticRecord])
     assert len(back) == len(records)
     for a, b in zip(records, back, strict=True):
         assert_same(a, b)
+    assert back[0].object_names == ["red cube", "blue sphere"] and back[0].gt_objects is not None
     assert back[4].has_proposals and isinstance(back[4].identity_switches, int)
     assert back[5].has_proposals and back[5].identity_switches is None and not back[5].has_masks
 
@@ -113,6 +115,8 @@ def test_replay_rebuilds_the_same_recording(
             n.overlay(n.PROPOSALS_ALIGNED, n.BOXES),
             n.track_confidence("gripper"),
             n.IDENTITY_SWITCHES,
+            n.overlay(n.GT_OBJECTS, n.BOXES),
+            n.overlay(n.prediction_objects("correct"), n.BOXES),
         ):
             if path in a[rid]:
                 ba = [c.to_record_batch().column(-1) for c in a[rid][path]]

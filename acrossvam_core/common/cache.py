@@ -3,7 +3,9 @@
 The cache file is keyed by the frozen codec's hash and the clip set (``particles-<hash>-<ids>.npz`` in
 the cache folder) and records the clip ids and a digest of the clips' frames, masks and depth files,
 so a cache built by another codec, for other clips or before a clip's files changed is never used.
-Training caches its train and val clips only; evaluation caches the split it evaluates.
+Training caches its train and val clips only; evaluation caches the split it evaluates. Clips with
+object label maps also get their object slots (:mod:`acrossvam_core.model.objects`); others get
+empty slots.
 """
 
 from __future__ import annotations
@@ -19,24 +21,34 @@ from tqdm import tqdm
 
 from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Clip, Dataset
+from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.errors import DataError
 from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.geometry import mask_geometry
+from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs, clip_objects
 from acrossvam_core.model.particles import Particles
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 
 @dataclass(frozen=True)
 class ParticleCache:
     """clip_ids (N,); geometry float32 (N, T, K, 6); appearance float32 (N, T, K, A);
-    background float16 (N, T, C_b, g, g) — background latents of every frame."""
+    background float16 (N, T, C_b, g, g) — background latents of every frame; objects float32
+    (N, T, M, 6) and object_appearance float32 (N, M, APPEARANCE_DIM) — the object slots."""
 
     codec_hash: str
     clip_ids: list[str]
     geometry: np.ndarray
     appearance: np.ndarray
     background: np.ndarray
+    objects: np.ndarray
+    object_appearance: np.ndarray
+
+    def object_inputs(self, clip_ids: list[str]) -> ObjectInputs:
+        """The object slots of ``clip_ids`` (every step)."""
+        rows = self.index(clip_ids)
+        return ObjectInputs.from_numpy(self.objects[rows], self.object_appearance[rows])
 
     def particles(self, clip_ids: list[str]) -> Particles:
         """The cached particles of ``clip_ids``: geometry (N, T, K, 6) and appearance (N, T, K, A)."""
@@ -57,12 +69,22 @@ def clip_geometry(clip: Clip) -> np.ndarray:
     return mask_geometry(clip.masks, clip.depth)
 
 
+def object_slots(clip: Clip, context: int = CONTEXT_FRAMES) -> tuple[np.ndarray, np.ndarray]:
+    """A clip's object slots: geometry (T, M, 6) and appearance (M, APPEARANCE_DIM); empty (all
+    padding) for a clip without object label maps."""
+    labels = clip.object_masks
+    if labels is None:
+        t = clip.frames.shape[0]
+        return np.zeros((t, MAX_OBJECTS, 6), np.float32), np.zeros((MAX_OBJECTS, APPEARANCE_DIM), np.float32)
+    return clip_objects(clip.frames, labels, clip.depth, context)
+
+
 @torch.inference_mode()
 def encode_clips(
     codec: ParticleCodec, clips: list[Clip], *, batch: int = 8, progress: bool = True
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Geometry, appearance and background latents for clips with masks."""
-    geo, app, bg = [], [], []
+) -> tuple[np.ndarray, ...]:
+    """Geometry, appearance, background latents and object slots for clips with masks."""
+    geo, app, bg, objs, obj_app = [], [], [], [], []
     codec.eval()
     for i in tqdm(range(0, len(clips), batch), desc="particle cache", unit="batch", disable=not progress):
         chunk = clips[i : i + batch]
@@ -73,7 +95,11 @@ def encode_clips(
         geo.append(g)
         app.append(particles.appearance.numpy())  # type: ignore[union-attr]
         bg.append(background.numpy().astype(np.float16))
-    return np.concatenate(geo), np.concatenate(app), np.concatenate(bg)
+        for clip in chunk:
+            o, oa = object_slots(clip)
+            objs.append(o)
+            obj_app.append(oa)
+    return np.concatenate(geo), np.concatenate(app), np.concatenate(bg), np.stack(objs), np.stack(obj_app)
 
 
 def cache_path(folder: Path, codec_hash: str, clip_ids: list[str]) -> Path:
@@ -100,7 +126,7 @@ def build_particle_cache(
     cached = load_particle_cache(path, codec_hash, ids, content)
     if cached is not None:
         return cached
-    geometry, appearance, background = encode_clips(codec, clips, progress=progress)
+    geometry, appearance, background, objects, object_app = encode_clips(codec, clips, progress=progress)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(
@@ -108,6 +134,8 @@ def build_particle_cache(
         geometry=geometry,
         appearance=appearance,
         background=background,
+        objects=objects,
+        object_appearance=object_app,
         meta=np.array(
             json.dumps(
                 {"version": CACHE_VERSION, "codec_hash": codec_hash, "clip_ids": ids, "content": content}
@@ -115,7 +143,7 @@ def build_particle_cache(
         ),
     )
     tmp.replace(path)
-    return ParticleCache(codec_hash, ids, geometry, appearance, background)
+    return ParticleCache(codec_hash, ids, geometry, appearance, background, objects, object_app)
 
 
 def content_key(clips: list[Clip]) -> str:
@@ -142,4 +170,12 @@ def load_particle_cache(
             or meta.get("content") != content
         ):
             return None
-        return ParticleCache(codec_hash, clip_ids, z["geometry"], z["appearance"], z["background"])
+        return ParticleCache(
+            codec_hash,
+            clip_ids,
+            z["geometry"],
+            z["appearance"],
+            z["background"],
+            z["objects"],
+            z["object_appearance"],
+        )

@@ -3,7 +3,8 @@
 - ``shuffled``: each clip gets the instruction of another clip of the same split (a fixed derangement).
 - ``pseudo_text``: a phrase made only from the context motion of the gripper particle (no future
   information, no instruction), e.g. "the gripper moves left and up" or "the gripper stays still".
-- ``random_label``: a label drawn at random per clip, independent of its content ("label 7").
+- ``random_label``: a label drawn at random, independent of the clip's content ("label 7"); per clip
+  at evaluation, afresh per example and step in training.
 - ``text_free``: the same constant text for every clip, the empty string (so the text-free control
   sees the text tower's embedding of ``""``: the architecture is unchanged, the input carries nothing).
 - ``other_intent``: each clip gets the text of a clip whose intent (skill + direction / object /
@@ -53,9 +54,18 @@ def pseudo_text(geometry: np.ndarray) -> list[str]:
     return out
 
 
-def random_labels(n: int, seed: int, vocabulary: int = 16) -> list[str]:
+LABELS = 16
+
+
+def random_labels(n: int, seed: int, vocabulary: int = LABELS) -> list[str]:
+    """One label per clip drawn uniformly from :func:`label_vocabulary` (seeded)."""
     rng = np.random.default_rng(seed)
     return [f"label {int(i)}" for i in rng.integers(0, vocabulary, n)]
+
+
+def label_vocabulary(vocabulary: int = LABELS) -> list[str]:
+    """Every random label ("label 0" … ); training draws one afresh per example and step."""
+    return [f"label {i}" for i in range(vocabulary)]
 
 
 def text_free(n: int) -> list[str]:

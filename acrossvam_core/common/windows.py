@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from acrossvam_core.common.cache import ParticleCache
     from acrossvam_core.data.dataset import Dataset
     from acrossvam_core.model.dynamics import ParticleDynamics
+    from acrossvam_core.model.objects import ObjectInputs
 
 
 def persistence_frames(frames: np.ndarray) -> np.ndarray:
@@ -77,7 +78,8 @@ class WindowSet:
     """The evaluated windows: ids, robots, protocols, geometry y (N, T, K, 6), instructions; and per
     window its group (None outside one; counterfactual and redirect), its task (None when unknown),
     its record's flags and, where windows are cut from longer episodes (real video), its resampling
-    unit (``unit_ids``: the episode, as windows of one episode are not independent)."""
+    unit (``unit_ids``: the episode, as windows of one episode are not independent); and the scene's
+    object slots (``objects``, every step; None where the source has none)."""
 
     clip_ids: list[str]
     robots: list[str]
@@ -88,6 +90,11 @@ class WindowSet:
     tasks: list[dict[str, Any] | None] = field(default_factory=list)
     flags: list[tuple[str, ...]] = field(default_factory=list)
     unit_ids: list[str] = field(default_factory=list)
+    objects: ObjectInputs | None = None
+
+    def objects_at(self, idx: list[int] | slice) -> ObjectInputs | None:
+        """The object slots of windows ``idx`` (None without objects)."""
+        return None if self.objects is None else self.objects.index_batch(idx)
 
     def units(self) -> list[str]:
         """Each window's bootstrap resampling unit: ``unit_ids`` where given, else
@@ -117,6 +124,7 @@ class WindowSet:
             pick(self.tasks),
             flags=pick(self.flags),
             unit_ids=pick(self.unit_ids),
+            objects=self.objects_at(idx),
         )
 
     def task_list(self) -> list[dict[str, Any] | None]:
@@ -146,16 +154,25 @@ def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
         [c.group for c in clips],
         [c.record.task for c in clips],
         [c.record.flags for c in clips],
+        objects=cache.object_inputs(ids),
     )
 
 
 @torch.inference_mode()
-def rollout_all(net: ParticleDynamics, y: np.ndarray, e: np.ndarray, batch: int = 512) -> np.ndarray:
-    """Roll ``net`` out from the context rows of y (N, T, K, 6) under text embeddings e (N, D)."""
+def rollout_all(
+    net: ParticleDynamics,
+    y: np.ndarray,
+    e: np.ndarray,
+    objects: ObjectInputs | None = None,
+    batch: int = 512,
+) -> np.ndarray:
+    """Roll ``net`` out from the context rows of y (N, T, K, 6) under text embeddings e (N, D), with
+    the windows' object slots where given (a parts-only model ignores them) → (N, T, K, 6)."""
     c = CONTEXT_FRAMES
     out = []
     for i in range(0, len(y), batch):
         yy = torch.from_numpy(y[i : i + batch, :c]).float()
         ee = torch.from_numpy(e[i : i + batch]).float()
-        out.append(net.rollout(yy, ee, steps=y.shape[1] - c).numpy())
+        objs = None if objects is None else objects.index_batch(slice(i, i + batch))
+        out.append(net.rollout(yy, ee, steps=y.shape[1] - c, objects=objs).numpy())
     return np.concatenate(out)

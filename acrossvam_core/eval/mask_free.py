@@ -35,6 +35,7 @@ from acrossvam_core.common.windows import WindowSet
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES
 from acrossvam_core.data.importing import WRIST, camera_kind
+from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS
 from acrossvam_core.model.proposals import propose
 from acrossvam_core.model.tracking import track
 from acrossvam_core.model.world_model import AcrossVAM
@@ -96,7 +97,12 @@ def proposal_windows(model: AcrossVAM, clips: list[Clip], *, progress: bool = Tr
         ctx_geo.append(ctx.geometry)
         regions.append(motion_region(full.masks[:, 0]))
     ids = [c.clip_id for c in clips]
-    cache = ParticleCache("proposals", ids, np.stack(geo), np.stack(app), np.stack(bg))
+    n, t = len(ids), np.stack(geo).shape[1]
+    no_objects = (
+        np.zeros((n, t, MAX_OBJECTS, 6), np.float32),
+        np.zeros((n, MAX_OBJECTS, APPEARANCE_DIM), np.float32),
+    )
+    cache = ParticleCache("proposals", ids, np.stack(geo), np.stack(app), np.stack(bg), *no_objects)
     y = cache.geometry.copy()
     y[:, :C] = np.stack(ctx_geo)
     ws = WindowSet(

@@ -494,8 +494,9 @@ def _leave_one_robot_out(model: AcrossVAM, ws: Any) -> dict[str, Any]:
         y = ws.y[idx]
         e = text.encode([ws.instructions[i] for i in idx])
         pe = float(per_window_error(persistence(y), y).mean())
-        held = float(per_window_error(rollout_all(model.dynamics_variant(name), y, e), y).mean())
-        seen = float(per_window_error(rollout_all(model.dynamics, y, e), y).mean())
+        objs = ws.objects_at(idx)
+        held = float(per_window_error(rollout_all(model.dynamics_variant(name), y, e, objs), y).mean())
+        seen = float(per_window_error(rollout_all(model.dynamics, y, e, objs), y).mean())
         out[robot] = {
             "windows": len(idx),
             "persistence_error": pe,

@@ -307,6 +307,30 @@ def phrasing_table(m: dict[str, Any]) -> list[str]:
     return lines
 
 
+def object_table(m: dict[str, Any]) -> list[str]:
+    """The scene's objects: the model's object rollout beside persistence (objects held still)."""
+    by = m.get("objects") or {}
+    if not by:
+        return []
+    lines = [
+        "### Object particles (the scene's objects, rolled out with the parts; beside holding them still)",
+        "",
+        "| Windows | n | persistence | model | reduction [95% CI] |",
+        "|---|---|---|---|---|",
+    ]
+    names = {"all": "all with objects", "moved": "an object moves (pushed)"}
+    for key, r in by.items():
+        lines.append(
+            f"| {names.get(key, key)} | {r['windows']} | {_f(r['persistence_error'], 4)} | "
+            f"{_f(r['model_error'], 4)} | {_pct_ci(r['reduction_pct'], r['ci95'])} |"
+        )
+    moved = by.get("moved", {})
+    verdict = _verdicts([("holding the objects still", moved.get("reduction_pct"), moved.get("ci95"))])
+    if moved:
+        lines += ["", f"Where an object moves, the model {verdict}."]
+    return lines
+
+
 def _verdict(name: str, red: Any, ci: Any) -> str | None:
     """How the model stands against one reference, in words (None where it is clearly better)."""
     if not _defined(red):
@@ -485,6 +509,7 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
         language_table,
         type_table,
         phrasing_table,
+        object_table,
     )
     for table in (*tables, robot_table, proposal_table):
         lines += [*table(m), ""]

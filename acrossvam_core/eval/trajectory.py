@@ -27,6 +27,7 @@ from acrossvam_core.common.windows import (
     rollout_all,
 )
 from acrossvam_core.data.simvrs.instructions import instruction_type, intent_key
+from acrossvam_core.eval.objects import object_entry
 from acrossvam_core.model.dynamics import ParticleDynamics
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
@@ -139,6 +140,7 @@ def evaluate_trajectories(
             "model_error": me,
             "reduction_pct": _float(reduction(me, pe)),
         }
+    out["objects"] = object_entry(model, ws, text, boot_seed)
     out["predictions"] = pred
     return out
 
@@ -156,14 +158,16 @@ def window_errors(
     if "text_free" in model.variants:
         e_free = text.encode(text_sources.text_free(len(y)))
         baselines["text_free"] = per_window_error(
-            rollout_all(model.dynamics_variant("text_free"), y, e_free), y
+            rollout_all(model.dynamics_variant("text_free"), y, e_free, ws.objects), y
         )
     controls, pred = _control_errors(model, ws, text, shuffle_seed)
     seeds = {"seed0": controls["correct"][0]}
     e_correct = text.encode(ws.instructions)
     for name in sorted(model.variants):
         if name.startswith("seed"):
-            seeds[name] = per_window_error(rollout_all(model.dynamics_variant(name), y, e_correct), y)
+            seeds[name] = per_window_error(
+                rollout_all(model.dynamics_variant(name), y, e_correct, ws.objects), y
+            )
     rows = text_row_errors(model.dynamics, ws, text, shuffle_seed)
     return WindowErrors(np.array(ws.units()), baselines, controls, seeds, rows, boot_seed), pred
 
@@ -185,8 +189,8 @@ def _control_errors(
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     pred = np.empty(0)
     for name, (net, tower, texts) in sources.items():
-        own = rollout_all(net, y, tower.encode(texts))
-        shuf = rollout_all(net, y, tower.encode(text_sources.shuffled(texts, shuffle_seed)))
+        own = rollout_all(net, y, tower.encode(texts), ws.objects)
+        shuf = rollout_all(net, y, tower.encode(text_sources.shuffled(texts, shuffle_seed)), ws.objects)
         out[name] = (per_window_error(own, y), per_window_error(shuf, y))
         if name == "correct":
             pred = own
@@ -203,7 +207,7 @@ def text_row_errors(
     intents = [intent_key(t, i) for t, i in zip(ws.task_list(), instr, strict=True)]
 
     def err(texts: list[str]) -> np.ndarray:
-        return per_window_error(rollout_all(net, y, text.encode(texts)), y)
+        return per_window_error(rollout_all(net, y, text.encode(texts), ws.objects), y)
 
     draws = [shuffle_seed + d for d in range(SHUFFLE_DRAWS)]
     out = {
@@ -217,7 +221,8 @@ def text_row_errors(
     sibling = np.full(len(y), np.nan)
     if pairs:
         ii, jj = (np.array(v) for v in zip(*pairs, strict=True))
-        e = per_window_error(rollout_all(net, y[ii], text.encode([instr[j] for j in jj])), y[ii])
+        texts = text.encode([instr[j] for j in jj])
+        e = per_window_error(rollout_all(net, y[ii], texts, ws.objects_at(list(ii))), y[ii])
         counts = np.bincount(ii, minlength=len(y))
         sums = np.bincount(ii, weights=e, minlength=len(y))
         sibling = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)

@@ -16,6 +16,7 @@ from acrossvam_core.errors import ConfigError
 from acrossvam_core.model.alignment import AlignmentConfig
 from acrossvam_core.model.codec import CodecConfig
 from acrossvam_core.model.decoder import DecoderConfig
+from acrossvam_core.model.objects import MAX_OBJECTS
 from acrossvam_core.model.particles import GEOM_DIM, K
 from acrossvam_core.model.proposals import ProposalConfig
 from acrossvam_core.model.registry import PRESET_NAMES, TEXT_TOWER_DIMS
@@ -37,6 +38,8 @@ class DynamicsConfig:
     ``velocity_prior`` adds the last step's change of position and scale to every update, so the
     network predicts a correction to constant-velocity extrapolation rather than the whole step (off
     in the paper and in checkpoints saved before the option existed).
+    ``object_slots`` (0: off, as in the paper) is the number N of scene-object slots beside the K
+    parts (:mod:`acrossvam_core.model.objects`); ``lambda_obj`` weighs their loss terms.
     """
 
     width: int = 64
@@ -56,6 +59,8 @@ class DynamicsConfig:
     lambda_ro: float = 1.0
     geom_dim: int = GEOM_DIM
     velocity_prior: bool = False
+    object_slots: int = 0
+    lambda_obj: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("width", "layers", "heads", "steps", "context", "slots", "text_dim"):
@@ -73,7 +78,11 @@ class DynamicsConfig:
         for name in ("velocity_scale", "delta_scale", "min_scale"):
             _check(getattr(self, name) > 0, f"dynamics.{name} must be > 0, got {getattr(self, name)}")
         _check(self.head_init_std >= 0, f"dynamics.head_init_std must be >= 0, got {self.head_init_std}")
-        for name in ("lambda_tr", "lambda_ro"):
+        _check(
+            isinstance(self.object_slots, int) and 0 <= self.object_slots <= MAX_OBJECTS,
+            f"dynamics.object_slots must be an int in [0, {MAX_OBJECTS}], got {self.object_slots!r}",
+        )
+        for name in ("lambda_tr", "lambda_ro", "lambda_obj"):
             _check(getattr(self, name) >= 0, f"dynamics.{name} must be >= 0, got {getattr(self, name)}")
 
     @property
@@ -165,11 +174,15 @@ def _section(cls: type, value: Any, key: str) -> Any:
 
 PRESETS: dict[str, ModelConfig] = {
     # Paper configuration (App. A): width 64, 2 layers, 4 heads, T=9, C=4, K=3; plus the velocity
-    # prior (docs/model.md, "Choices and deviations").
-    "default": ModelConfig(dynamics=DynamicsConfig(velocity_prior=True), name="default"),
+    # prior (docs/model.md, "Choices and deviations") and the scene's objects as extra slots.
+    "default": ModelConfig(
+        dynamics=DynamicsConfig(velocity_prior=True, object_slots=MAX_OBJECTS), name="default"
+    ),
     # For unit tests and smoke runs: a training loop of a few hundred steps takes seconds on a CPU.
     "tiny": ModelConfig(
-        dynamics=DynamicsConfig(width=32, layers=1, heads=2, mlp_ratio=2.0, velocity_prior=True),
+        dynamics=DynamicsConfig(
+            width=32, layers=1, heads=2, mlp_ratio=2.0, velocity_prior=True, object_slots=MAX_OBJECTS
+        ),
         codec=CodecConfig(appearance_dim=8, hidden=16, glimpse_size=16),
         decoder=DecoderConfig(prior_width=16, prior_blocks=1, refiner_widths=(8, 16, 16), mask_width=8),
         proposals=ProposalConfig(slots=4, widths=(8, 16, 16, 16), width=16, layers=1, heads=2),

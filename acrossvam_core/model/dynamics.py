@@ -16,6 +16,12 @@ residual and autoregressive, ``ŷ_{t+1} = ŷ_t + f_θ(ŷ_{1:t}, e_c)``; with ``v
 scale (``y_{C−1} − y_{C−2}`` over the future), so ``f_θ`` corrects constant-velocity extrapolation and
 a correction is not compounded; the head starts at zero, so the untrained model is exactly constant
 velocity. Predicted presence is clamped to ``[0, 1]`` and scale to ``>= min_scale``.
+
+With ``object_slots > 0`` the scene's objects (:mod:`acrossvam_core.model.objects`) join the K robot
+slots: every object slot shares one learned embedding plus a projection of its appearance descriptor
+(so the model is permutation-equivariant over objects), padding slots are masked out of the slot
+attention, and objects are predicted like parts (a pushed object moves). Without objects — or with
+every slot padding — the robot slots see exactly the parts-only computation.
 """
 
 from __future__ import annotations
@@ -28,11 +34,21 @@ import torch.nn.functional as F
 from torch import nn
 
 from acrossvam_core.model.config import DynamicsConfig
+from acrossvam_core.model.objects import APPEARANCE_DIM, ObjectInputs
 from acrossvam_core.model.particles import DEPTH, GEOM_DIM, PRESENCE
 
 IN_DIM = GEOM_DIM + 4  # geometry + (Δp, Δs)
 
 FiLM = tuple[torch.Tensor, torch.Tensor]  # (1 + γ, β), each (B, 1, 1, W)
+
+
+class _KV:
+    """Keys and values ``(N, H, L, D)`` of the steps a causal attention has seen: a rollout extends it
+    by one step at a time instead of recomputing the window (exact: earlier steps never change)."""
+
+    def __init__(self) -> None:
+        self.k: torch.Tensor | None = None
+        self.v: torch.Tensor | None = None
 
 
 class _Attention(nn.Module):
@@ -45,12 +61,32 @@ class _Attention(nn.Module):
         self.qkv = nn.Linear(width, 3 * width)
         self.out = nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, *, causal: bool) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        *,
+        causal: bool,
+        keys: torch.Tensor | None = None,
+        cache: _KV | None = None,
+    ) -> torch.Tensor:
+        """``keys``: ``(N, L)`` bool, which positions may be attended to (None: all). With a causal
+        ``cache``, ``x`` holds the steps after those cached (all of them, or exactly one)."""
         n, length, width = x.shape
         qkv = self.qkv(x).view(n, length, 3, self.heads, width // self.heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
+        past = 0
+        if cache is not None:
+            if cache.k is not None and cache.v is not None:
+                past = cache.k.shape[2]
+                if length != 1:
+                    raise ValueError(f"a cached attention extends by one step, got {length}")
+                k, v = torch.cat([cache.k, k], dim=2), torch.cat([cache.v, v], dim=2)
+            cache.k, cache.v = k, v
         p = self.dropout if self.training else 0.0
-        o = F.scaled_dot_product_attention(q, k, v, is_causal=causal and length > 1, dropout_p=p)
+        mask = None if keys is None else keys[:, None, None, :]
+        o = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, is_causal=causal and length > 1 and not past, dropout_p=p
+        )
         return self.out(o.transpose(1, 2).reshape(n, length, width))
 
 
@@ -80,18 +116,34 @@ class _Block(nn.Module):
         gamma, beta = self.film(e).chunk(2, dim=-1)
         return (1.0 + gamma)[:, None, None, :], beta[:, None, None, :]
 
-    def forward(self, h: torch.Tensor, film: FiLM) -> torch.Tensor:
+    def forward(
+        self, h: torch.Tensor, film: FiLM, slots: torch.Tensor | None = None, cache: _KV | None = None
+    ) -> torch.Tensor:
+        """``slots``: ``(B, K)`` bool, the slots others may attend to (None: all); ``cache``: the
+        temporal attention's keys and values of the steps before ``h``'s (extended here)."""
         b, k, t, w = h.shape
         scale, shift = film
         x = torch.addcmul(shift, self.norm_t(h), scale)
-        h = h + self.attn_t(x.reshape(b * k, t, w), causal=True).view(b, k, t, w)
+        h = h + self.attn_t(x.reshape(b * k, t, w), causal=True, cache=cache).view(b, k, t, w)
         x = torch.addcmul(shift, self.norm_s(h), scale).transpose(1, 2).reshape(b * t, k, w)
-        h = h + self.attn_s(x, causal=False).view(b, t, k, w).transpose(1, 2)
+        keys = None if slots is None else slots[:, None, :].expand(b, t, k).reshape(b * t, k)
+        h = h + self.attn_s(x, causal=False, keys=keys).view(b, t, k, w).transpose(1, 2)
         return h + self.mlp(torch.addcmul(shift, self.norm_m(h), scale))
 
 
+class _Slots:
+    """The slot layout of one batch: the robot parts alone, or parts then objects.
+
+    ``embed``: ``(B or 1, S, W)`` slot embeddings; ``keys``: ``(B, S)`` bool attendable slots (None:
+    all); ``parts``: the number K of robot slots, which come first.
+    """
+
+    def __init__(self, embed: torch.Tensor, keys: torch.Tensor | None, parts: int) -> None:
+        self.embed, self.keys, self.parts = embed, keys, parts
+
+
 class ParticleDynamics(nn.Module):
-    """``f_θ``: particle geometry ``(B, T, K, 6)`` + text embedding ``(B, E)`` -> residual updates."""
+    """``f_θ``: particle geometry ``(B, T, K, 6)`` (+ objects) and text ``(B, E)`` -> residual updates."""
 
     _vel_scale: torch.Tensor
 
@@ -101,6 +153,9 @@ class ParticleDynamics(nn.Module):
         w = config.width
         self.inp = nn.Linear(IN_DIM, w)
         self.slot_emb = nn.Parameter(torch.randn(config.slots, w) * 0.02)
+        if config.object_slots:
+            self.obj_emb = nn.Parameter(torch.randn(w) * 0.02)
+            self.obj_app = nn.Linear(APPEARANCE_DIM, w)
         self.time_emb = nn.Parameter(torch.randn(config.steps, w) * 0.02)
         self.blocks = nn.ModuleList(_Block(config) for _ in range(config.layers))
         self.norm_out = nn.LayerNorm(w)
@@ -118,25 +173,55 @@ class ParticleDynamics(nn.Module):
             raise ValueError(f"text embedding must be (B, {self.config.text_dim}), got {tuple(e.shape)}")
         return [cast(_Block, blk).film_params(e) for blk in self.blocks]
 
+    def _slots(self, objects: ObjectInputs | None) -> _Slots:
+        """Slot embeddings and attention keys: parts only, or parts then ``objects``' slots."""
+        parts = self.config.slots
+        if objects is None:
+            return _Slots(self.slot_emb[None], None, parts)
+        b = objects.appearance.shape[0]
+        obj = self.obj_emb + self.obj_app(objects.appearance)  # (B, N, W)
+        embed = torch.cat([self.slot_emb[None].expand(b, -1, -1), obj], dim=1)
+        keys = torch.cat([torch.ones(b, parts, dtype=torch.bool, device=obj.device), objects.valid], dim=1)
+        return _Slots(embed, keys, parts)
+
+    def _with_objects(self, y: torch.Tensor, objects: ObjectInputs | None) -> tuple[torch.Tensor, _Slots]:
+        """``y: (B, L, K, 6)`` -> ``(B, L, K+N, 6)`` with the objects' first L steps (if any)."""
+        if objects is not None and not self.config.object_slots:
+            objects = None  # a parts-only model ignores objects
+        if objects is not None:
+            if objects.geometry.shape[1] < y.shape[1]:
+                raise ValueError(
+                    f"objects have {objects.geometry.shape[1]} steps, need at least {y.shape[1]}"
+                )
+            y = torch.cat([y, objects.geometry[:, : y.shape[1]].to(y.dtype)], dim=2)
+        return y, self._slots(objects)
+
     def _features(self, y: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:
-        """``y: (B, L, K, 6)`` -> ``(B, L, K, 10)``; ``prev: (B, K, 6)`` is the step before ``y[:, 0]``."""
+        """``y: (B, L, S, 6)`` -> ``(B, L, S, 10)``; ``prev: (B, S, 6)`` is the step before ``y[:, 0]``."""
         ps = y[..., :4]
         first = torch.zeros_like(ps[:, :1]) if prev is None else ps[:, :1] - prev[:, None, :, :4]
         vel = torch.cat([first, ps[:, 1:] - ps[:, :-1]], dim=1) * self._vel_scale
         return torch.cat([y, vel], dim=-1)
 
-    def _trunk(self, feats: torch.Tensor, film: list[FiLM]) -> torch.Tensor:
-        """``feats: (B, L, K, 10)`` -> hidden ``(B, K, L, W)``."""
+    def _trunk(
+        self,
+        feats: torch.Tensor,
+        film: list[FiLM],
+        slots: _Slots,
+        start: int = 0,
+        caches: list[_KV] | None = None,
+    ) -> torch.Tensor:
+        """``feats: (B, L, S, 10)`` of steps ``start … start+L−1`` -> hidden ``(B, S, L, W)``; with
+        ``caches`` (one per block) the steps before ``start`` come from them."""
         length = feats.shape[1]
-        if length > self.config.steps:
-            raise ValueError(f"sequence length {length} exceeds the {self.config.steps} time embeddings")
-        h = (
-            self.inp(feats.transpose(1, 2))
-            + self.slot_emb[None, :, None, :]
-            + self.time_emb[None, None, :length]
-        )
-        for blk, f in zip(self.blocks, film, strict=True):
-            h = blk(h, f)
+        if start + length > self.config.steps:
+            raise ValueError(
+                f"sequence length {start + length} exceeds the {self.config.steps} time embeddings"
+            )
+        time = self.time_emb[None, None, start : start + length]
+        h = self.inp(feats.transpose(1, 2)) + slots.embed[:, :, None, :] + time
+        for i, (blk, f) in enumerate(zip(self.blocks, film, strict=True)):
+            h = blk(h, f, slots.keys, None if caches is None else caches[i])
         return h
 
     def _head(self, h: torch.Tensor) -> torch.Tensor:
@@ -149,8 +234,8 @@ class ParticleDynamics(nn.Module):
         return torch.cat([y[..., :2], scale, y[..., DEPTH : DEPTH + 1], q], dim=-1)
 
     def _prior(self, y: torch.Tensor) -> torch.Tensor:
-        """The constant-velocity part of the update from each step of ``y: (B, L, K, 6)`` ->
-        ``(B, L, K, 6)``: the change of position and scale over the last observed step, i.e.
+        """The constant-velocity part of the update from each step of ``y: (B, L, S, 6)`` ->
+        ``(B, L, S, 6)``: the change of position and scale over the last observed step, i.e.
         ``y_t − y_{t−1}`` while ``t`` is a context step and the last context step's change after it
         (so a correction the network makes is never extrapolated again); zero at the first step and
         everywhere without ``velocity_prior``."""
@@ -168,28 +253,47 @@ class ParticleDynamics(nn.Module):
             raise ValueError(f"{name} must be (B, T, {c.slots}, {GEOM_DIM}), got {tuple(y.shape)}")
 
     # -- public -------------------------------------------------------------------------------
-    def forward(self, y: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        """Residual updates ``Δy: (B, L, K, 6)`` for every step of ``y: (B, L, K, 6)`` (causal)."""
+    def forward(self, y: torch.Tensor, e: torch.Tensor, objects: ObjectInputs | None = None) -> torch.Tensor:
+        """Residual updates ``Δy: (B, L, S, 6)`` for every step of ``y: (B, L, K, 6)`` (causal);
+        ``S = K`` without objects, ``K + N`` with them (parts first)."""
         self._check_y(y, "y")
-        h = self._trunk(self._features(y), self.film_params(e))
+        full, slots = self._with_objects(y, objects)
+        h = self._trunk(self._features(full), self.film_params(e), slots)
         return self._head(h).transpose(1, 2)
 
-    def forward_teacher(self, y: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+    def forward_teacher(
+        self, y: torch.Tensor, e: torch.Tensor, objects: ObjectInputs | None = None
+    ) -> torch.Tensor:
         """One-step predictions of ``y_{t+1}`` from the true ``y_{1:t}``.
 
-        ``y: (B, T, K, 6)``, ``e: (B, E)`` -> ``(B, T-1, K, 6)`` where ``out[:, j]`` predicts ``y[:, j+1]``.
+        ``y: (B, T, K, 6)``, ``e: (B, E)`` -> ``(B, T-1, S, 6)`` where ``out[:, j]`` predicts step
+        ``j+1`` (of the parts, then of the objects when given).
         """
         self._check_y(y, "y")
-        prefix = y[:, :-1]
-        return self._constrain(prefix + self._prior(prefix) + self.forward(prefix, e))
+        full, _ = self._with_objects(y, objects)
+        prefix = full[:, :-1]
+        return self._constrain(prefix + self._prior(prefix) + self.forward(y[:, :-1], e, objects))
 
     def rollout(
-        self, y_ctx: torch.Tensor, e: torch.Tensor, steps: int = 5, *, differentiable: bool = False
+        self,
+        y_ctx: torch.Tensor,
+        e: torch.Tensor,
+        steps: int = 5,
+        *,
+        differentiable: bool = False,
+        objects: ObjectInputs | None = None,
+        return_objects: bool = False,
+        cached: bool = True,
     ) -> torch.Tensor:
-        """Autoregressive rollout: ``y_ctx: (B, C, K, 6)``, ``e: (B, E)`` -> ``(B, C+steps, K, 6)``.
+        """Autoregressive rollout: ``y_ctx: (B, C, K, 6)``, ``e: (B, E)`` -> ``(B, C+steps, K, 6)``,
+        or ``(B, C+steps, K+N, 6)`` with ``return_objects`` (the objects' rows after the parts').
 
+        ``objects`` (their context steps are used) join the parts when the model has object slots.
         The context is returned unchanged; each future step is ``ŷ_t + f_θ(ŷ_{1:t}, e)`` evaluated on
         the last ``config.steps`` steps. Runs under ``torch.inference_mode`` unless ``differentiable``.
+        While the rollout fits the window, each step runs the network on the new step only, with the
+        earlier steps' temporal keys and values cached (``cached=False``: recompute the window every
+        step, the reference the cache is tested against).
         """
         self._check_y(y_ctx, "y_ctx")
         if steps < 0:
@@ -198,18 +302,72 @@ class ParticleDynamics(nn.Module):
             raise ValueError(f"batch mismatch: y_ctx has {y_ctx.shape[0]}, e has {e.shape[0]}")
         ctx = contextlib.nullcontext() if differentiable else torch.inference_mode()
         with ctx:
+            full, slots = self._with_objects(y_ctx, objects)
             film = self.film_params(e)
             window = self.config.steps
-            feats = self._features(y_ctx)
-            prior = self._prior(y_ctx)[:, -1]  # the last observed change, held over the rollout
-            seq = [y_ctx[:, i] for i in range(y_ctx.shape[1])]
-            for _ in range(steps):
-                h = self._trunk(feats[:, -window:], film)
-                last = seq[-1]
-                nxt = self._constrain(last + prior + self._head(h[:, :, -1]))
-                seq.append(nxt)
-                feats = torch.cat([feats, self._features(nxt[:, None], prev=last)], dim=1)
-            return torch.stack(seq, dim=1)
+            feats = self._features(full)
+            prior = self._prior(full)[:, -1]  # the last observed change, held over the rollout
+            seq = [full[:, i] for i in range(full.shape[1])]
+            caches = [_KV() for _ in self.blocks] if cached and len(seq) + steps <= window + 1 else None
+            h = self._trunk(feats[:, -window:], film, slots, caches=caches)
+            out = self._continue(seq, feats, prior, h, film, slots, caches, steps)
+            return out if return_objects else out[:, :, : slots.parts]
+
+    def _continue(
+        self,
+        seq: list[torch.Tensor],
+        feats: torch.Tensor,
+        prior: torch.Tensor,
+        h: torch.Tensor,
+        film: list[FiLM],
+        slots: _Slots,
+        caches: list[_KV] | None,
+        steps: int,
+    ) -> torch.Tensor:
+        """The rollout loop: from the steps ``seq`` (each (B, S, 6)), their features ``feats`` and the
+        hidden state ``h`` of the last of them, ``steps`` more steps -> (B, len(seq)+steps, S, 6)."""
+        window = self.config.steps
+        for i in range(steps):
+            last = seq[-1]
+            nxt = self._constrain(last + prior + self._head(h[:, :, -1]))
+            seq.append(nxt)
+            if i == steps - 1:
+                break
+            new = self._features(nxt[:, None], prev=last)
+            if caches is not None:
+                h = self._trunk(new, film, slots, start=len(seq) - 1, caches=caches)
+            else:
+                feats = torch.cat([feats, new], dim=1)
+                h = self._trunk(feats[:, -window:], film, slots)
+        return torch.stack(seq, dim=1)
+
+    def teacher_and_rollout(
+        self, y: torch.Tensor, e: torch.Tensor, objects: ObjectInputs | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward_teacher` and a differentiable :meth:`rollout` from the first C steps, both
+        with objects, in one pass: ``y: (B, T, K, 6)`` -> ``(B, T-1, S, 6)``, ``(B, T, S, 6)``. The
+        rollout's context is the teacher-forced pass's first C steps — the same computation, as the
+        network is causal — so their cached keys and values start the rollout."""
+        self._check_y(y, "y")
+        c, steps = self.config.context, y.shape[1] - self.config.context
+        if y.shape[1] - 1 > self.config.steps:
+            tf = self.forward_teacher(y, e, objects)
+            return tf, self.rollout(
+                y[:, :c], e, steps, differentiable=True, objects=objects, return_objects=True
+            )
+        full, slots = self._with_objects(y, objects)
+        film = self.film_params(e)
+        prefix = full[:, :-1]
+        caches = [_KV() for _ in self.blocks]
+        feats = self._features(prefix)
+        h = self._trunk(feats, film, slots, caches=caches)
+        tf = self._constrain(prefix + self._prior(prefix) + self._head(h).transpose(1, 2))
+        for kv in caches:
+            assert kv.k is not None and kv.v is not None
+            kv.k, kv.v = kv.k[:, :, :c], kv.v[:, :, :c]
+        prior = self._prior(full[:, :c])[:, -1]
+        seq = [full[:, i] for i in range(c)]
+        return tf, self._continue(seq, feats[:, :c], prior, h[:, :, :c], film, slots, caches, steps)
 
 
 def dynamics_loss(
@@ -219,13 +377,16 @@ def dynamics_loss(
     lambda_tr: float | None = None,
     lambda_ro: float | None = None,
     *,
+    objects: ObjectInputs | None = None,
     return_parts: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, dict[str, float]]:
     """``L_dyn = λtr·L1(ŷ^TF_{t+1}, y_{t+1}) over t=C..T-1 + λro·L1(ŷ^AR_t, y_t) over t=C+1..T``.
 
     Paper indices are 1-based: with 0-based ``y: (B, T, K, 6)`` both terms target ``y[:, C:]``. Each
     L1 is a mean absolute error over batch, steps, slots and the 6 geometry dims. ``e: (B, E)``.
-    Lambdas default to the model's config. With ``return_parts`` also returns the two terms as floats.
+    With ``objects`` (all T steps) and an object-slot model, ``λobj`` times the same two terms over
+    the valid object slots is added. Lambdas default to the model's config. With ``return_parts``
+    also returns the terms as floats.
     """
     c = model.config
     lam_tr = c.lambda_tr if lambda_tr is None else lambda_tr
@@ -233,13 +394,25 @@ def dynamics_loss(
     ctx = c.context
     if y.shape[1] <= ctx:
         raise ValueError(f"y has {y.shape[1]} steps; need more than the {ctx} context steps")
-    target = y[:, ctx:]
-    l_tr = (model.forward_teacher(y, e)[:, ctx - 1 :] - target).abs().mean()
-    roll = model.rollout(y[:, :ctx], e, steps=y.shape[1] - ctx, differentiable=True)
-    l_ro = (roll[:, ctx:] - target).abs().mean()
+    if not c.object_slots:
+        objects = None
+    k = c.slots
+    full, _ = model._with_objects(y, objects)
+    tf, roll = model.teacher_and_rollout(y, e, objects)
+    err_tr = (tf[:, ctx - 1 :] - full[:, ctx:]).abs()
+    err_ro = (roll[:, ctx:] - full[:, ctx:]).abs()
+    l_tr, l_ro = err_tr[:, :, :k].mean(), err_ro[:, :, :k].mean()
     total = lam_tr * l_tr + lam_ro * l_ro
+    parts = {"transition": float(l_tr.detach()), "rollout": float(l_ro.detach())}
+    if objects is not None:
+        w = objects.valid[:, None, :, None].to(err_tr.dtype)  # (B, 1, N, 1)
+        denom = (w.sum() * err_tr.shape[1] * GEOM_DIM).clamp_min(1.0)
+        o_tr = (err_tr[:, :, k:] * w).sum() / denom
+        o_ro = (err_ro[:, :, k:] * w).sum() / denom
+        total = total + c.lambda_obj * (lam_tr * o_tr + lam_ro * o_ro)
+        parts["objects"] = float((o_tr + o_ro).detach()) / 2
     if return_parts:
-        return total, {"transition": float(l_tr.detach()), "rollout": float(l_ro.detach())}
+        return total, parts
     return total
 
 

@@ -77,12 +77,13 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     ),
     "default": TrainConfig(
         codec=StageSchedule(steps=600, batch=32, lr=2e-3, eval_every=150),
-        dynamics=StageSchedule(steps=3000, batch=128, lr=1e-3, eval_every=250, warmup=100),
+        # 2,000 steps (3,000 before the object slots, which cost 2.6x per step on this CPU).
+        dynamics=StageSchedule(steps=2000, batch=128, lr=1e-3, eval_every=250, warmup=100),
         decoder=StageSchedule(steps=1000, batch=16, lr=1e-3, eval_every=200, warmup=50),
         mask=StageSchedule(steps=400, batch=16, lr=2e-3, eval_every=100, warmup=20),
         proposals=StageSchedule(steps=2000, batch=32, lr=1e-3, eval_every=250, warmup=100),
         variant_steps=1000,
-        seed_steps=1000,
+        seed_steps=700,
         name="default",
     ),
 }

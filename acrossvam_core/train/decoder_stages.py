@@ -65,7 +65,7 @@ def render_bank(
     rows = cache.index(ids)
     y = cache.geometry[rows]
     e = text.encode([c.instruction for c in clips])
-    roll = rollout_all(model.dynamics, y, e)
+    roll = rollout_all(model.dynamics, y, e, cache.object_inputs(ids))
     frames = np.stack([c.frames for c in tqdm(clips, desc="load frames", unit="clip", disable=not progress)])
     robot = np.stack([c.masks[:, 0] for c in clips])  # type: ignore[index]
     return RenderBank(

@@ -39,6 +39,7 @@ from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
 from acrossvam_core.train.loop import StageRun
 from acrossvam_core.train.proposal_stage import appearance_prototypes, train_proposals
 from acrossvam_core.train.stages import (
+    TextVariants,
     frame_bank,
     recon_psnr,
     train_codec,
@@ -250,12 +251,12 @@ def _dynamics_jobs(
     jobs: list[tuple[str, int, str, Any, Any]] = [("main", seed, "instruction", tr, va)]
     if not variants:
         return jobs
-    jobs += [(f"seed{s}", seed + s, "instruction", tr, va) for s in VARIANT_SEEDS]
     n_tr, n_va = len(tr.clip_ids), len(va.clip_ids)
     rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
     # Language controls (Table 3) and the text-free control (the empty string for every clip): the
     # same model trained on other text sources.
     controls = (
+        ("text_free", text, text_sources.text_free(n_tr), text_sources.text_free(n_va)),
         ("pseudo_text", text, text_sources.pseudo_text(tr.y.numpy()), text_sources.pseudo_text(va.y.numpy())),
         (
             "random_label",
@@ -263,13 +264,18 @@ def _dynamics_jobs(
             text_sources.random_labels(n_tr, seed),
             text_sources.random_labels(n_va, seed + 1),
         ),
-        ("text_free", text, text_sources.text_free(n_tr), text_sources.text_free(n_va)),
     )
     for name, tower, t_tr, t_va in controls:
         source = "empty string" if name == "text_free" else name
         banks = (trajectory_bank(train, cache, tower, t_tr), trajectory_bank(val, cache, tower, t_va))
+        if name == "random_label":
+            # A label drawn afresh per example and step: a fixed label per clip would let the control
+            # memorise clips through it, which is information, not the absence of it.
+            banks[0].variants = TextVariants.shared(rand.encode_tensor(text_sources.label_vocabulary()), n_tr)
+            source = "random label per step"
         jobs.append((name, seed, source, *banks))
-    return jobs
+    # The seed spread last: the controls are what the report's headline figures need.
+    return jobs + [(f"seed{s}", seed + s, "instruction", tr, va) for s in VARIANT_SEEDS]
 
 
 def _record_run(extra: dict[str, Any], name: str, steps: int, batch: int, seed: int, text: str) -> None:

@@ -17,6 +17,7 @@ from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.simvrs.instructions import paraphrases
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
+from acrossvam_core.model.objects import ObjectInputs
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.train.loop import LoopResult, StageRun, fit
 
@@ -88,16 +89,23 @@ class TextVariants:
     index: torch.Tensor
     counts: torch.Tensor
 
-    def sample(self, idx: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
-        """(B,) clip rows → (B, E) embeddings of one phrasing each, drawn uniformly."""
-        pick = torch.from_numpy((rng.random(len(idx)) * self.counts[idx].numpy()).astype(np.int64))
+    def sample(self, idx: torch.Tensor, u: np.ndarray) -> torch.Tensor:
+        """(B,) clip rows and (B,) uniforms in [0, 1) → (B, E) embeddings of one phrasing each."""
+        pick = torch.from_numpy((u * self.counts[idx].numpy()).astype(np.int64))
         return self.table[self.index[idx, pick]]
+
+    @classmethod
+    def shared(cls, table: torch.Tensor, rows: int) -> TextVariants:
+        """Every one of ``rows`` clips draws from all of ``table`` (M, E) (random labels per step)."""
+        m = table.shape[0]
+        index = torch.arange(m).repeat(rows, 1)
+        return cls(table, index, torch.full((rows,), m, dtype=torch.long))
 
 
 @dataclass
 class TrajectoryBank:
-    """Cached geometry y (N, T, K, 6) and instruction embeddings e (N, E) of one split; for
-    training, optionally each clip's other phrasings (``variants``) and the tower's embedding of
+    """Cached geometry y (N, T, K, 6), object slots and instruction embeddings e (N, E) of one split;
+    for training, optionally each clip's other phrasings (``variants``) and the tower's embedding of
     the empty instruction ``empty`` (E,), which text dropout feeds instead of the instruction."""
 
     clip_ids: list[str]
@@ -105,13 +113,21 @@ class TrajectoryBank:
     e: torch.Tensor
     variants: TextVariants | None = None
     empty: torch.Tensor | None = None
+    objects: ObjectInputs | None = None
+
+    def objects_at(self, idx: torch.Tensor | slice) -> ObjectInputs | None:
+        """The object slots of rows ``idx`` (None when the bank has none)."""
+        return None if self.objects is None else self.objects.index_batch(idx)
 
     def text(self, idx: torch.Tensor, rng: np.random.Generator, dropout: float = 0.0) -> torch.Tensor:
         """(B,) clip rows → (B, E) text inputs of a training step: a random phrasing of each clip's
-        instruction (with ``variants``), replaced by the empty instruction with probability ``dropout``."""
-        e = self.e[idx] if self.variants is None else self.variants.sample(idx, rng)
+        instruction (with ``variants``), replaced by the empty instruction with probability ``dropout``.
+        The same random numbers are drawn with or without variants, so runs of one seed (the main
+        model and its controls) see the same batches and the same dropped examples."""
+        u = rng.random(len(idx))
+        drop = torch.from_numpy(rng.random(len(idx)) < dropout)
+        e = self.e[idx] if self.variants is None else self.variants.sample(idx, u)
         if dropout > 0 and self.empty is not None:
-            drop = torch.from_numpy(rng.random(len(idx)) < dropout)
             e = torch.where(drop[:, None], self.empty[None], e)
         return e
 
@@ -136,7 +152,7 @@ def trajectory_bank(
     variants = None
     if paraphrase and instructions is None:
         variants = _variants([phrasings(c.instruction, c.record.task) for c in clips], text)
-    return TrajectoryBank(ids, y, e, variants, empty)
+    return TrajectoryBank(ids, y, e, variants, empty, cache.object_inputs(ids))
 
 
 def phrasings(instruction: str, task: dict | None) -> list[str]:
@@ -170,7 +186,7 @@ def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 25
     errs = []
     for i in range(0, len(bank.clip_ids), batch):
         y, e = bank.y[i : i + batch], bank.e[i : i + batch]
-        pred = model.rollout(y[:, :c], e, steps=y.shape[1] - c)
+        pred = model.rollout(y[:, :c], e, steps=y.shape[1] - c, objects=bank.objects_at(slice(i, i + batch)))
         errs.append((pred[:, c:, :, :2] - y[:, c:, :, :2]).norm(dim=-1).mean(dim=(1, 2)))
     return float(torch.cat(errs).mean())
 
@@ -193,7 +209,9 @@ def train_dynamics(
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
         idx = torch.from_numpy(rng.integers(0, n, min(sched.batch, n)))
         e = train.text(idx, rng, text_dropout)
-        loss, parts = dynamics_loss(model, train.y[idx], e, return_parts=True)  # type: ignore[misc]
+        loss, parts = dynamics_loss(  # type: ignore[misc]
+            model, train.y[idx], e, objects=train.objects_at(idx), return_parts=True
+        )
         return loss, parts
 
     return fit(model, step, lambda: -rollout_error(model, val), run, desc="stage iii: dynamics")

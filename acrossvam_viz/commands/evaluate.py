@@ -181,8 +181,14 @@ def _predict(args: argparse.Namespace) -> int:
     text = clip.instruction if args.instruction is None else args.instruction
     p = session.predict(text)[0]
     args.out.mkdir(parents=True, exist_ok=True)
+    # The scene's objects where the clip has them: every slot (padding has presence 0) and its name.
+    arrays: dict[str, np.ndarray] = {}
+    if p.objects is not None:
+        arrays = {"objects": p.objects, "object_names": np.array(ctx.object_names)}
     np.savez_compressed(
         args.out / "prediction.npz",
+        allow_pickle=False,
+        **arrays,
         delivered=p.delivered,
         raw=p.raw,
         mask=p.mask,
@@ -212,6 +218,7 @@ def _predict(args: argparse.Namespace) -> int:
                 "instruction": text,
                 "rows": ["ground truth", "delivered", "raw", "mask"],
                 "particles": ctx.sourced.source if ctx.sourced else "masks",
+                "objects": list(ctx.object_names) if p.objects is not None else [],
             },
             indent=1,
         )

@@ -61,5 +61,11 @@ def _summary(args: argparse.Namespace) -> int:
     log.info(f"  {'total':36s} trainable {total:>12,d}  frozen {frozen:>12,d}")
     stack, prop = summary["future_prediction_trainable"], summary["proposal_encoder_trainable"]
     log.info(f"  future-prediction stack (the paper: ~9.5M + 0.28M): {stack:,d}")
+    dyn = summary["modules"]["dynamics"]["trainable"]
+    slots, obj = summary["dynamics_object_slots"], summary["dynamics_object_trainable"]
+    log.info(
+        f"  dynamics (the paper: 0.28M with its 768-d text input): {dyn:,d}"
+        + (f", of which {obj:,d} for {slots} object slots" if slots else ", parts only")
+    )
     log.info(f"  mask-free proposal encoder (separate, RGB → particles): {prop:,d}")
     return 0

@@ -127,6 +127,14 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "geometry": _rows("(K, 6) rows [px, py, sx, sy, d, q], image fractions"),
         }
     },
+    "ObjectParticles": {
+        "properties": {
+            **_AT_FRAME,
+            "objects": {"type": "array", "items": {"type": "string"}},
+            "colors": _rows("(N, 3) uint8 RGB of each object (its mean context colour)"),
+            "geometry": _rows("(N, 6) rows [px, py, sx, sy, d, q] of the objects, image fractions"),
+        }
+    },
     "Proposals": {
         "properties": {
             **_AT_FRAME,
@@ -279,6 +287,17 @@ def image_annotations(
     return ann
 
 
+def _object_owners(r: DiagnosticRecord) -> list[tuple[str, np.ndarray]]:
+    """(owner, (T, N, 6)) of the record's object particles: ground truth, then each rollout's."""
+    if r.gt_objects is None or not r.object_names:
+        return []
+    owners = [(n.GT_OBJECTS, r.gt_objects)]
+    for lab, ro in r.rollouts.items():
+        if ro.prediction.objects is not None:
+            owners.append((n.prediction_objects(lab), ro.prediction.objects))
+    return owners
+
+
 class McapSink(SinkBase):
     """Write records to one MCAP file; ``provenance`` becomes the ``acrossvam.session`` metadata record;
     ``images`` is how images are stored (``raw``, ``jpeg`` or ``h264``)."""
@@ -387,6 +406,7 @@ class McapSink(SinkBase):
         owners += [(n.baseline(name), geom) for name, geom in r.baselines.items()]
         if r.observed_geometry is not None:
             owners.append((n.TRACKS, r.observed_geometry))
+        objects = _object_owners(r)
         so_far = switches_so_far(r.identity_matched) if r.identity_matched is not None else None
         if self.images == "h264":
             self._encode_videos(r)
@@ -414,10 +434,24 @@ class McapSink(SinkBase):
                     },
                     ns,
                 )
+            for owner, geom in objects:
+                self._objects_frame(r, owner, geom, f, ns, size)
         self._clock = times[-1] + CLIP_GAP_NS
         self.count += 1
         if self.flush_due():
             self._w.flush()
+
+    def _objects_frame(
+        self, r: DiagnosticRecord, owner: str, geom: np.ndarray, f: int, ns: int, size: tuple[int, int]
+    ) -> None:
+        """Frame ``f`` of an object owner: labelled boxes in each object's colour, exact geometry."""
+        rgb = r.object_colors if r.object_colors is not None else np.zeros((len(r.object_names), 3), np.uint8)
+        colors = [(int(c[0]), int(c[1]), int(c[2])) for c in rgb]
+        ann = image_annotations(geom[f], size, ns, texts=r.object_names, colors=colors)
+        self._pb(n.overlay(owner, n.PARTICLES), ann, ns)
+        body = {"clip_id": r.clip_id, "frame": f, "objects": r.object_names, "colors": colors,
+                "geometry": geom[f].astype(np.float64).tolist()}  # fmt: skip
+        self._json(n.overlay(owner, n.GEOMETRY), "ObjectParticles", body, ns)
 
     def _clip_header(self, r: DiagnosticRecord, start: int) -> None:
         """A clip's first messages, all at its start time: ClipInfo, its instructions, log lines for

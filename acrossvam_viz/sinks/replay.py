@@ -16,6 +16,7 @@ the aligned proposals are the raw ones permuted, so only the permutations are re
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from collections.abc import Iterator
@@ -161,6 +162,7 @@ class _ClipBuilder:
         self.proposals: list[dict[str, Any]] = []
         self.alignment: list[dict[str, Any]] = []
         self.identity: dict[str, Any] | None = None
+        self.objects: dict[str, Any] | None = None  # names and colours of the clip's object particles
 
     def add(self, topic: str, payload: Any) -> None:
         if topic == n.INSTRUCTIONS:
@@ -175,6 +177,8 @@ class _ClipBuilder:
             self.identity = payload
         elif topic.endswith("/" + n.GEOMETRY):
             self.geometry.setdefault(topic.rsplit("/", 1)[0], []).append(payload["geometry"])
+            if "objects" in payload and self.objects is None:
+                self.objects = payload
         elif isinstance(payload, np.ndarray):
             self.images.setdefault(topic, []).append(payload)
 
@@ -233,7 +237,21 @@ class _ClipBuilder:
                 return None
             pred = Prediction(instruction=text, geometry=geom, persistence=frames[c - 1].copy(), **arrays)  # type: ignore[arg-type]
             rec.rollouts[label] = Rollout(label, pred, metrics.get(label, {}))
+        self._objects(rec, t)
         return rec
+
+    def _objects(self, rec: DiagnosticRecord, t: int) -> None:
+        """The object particles where the archive has them (ground truth and each rollout's)."""
+        gt = self._geometry(n.GT_OBJECTS, t)
+        if gt is None or self.objects is None:
+            return
+        rec.object_names = list(self.objects["objects"])
+        rec.object_colors = np.asarray(self.objects.get("colors", []), np.uint8).reshape(-1, 3)
+        rec.gt_objects = gt
+        for label, ro in rec.rollouts.items():
+            geom = self._geometry(n.prediction_objects(label), t)
+            if geom is not None:
+                ro.prediction = dataclasses.replace(ro.prediction, objects=geom)
 
     def _proposals(self, rec: DiagnosticRecord, t: int) -> bool:
         """Fill the proposal diagnostics of ``rec``; False if any frame of them is missing."""

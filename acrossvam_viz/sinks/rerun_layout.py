@@ -470,3 +470,19 @@ class ClipLogger:
         for name, geom in r.baselines.items():  # trajectory baselines: particles and their error
             self.particles(n.baseline(name), geom)
             self.metrics(name, r.baseline_metrics.get(name, {}))
+        self.objects()
+
+    def objects(self) -> None:
+        """The scene's objects: ground truth and each rollout's, boxes named and in their colour."""
+        r = self.r
+        if r.gt_objects is None or r.object_colors is None or not r.object_names:
+            return
+        owners = [(n.GT_OBJECTS, r.gt_objects)]
+        owners += [
+            (n.prediction_objects(lab), ro.prediction.objects)
+            for lab, ro in r.rollouts.items()
+            if ro.prediction.objects is not None
+        ]
+        for owner, geom in owners:
+            t = geom.shape[0]
+            self.overlays(owner, geom, r.object_names * t, colors=np.tile(r.object_colors, (t, 1)))

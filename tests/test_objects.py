@@ -1,0 +1,117 @@
+"""Object particles: slots from label maps, and a dynamics that treats them as an unordered set."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from acrossvam_core.common.cache import object_slots
+from acrossvam_core.data.dataset import Dataset
+from acrossvam_core.model.config import get_preset
+from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
+from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs, clip_objects
+
+TOL = 1e-5  # float32 reassociation in attention over a different slot order / masked keys
+
+
+def _trained_like(seed: int = 0) -> ParticleDynamics:
+    """A tiny object-slot dynamics with every weight random (FiLM and head included), so that
+    robot parts do depend on objects and text."""
+    torch.manual_seed(seed)
+    net = ParticleDynamics(get_preset("tiny").dynamics).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.2)
+    return net
+
+
+def _batch(b: int = 3) -> tuple[torch.Tensor, torch.Tensor, ObjectInputs]:
+    g = torch.Generator().manual_seed(1)
+    y = torch.rand(b, 9, 3, 6, generator=g)
+    e = torch.randn(b, 384, generator=g)
+    app = torch.rand(b, MAX_OBJECTS, APPEARANCE_DIM, generator=g)
+    app[..., -1] = torch.tensor([1.0, 1.0, 0.0, 1.0])  # slot 2 is padding
+    return y, e, ObjectInputs(torch.rand(b, 9, MAX_OBJECTS, 6, generator=g), app)
+
+
+def test_object_order_does_not_change_predictions() -> None:
+    net = _trained_like()
+    y, e, obj = _batch()
+    order = [3, 0, 2, 1]
+    a = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    b = net.rollout(y[:, :4], e, objects=obj.permute_slots(order), return_objects=True)
+    assert torch.allclose(a[:, :, :3], b[:, :, :3], atol=TOL)  # robot parts unchanged
+    assert torch.allclose(a[:, :, 3:][:, :, order], b[:, :, 3:], atol=TOL)  # objects permuted alike
+    # ...and the objects matter at all (otherwise the check above proves nothing).
+    assert (a[:, :, :3] - net.rollout(y[:, :4], e)).abs().max() > 1e-3
+
+
+def test_no_objects_is_the_parts_only_path() -> None:
+    net = _trained_like()
+    y, e, _ = _batch()
+    parts = net.rollout(y[:, :4], e)
+    empty = net.rollout(y[:, :4], e, objects=ObjectInputs.empty(3, 9))
+    assert torch.allclose(parts, empty, atol=TOL)
+    with torch.no_grad():
+        loss_parts = dynamics_loss(net, y, e)
+        loss_empty = dynamics_loss(net, y, e, objects=ObjectInputs.empty(3, 9))
+    assert abs(float(loss_parts) - float(loss_empty)) < TOL  # padding adds no loss either
+
+
+def test_parts_only_model_ignores_objects() -> None:
+    cfg = dataclasses.replace(get_preset("tiny").dynamics, object_slots=0)
+    net = ParticleDynamics(cfg).eval()
+    y, e, obj = _batch()
+    assert not hasattr(net, "obj_app")
+    assert torch.equal(net.rollout(y[:, :4], e), net.rollout(y[:, :4], e, objects=obj))
+
+
+def test_pushed_object_is_predicted_and_trained() -> None:
+    net = _trained_like()
+    y, e, obj = _batch()
+    roll = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    assert roll.shape == (3, 9, 3 + MAX_OBJECTS, 6)
+    assert torch.equal(roll[:, :4, 3:], obj.geometry[:, :4])  # context returned unchanged
+    _, parts = dynamics_loss(net, y, e, objects=obj, return_parts=True)  # type: ignore[misc]
+    assert parts["objects"] > 0
+    net.train()
+    loss = dynamics_loss(net, y, e, objects=obj)
+    assert isinstance(loss, torch.Tensor)
+    loss.backward()
+    assert net.obj_app.weight.grad is not None and net.obj_app.weight.grad.abs().sum() > 0
+
+
+def test_clip_objects_from_label_maps() -> None:
+    t, s = 9, 32
+    frames = np.zeros((t, s, s, 3), np.uint8)
+    labels = np.zeros((t, s, s), np.uint8)
+    labels[:, 4:8, 4:12] = 1  # object 0: a red 4x8 block
+    frames[:, 4:8, 4:12] = (200, 20, 20)
+    labels[6:, 20:24, 20:24] = 2  # object 1 appears only in the future: not a valid input
+    frames[6:, 20:24, 20:24] = (20, 20, 200)
+    geometry, app = clip_objects(frames, labels, None, context=4)
+    assert geometry.shape == (t, MAX_OBJECTS, 6) and app.shape == (MAX_OBJECTS, APPEARANCE_DIM)
+    assert np.allclose(geometry[:, 0, :2], [8 / s, 6 / s])  # centroid (x, y)
+    assert app[0, -1] == 1 and app[1, -1] == 0 and app[2:, -1].sum() == 0
+    assert np.allclose(app[0, :3], np.array([200, 20, 20]) / 255, atol=1e-6)
+    assert app[0, 6] == pytest.approx(1.0)  # a filled box
+    assert app[0, 7] == pytest.approx(4 / 12)  # h / (w + h)
+    assert geometry[:4, 1, 5].max() == 0  # context rows from the context masks alone: absent
+
+
+def test_simvrs_clip_objects(simvrs_small: Path, dataset: Dataset) -> None:
+    clip = next(c for c in dataset if c.record.has_objects)
+    geometry, app = object_slots(clip)
+    names = [o["name"] for o in clip.record.provenance["objects"]]
+    seen = app[:, -1] > 0
+    assert 1 <= seen.sum() <= len(names)
+    colours = {o["colour"] for o in clip.record.provenance["objects"]}
+    assert colours  # the descriptor's colour of a seen object is that object's rendered colour
+    i = int(np.flatnonzero(seen)[0])
+    rgb = np.asarray(clip.record.provenance["objects"][i]["rgb"])
+    assert np.argmax(app[i, :3]) == np.argmax(rgb)
+    assert geometry[:4, i, 5].max() > 0
