@@ -30,8 +30,9 @@ def _trained_like(config: ModelConfig, seed: int = 0) -> ParticleDynamics:
     return model.eval()
 
 
-def test_exact_round_trip(tmp_path: Path) -> None:
-    config = get_preset("default")
+@pytest.mark.parametrize("preset", ["default", "objects"])
+def test_exact_round_trip(tmp_path: Path, preset: str) -> None:
+    config = get_preset(preset)
     model = _trained_like(config)
     extra_module = nn.Linear(4, 2)  # any other module, stored by name alongside
     extra = {"step": 1234, "split": "train", "metrics": {"val_l1": 0.0123}}

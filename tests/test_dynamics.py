@@ -38,9 +38,10 @@ def test_parameter_count_matches_paper() -> None:
     n384 = count_trainable(_model(384))
     assert 252_000 <= n768 <= 308_000, n768
     assert n384 < n768
-    # The default preset adds the object slots: one shared embedding and the appearance projection.
+    assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384
+    # The objects preset adds the object slots: one shared embedding and the appearance projection.
     objects = 64 + (APPEARANCE_DIM + 1) * 64
-    assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384 + objects
+    assert count_trainable(ParticleDynamics(get_preset("objects").dynamics)) == n384 + objects
 
 
 def test_shapes_and_constraints() -> None:
@@ -230,7 +231,7 @@ def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
 
     parser = argparse.ArgumentParser()
     model_cmd.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["model", "summary", "--preset", "default", "--text-dim", "768", "--json"])
+    args = parser.parse_args(["model", "summary", "--preset", "objects", "--text-dim", "768", "--json"])
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert 252_000 <= out["modules"]["dynamics"]["trainable"] <= 308_000  # the paper's 0.28M ± 10%

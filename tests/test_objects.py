@@ -11,6 +11,7 @@ import torch
 
 from acrossvam_core.common.cache import object_slots
 from acrossvam_core.data.dataset import Dataset
+from acrossvam_core.inference import InferenceSession, context_objects
 from acrossvam_core.model.config import get_preset
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
 from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs, clip_objects
@@ -115,3 +116,36 @@ def test_simvrs_clip_objects(simvrs_small: Path, dataset: Dataset) -> None:
     rgb = np.asarray(clip.record.provenance["objects"][i]["rgb"])
     assert np.argmax(app[i, :3]) == np.argmax(rgb)
     assert geometry[:4, i, 5].max() > 0
+
+
+def test_session_rolls_objects_out_from_the_context_only(session: InferenceSession, dataset: Dataset) -> None:
+    clip = next(c for c in dataset if c.record.has_objects)
+    ctx = session.encode(clip)
+    assert ctx.objects is not None and ctx.objects.geometry.shape == (1, 4, MAX_OBJECTS, 6)
+    assert set(ctx.object_names) >= {o["name"] for o in clip.record.provenance["objects"]}
+    pred = session.predict(clip.instruction)[0]
+    assert pred.objects is not None and pred.objects.shape == (9, MAX_OBJECTS, 6)
+    assert np.allclose(pred.objects[:4], ctx.objects.geometry[0].numpy())  # context rows unchanged
+    # Leakage audit: the context objects come from the first C frames and label maps alone.
+    future_blind = context_objects(clip, 4)["objects"]
+    assert torch.equal(future_blind.geometry, ctx.objects.geometry)
+
+
+def test_record_and_sinks_carry_the_objects(
+    session: InferenceSession, dataset: Dataset, tmp_path: Path
+) -> None:
+    from acrossvam_viz import names as n
+    from acrossvam_viz.record import build_record
+    from acrossvam_viz.sinks.rerun_sink import RerunSink, read_rrd
+
+    clip = next(c for c in dataset if c.record.has_objects)
+    rec = build_record(session, clip, shuffled_instruction=None)
+    assert rec.object_names and rec.gt_objects is not None and rec.object_colors is not None
+    assert rec.gt_objects.shape == (9, len(rec.object_names), 6)
+    assert rec.rollouts["correct"].prediction.objects.shape == rec.gt_objects.shape  # type: ignore[union-attr]
+    path = tmp_path / "objects.rrd"
+    with RerunSink(path, session_id="objects") as sink:
+        sink.write(rec)
+    entities = next(iter(read_rrd(path).values()))
+    assert n.overlay(n.GT_OBJECTS, n.BOXES) in entities
+    assert n.overlay(n.prediction_objects("correct"), n.BOXES) in entities

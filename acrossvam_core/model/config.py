@@ -174,9 +174,11 @@ def _section(cls: type, value: Any, key: str) -> Any:
 
 PRESETS: dict[str, ModelConfig] = {
     # Paper configuration (App. A): width 64, 2 layers, 4 heads, T=9, C=4, K=3; plus the velocity
-    # prior (docs/model.md, "Choices and deviations") and the scene's objects as extra slots.
-    "default": ModelConfig(
-        dynamics=DynamicsConfig(velocity_prior=True, object_slots=MAX_OBJECTS), name="default"
+    # prior (docs/model.md, "Choices and deviations"). The committed checkpoint's preset.
+    "default": ModelConfig(dynamics=DynamicsConfig(velocity_prior=True), name="default"),
+    # ``default`` plus the scene's objects as extra dynamics slots (docs/model.md, "Object particles").
+    "objects": ModelConfig(
+        dynamics=DynamicsConfig(velocity_prior=True, object_slots=MAX_OBJECTS), name="objects"
     ),
     # For unit tests and smoke runs: a training loop of a few hundred steps takes seconds on a CPU.
     "tiny": ModelConfig(

@@ -7,7 +7,7 @@ and checks that its registry has exactly these names.
 
 from __future__ import annotations
 
-PRESET_NAMES = ("tiny", "default")
+PRESET_NAMES = ("tiny", "default", "objects")
 
 # Output width of each frozen text tower (see ``acrossvam_core.model.text``); ``None`` = configurable.
 TEXT_TOWER_DIMS: dict[str, int | None] = {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -77,16 +78,23 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     ),
     "default": TrainConfig(
         codec=StageSchedule(steps=600, batch=32, lr=2e-3, eval_every=150),
-        # 2,000 steps (3,000 before the object slots, which cost 2.6x per step on this CPU).
-        dynamics=StageSchedule(steps=2000, batch=128, lr=1e-3, eval_every=250, warmup=100),
+        dynamics=StageSchedule(steps=3000, batch=128, lr=1e-3, eval_every=250, warmup=100),
         decoder=StageSchedule(steps=1000, batch=16, lr=1e-3, eval_every=200, warmup=50),
         mask=StageSchedule(steps=400, batch=16, lr=2e-3, eval_every=100, warmup=20),
         proposals=StageSchedule(steps=2000, batch=32, lr=1e-3, eval_every=250, warmup=100),
         variant_steps=1000,
-        seed_steps=700,
+        seed_steps=1000,
         name="default",
     ),
 }
+# ``objects``: the ``default`` schedules with a 2,000-step dynamics (a step with 7 slots costs 2.6x
+# one with 3 on this CPU) and 700-step seeds; the main model and its controls share that budget.
+TRAIN_PRESETS["objects"] = dataclasses.replace(
+    TRAIN_PRESETS["default"],
+    dynamics=StageSchedule(steps=2000, batch=128, lr=1e-3, eval_every=250, warmup=100),
+    seed_steps=700,
+    name="objects",
+)
 
 
 def get_train_preset(name: str) -> TrainConfig:
