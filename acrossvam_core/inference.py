@@ -219,41 +219,103 @@ class InferenceSession:
 
     @torch.inference_mode()
     def decode(
-        self, instructions: Sequence[str], particles: Particles, *, mask_seed: str = "seed0"
+        self,
+        instructions: Sequence[str],
+        particles: Particles,
+        *,
+        mask_seed: str = "seed0",
+        reuse: Prediction | None = None,
     ) -> list[Prediction]:
         """Decode particles of the current context (geometry (N, C + F, K, 6), from :meth:`rollout`
-        or edited by hand), one row per instruction (:meth:`predict` is :meth:`rollout`, then this)."""
+        or edited by hand), one row per instruction (:meth:`predict` is :meth:`rollout`, then this).
+
+        ``reuse``, an earlier prediction of this context and mask seed (one instruction only), lends
+        its frames to every future step whose geometry it shares, and only the other steps are
+        decoded: each frame is decoded independently of the others (the prior is conditioned on its
+        step only), so the frames equal a full decode's. An edit of one particle at one step decodes
+        one frame."""
         geometry = particles.geometry
         ctx = self.context
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")
+        if reuse is not None:
+            return [self._decode_changed(instructions, geometry, reuse, mask_seed)]
         c = CONTEXT_FRAMES
         f = geometry.shape[1] - c
-        if self.decode_workers == 2 and f > 1:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(2, thread_name_prefix="acrossvam-decode")
-            out = decode_future_pipelined(
-                self.model, self.stack, ctx, geometry[:, c:], self._pool, (mask_seed,)
-            )
-        else:
-            out = decode_future(self.model, self.stack, ctx, geometry[:, c:], mask_seeds=(mask_seed,))
+        out = self._decode_run(geometry[:, c:], 1, mask_seed)
         preds = []
         for i, text in enumerate(instructions):
             sl = slice(i * f, (i + 1) * f)
-            preds.append(
-                Prediction(
-                    instruction=text,
-                    geometry=geometry[i].numpy(),
-                    delivered=to_uint8(out["delivered"][sl]),
-                    raw=to_uint8(out["raw"][sl]),
-                    fixed_alpha=to_uint8(out["fixed_alpha"][sl]),
-                    proposal=to_uint8(out["proposal"][sl]),
-                    mask=out["mask"][sl, 0].float().numpy(),
-                    alpha=out["alpha"][sl, 0].float().numpy(),
-                    persistence=ctx.last_frame,
-                )
-            )
+            preds.append(_prediction(text, geometry[i].numpy(), out, rows=sl, last=ctx.last_frame))
         return preds
+
+    def _decode_run(self, future: torch.Tensor, first_step: int, mask_seed: str) -> dict[str, Any]:
+        """Future geometry (N, F, K, 6) of steps ``first_step …`` decoded (on two threads for a full
+        run when :attr:`decode_workers` is 2)."""
+        assert self.context is not None
+        if self.decode_workers == 2 and future.shape[1] > 1 and first_step == 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(2, thread_name_prefix="acrossvam-decode")
+            return decode_future_pipelined(
+                self.model, self.stack, self.context, future, self._pool, (mask_seed,)
+            )
+        return decode_future(
+            self.model, self.stack, self.context, future, mask_seeds=(mask_seed,), first_step=first_step
+        )
+
+    def _decode_changed(
+        self, instructions: Sequence[str], geometry: torch.Tensor, reuse: Prediction, mask_seed: str
+    ) -> Prediction:
+        """:meth:`decode` of one row, decoding only the future steps whose geometry ``reuse`` lacks."""
+        assert self.context is not None
+        if geometry.shape[0] != 1 or len(instructions) != 1:
+            raise ValueError("decode(reuse=...) takes one instruction and one row of particles")
+        c = CONTEXT_FRAMES
+        geom = geometry[0].numpy()
+        if geom.shape != reuse.geometry.shape:
+            raise ValueError(f"reuse has geometry {reuse.geometry.shape}, the particles {geom.shape}")
+        changed = [
+            i for i in range(geom.shape[0] - c) if not np.array_equal(geom[c + i], reuse.geometry[c + i])
+        ]
+        frames = {k: getattr(reuse, k).copy() for k in _FRAME_FIELDS}
+        for lo, hi in _runs(changed):
+            out = self._decode_run(geometry[:, c + lo : c + hi], lo + 1, mask_seed)
+            part = _prediction("", geom, out, rows=slice(0, hi - lo), last=self.context.last_frame)
+            for k in _FRAME_FIELDS:
+                frames[k][lo:hi] = getattr(part, k)
+        return Prediction(instruction=instructions[0], geometry=geom.copy(), persistence=reuse.persistence,
+                          **frames)  # fmt: skip
+
+
+_FRAME_FIELDS = ("delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha")
+
+
+def _runs(steps: Sequence[int]) -> list[tuple[int, int]]:
+    """Sorted step indices → half-open runs of consecutive ones: [0, 1, 3] → [(0, 2), (3, 4)]."""
+    runs: list[tuple[int, int]] = []
+    for i in steps:
+        if runs and runs[-1][1] == i:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
+
+
+def _prediction(
+    text: str, geometry: np.ndarray, out: Mapping[str, Any], *, rows: slice, last: np.ndarray
+) -> Prediction:
+    """One row's :class:`Prediction` from a decode's (N·F, ·, H, W) outputs."""
+    return Prediction(
+        instruction=text,
+        geometry=geometry,
+        delivered=to_uint8(out["delivered"][rows]),
+        raw=to_uint8(out["raw"][rows]),
+        fixed_alpha=to_uint8(out["fixed_alpha"][rows]),
+        proposal=to_uint8(out["proposal"][rows]),
+        mask=out["mask"][rows, 0].float().numpy(),
+        alpha=out["alpha"][rows, 0].float().numpy(),
+        persistence=last,
+    )
 
 
 @torch.inference_mode()

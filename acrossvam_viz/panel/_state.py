@@ -14,6 +14,7 @@ import time
 import unicodedata
 import zlib
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,8 @@ from acrossvam_core.errors import AcrossVAMError
 from acrossvam_core.inference import InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_viz.panel import _whatif as whatif
+from acrossvam_viz.panel._whatif import Moves, WhatIfScore
 
 MAX_INSTRUCTION_CHARS = 1000
 LABELS = ("correct", "edited", "shuffled")
@@ -134,13 +137,15 @@ class ClipCatalog:
 @dataclass(frozen=True)
 class RolloutRequest:
     """One rollout to compute: the request number, the clip, the text per label, the particle source
-    (``auto``, ``masks``, ``proposals``), its creation time."""
+    (``auto``, ``masks``, ``proposals``), the what-if ``moves`` of the edited text's particles (none:
+    no what-if row; see :mod:`._whatif`), its creation time."""
 
     seq: int
     clip_id: str
     texts: dict[str, str]
     client_id: int = 0
     particles: str = "auto"
+    moves: Moves = ()
     created: float = field(default_factory=time.perf_counter, compare=False)
 
 
@@ -152,7 +157,9 @@ class PanelResult:
     against the future of the counterfactual sibling whose instruction it is), the ground-truth
     particles (T, K, 6), the correct–shuffled gap in percent,
     the server-side compute time, where the particles came from (``masks`` or ``proposals``) and a
-    note saying so."""
+    note saying so; with moves, the ``what_if`` prediction (scored with the texts) and its
+    :class:`~._whatif.WhatIfScore`; ``context_geometry`` (C, K, 6), the particles the rollout starts
+    from (masks' or proposals'), and the sibling's ground truth (T, K, 6) when the edited text is its."""
 
     request: RolloutRequest
     predictions: dict[str, Prediction]
@@ -164,6 +171,9 @@ class PanelResult:
     source: str = "masks"
     note: str = ""
     baselines: dict[str, np.ndarray] = field(default_factory=dict)
+    what_if: WhatIfScore | None = None
+    context_geometry: np.ndarray | None = None
+    sibling_geometry: np.ndarray | None = None
 
     @property
     def seq(self) -> int:
@@ -173,30 +183,50 @@ class PanelResult:
         return float(np.mean(self.errors[label])) if label in self.errors else float("nan")
 
 
+CacheKey = tuple[str, ...]
+
+
 class PredictionCache:
-    """LRU of predictions by (clip id, particle source, text): an edit recomputes only the edited text.
-    A prediction holds its frames, masks and blend weights (~1.7 MB at 128²), so 48 are ~80 MB."""
+    """LRU of predictions by (clip id, particle source, text[, what-if moves]): an edit recomputes only
+    the edited text. A prediction holds its frames, masks and blend weights (~1.7 MB at 128²), so 48
+    are ~80 MB."""
 
     def __init__(self, capacity: int = 48) -> None:
         self.capacity = capacity
-        self._items: OrderedDict[tuple[str, str, str], Prediction] = OrderedDict()
+        self._items: OrderedDict[CacheKey, Prediction] = OrderedDict()
+        self._baselines: OrderedDict[tuple[str, str], dict[str, np.ndarray]] = OrderedDict()
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self._items)
 
-    def get(self, key: tuple[str, str, str]) -> Prediction | None:
+    def get(self, key: CacheKey) -> Prediction | None:
         with self._lock:
             if key in self._items:
                 self._items.move_to_end(key)
             return self._items.get(key)
 
-    def put(self, key: tuple[str, str, str], value: Prediction) -> None:
+    def put(self, key: CacheKey, value: Prediction) -> None:
         with self._lock:
             self._items[key] = value
             self._items.move_to_end(key)
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
+
+    def baselines(
+        self, key: tuple[str, str], compute: Callable[[], dict[str, np.ndarray]]
+    ) -> dict[str, np.ndarray]:
+        """The trajectory baselines of a (clip id, source): they do not depend on any text, so they are
+        computed once per context (``compute``, the session's, after that context is encoded)."""
+        with self._lock:
+            hit = self._baselines.get(key)
+        if hit is None:
+            hit = compute()
+            with self._lock:
+                self._baselines[key] = hit
+                while len(self._baselines) > self.capacity:
+                    self._baselines.popitem(last=False)
+        return hit
 
 
 def _intent(clip: Clip) -> str:
@@ -240,8 +270,9 @@ def compute_result(
     compare: Compared | None = None,
 ) -> PanelResult:
     """Encode the clip through the request's particle source (cached), predict the texts not in
-    ``cache`` in one batch, score each text against the masks' particles where the clip has them.
-    With ``compare``, the second checkpoint's correct-text rollout is the ``compare`` prediction."""
+    ``cache`` in one batch, decode the what-if moves (if any) from the edited text's prediction, score
+    each row against the masks' particles where the clip has them. With ``compare``, the second
+    checkpoint's correct-text rollout is the ``compare`` prediction."""
     t0 = time.perf_counter()
     clip = catalog.clip(request.clip_id)
     if clip.masks is None and request.particles == "masks":
@@ -252,25 +283,25 @@ def compute_result(
     if source == "proposals":
         note = ctx.sourced.note if ctx.sourced is not None else FROM_PROPOSALS
         note += "" if clip.has_masks else f". {NO_TRUTH}"
-    preds: dict[str, Prediction] = {}
-    for text in dict.fromkeys(request.texts.values()):
-        hit = cache.get((clip.clip_id, source, text)) if cache is not None else None
-        if hit is not None:
-            preds[text] = hit
-    todo = [t for t in dict.fromkeys(request.texts.values()) if t not in preds]
-    for text, pred in zip(todo, session.predict(todo) if todo else [], strict=True):
-        preds[text] = pred
-        if cache is not None:
-            cache.put((clip.clip_id, source, text), pred)
-    by_label = {label: preds[text] for label, text in request.texts.items()}
+    cache = cache if cache is not None else PredictionCache(capacity=8)
+    by_label = _predict_texts(session, (clip.clip_id, source), request.texts, cache)
     if compare is not None:  # the same particle source as the main run, or no compare row (and a note)
         try:
             by_label["compare"] = compare.predict(clip, source, request.texts["correct"])
         except AcrossVAMError as err:
             note = f"{note} {compare.name}: {err}".strip()
+    score = None
+    if request.moves:
+        key = (clip.clip_id, source, request.texts["edited"], whatif.moves_key(request.moves))
+        pred = cache.get(key)
+        if pred is None:
+            pred = whatif.what_if_prediction(session, by_label["edited"], request.moves)
+            cache.put(key, pred)
+        by_label[whatif.LABEL] = pred
+        score = whatif.score_what_if(clip, by_label["edited"], pred, request.moves)
     gt = catalog.ground_truth(clip)
     errors = {} if gt is None else {k: per_step_error(p.geometry, gt) for k, p in by_label.items()}
-    baselines = session.baselines()
+    baselines = cache.baselines((clip.clip_id, source), session.baselines)
     if gt is not None:
         errors["persistence"] = per_step_error(persistence(gt), gt)
         errors.update({name: per_step_error(geom, gt) for name, geom in baselines.items()})
@@ -284,7 +315,24 @@ def compute_result(
         errors["sibling"] = per_step_error(by_label["edited"].geometry, sib_gt)
     sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
     ms = (time.perf_counter() - t0) * 1e3
-    return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note, baselines)
+    return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note, baselines, score,
+                       ctx.particles.geometry[0].numpy(), sib_gt if sib_id else None)  # fmt: skip
+
+
+def _predict_texts(
+    session: InferenceSession, where: tuple[str, str], texts: dict[str, str], cache: PredictionCache
+) -> dict[str, Prediction]:
+    """Each label's prediction: from ``cache`` by (clip id, source, text), the others in one batch."""
+    preds: dict[str, Prediction] = {}
+    for text in dict.fromkeys(texts.values()):
+        hit = cache.get((*where, text))
+        if hit is not None:
+            preds[text] = hit
+    todo = [t for t in dict.fromkeys(texts.values()) if t not in preds]
+    for text, pred in zip(todo, session.predict(todo) if todo else [], strict=True):
+        preds[text] = pred
+        cache.put((*where, text), pred)
+    return {label: preds[text] for label, text in texts.items()}
 
 
 @dataclass
@@ -293,6 +341,8 @@ class PanelState:
 
     ``particles`` (``auto``, ``masks``, ``proposals``) and ``has_proposal_encoder`` (the session's
     checkpoint has one) decide each clip's ``source`` and its ``note`` (see :func:`particle_source`).
+    ``moves`` maps (slot, future step index) to the what-if offset (dx, dy) of that particle's
+    position, in image fractions, on top of the edited text's rollout (:mod:`._whatif`).
     """
 
     catalog: ClipCatalog = field(repr=False)
@@ -311,6 +361,8 @@ class PanelState:
     has_proposal_encoder: bool = False
     source: str | None = None
     note: str = ""
+    moves: dict[tuple[int, int], tuple[float, float]] = field(default_factory=dict)
+    slots: int = 3
 
     def __post_init__(self) -> None:
         self.set_filters(self.filters)
@@ -334,6 +386,7 @@ class PanelState:
         self.clip_id, self.instruction = clip_id, clip.instruction
         self.shuffled = self.catalog.default_shuffled(clip)
         self.result = None
+        self.moves = {}
         self.source, self.note = particle_source(clip, self.particles, self.has_proposal_encoder)
         self.message = self.note
         return clip
@@ -357,8 +410,25 @@ class PanelState:
             self.shuffled = pool[int(self.rng.integers(len(pool)))]
         return self.shuffled
 
+    def move(self, slot: int, step: int, dx: float, dy: float) -> bool:
+        """Set the what-if offset of ``slot`` at future ``step`` (0 = the first future frame); a zero
+        offset removes the move. ValueError for a slot, step or offset out of range."""
+        whatif.check_move(slot, step, dx, dy, self.slots)
+        if dx == 0 and dy == 0:
+            return self.moves.pop((slot, step), None) is not None
+        changed = self.moves.get((slot, step)) != (dx, dy)
+        self.moves[(slot, step)] = (float(dx), float(dy))
+        return changed
+
+    def clear_moves(self, slot: int | None = None) -> bool:
+        """Drop the what-if moves of one slot (a per-particle reset), or all; True if any went."""
+        gone = [key for key in self.moves if slot is None or key[0] == slot]
+        for key in gone:
+            del self.moves[key]
+        return bool(gone)
+
     def reset(self) -> bool:
-        """Back to the clip's own and default shuffled texts; False without a clip."""
+        """Back to the clip's own and default shuffled texts, no moves; False without a clip."""
         if self.clip_id is not None:
             self.select(self.clip_id)
         return self.clip_id is not None
@@ -380,7 +450,8 @@ class PanelState:
         if self.shuffled is not None:
             texts["shuffled"] = self.shuffled
         self.seq += 1
-        return RolloutRequest(self.seq, clip.clip_id, texts, self.client_id, self.source)
+        moves = tuple(sorted((k, i, dx, dy) for (k, i), (dx, dy) in self.moves.items()))
+        return RolloutRequest(self.seq, clip.clip_id, texts, self.client_id, self.source, moves)
 
     def accept(self, result: PanelResult) -> bool:
         """Keep a result only if it is for the current clip and newer than the one shown."""
