@@ -22,6 +22,10 @@ SOURCE_COLORS: dict[str, RGB] = {
     "persistence": (120, 120, 120),
     "constant_velocity": (86, 180, 233),
     "text_free": (0, 0, 0),
+    # The panel's what-if particles (the edited text's rollout with the user's moves) and the future of
+    # the counterfactual sibling whose instruction the edited text is.
+    "what_if": (0, 158, 115),
+    "sibling_ground_truth": (150, 150, 150),
 }
 # Further series (extra probes), picked by a stable hash of the name.
 EXTRA_COLORS: tuple[RGB, ...] = (

@@ -28,9 +28,10 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import viser
+from viser._messages import RemoveNotificationMessage
 
 from acrossvam_core.data.dataset import Dataset
-from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES, PROTOCOLS, SPLITS
+from acrossvam_core.data.format import CONTEXT_FRAMES, PROTOCOLS, SPLITS
 from acrossvam_core.errors import UsageError
 from acrossvam_core.inference import InferenceSession
 from acrossvam_core.runtime import keep_freed_memory
@@ -49,20 +50,32 @@ from acrossvam_viz.panel._state import (
     RolloutRequest,
     compute_result,
 )
+from acrossvam_viz.panel._widgets import WhatIfControls, ZoomViewer
 from acrossvam_viz.panel._worker import InferenceWorker
 from acrossvam_viz.sinks.base import Sink
 
 ANY = "all"
 PICK = "(pick a sibling: same context, other text)"
-ROWS = ("ground_truth", "persistence", "correct", "edited", "shuffled", "mask")
-Z_SCALE = 0.02  # scene height per frame of the (x, y, t) trajectories
-PAUSE_3D_S = 0.4  # a typing pause this long brings the 3D scene up to the last typed text
-Kind = Literal["clip", "text", "edit", "typing", "view"]
+ROWS = ("context", "ground_truth", "persistence", "correct", "edited", "what_if", "shuffled", "mask")
+CLIP_ROWS = ("context", "ground_truth", "persistence")  # drawn per clip; the others per rollout
+Z_SCALE = 0.05  # scene height per frame of the (x, y, t) trajectories (the image is 1 × 1)
+PAUSE_3D_S = 0.4  # a typing pause this long brings the 3D scene (and the zoom) up to the last typed text
+WEBGL_NOTICE = "webgl-software-rendering"  # the id of viser's client notice about software WebGL
+Kind = Literal["clip", "text", "edit", "typing", "move", "view"]
 
 
 def _put(handle: Any, value: object) -> None:
     """Set a GUI input's value (viser's typing marks ``value`` read-only on the concrete handles)."""
     handle.value = value
+
+
+def hide_webgl_notice(client: viser.ClientHandle) -> None:
+    """Close viser's "Software WebGL rendering detected" notice in this client: viser has no option
+    for it, but the client hides any notification whose id the server names in a remove message, and
+    this notice has a fixed id. (The panel says the same in its own words: see ``live3d``'s hint.)"""
+    conn = getattr(client, "_websock_connection", None)  # viser's per-client connection
+    if conn is not None:
+        conn.queue_message(RemoveNotificationMessage(WEBGL_NOTICE))
 
 
 class ClientPanel:
@@ -82,6 +95,9 @@ class ClientPanel:
         self.sibling_labels: dict[str, int] = {}
         self.text_shown = ("", "")
         self.shown: dict[str, object] = {}  # view row -> the prediction its strip shows
+        self.context_for: str | None = None  # the clip whose context row is drawn
+        self.stale = False  # the rows and numbers are marked as an older rollout's
+        self.metrics_body = ""
         st = self.state = PanelState(
             app.catalog,
             client_id=client.client_id,
@@ -92,8 +108,24 @@ class ClientPanel:
         gui = client.gui
         gui.configure_theme(control_width="large", show_share_button=False)
         gui.main_panel.dock_left()
+        self._build_controls(gui)
+        self.what_if = WhatIfControls(
+            gui, client.scene, Z_SCALE, st.slots, self._callback("move", self._drag)
+        )
+        self._build_views(gui)
+        client.camera.position, client.camera.look_at = (0.5, -0.55, 1.05), (0.5, 0.5, 0.12)
+        client.scene.configure_default_lights(cast_shadow=False)  # no shadow passes: cheap re-renders
+        self._bind_all()
+        hide_webgl_notice(client)
+        with self.lock:
+            self._show_clip()
+            self._submit()
+
+    def _build_controls(self, gui: viser.GuiApi) -> None:
+        """The Clip and Text folders of the left panel."""
+        st = self.state
         with gui.add_folder("Clip"):
-            self.split = gui.add_dropdown("Split", (ANY, *SPLITS), initial_value=app.split or ANY)
+            self.split = gui.add_dropdown("Split", (ANY, *SPLITS), initial_value=self.app.split or ANY)
             self.robot = gui.add_dropdown("Robot", (ANY, *self.robot_labels), initial_value=ANY)
             self.protocol = gui.add_dropdown("Protocol", (ANY, *PROTOCOLS), initial_value=ANY)
             self.clip = gui.add_dropdown("Clip", st.clip_ids or ("(none)",))
@@ -104,11 +136,29 @@ class ClientPanel:
             self.sibling = gui.add_dropdown("Sibling instruction", (PICK,), visible=False)
             self.shuffled = gui.add_text("Shuffled text", display_text(st.shuffled or ""), disabled=True)
             self.roll, self.shuffle = gui.add_button("Roll out"), gui.add_button("Shuffle")
-            self.reset, self.record = gui.add_button("Reset"), gui.add_checkbox("Record", False)
-            # HTML, not markdown: both change on every edit, and the browser sets HTML as is.
+            self.reset = gui.add_button("Reset")
+            self.record = gui.add_checkbox("Record", False, hint=self.app.record_hint)
+            # HTML, not markdown: these change on every edit, and the browser sets HTML as is.
+            self.record_note = gui.add_html(views.paragraph(self.app.record_hint))
             self.status, self.metrics = gui.add_html(""), gui.add_html("")
-        with gui.add_folder("Trajectories"):
-            self.slot = gui.add_dropdown("Slot", PART_NAMES, initial_value="gripper")
+
+    def _build_views(self, gui: viser.GuiApi) -> None:
+        """The right panel: the view rows (t = 5…9), the zoom viewer and the trajectory plots."""
+        panel = gui.add_panel()
+        panel.dock_right()
+        panel.set_width(690)
+        with panel.add_tab("Views, t = 5…9"):
+            gui.add_html(views.legend_html())
+            blank = np.full((128, 656, 3), 255, np.uint8)
+            # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
+            self.images = {r: gui.add_image(blank, label=self.app.row_labels[r], format="png")
+                           for r in self.app.rows}  # fmt: skip
+            self.images["mask"].format = "jpeg"
+            self.images["what_if"].visible = False  # until a particle is moved
+        with panel.add_tab("Zoom"):
+            self.zoom = ZoomViewer(gui, {r: self.app.row_labels[r] for r in self.app.rows})
+        with panel.add_tab("Plots"):
+            self.slot = gui.add_dropdown("Slot", views.slot_names(self.state.slots), initial_value="gripper")
             self.live3d = gui.add_checkbox(
                 "3D follows typing",
                 False,
@@ -116,21 +166,13 @@ class ClientPanel:
                 "typing pauses (a browser rendering WebGL in software spends ~40 ms on every 3D frame)",
             )
             zeros, series = views.plot_data({k: np.zeros((9, 3, 6)) for k in views.SOURCES}, 0, 0)
-            kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.2}
+            kw: dict[str, Any] = {"scales": {"x": {"time": False}}, "aspect": 2.0, "legend": {"live": False}}
             self.plots = [
                 gui.add_uplot(zeros, series, title=f"{a} (image fraction) vs frame t", **kw) for a in "xy"
             ]
-        panel = gui.add_panel()
-        panel.dock_right()
-        panel.set_width(690)
-        with panel.add_tab("Views, t = 5…9"):
-            blank = np.full((128, 656, 3), 255, np.uint8)
-            # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
-            self.images = {r: gui.add_image(blank, label=app.row_labels[r], format="png") for r in app.rows}
-            self.images["mask"].format = "jpeg"
-            gui.add_html(views.legend_html())
-        client.camera.position, client.camera.look_at = (0.5, -0.4, 1.3), (0.5, 0.45, 0.05)
-        client.scene.configure_default_lights(cast_shadow=False)  # no shadow passes: cheap re-renders
+
+    def _bind_all(self) -> None:
+        st, wi = self.state, self.what_if
         for h in (self.split, self.robot, self.protocol):
             self._bind(h, "clip", self._filter)
         self._bind(self.clip, "clip", self._pick_clip)
@@ -145,15 +187,29 @@ class ClientPanel:
         self._bind(self.record, "view", self._toggle_record)
         self._bind(self.slot, "view", lambda: st.result is not None and self._show_plots(st.result))
         self._bind(self.live3d, "view", lambda: st.result is not None and self._show_3d(st.result))
-        with self.lock:
-            self._show_clip()
-            self._submit()
+        moves: tuple[Any, ...] = (wi.dx, wi.dy)
+        for h in moves:
+            self._bind(h, "move", self._move)
+        self._bind(wi.reset, "move", lambda: self._cleared(st.clear_moves(wi.key[0])))
+        self._bind(wi.reset_all, "move", lambda: self._cleared(st.clear_moves()))
+        picks: tuple[Any, ...] = (wi.slot, wi.frame, wi.drag3d)
+        for h in picks:
+            self._bind(h, "view", self._pick_move)
+        zoom: tuple[Any, ...] = (self.zoom.row, self.zoom.frame)
+        for h in zoom:
+            self._bind(h, "view", self._show_zoom)
 
     def _bind(self, handle: Any, kind: Kind, action: Callable[[], bool]) -> None:
-        """Run ``action`` on a user's update or click (serialised per client; echoes of the panel's own
-        writes ignored). If it returns True: ``clip`` redraws the clip's views and rolls out, ``text``
-        rolls out, ``edit`` records the edit (when recording) and rolls out, ``typing`` does the same
-        with the 3D scene left to catch up after a pause, ``view`` does no more."""
+        """Run ``action`` on a user's update or click (see :meth:`_callback`)."""
+        (handle.on_click if isinstance(handle, viser.GuiButtonHandle | viser.GuiButtonGroupHandle)
+         else handle.on_update)(self._callback(kind, action))  # fmt: skip
+
+    def _callback(self, kind: Kind, action: Callable[[], bool]) -> Callable[[Any], None]:
+        """A callback that runs ``action`` (serialised per client; echoes of the panel's own writes
+        ignored). If it returns True: ``clip`` redraws the clip's views and rolls out, ``text`` rolls
+        out, ``edit`` records the edit (when recording) and rolls out, ``typing`` does the same with the
+        3D scene left to catch up after a pause, ``move`` records a particle edit and rolls out,
+        ``view`` does no more."""
 
         def callback(_: Any) -> None:
             with self.lock:
@@ -163,12 +219,12 @@ class ClientPanel:
                     if action() and kind != "view":
                         if kind == "clip":
                             self._show_clip()
-                        self._submit(edit=kind in ("edit", "typing"), typed=kind == "typing")
+                        event = {"edit": "edit", "typing": "edit", "move": "particle_edit"}.get(kind)
+                        self._submit(event, typed=kind == "typing")
                 except Exception as err:  # a bad input must never freeze or kill the panel
                     self.status.content = views.paragraph(f"Error: {type(err).__name__}: {err}", True)
 
-        (handle.on_click if isinstance(handle, viser.GuiButtonHandle | viser.GuiButtonGroupHandle)
-         else handle.on_update)(callback)  # fmt: skip
+        return callback
 
     @contextmanager
     def _writing(self) -> Iterator[None]:
@@ -220,6 +276,47 @@ class ClientPanel:
         st.recording = bool(self.record.value)
         if st.recording:
             self.app.recorder.event("record_start", "recording on", st.clip_id, client=st.client_id)
+            where = self.app.recorder.destination
+            note = f"Recording to {where}" if where is not None else "Recording (to the panel's own sink)"
+            if where is not None:
+                note += f" (written as {where.name}.partial until the panel stops)"
+            self.record_note.content = views.paragraph(note, True)
+        else:
+            self.record_note.content = views.paragraph(f"Not recording. {self.app.record_hint}")
+        return False
+
+    def _frame_size(self) -> tuple[int, int]:
+        clip = self.state.clip
+        return (int(clip.frames.shape[2]), int(clip.frames.shape[1])) if clip is not None else (128, 128)
+
+    def _move(self) -> bool:
+        """The x/y inputs moved the chosen particle in the chosen frame."""
+        k, i = self.what_if.key
+        changed = self.state.move(k, i, *self.what_if.offset(*self._frame_size()))
+        with self._writing():
+            self.what_if.show(self.state, self._frame_size())
+        return changed
+
+    def _drag(self) -> bool:
+        """The 3D handle moved: its offset from the particle's rolled-out position is the move."""
+        off = self.what_if.dragged()
+        if off is None:
+            return False
+        k, i = self.what_if.key
+        changed = self.state.move(k, i, *off)
+        with self._writing():
+            self.what_if.show(self.state, self._frame_size())
+        return changed
+
+    def _cleared(self, changed: bool) -> bool:
+        with self._writing():
+            self.what_if.show(self.state, self._frame_size())
+            self.what_if.place(self.state.result, self.state)
+        return changed
+
+    def _pick_move(self) -> bool:
+        """Another particle or frame chosen: show its move and put the handle on it."""
+        self._cleared(False)
         return False
 
     # Updates -----------------------------------------------------------------------------------
@@ -242,25 +339,35 @@ class ClientPanel:
             self.info.content = views.clip_info_html(clip, st.source)
             gt = self.app.catalog.ground_truth(clip)
             self.shown.clear()
+            self.context_for = None
+            self._unmark_stale()
             for row, img in views.clip_strips(clip.frames, gt).items():
                 self.images[row].image = img
             note = "rolling out..." if st.source is not None else "no masks:\nno particles"
-            for row in self.app.rows[2:]:
-                self.images[row].image = views.message_strip(5, 128, note)
+            for row in (*(r for r in self.app.rows if r not in CLIP_ROWS), "context"):
+                self.images[row].image = views.message_strip(4 if row == "context" else 5, 128, note)
+            self.images["what_if"].visible = False
+            self.what_if.show(st, self._frame_size())
+            self.what_if.place(None, st)
             self.cancel_catch_up()
-            views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines)
+            views.show_ground(self.client.scene, clip.frames[CONTEXT_FRAMES - 1], self.lines, Z_SCALE)
             self.metrics.content = views.paragraph(st.note, True) if st.note else ""
+            self.zoom.show(clip.frames, gt, None)
             for plot in self.plots:
                 plot.visible = False  # until this clip's first rollout
 
-    def _submit(self, edit: bool = False, typed: bool = False) -> None:
+    def _submit(self, event: str | None = None, typed: bool = False) -> None:
         st = self.state
-        if edit and st.recording and st.clip_id is not None:
-            self.app.recorder.event("edit", "instruction edit", st.clip_id, client=st.client_id,
-                                    instruction=st.instruction, shuffled=st.shuffled)  # fmt: skip
+        if event is not None and st.recording and st.clip_id is not None:
+            moves = [{"slot": views.slot_names(st.slots)[k], "t": CONTEXT_FRAMES + 1 + i, "dx": dx, "dy": dy}
+                     for (k, i), (dx, dy) in sorted(st.moves.items())]  # fmt: skip
+            what = "particle what-if edit" if event == "particle_edit" else "instruction edit"
+            self.app.recorder.event(event, what, st.clip_id, client=st.client_id, instruction=st.instruction,
+                                    shuffled=st.shuffled, moves=moves)  # fmt: skip
         req = st.request()
         if req is None:
             self.status.content = views.paragraph(st.message, True)
+            self._mark_stale(st.message)
             return
         job, done = functools.partial(self.app.compute, req), functools.partial(self._deliver, typed=typed)
         self.app.worker.submit(st.client_id, job, done)  # first: the worker starts while we write
@@ -269,9 +376,28 @@ class ClientPanel:
                 f"rolling out #{req.seq}…" + (f" {st.message}" if st.message else "")
             )
 
+    def _mark_stale(self, why: str) -> None:
+        """The shown rollout no longer matches the input (nothing to roll out): say so on its views."""
+        res = self.state.result
+        if res is None:
+            return
+        self.stale = True
+        with self.client.atomic():
+            self.metrics.content = views.stale_html(res.seq, why) + self.metrics_body
+            for row in self.app.rows:
+                if row not in CLIP_ROWS:
+                    self.images[row].label = f"{self.app.row_labels[row]} (stale: rollout #{res.seq})"
+
+    def _unmark_stale(self) -> None:
+        if self.stale:
+            self.stale = False
+            for row in self.app.rows:
+                self.images[row].label = self.app.row_labels[row]
+
     def _deliver(self, fut: Future[PanelResult], typed: bool = False) -> None:
         """Done-callback in the worker thread: push a result's views unless a newer one is on its way;
-        a ``typed`` result leaves the 3D scene to :meth:`_schedule_catch_up` (unless it follows typing)."""
+        a ``typed`` result leaves the 3D scene and the zoom to :meth:`_schedule_catch_up` (unless the
+        3D scene follows typing)."""
         if fut.cancelled():
             return
         with self.lock:
@@ -282,42 +408,75 @@ class ClientPanel:
             if result.seq < self.state.seq or not self.state.accept(result):
                 return
             scene = not typed or bool(self.live3d.value)
-            new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
-            strips = views.prediction_strips(new, result.gt_geometry)  # the mask row with "edited"
-            # Two batches: the strips first, so the browser fetches and decodes the new images while
-            # it applies the second (numbers, plots, status; the 3D scene when it follows). Measured
-            # here, alternating per edit: round trip p50 163 → 145 ms. sleep(0) hands viser's send
-            # loop the GIL to take the first batch before the second opens (without it 20–80 % merged).
-            with self.client.atomic():
-                for row, img in strips.items():
-                    self.images[row].image = img
-                    self.shown[row] = result.predictions["edited" if row == "mask" else row]
-            self.client.flush()
-            time.sleep(0)
-            with self.client.atomic():  # GUI-only, or with the scene: then shown in one frame
-                self._show_plots(result)
-                self.metrics.content = views.metrics_html(
-                    result.request.texts, result.errors, result.gap_percent, result.sibling
-                ) + (views.paragraph(result.note, True) if result.note else "")
-                if scene:
-                    self._show_3d(result)
-                note = f" · {self.state.message}" if self.state.message else ""
-                self.status.content = views.paragraph(
-                    f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
-                )
+            self._push(result, scene)
             self.pushed_at = time.perf_counter()
             self._schedule_catch_up(None if scene else result)
             recording = self.state.recording
         if recording:
             self.app.recorder.rollout(result, self.state)
 
+    def _push(self, result: PanelResult, scene: bool) -> None:
+        """Queue a result's views for the browser in two batches: the strips first, so the browser
+        fetches and decodes the new images while it applies the second (numbers, plots, status; the 3D
+        scene when it follows). Measured here, alternating per edit: round trip p50 163 → 145 ms.
+        sleep(0) hands viser's send loop the GIL to take the first batch before the second opens
+        (without it 20–80 % merged). A row whose prediction is the one it shows is not redrawn."""
+        new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
+        strips = views.prediction_strips(new, result.gt_geometry)  # the mask row with "edited"
+        with self.client.atomic():
+            for row, img in strips.items():
+                self.images[row].image = img
+                self.shown[row] = result.predictions["edited" if row == "mask" else row]
+            self._unmark_stale()
+            if "mask" in strips:
+                uniform = bool(result.predictions["edited"].mask.min() > 0.99)
+                self.images["mask"].label = self.app.row_labels["mask"] + (
+                    " · m_t = 1 everywhere here: the delivered frame is g_t" if uniform else "")  # fmt: skip
+            self.images["what_if"].visible = "what_if" in result.predictions
+            if self.context_for != result.request.clip_id and result.context_geometry is not None:
+                clip = self.app.catalog.clip(result.request.clip_id)
+                self.images["context"].image = views.context_strip(
+                    clip.frames[:CONTEXT_FRAMES], result.context_geometry, result.context_masks
+                )
+                self.images["context"].label = f"{self.app.row_labels['context']} (from {result.source})"
+                self.context_for = result.request.clip_id
+        self.client.flush()
+        time.sleep(0)
+        with self.client.atomic():  # GUI-only, or with the scene: then shown in one frame
+            self._show_plots(result)
+            self.metrics_body = views.metrics_html(
+                result.request.texts,
+                result.errors,
+                result.gap_percent,
+                result.sibling,
+                what_if=result.what_if,
+            ) + (views.paragraph(result.note, True) if result.note else "")
+            self.metrics.content = self.metrics_body
+            if scene:
+                self._show_3d(result)
+            note = f" · {self.state.message}" if self.state.message else ""
+            self.status.content = views.paragraph(
+                f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
+            )
+
     def _geometries(self, result: PanelResult) -> dict[str, np.ndarray]:
         gt = {} if result.gt_geometry is None else {"ground_truth": result.gt_geometry}
+        if result.sibling_geometry is not None:
+            gt["sibling_ground_truth"] = result.sibling_geometry
         return gt | {k: p.geometry for k, p in result.predictions.items()}
 
     def _show_3d(self, result: PanelResult) -> bool:
+        """The 3D trajectories and the what-if handle, and the zoom: the views that catch up."""
         views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
+        self.what_if.place(result, self.state)
+        self._show_zoom()
         self.scene_at = time.perf_counter()
+        return False
+
+    def _show_zoom(self) -> bool:
+        clip = self.state.clip
+        if clip is not None:
+            self.zoom.show(clip.frames, self.app.catalog.ground_truth(clip), self.state.result)
         return False
 
     def _schedule_catch_up(self, result: PanelResult | None) -> None:
@@ -340,7 +499,7 @@ class ClientPanel:
             self._catch_up = None
 
     def _show_plots(self, result: PanelResult) -> bool:
-        slot = PART_NAMES.index(self.slot.value)
+        slot = views.slot_names(self.state.slots).index(self.slot.value)
         for axis, plot in enumerate(self.plots):
             plot.data, plot.series = views.plot_data(self._geometries(result), slot, axis)
             plot.visible = True
@@ -375,7 +534,8 @@ class PanelApp:
         check_port_free(host, port)
         self.particles = check_particles(session.model, particles)
         self.compare = compare
-        self.rows = (*ROWS[:3], "compare", *ROWS[3:]) if compare is not None else ROWS
+        i = ROWS.index("correct") + 1
+        self.rows = (*ROWS[:i], "compare", *ROWS[i:]) if compare is not None else ROWS
         self.row_labels = dict(views.ROW_LABELS)  # the compare row is named after its run
         if compare is not None:
             self.row_labels["compare"] = f"Correct text, {display_text(compare.name)}"
@@ -388,6 +548,11 @@ class PanelApp:
         self.worker, self.cache = InferenceWorker(), PredictionCache()
         prov = {"source": "acrossvam panel", **(provenance or {})}
         self.recorder = PanelRecorder(open_sink or functools.partial(open_mcap_sink, Path(record_dir), prov))
+        self.record_hint = (
+            f"Record appends every rollout and edit to {Path(record_dir).resolve()}/panel-<time>.mcap"
+            if open_sink is None
+            else "Record appends every rollout and edit to the panel's sink"
+        )
         self.panels: dict[int, ClientPanel] = {}
         self.guard = ConnectionGuard(host, port, ConnectionGuard.new_token() if token else None)
         with guarding(self.guard):

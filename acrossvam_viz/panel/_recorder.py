@@ -107,6 +107,12 @@ class PanelRecorder:
                    texts=result.request.texts, trajectory_error=errors, gap_percent=result.gap_percent,
                    compute_ms=result.compute_ms)  # fmt: skip
 
+    @property
+    def destination(self) -> Path | None:
+        """The file the sink writes (once opened; a sink with a ``path``), else None."""
+        path = getattr(self._sink, "path", None)
+        return Path(path) if path is not None else None
+
     def close(self) -> None:
         with self._lock:
             if self._timer is not None:

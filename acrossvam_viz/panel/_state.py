@@ -159,7 +159,8 @@ class PanelResult:
     the server-side compute time, where the particles came from (``masks`` or ``proposals``) and a
     note saying so; with moves, the ``what_if`` prediction (scored with the texts) and its
     :class:`~._whatif.WhatIfScore`; ``context_geometry`` (C, K, 6), the particles the rollout starts
-    from (masks' or proposals'), and the sibling's ground truth (T, K, 6) when the edited text is its."""
+    from (masks' or proposals'), the sibling's ground truth (T, K, 6) when the edited text is its, and
+    for particles from proposals the tracked masks they came from (C, K, H, W) bool."""
 
     request: RolloutRequest
     predictions: dict[str, Prediction]
@@ -174,6 +175,7 @@ class PanelResult:
     what_if: WhatIfScore | None = None
     context_geometry: np.ndarray | None = None
     sibling_geometry: np.ndarray | None = None
+    context_masks: np.ndarray | None = None
 
     @property
     def seq(self) -> int:
@@ -315,8 +317,9 @@ def compute_result(
         errors["sibling"] = per_step_error(by_label["edited"].geometry, sib_gt)
     sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
     ms = (time.perf_counter() - t0) * 1e3
+    masks = ctx.sourced.masks if ctx.sourced is not None and source == "proposals" else None
     return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note, baselines, score,
-                       ctx.particles.geometry[0].numpy(), sib_gt if sib_id else None)  # fmt: skip
+                       ctx.particles.geometry[0].numpy(), sib_gt if sib_id else None, masks)  # fmt: skip
 
 
 def _predict_texts(

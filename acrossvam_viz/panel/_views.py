@@ -7,6 +7,7 @@ type (5 future steps side by side) and the browser receives six small images, no
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -15,23 +16,52 @@ from viser import uplot
 
 from acrossvam_core.common.windows import persistence, persistence_frames
 from acrossvam_core.data.dataset import Clip
-from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
+from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
 from acrossvam_core.palette import PART_COLOR_NAMES, PART_COLORS, SOURCE_COLORS, hex_color, series_color
 from acrossvam_viz.display_text import html_text
+from acrossvam_viz.panel._whatif import WhatIfScore
 
 # Plot / 3D sources, in drawing order; their colours and the parts' are the shared palette's.
-SOURCES = ("ground_truth", "correct", "edited", "shuffled")
+SOURCES = ("ground_truth", "sibling_ground_truth", "correct", "edited", "what_if", "shuffled")
 ROW_LABELS: dict[str, str] = {
+    "context": "Context t = 1…4: the particles the rollout starts from",
     "ground_truth": "Ground truth",
     "persistence": "Persistence",
     "correct": "Correct text",
     "edited": "Edited text",
+    "what_if": "What-if particles: the edited text's rollout with your moves, decoded (no dynamics)",
     "shuffled": "Shuffled text",
     "mask": "Blend mask m_t, edited text (dark 0: keep x_C · yellow 1: take g_t)",
     "compare": "Correct text, second checkpoint",
 }
+NAMES = {
+    "ground_truth": "ground truth",
+    "sibling_ground_truth": "sibling's ground truth",
+    "what_if": "what-if",
+    "constant_velocity": "constant velocity",
+    "text_free": "text-free control",
+}
+# Plot line styles beyond the palette's colour: truths solid (the sibling's dotted), predictions dashed.
+_WIDTH = {"ground_truth": 2.0, "sibling_ground_truth": 2.0, "what_if": 2.0}
+_DASH = {"ground_truth": None, "sibling_ground_truth": (2.0, 3.0), "what_if": (2.0, 2.0)}
+
+
+def slot_names(k: int) -> tuple[str, ...]:
+    """The names of ``k`` particle slots, in geometry order: the robot parts (``PART_NAMES``).
+
+    Hook for object particles (being added elsewhere): slots past the parts will be named here, and
+    every slot list of the panel (the Slot dropdowns, the what-if controls, the boxes, the legend)
+    takes its names from this function; their colours would join the palette's ``PART_COLORS``."""
+    return tuple(PART_NAMES[:k])
+
+
+def source_label(source: str) -> str:
+    return NAMES.get(source, source.replace("_", " "))
+
+
 GAP = 4
+FOLLOW_PX = 3.0  # a what-if move counts as followed when the decoded pixels land this close
 GAP_COLOR = 255
 MIN_PRESENCE = 0.05
 
@@ -43,20 +73,20 @@ _LUT = np.stack(
 
 
 def draw_particles(
-    frame: np.ndarray, geometry: np.ndarray, reference: np.ndarray | None = None
+    frame: np.ndarray, geometry: np.ndarray, reference: np.ndarray | None = None, *, line: int = 1
 ) -> np.ndarray:
     """Copy of ``frame`` (H, W, 3) uint8 with each slot of ``geometry`` (K, 6) drawn as a box of its
     extent ``(sx, sy)`` (corner brackets for the robot) around a centre dot, no box below presence
-    0.05; ``reference`` (K, 6), e.g. the ground truth, adds a white cross at each of its slot centres."""
+    0.05; ``reference`` (K, 6), e.g. the ground truth, adds a white cross at each of its slot centres.
+    ``line`` scales the strokes (a zoomed frame)."""
     out = np.ascontiguousarray(frame).copy()
     h, w = out.shape[:2]
     if reference is not None:
         for px, py in reference[:, :2]:
             if np.isfinite([px, py]).all():
-                cv2.drawMarker(
-                    out, (round(float(px) * w), round(float(py) * h)), (255, 255, 255), cv2.MARKER_CROSS, 7, 1
-                )
-    for k, name in enumerate(PART_NAMES[: geometry.shape[0]]):
+                at = (round(float(px) * w), round(float(py) * h))
+                cv2.drawMarker(out, at, (255, 255, 255), cv2.MARKER_CROSS, 7 * line, line)
+    for k, name in enumerate(slot_names(geometry.shape[0])):
         px, py, sx, sy, _, q = (float(v) for v in geometry[k])
         if not np.isfinite([px, py, sx, sy]).all():
             continue
@@ -68,11 +98,11 @@ def draw_particles(
             arm = max(2, min(x1 - x0, y1 - y0) // 4)
             for (x, y), (dx, dy) in zip(((x0, y0), (x1, y0), (x0, y1), (x1, y1)),
                                         ((1, 1), (-1, 1), (1, -1), (-1, -1)), strict=True):  # fmt: skip
-                cv2.line(out, (x, y), (x + dx * arm, y), color, 2)
-                cv2.line(out, (x, y), (x, y + dy * arm), color, 2)
+                cv2.line(out, (x, y), (x + dx * arm, y), color, 2 * line)
+                cv2.line(out, (x, y), (x, y + dy * arm), color, 2 * line)
         elif q >= MIN_PRESENCE:
-            cv2.rectangle(out, (x0, y0), (x1, y1), color, 1, lineType=cv2.LINE_4)
-        cv2.circle(out, (round(cx), round(cy)), 2, color, -1, lineType=cv2.LINE_AA)
+            cv2.rectangle(out, (x0, y0), (x1, y1), color, line, lineType=cv2.LINE_4)
+        cv2.circle(out, (round(cx), round(cy)), 2 * line, color, -1, lineType=cv2.LINE_AA)
     return out
 
 
@@ -134,24 +164,56 @@ def prediction_strips(
     return out
 
 
+def context_strip(
+    frames: np.ndarray, geometry: np.ndarray | None, masks: np.ndarray | None = None
+) -> np.ndarray:
+    """The context frames (C, H, W, 3) with the particles the rollout starts from (C, K, 6) and,
+    given ``masks`` (C, K, H, W) bool (a mask-free clip's tracked proposals), each slot's outline."""
+    tiles = np.ascontiguousarray(frames).copy()
+    if masks is not None:
+        for t in range(tiles.shape[0]):
+            for k, name in enumerate(slot_names(masks.shape[1])):
+                contours, _ = cv2.findContours(masks[t, k].astype(np.uint8), cv2.RETR_EXTERNAL,
+                                               cv2.CHAIN_APPROX_SIMPLE)  # fmt: skip
+                cv2.drawContours(tiles[t], contours, -1, PART_COLORS[name], 1)
+    return strip(tiles, geometry)
+
+
+def zoom_image(tile: np.ndarray, geometry: np.ndarray | None, reference: np.ndarray | None,
+               scale: int = 4) -> np.ndarray:  # fmt: skip
+    """One frame (H, W, 3) enlarged ``scale`` times (nearest: the model's pixels stay visible), its
+    boxes and crosses drawn at the enlarged size."""
+    big = cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    return big if geometry is None else draw_particles(big, geometry, reference, line=max(1, scale // 2))
+
+
 def plot_data(
     geometries: Mapping[str, np.ndarray], slot: int, axis: int
 ) -> tuple[tuple[np.ndarray, ...], tuple[uplot.Series, ...]]:
     """uPlot data and series for one slot and one axis (0 = x, 1 = y) against frame index t = 1..T.
 
     ``geometries`` maps a source (``ground_truth``, ``correct``, ...) to (T, K, 6); returns
-    ``(t, y_source_1, ...)`` and the matching series configs (the first one is the x axis).
+    ``(t, y_source_1, ...)`` and the matching series configs (the first one is the x axis). Sources
+    holding the very same array (the edited text equal to the correct one: one cached prediction) are
+    one line, named after both (``correct = edited``), so neither hides under the other.
     """
     t_len = next(iter(geometries.values())).shape[0] if geometries else CONTEXT_FRAMES + 1
     data: list[np.ndarray] = [np.arange(1, t_len + 1, dtype=np.float64)]
     series: list[uplot.Series] = [{"label": "t"}]
+    names: dict[int, list[str]] = {}
     for source, geom in geometries.items():
+        names.setdefault(id(geom), []).append(source)
+    for source, geom in geometries.items():
+        same = names[id(geom)]
+        if same[0] != source:
+            continue
         data.append(np.asarray(geom[:, slot, axis], np.float64))
-        gt = source == "ground_truth"
-        line: uplot.Series = {"label": source.replace("_", " "), "stroke": hex_color(series_color(source)),
-                              "width": 2.0 if gt else 1.5}  # fmt: skip
-        if not gt:
-            line["dash"] = (6.0, 3.0)
+        label = " = ".join(source_label(x) for x in same)
+        line: uplot.Series = {"label": label, "stroke": hex_color(series_color(source))}
+        line["width"] = _WIDTH.get(source, 1.5)
+        dash = _DASH.get(source, (6.0, 3.0))
+        if dash is not None:
+            line["dash"] = dash
         series.append(line)
     return tuple(data), tuple(series)
 
@@ -189,16 +251,20 @@ def paragraph(text: str, strong: bool = False) -> str:
 
 def legend_html() -> str:
     """What the colours mean, from the shared palette: particle boxes per part (ground truth drawn as
-    crosses) and plot / 3D lines per text source. Constant text, no dataset field."""
+    crosses) and plot / 3D lines per source. Constant text, no dataset field."""
 
-    def swatch(rgb: tuple[int, int, int], label: str) -> str:
-        return f'<span style="color:{hex_color(rgb)};font-weight:bold">■</span>&nbsp;{label}'
+    def swatch(rgb: tuple[int, int, int], label: str, mark: str = "■") -> str:
+        return f'<span style="color:{hex_color(rgb)};font-weight:bold">{mark}</span>&nbsp;{label}'
 
-    parts = " ".join(swatch(PART_COLORS[p], f"{p} ({PART_COLOR_NAMES[p]})") for p in PART_NAMES)
-    lines = " ".join(swatch(SOURCE_COLORS[s], s.replace("_", " ")) for s in SOURCES)
+    parts = " ".join(
+        swatch(PART_COLORS[p], f"{p} ({PART_COLOR_NAMES[p]})") for p in slot_names(len(PART_NAMES))
+    )
+    lines = " ".join(swatch(SOURCE_COLORS[s], source_label(s), "━") for s in SOURCES)
     return (
-        f'<p style="margin:0.3em 0;{_BLOCK}">boxes: {parts} · + ground truth</p>'
-        f'<p style="margin:0.3em 0;{_BLOCK}">lines: {lines}</p>'
+        f'<p style="margin:0.3em 0;{_BLOCK}"><b>Boxes</b> (predicted particles; robot as corner '
+        f"brackets): {parts} · <b>+</b> ground-truth centre</p>"
+        f'<p style="margin:0.3em 0;{_BLOCK}"><b>Lines</b> (plots and 3D): {lines}; truths solid (the '
+        "sibling's dotted), predictions dashed</p>"
     )
 
 
@@ -214,51 +280,127 @@ def clip_info_html(clip: Clip, source: str | None) -> str:
 
 
 def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
-                 sibling: str | None = None) -> str:  # fmt: skip
+                 sibling: str | None = None, *, what_if: WhatIfScore | None = None) -> str:  # fmt: skip
     """The numbers of one rollout as HTML: mean trajectory error over the 5 future steps per text
-    (and persistence, constant velocity and the text-free control: the baselines that could explain
-    the figure) with the change against the correct text, then the correct–shuffled gap.
-    HTML rather than markdown: the browser sets it as is, with no markdown pipeline per edit."""
+    (and the what-if particles, persistence, constant velocity and the text-free control: the
+    baselines that could explain the figure) with the change against the correct text, then the
+    correct–shuffled gap and, with what-if moves, their frames' PSNR / SSIM and follow-through. HTML
+    rather than markdown: the browser sets it as is, with no markdown pipeline per edit."""
     if not errors:
-        return paragraph("No ground-truth particles: trajectory errors do not exist for this clip.")
+        body = paragraph("No ground-truth particles: trajectory errors do not exist for this clip.")
+        return body + (_follow_html(what_if) if what_if is not None else "")
     ref = float(np.mean(errors["correct"])) if "correct" in errors else float("nan")
     left, right = _CELL.format("left"), _CELL.format("right;white-space:nowrap")
     rows = [f"<tr><th {left}>text</th><th {right}>trajectory error ↓</th><th {right}>vs correct</th></tr>"]
-    names = {"constant_velocity": "constant velocity", "text_free": "text-free control"}
-    for label in ("correct", "compare", "edited", "shuffled", "persistence", *names, "sibling"):
+    order = ("correct", "compare", "edited", "what_if", "shuffled", "persistence", "constant_velocity",
+             "text_free", "sibling")  # fmt: skip
+    for label in order:
         if label not in errors:
             continue
         e = float(np.mean(errors[label]))
         rel = f"{(e - ref) / ref * 100:+.1f} %" if label != "correct" and ref > 0 else "—"
         shown = f" “{html_text(_short(texts[label]))}”" if label in texts else ""
+        name = source_label(label)
         if label == "sibling":
-            label, shown = "edited", f" vs the future of sibling <code>{html_text(sibling or '')}</code>"
-        label = names.get(label, label)
+            name, shown = "edited", f" vs the future of sibling <code>{html_text(sibling or '')}</code>"
+        elif label == "what_if":
+            shown = " (edited text + your moves)"
         rows.append(
-            f"<tr><td {left}><b>{label}</b>{shown}</td><td {right}>{e:.4f}</td><td {right}>{rel}</td></tr>"
+            f"<tr><td {left}><b>{name}</b>{shown}</td><td {right}>{e:.4f}</td><td {right}>{rel}</td></tr>"
         )
     gap_text = "n/a" if gap is None else f"{gap:+.1f} %"
     return (
         f'<div style="{_BLOCK}"><table {_TABLE}>{"".join(rows)}</table>'
         f'<p style="margin:0.5em 0"><b>Correct–shuffled gap: {gap_text}</b> (relative trajectory-error '
         "increase under the shuffled text, this clip; positive = the model uses the text)</p></div>"
+    ) + (_follow_html(what_if) if what_if is not None else "")
+
+
+def _follow_html(score: WhatIfScore) -> str:
+    """The what-if frames' PSNR / SSIM against the real future (beside the edited text's), then one
+    line per moved point: where the particle was sent and where the render's and the delivered
+    frame's pixels of its box went (template match), in pixels."""
+
+    def xy(v: tuple[float, float]) -> str:
+        return f"({v[0]:+.0f}, {v[1]:+.0f})"
+
+    def frames(label: str) -> str:
+        m = score.frame_metrics.get(label)
+        return "n/a" if m is None else f"PSNR {np.mean(m['psnr']):.2f} dB, SSIM {np.mean(m['ssim']):.3f}"
+
+    lines = [f"<b>frames</b> vs the real future: {frames('what_if')} (edited text: {frames('edited')})"]
+    for f in score.follow:
+        name = slot_names(f.slot + 1)[f.slot]
+        verdict = "followed" if f.error_px <= FOLLOW_PX else "did not follow"
+        lines.append(f"<b>{name}</b> t = {CONTEXT_FRAMES + 1 + f.step}: moved {xy(f.asked)} px · render r_t "
+                     f"{xy(f.rendered)} · decoded frame {xy(f.decoded)}: {verdict}")  # fmt: skip
+    return (
+        f'<p style="margin:0.3em 0;{_BLOCK}"><b>What-if particles</b> (follow-through: how far the '
+        "pixels in a moved particle's box went):<br>" + "<br>".join(lines) + "</p>"
+    )
+
+
+def stale_html(seq: int, why: str) -> str:
+    """The banner over numbers (and views) that belong to an older rollout than the current input."""
+    return (
+        paragraph(f"Stale: the views and numbers below are rollout #{seq}'s; {why}", True)
+        .replace("<p ", '<p data-stale="1" ', 1)
+        .replace("margin:0.3em 0;", "margin:0.3em 0;color:#b35c00;", 1)
     )
 
 
 Lines = dict[str, tuple[np.ndarray, viser.LineSegmentsHandle]]  # source -> (geometry shown, handle)
 
 
-def show_ground(scene: viser.SceneApi, frame: np.ndarray, lines: Lines) -> None:
-    """The context frame as the ground image (z = 0, x right, y up = image up); clears trajectories.
+def show_ground(scene: viser.SceneApi, frame: np.ndarray, lines: Lines, z_scale: float) -> None:
+    """The context frame as the ground image (z = 0, x right, y up = image up) with labelled axes and
+    t ticks; clears trajectories.
 
     viser lays an image's first row at −y, so the frame goes in flipped: its top row lands at y = 1,
     where :func:`trajectory_segments` puts ``py = 0``."""
     image = np.ascontiguousarray(frame[::-1])
     scene.add_image("/ground", image, 1.0, 1.0, position=(0.5, 0.5, 0.0), format="jpeg", cast_shadow=False,
                     receive_shadow=False)  # fmt: skip
+    show_axes(scene, CONTEXT_FRAMES + FUTURE_FRAMES, z_scale)
     for _, handle in lines.values():
         handle.remove()
     lines.clear()
+
+
+def axis_segments(t_len: int, z_scale: float) -> np.ndarray:
+    """The scene's axes as segments (N, 2, 3): x along the image's top edge (py = 0), y along its
+    left edge, t up from the top-left corner, a tick per frame, and the outline of the last context
+    frame's plane (t = C, where the prediction starts)."""
+    top, tick = 1.0, 0.015
+    seg = [
+        [(0, top, 0), (1, top, 0)],
+        [(0, 0, 0), (0, top, 0)],
+        [(0, top, 0), (0, top, (t_len - 1) * z_scale)],
+    ]
+    seg += [[(0, top, t * z_scale), (-tick, top + tick, t * z_scale)] for t in range(t_len)]
+    seg += [[(x, top, 0), (x, top + tick, 0)] for x in (0.25, 0.5, 0.75, 1.0)]
+    z = (CONTEXT_FRAMES - 1) * z_scale
+    corners = [(0, 0, z), (1, 0, z), (1, 1, z), (0, 1, z)]
+    seg += [[corners[i], corners[(i + 1) % 4]] for i in range(4)]
+    return np.asarray(seg, np.float32)
+
+
+def show_axes(scene: viser.SceneApi, t_len: int, z_scale: float) -> None:
+    """Axes, their labels and t ticks (constant text) in the 3D scene, in the ground-truth colour."""
+    color = SOURCE_COLORS["ground_truth"]
+    scene.add_line_segments("/axes/lines", axis_segments(t_len, z_scale), color, thickness=1.5,
+                            thickness_units="screen")  # fmt: skip
+    labels = {
+        "x": ("x → (image fraction)", (1.02, 1.0, 0.0)),
+        "y": ("y ↓ (image fraction)", (-0.02, 0.0, 0.0)),
+        "t": ("t (frame)", (-0.03, 1.03, (t_len - 1) * z_scale + 0.02)),
+    }
+    for t in (1, CONTEXT_FRAMES, t_len):
+        where = "last context" if t == CONTEXT_FRAMES else ""
+        labels[f"t{t}"] = (f"t = {t} {where}".strip(), (-0.03, 1.03, (t - 1) * z_scale))
+    for name, (text, pos) in labels.items():
+        anchor: Any = "center-left" if name == "x" else "center-right"
+        scene.add_label(f"/axes/{name}", text, position=pos, font_screen_scale=0.8, anchor=anchor)
 
 
 def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray], lines: Lines,
