@@ -9,7 +9,10 @@ and blend-mask images have new decoded sources, and two frames have been painted
 when they came in the same batch, the 3D trajectories). The correct and shuffled rows do not depend
 on an edit (cached). The round trip is also split into its legs (input → server request, request →
 views queued, queued → shown). Writes ``benchmarks/results/panel.json``; the target is a p50 round
-trip ≤ 150 ms on this machine.
+trip ≤ 100 ms on this machine. ``--what-if-edits`` particle moves (the gripper's last future position,
+through the "Move x (px)" input) are timed the same way, up to the what-if row's new strip; and the
+server path of an edit is broken down without a browser (text embedding, rollout, decode of 5
+frames, scores, strips, PNG encoding, bytes on the wire: ``server_breakdown``).
 
 With the panel's defaults, typing redraws the 2-D views and the 3D scene catches up after a typing
 pause (``PAUSE_3D_S``): the pass also measures that catch-up, from the pause's end to the scene
@@ -28,6 +31,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import socket
 import statistics
 import time
@@ -46,20 +50,22 @@ from acrossvam_viz.panel._state import PanelState
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
-# One edit, measured inside the page: set the Instruction box's value as typing does (React's input
-# event), then resolve once the status names the new rollout, the edited text's prediction strip (row
-# 4) has a new, decoded source, and two animation frames have passed (so the plots, the blend-mask
-# strip and the 3D scene, same message batch, are painted). The blend-mask strip is not awaited on its
-# own: viser re-sends an image only when its bytes change, and a saturated mask (all 1, as in the
-# committed checkpoint) gives the same strip for every text.
-EDIT_JS = """async ([xpath, text, seq]) => {
+# One edit, measured inside the page: set an input's value as typing does (React's input event), then
+# resolve once the status names the new rollout, the image of the row labelled ``row`` (the edited
+# text's prediction strip; the what-if row for a particle move) has a new, decoded source, and two
+# animation frames have passed (so the numbers, the blend-mask strip and the 3D scene, same message
+# batch, are painted). The blend-mask strip is not awaited on its own: viser re-sends an image only
+# when its bytes change, and a saturated mask (all 1, as in the committed checkpoint) gives the same
+# strip for every text. The plots sit in their own tab, which the browser draws only when shown.
+EDIT_JS = """async ([xpath, text, seq, row]) => {
   const input = document.evaluate(xpath, document, null, XPathResult.FIRST_ORDERED_NODE_TYPE, null)
     .singleNodeValue;
-  const imgs = () => { const a = document.querySelectorAll('img[src^="blob:"]'); return [a[3]]; };
+  const imgs = () => [Array.from(document.querySelectorAll('img[src^="blob:"]'))
+    .find(i => (i.parentElement?.parentElement?.innerText || '').trim().startsWith(row))];
   const before = imgs().map(i => i.src);
   const status = () => Array.from(document.querySelectorAll('p'))
     .some(p => p.textContent.startsWith(`Rollout #${seq} ·`));
-  const done = () => status() && imgs().every((im, i) => im.src !== before[i]);
+  const done = () => status() && imgs().every((im, i) => im && im.src !== before[i]);
   const t0 = performance.timeOrigin + performance.now();
   await new Promise(resolve => {
     const obs = new MutationObserver(() => { if (done()) { obs.disconnect(); resolve(); } });
@@ -73,7 +79,8 @@ EDIT_JS = """async ([xpath, text, seq]) => {
 }"""
 VERBS = ("move", "push", "slide", "lift", "lower", "shift", "reach", "nudge")
 WHERE = ("left", "right", "up", "down", "forward", "backward", "toward the cube", "away from the robot")
-TARGET_P50_MS = 150.0
+TARGET_P50_MS = 100.0
+MOVE_X = 'xpath=//label[normalize-space()="Move x (px)"]/following::input[1]'
 TIMINGS = ("round_trip", "server_compute", "input_to_request", "request_to_push", "push_to_shown")
 PAINTED_JS = """() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(
   () => r(performance.timeOrigin + performance.now()))))"""
@@ -95,13 +102,69 @@ def _edit(page: Any, app: PanelApp, cid: int, text: str) -> dict[str, float]:
     """One edit → ms of: the browser round trip, the server compute, and the round trip's legs (input
     event to the server's request, request to views queued for the browser, queued to shown)."""
     seq = app.states[cid].seq + 1
-    t0, t1 = page.evaluate(EDIT_JS, [INSTRUCTION.removeprefix("xpath="), text, seq])
+    t0, t1 = page.evaluate(EDIT_JS, [INSTRUCTION.removeprefix("xpath="), text, seq, "Edited text"])
     res, pushed = app.states[cid].result, app.panels[cid].pushed_at
     assert res is not None and res.seq == seq and res.request.texts["edited"] == text, (seq, text)
     epoch = time.time() - time.perf_counter()  # perf_counter → epoch seconds (the page's clock)
     created, pushed = (res.request.created + epoch) * 1e3, (pushed + epoch) * 1e3
     return {"round_trip": t1 - t0, "server_compute": res.compute_ms, "input_to_request": created - t0,
             "request_to_push": pushed - created, "push_to_shown": t1 - pushed}  # fmt: skip
+
+
+def _move(page: Any, app: PanelApp, cid: int, dx_px: float) -> dict[str, float]:
+    """One what-if move of the gripper's last future position to ``dx_px`` → ms as :func:`_edit`."""
+    seq = app.states[cid].seq + 1
+    t0, t1 = page.evaluate(EDIT_JS, [MOVE_X.removeprefix("xpath="), f"{dx_px:g}", seq, "What-if particles"])
+    res, pushed = app.states[cid].result, app.panels[cid].pushed_at
+    assert res is not None and res.seq == seq and res.request.moves[0][2] == dx_px / 128, (seq, dx_px)
+    epoch = time.time() - time.perf_counter()
+    created, pushed = (res.request.created + epoch) * 1e3, (pushed + epoch) * 1e3
+    return {"round_trip": t1 - t0, "server_compute": res.compute_ms, "request_to_push": pushed - created,
+            "push_to_shown": t1 - pushed}  # fmt: skip
+
+
+def server_breakdown(app: PanelApp, edits: int = 12) -> dict[str, Any]:
+    """The server path of a typed edit, stage by stage with no browser, p50 ms of ``edits`` new texts
+    (one intra-op thread and the panel's decode workers): the text embedding, the 5-step rollout, the
+    decode of 5 frames, everything else of ``compute_result`` (cache, scores), the edited and mask
+    strips, their encoding (PNG / JPEG, viser's encoder) and the bytes of one edit's messages."""
+    from viser._image_encoding import cv2_imencode_with_fallback as encode
+
+    from acrossvam_viz.panel import _views as views
+    from acrossvam_viz.panel._state import PredictionCache, compute_result
+
+    session, st = app.session, PanelState(app.catalog)
+    session.encode(st.clip, "auto")  # type: ignore[arg-type]
+    names = ("embed", "rollout", "decode_5_frames", "compute_result", "strips", "png_edited", "jpeg_mask")
+    cache, stages = PredictionCache(), {k: list[float]() for k in names}
+    sizes: dict[str, int] = {}
+    for i in range(edits + 2):
+        text = f"nudge the gripper, breakdown {i}"
+        t = [time.perf_counter()]
+        session.embed([text])
+        t.append(time.perf_counter())
+        parts = session.rollout([text + " "])  # another new text: its embedding is not cached yet
+        t.append(time.perf_counter())
+        session.decode([text], parts)
+        t.append(time.perf_counter())
+        st.set_instruction(text + " (panel)")
+        res = compute_result(session, app.catalog, st.request(), cache)  # type: ignore[arg-type]
+        t.append(time.perf_counter())
+        strips = views.prediction_strips({"edited": res.predictions["edited"]}, res.gt_geometry)
+        t.append(time.perf_counter())
+        png = encode("png", strips["edited"], None, "rgb")
+        t.append(time.perf_counter())
+        jpeg = encode("jpeg", strips["mask"], None, "rgb")
+        t.append(time.perf_counter())
+        for k, a, b in zip(stages, t, t[1:], strict=True):
+            stages[k].append((b - a) * 1e3)
+        html = views.metrics_html(res.request.texts, res.errors, res.gap_percent)
+        sizes = {
+            "png_edited_strip": len(png),
+            "jpeg_mask_strip": len(jpeg),
+            "metrics_html": len(html.encode()),
+        }
+    return {k: statistics.median(v[2:]) for k, v in stages.items()} | {"bytes": sizes}
 
 
 def _catch_up(page: Any, app: PanelApp, cid: int, text: str) -> float:
@@ -119,12 +182,28 @@ def _catch_up(page: Any, app: PanelApp, cid: int, text: str) -> float:
 
 
 def screenshot(page: Any, app: PanelApp, cid: int, path: Path) -> None:
-    """The panel after one realistic edit, with viser's software-WebGL notice dismissed."""
+    """The panel after a what-if edit: the gripper's last future position moved (+12, −6) px on top of
+    a realistic text edit, the left panel scrolled to the what-if numbers, the right one to its row."""
+    panel = app.panels[cid]
+    panel.robot.value = "ur5e"  # a clip whose decoder follows the gripper's particle
+    deadline = time.monotonic() + 60
+    while not app.worker.wait_idle(1) or app.states[cid].result is None:
+        assert time.monotonic() < deadline
     _edit(page, app, cid, "move the gripper to the left")
-    for close in page.locator("button.mantine-Notification-closeButton").all():
-        close.click()
-    page.set_viewport_size({"width": 1600, "height": 1400})  # tall enough for the plots and every row
-    page.wait_for_timeout(2000)
+    _move(page, app, cid, 12.0)
+    page.locator('xpath=//label[normalize-space()="Move y (px)"]/following::input[1]').fill("-6")
+    deadline = time.monotonic() + 60
+    while (
+        (res := app.states[cid].result) is None
+        or res.request.moves[0][3] != -6 / 128
+        or not app.worker.wait_idle(1)
+    ):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    page.set_viewport_size({"width": 1600, "height": 1200})
+    page.get_by_text("What-if particles", exact=True).first.scroll_into_view_if_needed()
+    page.get_by_text(re.compile("^What-if particles: the edited")).first.scroll_into_view_if_needed()
+    page.wait_for_timeout(2500)  # the 3D catch-up and a few painted frames
     path.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(path))
 
@@ -157,8 +236,10 @@ def measure(
         decode_workers=args.decode_workers,
     )  # type: ignore[arg-type, return-value]  # fmt: skip
     load0 = os.getloadavg()
+    default_pass = not (follow_typing or cached)
     try:
         alone = _alone(app)
+        breakdown = server_breakdown(app) if default_pass else None
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=args.chromium, args=ARGS)
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
@@ -177,6 +258,9 @@ def measure(
             catch_up = [] if follow_typing or cached else [
                 _catch_up(page, app, cid, f"reach toward the cube, pause {i}") for i in range(args.pauses)
             ]  # fmt: skip
+            # What-if moves of the gripper's last future position, alternating in 0.5 px steps.
+            moves = [_move(page, app, cid, 4.0 + (i % 8) * 0.5 + (i // 8) * 0.25)
+                     for i in range(args.what_if_edits if default_pass else 0)]  # fmt: skip
             if screenshot_to is not None:
                 screenshot(page, app, cid, screenshot_to)
             browser.close()
@@ -185,6 +269,10 @@ def measure(
     out: dict[str, Any] = {"loadavg_start": load0, "loadavg_end": os.getloadavg(),
                            "server_compute_without_browser": alone}  # fmt: skip
     out |= {k: _percentiles([r[k] for r in runs]) for k in runs[0]}
+    if breakdown is not None:
+        out["server_breakdown_p50_ms"] = breakdown
+    if moves:
+        out["what_if_move"] = {k: _percentiles([r[k] for r in moves[2:]]) for k in moves[0]}
     if catch_up:
         out["scene_catch_up_after_pause"] = {"pause_s": PAUSE_3D_S, **_percentiles(catch_up)}
     return out
@@ -202,6 +290,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the panel (default 1)")
     ap.add_argument("--decode-workers", type=int, default=2, help="the panel's decode threads (default 2)")
     ap.add_argument("--pauses", type=int, default=8, help="typing pauses for the 3D catch-up timing")
+    ap.add_argument("--what-if-edits", type=int, default=22, help="what-if particle moves to time")
     ap.add_argument(
         "--also-3d-every-keystroke", action="store_true", help='a pass with "3D follows typing" on'
     )
@@ -234,6 +323,10 @@ def main() -> None:
         for k in (*TIMINGS, "scene_catch_up_after_pause", "server_compute_without_browser") if res else ():
             if k in res:
                 print(f"{name:10s} {k:27s} p50 {res[k]['p50_ms']:7.1f} ms  p95 {res[k]['p95_ms']:7.1f} ms")
+    for k, v in full.get("what_if_move", {}).items():
+        print(f"what-if    {k:27s} p50 {v['p50_ms']:7.1f} ms  p95 {v['p95_ms']:7.1f} ms")
+    for k, v in full.get("server_breakdown_p50_ms", {}).items():
+        print(f"server     {k:27s} {v}" if k == "bytes" else f"server     {k:27s} p50 {v:7.1f} ms")
     print(f"target p50 round trip <= {TARGET_P50_MS:.0f} ms: {'met' if out['meets_target'] else 'NOT met'}")
 
 

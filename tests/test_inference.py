@@ -160,3 +160,38 @@ def test_pipelined_decode_reports_a_failure_instead_of_hanging(
     monkeypatch.setattr(inference, "_generate", flaky)
     with ThreadPoolExecutor(2) as pool, pytest.raises(RuntimeError, match="boom"):
         inference.decode_future_pipelined(session.model, session.stack, ctx, future, pool)
+
+
+def test_decode_reuses_the_frames_of_unchanged_steps(
+    session: InferenceSession, simvrs_small: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``decode(reuse=base)`` decodes only the steps whose geometry moved, each at its own step, and
+    gives the full decode's frames: moved particles of a what-if edit cost a frame each."""
+    import torch
+
+    from acrossvam_core import inference
+    from acrossvam_core.model.particles import Particles
+
+    session.encode(open_dataset(simvrs_small).split("test")[0])
+    (base,) = session.predict("move left")
+    geom = torch.from_numpy(base.geometry.copy())[None]
+    geom[0, 5, 0, 0] += 0.05  # future step 2 (index 1)
+    geom[0, 8, 2, :2] += torch.tensor([0.1, -0.05])  # the last one
+    (full,) = session.decode(["what if"], Particles(geometry=geom))
+    real, calls = inference.decode_future, []
+
+    def counted(*args: object, **kw: object) -> object:
+        calls.append((args[3].shape[1], kw["first_step"]))  # type: ignore[attr-defined]
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(inference, "decode_future", counted)
+    (part,) = session.decode(["what if"], Particles(geometry=geom), reuse=base)
+    assert calls == [(1, 2), (1, 5)]
+    for name in ("delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha"):
+        np.testing.assert_array_equal(getattr(part, name), getattr(full, name), err_msg=name)
+        np.testing.assert_array_equal(getattr(part, name)[[0, 2, 3]], getattr(base, name)[[0, 2, 3]])
+    assert not np.array_equal(part.proposal[4], base.proposal[4])  # the moved particle is rendered
+    np.testing.assert_array_equal(part.geometry, geom[0].numpy())
+    assert part.instruction == "what if" and base.geometry[5, 0, 0] != part.geometry[5, 0, 0]
+    with pytest.raises(ValueError, match="one instruction"):
+        session.decode(["a", "b"], Particles(geometry=geom.expand(2, -1, -1, -1)), reuse=base)

@@ -25,9 +25,14 @@ CHROMIUM = os.environ.get("ACROSSVAM_CHROMIUM", "/usr/bin/chromium")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 INSTRUCTION = 'xpath=//label[normalize-space()="Instruction"]/following::input[1]'
-# Sources of the edited text's prediction and blend-mask images (rows 4 and 6 of the Views panel).
+# A view row's image, found by its label (the label, then the image, in one Mantine block).
+ROW_IMAGE = (
+    "(label) => Array.from(document.querySelectorAll('img[src^=\"blob:\"]'))"
+    ".find(i => (i.parentElement?.parentElement?.innerText || '').trim().startsWith(label))"
+)
+# Sources of the edited text's prediction and blend-mask images.
 PRED_IMAGES = (
-    "(() => { const a = document.querySelectorAll('img[src^=\"blob:\"]'); return [a[3].src, a[5].src]; })()"
+    f"(() => {{ const row = {ROW_IMAGE}; return [row('Edited text').src, row('Blend mask').src]; }})()"
 )
 pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
 
@@ -212,3 +217,85 @@ def test_manifest_script_does_not_run_and_shows_literally(
         page.close()
     finally:
         app.close()
+
+
+# What-if particles ------------------------------------------------------------------------------
+COMMITTED = Path(__file__).resolve().parents[1] / "checkpoints" / "simvrs-default"
+OFFSET_PX = (12.0, -6.0)  # the drag: the gripper's last future position, in pixels of the 128² frame
+FETCH_PNG = f"""async (label) => {{ const row = {ROW_IMAGE}; const r = await fetch(row(label).src);
+  const b = new Uint8Array(await r.arrayBuffer()); let s = ''; for (const x of b) s += String.fromCharCode(x);
+  return btoa(s); }}"""
+
+
+def _input(label: str) -> str:
+    return f'xpath=//label[normalize-space()="{label}"]/following::input[1]'
+
+
+def _pick(page: Any, label: str, option: str) -> None:
+    """Choose ``option`` in the dropdown labelled ``label``, as a user does (open it, click the option)."""
+    page.locator(_input(label)).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def _wait(condition: Any, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def committed_app(simvrs_small: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[PanelApp]:
+    """The panel on the committed checkpoint (whose decoder follows a ur5e gripper's particle)."""
+    session = InferenceSession(load_checkpoint(COMMITTED).model)
+    app = PanelApp(session, open_dataset(simvrs_small), port=_free_port(),
+                   record_dir=tmp_path_factory.mktemp("panel-whatif"))  # fmt: skip
+    yield app
+    app.close()
+
+
+def test_dragging_the_gripper_moves_the_decoded_gripper(browser: Any, committed_app: PanelApp) -> None:
+    """Acceptance: through the browser, move the gripper particle's last future position by a known
+    offset (the per-particle x/y inputs, what the 3D handle's drag also sets); the decoder renders the
+    moved particles, and the decoded gripper in that frame (where the pixels of its box went) moves by
+    that offset within 3 px; the page shows exactly that frame."""
+    import base64
+
+    import cv2
+
+    from acrossvam_viz.panel import _views as views
+    from acrossvam_viz.panel._whatif import decoded_shift
+
+    app = committed_app
+    page, cid = _open(browser, app)
+    try:
+        assert page.locator(".mantine-Notification-root").count() == 0  # the software-WebGL notice closed
+        _pick(page, "Robot", "ur5e")
+        st = app.states[cid]
+        _wait(lambda: st.clip is not None and st.clip.robot == "ur5e" and st.result is not None
+              and st.result.request.clip_id == st.clip_id)  # fmt: skip
+        assert page.locator(_input("Particle")).input_value() == "gripper"
+        assert page.locator(_input("Future frame t")).input_value() == "9"
+        for label, value in zip(("Move x (px)", "Move y (px)"), OFFSET_PX, strict=True):
+            page.locator(_input(label)).fill(f"{value:g}")
+            page.locator(_input(label)).press("Tab")
+        want = ((2, 4, OFFSET_PX[0] / 128, OFFSET_PX[1] / 128),)
+        _wait(lambda: st.result is not None and st.result.request.moves == want and app.worker.wait_idle(1))
+        page.get_by_text(re.compile(rf"Rollout #{st.result.seq} ·")).first.wait_for(timeout=60_000)  # type: ignore[union-attr]
+        res = st.result
+        assert res is not None
+        edited, what_if = res.predictions["edited"], res.predictions["what_if"]
+        moved = what_if.geometry[8, 2, :2] - edited.geometry[8, 2, :2]
+        np.testing.assert_allclose(moved * 128, OFFSET_PX, atol=1e-4)  # the particles the decoder got
+        box = edited.geometry[8, 2]
+        shift = decoded_shift(edited.delivered[4], what_if.delivered[4], box, search_px=24)
+        assert np.hypot(shift[0] - OFFSET_PX[0], shift[1] - OFFSET_PX[1]) <= 3.0, shift
+        assert res.what_if is not None and res.what_if.follow[0].decoded == shift  # what the panel reports
+        png = base64.b64decode(page.evaluate(FETCH_PNG, "What-if particles"))
+        shown = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        np.testing.assert_array_equal(
+            shown, views.prediction_strips({"what_if": what_if}, res.gt_geometry)["what_if"]
+        )
+        page.get_by_text("did not follow").or_(page.get_by_text("followed")).first.wait_for(timeout=60_000)
+    finally:
+        page.close()

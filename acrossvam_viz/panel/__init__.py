@@ -1,8 +1,10 @@
-"""The interactive viser panel: pick a clip, edit its instruction, watch every view re-render.
+"""The interactive viser panel: pick a clip, edit its instruction or move its particles' future
+positions (what-if particles), watch every view re-render.
 
 ``PanelApp(session, dataset).serve_forever()`` serves it; :class:`PanelState` and
 :func:`compute_result` hold the logic without a browser; :class:`InferenceWorker` is the one
-inference thread that keeps only the latest request per client.
+inference thread that keeps only the latest request per client; :mod:`._whatif` decodes and scores
+the moved particles.
 """
 
 from __future__ import annotations
@@ -24,4 +26,6 @@ from acrossvam_viz.panel._state import PredictionCache as PredictionCache
 from acrossvam_viz.panel._state import RolloutRequest as RolloutRequest
 from acrossvam_viz.panel._state import check_instruction as check_instruction
 from acrossvam_viz.panel._state import compute_result as compute_result
+from acrossvam_viz.panel._whatif import FollowThrough as FollowThrough
+from acrossvam_viz.panel._whatif import WhatIfScore as WhatIfScore
 from acrossvam_viz.panel._worker import InferenceWorker as InferenceWorker

@@ -5,13 +5,19 @@ by a lock); rollouts go through the single :class:`InferenceWorker`, which also 
 strips: one edit is one job on the server and, on the wire, only the views that changed (a row whose
 prediction came from the cache keeps its strip: no composing or PNG encoding for it).
 
+Layout: the left panel holds the clip, the text (with the numbers) and the what-if particle controls
+(:class:`~._widgets.WhatIfControls`); the 3D (x, y, t) scene in the middle holds the trajectories over
+the context frame, labelled axes with t ticks, and the what-if drag handle; the right panel's tabs
+hold the view rows (t = 5…9), a zoom viewer (:class:`~._widgets.ZoomViewer`) and the x / y plots (a
+hidden tab is not drawn by the browser, so the plots cost a typed edit nothing until shown).
+
 While the user types, a result's 2-D views go out as GUI-only message batches (the strips, then the
-plots and numbers), which the browser applies at once, and the 3-D scene catches up
+plots and numbers), which the browser applies at once, and the 3-D scene (and the zoom) catch up
 :data:`PAUSE_3D_S` after the typing pauses: in a browser that renders WebGL in software every scene
 change costs a burst of frames (~40 ms each in headless Chromium on this machine's 2 cores), which would
 otherwise double every keystroke's round trip. Every other action (clip, Roll out, Shuffle, sibling,
-Reset) redraws the 3-D scene with the 2-D views, and the "3D follows typing" toggle makes typing do
-so too.
+Reset, a what-if move) redraws the 3-D scene with the 2-D views, and the "3D follows typing" toggle
+makes typing do so too.
 """
 
 from __future__ import annotations
