@@ -121,14 +121,23 @@ class InferenceSession:
     The session outlives many texts and clips (the panel: a new text per keystroke), so its own text
     cache keeps the :data:`TEXT_CACHE_TEXTS` and its encoded contexts the :data:`CONTEXT_CACHE_CLIPS`
     most recently used.
+
+    ``device`` moves the model there (default: where its weights are); the context, the rollouts and
+    the decode run on it, and every :class:`Prediction` comes back as numpy arrays on the CPU.
     """
 
     def __init__(
-        self, model: AcrossVAM, text: TextEmbeddingCache | None = None, *, decode_workers: int = 1
+        self,
+        model: AcrossVAM,
+        text: TextEmbeddingCache | None = None,
+        *,
+        decode_workers: int = 1,
+        device: torch.device | str | None = None,
     ) -> None:
         if decode_workers not in (1, 2):
             raise ValueError(f"decode_workers must be 1 or 2, got {decode_workers}")
-        self.model = model.eval()
+        self.model = (model if device is None else model.to(device)).eval()
+        self.device = next(self.model.parameters()).device
         self.stack = DecodeStack.from_model(model)
         self.text = text or TextEmbeddingCache(
             build_text_tower(model.config.text_tower), capacity=TEXT_CACHE_TEXTS
@@ -158,9 +167,9 @@ class InferenceSession:
             return self.context
         c = CONTEXT_FRAMES
         sourced = source_particles(self.model, clip, c, source)
-        geom = torch.from_numpy(sourced.geometry)[None]
-        frames = frames_tensor(clip.frames[:c])[None]
-        masks = torch.from_numpy(sourced.masks)[None]
+        geom = torch.from_numpy(sourced.geometry)[None].to(self.device)
+        frames = frames_tensor(clip.frames[:c], self.device)[None]
+        masks = torch.from_numpy(sourced.masks)[None].to(self.device)
         parts, background = self.model.codec.particles(frames, masks, geom)
         self.context = encode_context(
             self.model,
@@ -178,8 +187,8 @@ class InferenceSession:
         return self.context
 
     def embed(self, instructions: Sequence[str]) -> torch.Tensor:
-        """(N, E) embeddings, cached by (tower id, text)."""
-        return torch.from_numpy(self.text.encode(list(instructions)))
+        """(N, E) embeddings on the session's device, cached by (tower id, text)."""
+        return torch.from_numpy(self.text.encode(list(instructions))).to(self.device)
 
     @torch.inference_mode()
     def rollout(self, instructions: str | Sequence[str], steps: int = FUTURE_FRAMES) -> Particles:
@@ -202,12 +211,12 @@ class InferenceSession:
             raise RuntimeError("encode a clip before rolling out")
         y = self.context.particles.geometry
         c = y.shape[1]
-        padded = torch.cat([y, y[:, -1:].expand(-1, steps, -1, -1)], dim=1).numpy()
+        padded = torch.cat([y, y[:, -1:].expand(-1, steps, -1, -1)], dim=1).cpu().numpy()
         out = {"constant_velocity": constant_velocity(padded)[0].astype(np.float32)}
         if "text_free" in self.model.variants:
             e = self.embed([text_sources.TEXT_FREE])
             free = self.model.dynamics_variant("text_free").rollout(y, e, steps=steps)
-            out["text_free"] = free[0].numpy()
+            out["text_free"] = free[0].cpu().numpy()
         assert all(g.shape[0] == c + steps for g in out.values())
         return out
 
@@ -223,7 +232,7 @@ class InferenceSession:
     ) -> list[Prediction]:
         """Decode particles of the current context (geometry (N, C + F, K, 6), from :meth:`rollout`
         or edited by hand), one row per instruction (:meth:`predict` is :meth:`rollout`, then this)."""
-        geometry = particles.geometry
+        geometry = particles.geometry.to(self.device)
         ctx = self.context
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")
@@ -243,13 +252,13 @@ class InferenceSession:
             preds.append(
                 Prediction(
                     instruction=text,
-                    geometry=geometry[i].numpy(),
+                    geometry=geometry[i].cpu().numpy(),
                     delivered=to_uint8(out["delivered"][sl]),
                     raw=to_uint8(out["raw"][sl]),
                     fixed_alpha=to_uint8(out["fixed_alpha"][sl]),
                     proposal=to_uint8(out["proposal"][sl]),
-                    mask=out["mask"][sl, 0].float().numpy(),
-                    alpha=out["alpha"][sl, 0].float().numpy(),
+                    mask=out["mask"][sl, 0].float().cpu().numpy(),
+                    alpha=out["alpha"][sl, 0].float().cpu().numpy(),
                     persistence=ctx.last_frame,
                 )
             )
@@ -281,7 +290,7 @@ def encode_context(
         background_rgb=bg_rgb,
         glimpses=glimpses,
     )
-    x_c = frames_tensor(frames[c - 1])[None]
+    x_c = frames_tensor(frames[c - 1], geometry.device)[None]
     return EncodedContext(
         clip_id,
         Particles(geometry=geometry, appearance=appearance),
@@ -344,7 +353,7 @@ def _generate(
         glimpses=ctx.glimpses.expand(n * f, -1, -1, -1, -1),
     )
     x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
-    step = torch.arange(first_step, first_step + f).repeat(n)
+    step = torch.arange(first_step, first_step + f, device=future.device).repeat(n)
     inputs = DecoderInputs(x_c=x_c, r_c=r_c, a_c=a_c, r_t=r_t, a_t=a_t, step=step, h_c=h_c)
     low = inputs.images(stack.image)
     g_low, _ = stack.decoder(low)

@@ -1,5 +1,10 @@
-"""Process-level settings: glibc's allocator for latency-critical serving (the panel), and how loud
-other libraries may be.
+"""Process-level settings: the torch device a command runs on, glibc's allocator for latency-critical
+serving (the panel), and how loud other libraries may be.
+
+Devices: every command that runs the model takes ``--device {auto,cpu,cuda}`` (:data:`DEVICES`);
+:func:`resolve_device` turns the name into a ``torch.device`` (``auto``: the GPU when CUDA is
+available, else the CPU; under ``torchrun`` the rank's own GPU, ``cuda:$LOCAL_RANK``), and
+:func:`autocast` is the bf16 autocast context of that device's type.
 
 glibc hands every allocation above its mmap threshold straight to the kernel and unmaps it again on
 free, so each decode's large activations arrive as fresh pages: on this machine a 5-frame predict
@@ -14,7 +19,14 @@ import ctypes.util
 import logging
 import os
 import sys
+from typing import TYPE_CHECKING
 
+from acrossvam_core.errors import UsageError
+
+if TYPE_CHECKING:
+    import torch
+
+DEVICES = ("auto", "cpu", "cuda")
 _M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
 _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 32 << 20  # glibc's ceiling on 64-bit; a typed edit's largest activation is ~13 MB
@@ -53,3 +65,34 @@ def quiet_third_party() -> None:
     os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
     if "transformers" in sys.modules:  # imported before this call: switch its bars off directly
         sys.modules["transformers"].utils.logging.disable_progress_bar()
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """``auto`` (CUDA when available, else the CPU), ``cpu`` or ``cuda`` → a ``torch.device``; ``cuda``
+    without a usable GPU is a UsageError (one line). Under ``torchrun`` (``LOCAL_RANK`` set) a GPU is
+    the rank's own, ``cuda:$LOCAL_RANK``."""
+    import torch
+
+    if name not in DEVICES:
+        raise UsageError(f"device must be one of {', '.join(DEVICES)}, got {name!r}")
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise UsageError("--device cuda: no CUDA device is available here (torch sees none); use cpu or auto")
+    index = int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count()
+    return torch.device("cuda", index)
+
+
+def autocast(device: torch.device | str, enabled: bool = True) -> torch.autocast:
+    """bf16 autocast for ``device``'s type (``cpu`` or ``cuda``); a no-op context when not ``enabled``."""
+    import torch
+
+    kind = torch.device(device).type
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=enabled)
+
+
+def module_device(module: torch.nn.Module) -> torch.device:
+    """The device of ``module``'s first parameter (the CPU for a module without any)."""
+    import torch
+
+    return next(module.parameters(), torch.empty(0)).device

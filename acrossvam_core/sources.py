@@ -88,5 +88,5 @@ def source_particles(model: AcrossVAM, clip: Clip, frames: int, particles: str =
         return SourcedParticles("masks", masks, mask_geometry(masks, depth))
     assert model.proposals is not None
     proposals = propose(model.proposals, model.codec, clip.frames[:frames])
-    tracks = track(proposals, model.proposals.prototypes.numpy(), alignment=model.config.alignment)
+    tracks = track(proposals, model.proposals.prototypes.cpu().numpy(), alignment=model.config.alignment)
     return SourcedParticles("proposals", tracks.masks, tracks.geometry, proposals, tracks)

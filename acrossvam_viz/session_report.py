@@ -140,8 +140,10 @@ def evaluate(
     manifest: dict[str, Any],
     model_run: bool,
     progress: bool = True,
+    device: Any = None,
 ) -> str:
-    """Write report.md and metrics.json into ``out``; returns where the numbers came from (one line)."""
+    """Write report.md and metrics.json into ``out``; returns where the numbers came from (one line).
+    ``device`` (a torch device) is where the evaluation runs (default: the CPU)."""
     summary = summarise(clips, spec, info)
     run = protocol()
     why = None
@@ -153,8 +155,15 @@ def evaluate(
         why = f"{PROTOCOL} is not available"
     else:
         try:
+            where = {"device": device} if device is not None else {}
             run(
-                spec.data, spec.checkpoint, out, split=spec.split, particles=spec.particles, progress=progress
+                spec.data,
+                spec.checkpoint,
+                out,
+                split=spec.split,
+                particles=spec.particles,
+                progress=progress,
+                **where,
             )
         except (ValueError, OSError, TypeError) as err:  # e.g. a checkpoint without the mask seeds
             why = f"{PROTOCOL} failed ({str(err).splitlines()[0]})"

@@ -295,8 +295,9 @@ class Inputs:
         return [compared_label(run, lab) for run in (self.run_name, *self.compare) for lab in base]
 
 
-def open_inputs(spec: SessionSpec) -> Inputs:
-    """Open the dataset split, select the clips, load the checkpoint(s) and LPIPS (one clear error each)."""
+def open_inputs(spec: SessionSpec, *, device: Any = None) -> Inputs:
+    """Open the dataset split, select the clips, load the checkpoint(s) (on ``device``, a torch device;
+    default the CPU) and LPIPS (one clear error each)."""
     from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
     from acrossvam_core.common.text_sources import shuffled
     from acrossvam_core.data.dataset import open_dataset
@@ -313,7 +314,7 @@ def open_inputs(spec: SessionSpec) -> Inputs:
         clips = [split[c] for c in spec.clips]
     else:
         clips = list(split)[: spec.clips]
-    runs = load_runs(spec)
+    runs = load_runs(spec, device=device)
     lpips = load_lpips() if spec.lpips else None
     info = {
         "checkpoint_hash": runs[0][0]["checkpoint_hash"],
@@ -332,7 +333,7 @@ def open_inputs(spec: SessionSpec) -> Inputs:
     )
 
 
-def load_runs(spec: SessionSpec) -> list[tuple[dict[str, str], Any]]:
+def load_runs(spec: SessionSpec, *, device: Any = None) -> list[tuple[dict[str, str], Any]]:
     """Each checkpoint of the spec, loaded: ({run_name, checkpoint, checkpoint_hash}, checkpoint); a
     run name is the one given (``run_name``, ``compare_names``) or ``<folder>-<short hash>``."""
     from acrossvam_core.model.world_model import load_checkpoint
@@ -340,7 +341,7 @@ def load_runs(spec: SessionSpec) -> list[tuple[dict[str, str], Any]]:
     given = (spec.run_name, *spec.compare_names)
     out: list[tuple[dict[str, str], Any]] = []
     for i, path in enumerate(spec.checkpoints):
-        ckpt = load_checkpoint(path)
+        ckpt = load_checkpoint(path, device=device)
         if spec.particles == "proposals" and ckpt.model.proposals is None:
             raise SessionError(
                 f"{path}: particles 'proposals' needs a proposal encoder, and the checkpoint has "
@@ -403,17 +404,22 @@ def log_records(
         summary = ClipSummary.of(rec)
         kept.append(summary)
         if progress:
-            psnr = summary.means.get("correct", {}).get("psnr", math.nan)
-            pers = summary.means[PERSISTENCE_SERIES].get("psnr", math.nan)
-            of = f"/{total}" if total else ""
-            log.info(
-                f"  [{i}{of}] {rec.clip_id} ({rec.robot}): PSNR correct {psnr:.2f} dB, persistence "
-                f"{pers:.2f} dB{_particles_tag(rec)}  {time.perf_counter() - t0:.0f} s",
-            )
+            log_progress(summary, i, total, time.perf_counter() - t0)
     return kept
 
 
-def _particles_tag(rec: DiagnosticRecord) -> str:
+def log_progress(summary: ClipSummary, i: int, total: int | None, seconds: float) -> None:
+    """The one line per logged clip: its index, PSNR against persistence, particle source, time so far."""
+    psnr = summary.means.get("correct", {}).get("psnr", math.nan)
+    pers = summary.means[PERSISTENCE_SERIES].get("psnr", math.nan)
+    of = f"/{total}" if total else ""
+    log.info(
+        f"  [{i}{of}] {summary.clip_id} ({summary.robot}): PSNR correct {psnr:.2f} dB, persistence "
+        f"{pers:.2f} dB{_particles_tag(summary)}  {seconds:.0f} s",
+    )
+
+
+def _particles_tag(rec: DiagnosticRecord | ClipSummary) -> str:
     """`` (no masks)``, `` (proposals)``, `` (no masks, proposals, 2 identity switches)`` or nothing."""
     tags = [] if rec.has_masks else ["no masks"]
     if rec.particle_source == "proposals":
@@ -466,9 +472,11 @@ def run_session(
     records: Iterable[DiagnosticRecord] | None = None,
     force: bool = False,
     live: dict[str, Any] | None = None,
+    device: Any = None,
 ) -> SessionResult:
     """Run a spec into its output folder. ``records`` replaces model inference (tests, replays);
-    ``live`` streams the recordings as well (:class:`RerunSink` keywords: ``connect``, ``serve_port``, ...).
+    ``live`` streams the recordings as well (:class:`RerunSink` keywords: ``connect``, ``serve_port``, ...);
+    ``device`` (a torch device) is where the checkpoints run, the evaluation included.
 
     The manifest says ``running`` while it runs, then ``complete``, or ``failed`` with the one-line
     reason (the exception is raised on). A folder that already holds a session is refused unless
@@ -483,7 +491,9 @@ def run_session(
     manifest = _manifest(spec, f"{spec.name}-{stamp}-{uuid.uuid4().hex[:8]}")
     write_json_atomic(out / "manifest.json", manifest)
     try:
-        kept, counts = _log_session(spec, out, manifest, records, progress, started, live or {})
+        kept, counts = _log_session(
+            spec, out, manifest, records, progress, started, live or {}, device=device
+        )
     except BaseException as err:
         reason = " ".join(str(err).split()) or type(err).__name__
         manifest.update(
@@ -533,13 +543,15 @@ def _log_session(
     progress: bool,
     started: float,
     live: dict[str, Any],
+    *,
+    device: Any = None,
 ) -> tuple[list[ClipSummary], dict[str, int]]:
     """Open the inputs, log every record to the .rrd and .mcap, write the blueprint and the report."""
     info: dict[str, Any] = {"checkpoint_hash": "none (records given)"}
     model_run = records is None
     labels = spec.labels
     if records is None:
-        inputs = open_inputs(spec)
+        inputs = open_inputs(spec, device=device)
         info, records, labels = inputs.info, iter_records(inputs), inputs.labels(spec.labels)
     manifest.update(info)
     write_json_atomic(out / "manifest.json", manifest)
@@ -554,6 +566,6 @@ def _log_session(
         kept = log_records(records, sink, progress=progress, total=info.get("clips"))
     mcap_blueprint(labels).save(APPLICATION_ID, str(out / "session.rbl"))
     manifest["evaluation"] = evaluate(
-        out, kept, spec, info=info, manifest=manifest, model_run=model_run, progress=progress
+        out, kept, spec, info=info, manifest=manifest, model_run=model_run, progress=progress, device=device
     )
     return kept, mcap.counts

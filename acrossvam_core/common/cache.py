@@ -67,13 +67,18 @@ def encode_clips(
     for i in tqdm(range(0, len(clips), batch), desc="particle cache", unit="batch", disable=not progress):
         chunk = clips[i : i + batch]
         g = np.stack([clip_geometry(c) for c in chunk])
-        frames = frames_tensor(np.stack([c.frames for c in chunk]))
-        masks = torch.from_numpy(np.stack([c.masks for c in chunk]))  # type: ignore[misc]
-        particles, background = codec.particles(frames, masks, torch.from_numpy(g))
+        frames = frames_tensor(np.stack([c.frames for c in chunk]), codec.slot_embed.device)
+        masks = torch.from_numpy(np.stack([c.masks for c in chunk])).to(frames.device)  # type: ignore[misc]
+        particles, background = _cpu(codec.particles(frames, masks, torch.from_numpy(g).to(frames.device)))
         geo.append(g)
         app.append(particles.appearance.numpy())  # type: ignore[union-attr]
         bg.append(background.numpy().astype(np.float16))
     return np.concatenate(geo), np.concatenate(app), np.concatenate(bg)
+
+
+def _cpu(out: tuple[Particles, torch.Tensor]) -> tuple[Particles, torch.Tensor]:
+    """The codec's particles and background latents, moved to the CPU (the cache is numpy)."""
+    return out[0].to("cpu"), out[1].cpu()
 
 
 def cache_path(folder: Path, codec_hash: str, clip_ids: list[str]) -> Path:

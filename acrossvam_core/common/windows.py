@@ -151,11 +151,13 @@ def window_set(ds: Dataset, cache: ParticleCache) -> WindowSet:
 
 @torch.inference_mode()
 def rollout_all(net: ParticleDynamics, y: np.ndarray, e: np.ndarray, batch: int = 512) -> np.ndarray:
-    """Roll ``net`` out from the context rows of y (N, T, K, 6) under text embeddings e (N, D)."""
+    """Roll ``net`` out from the context rows of y (N, T, K, 6) under text embeddings e (N, D), on
+    the device of ``net``'s weights."""
     c = CONTEXT_FRAMES
     out = []
+    dev = next(net.parameters()).device
     for i in range(0, len(y), batch):
-        yy = torch.from_numpy(y[i : i + batch, :c]).float()
-        ee = torch.from_numpy(e[i : i + batch]).float()
-        out.append(net.rollout(yy, ee, steps=y.shape[1] - c).numpy())
+        yy = torch.from_numpy(y[i : i + batch, :c]).to(dev).float()
+        ee = torch.from_numpy(e[i : i + batch]).to(dev).float()
+        out.append(net.rollout(yy, ee, steps=y.shape[1] - c).cpu().numpy())
     return np.concatenate(out)

@@ -19,6 +19,7 @@ assume a still camera keep them apart. There are no part masks: every clip carri
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from acrossvam_core.cluster import ordered_map
 from acrossvam_core.data.format import (
     SPLITS,
     ClipRecord,
@@ -230,18 +232,22 @@ def import_droid(
     wrist_views: Sequence[int] = DROID_WRIST_VIEWS,
     replace: bool = False,
     progress: bool = True,
+    ray: str = "off",
 ) -> ImportReport:
     """Import ``views`` (default: every view the source has) of every episode of ``src`` into the
     dataset folder ``out`` (created or extended, atomically; an existing clip id is an error unless
-    ``replace``). ``split``, ``max_windows``, ``fit`` and ``wrist_views``: :class:`DroidOptions`."""
+    ``replace``). ``split``, ``max_windows``, ``fit`` and ``wrist_views``: :class:`DroidOptions`.
+    ``ray`` (``auto`` or a cluster address) decodes the episodes as Ray tasks; the clips are written
+    here, in the same order, with the same bytes."""
     src = Path(src)
     opts = DroidOptions(split=split, max_windows=max_windows, fit=fit, wrist_views=tuple(wrist_views))
     chosen = source_views(src, views)
     jobs = [ep for view in chosen for ep in find_episodes(src, view)]
     steps: dict[float, float] = {}
+    decoded = ordered_map(functools.partial(episode_clips, opts=opts), jobs, ray=ray)
     with StagedImport(out, replace=replace) as stage:
-        for ep in tqdm(jobs, desc="import-droid", unit="episode-view", disable=not progress):
-            clips = episode_clips(ep, opts)
+        bar = tqdm(jobs, desc="import-droid", unit="episode-view", disable=not progress)
+        for ep, clips in zip(bar, decoded, strict=True):
             fps = clips[0][0].fps
             if fps not in steps:
                 steps[fps] = warn_uneven_rate(fps, str(src))

@@ -22,6 +22,7 @@ carry no masks.
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from acrossvam_core.cluster import ordered_map
 from acrossvam_core.data.format import (
     SPLITS,
     WINDOW,
@@ -312,9 +314,11 @@ def import_lerobot(
     fit: str = "letterbox",
     replace: bool = False,
     progress: bool = True,
+    ray: str = "off",
 ) -> ImportReport:
     """Import ``episodes`` (default: all) of the LeRobot v3 dataset ``root`` into ``out`` (atomically;
-    an existing clip id is an error unless ``replace``)."""
+    an existing clip id is an error unless ``replace``); ``ray`` decodes the episodes as Ray tasks
+    (the clips are written here, in order, with the same bytes)."""
     check_fit(fit)
     src = open_lerobot(root, camera)
     wanted = sorted(src.episodes) if episodes is None else list(episodes)
@@ -325,9 +329,11 @@ def import_lerobot(
             f"{src.root / EPISODES_DIR}: episode {unknown[0]} not in the dataset (episodes {have})"
         )
     step = warn_uneven_rate(src.fps, str(src.root / INFO_PATH))
+    cut = functools.partial(episode_clips, src, split=split, max_windows=max_windows, fit=fit)
     with StagedImport(out, replace=replace) as stage:
-        for index in tqdm(wanted, desc="import-lerobot", unit="episode", disable=not progress):
-            for rec, arrays in episode_clips(src, index, split=split, max_windows=max_windows, fit=fit):
+        bar = tqdm(wanted, desc="import-lerobot", unit="episode", disable=not progress)
+        for index, clips in zip(bar, ordered_map(cut, wanted, ray=ray), strict=True):
+            for rec, arrays in clips:
                 stage.add(rec, arrays, f"episode {index}")
         info = {
             "name": stage.out.name,

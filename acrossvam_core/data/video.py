@@ -12,12 +12,15 @@ its instruction. Every video must have an instruction entry (an empty string is 
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
+from typing import Any
 
 import av
 import numpy as np
 from tqdm import tqdm
 
+from acrossvam_core.cluster import ordered_map
 from acrossvam_core.data.droid import read_video
 from acrossvam_core.data.format import ClipRecord, DataError, check_text, read_json, read_text
 from acrossvam_core.data.importing import (
@@ -129,6 +132,11 @@ def video_clips(
     return clips
 
 
+def _cut_video(job: tuple[Path, str], **options: Any) -> list[tuple[ClipRecord, dict[str, np.ndarray]]]:
+    """:func:`video_clips` of one (video, instruction) pair (a Ray task with ``ray``)."""
+    return video_clips(*job, **options)
+
+
 def import_videos(
     src: str | Path,
     out: str | Path,
@@ -140,15 +148,18 @@ def import_videos(
     fit: str = "letterbox",
     replace: bool = False,
     progress: bool = True,
+    ray: str = "off",
 ) -> ImportReport:
     """Import every video of ``src`` into the dataset folder ``out`` (created or extended, atomically;
-    an existing clip id is an error unless ``replace``)."""
+    an existing clip id is an error unless ``replace``); ``ray`` decodes the videos as Ray tasks (the
+    clips are written here, in order, with the same bytes)."""
     src = Path(src)
     check_fit(fit)
     videos = find_videos(src, Path(instructions) if instructions is not None else None)
+    cut = functools.partial(_cut_video, split=split, robot=robot, max_windows=max_windows, fit=fit)
     with StagedImport(out, replace=replace) as stage:
-        for video, text in tqdm(videos, desc="import-video", unit="video", disable=not progress):
-            clips = video_clips(video, text, split=split, robot=robot, max_windows=max_windows, fit=fit)
+        bar = tqdm(videos, desc="import-video", unit="video", disable=not progress)
+        for (video, _), clips in zip(bar, ordered_map(cut, videos, ray=ray), strict=True):
             for rec, arrays in clips:
                 stage.add(rec, arrays, video.name)
         info = {"name": stage.out.name, "created_by": "acrossvam data import-video", "source": str(src)}

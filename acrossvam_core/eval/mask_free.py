@@ -72,24 +72,27 @@ def proposal_windows(model: AcrossVAM, clips: list[Clip], *, progress: bool = Tr
     """Track every clip's proposals (context alone and all frames) and encode its context."""
     require_proposal_encoder(model)
     assert model.proposals is not None
-    protos, align = model.proposals.prototypes.numpy(), model.config.alignment
+    protos, align = model.proposals.prototypes.cpu().numpy(), model.config.alignment
     geo, app, bg, ctx_geo, regions = [], [], [], [], []
     model.codec.eval()
     for clip in tqdm(clips, desc="proposal tracks", unit="clip", disable=not progress):
         props = propose(model.proposals, model.codec, clip.frames)
         full = track(props, protos, alignment=align)
         ctx = track(props.first(C), protos, alignment=align)
-        frames = frames_tensor(clip.frames)[None]
+        dev = next(model.codec.parameters()).device
+        frames = frames_tensor(clip.frames, dev)[None]
         parts, back = model.codec.particles(
-            frames, torch.from_numpy(full.masks)[None], torch.from_numpy(full.geometry)[None]
+            frames, torch.from_numpy(full.masks)[None].to(dev), torch.from_numpy(full.geometry)[None].to(dev)
         )
         parts_c, back_c = model.codec.particles(
-            frames[:, :C], torch.from_numpy(ctx.masks)[None], torch.from_numpy(ctx.geometry)[None]
+            frames[:, :C],
+            torch.from_numpy(ctx.masks)[None].to(dev),
+            torch.from_numpy(ctx.geometry)[None].to(dev),
         )
-        a = parts.appearance[0].float().numpy().copy()  # type: ignore[index]
-        a[:C] = parts_c.appearance[0].float().numpy()  # type: ignore[index]
-        b = back[0].float().numpy().copy()
-        b[:C] = back_c[0].float().numpy()
+        a = parts.appearance[0].float().cpu().numpy().copy()  # type: ignore[index]
+        a[:C] = parts_c.appearance[0].float().cpu().numpy()  # type: ignore[index]
+        b = back[0].float().cpu().numpy().copy()
+        b[:C] = back_c[0].float().cpu().numpy()
         geo.append(full.geometry)
         app.append(a)
         bg.append(b.astype(np.float16))

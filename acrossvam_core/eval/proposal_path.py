@@ -44,7 +44,7 @@ def evaluate_proposal_path(
     require_proposal_encoder(model)
     assert model.proposals is not None
     text = text or TextEmbeddingCache(build_text_tower(model.config.text_tower))
-    protos, align = model.proposals.prototypes.numpy(), model.config.alignment
+    protos, align = model.proposals.prototypes.cpu().numpy(), model.config.alignment
     y_prop = ws.y.copy()
     switches, accuracy, iou = [], [], []
     for i, clip in enumerate(tqdm(clips, desc="proposal path", unit="clip", disable=not progress)):

@@ -16,10 +16,12 @@ training, and every test row is computed once from the frozen checkpoint.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +84,11 @@ class FrameScores:
         for k, v in frame_scores(pred, gt, region, lpips).items():
             getattr(self, k).append(v)
 
+    def extend(self, other: FrameScores) -> None:
+        """Append ``other``'s clips after these (a later shard of the same rows)."""
+        for k in SCORE_FIELDS:
+            getattr(self, k).extend(getattr(other, k))
+
     def summary(self, lpips_available: bool) -> dict[str, Any]:
         per_clip = {k: np.stack(getattr(self, k)) for k in SCORE_FIELDS}
         out: dict[str, Any] = {}
@@ -142,12 +149,13 @@ def evaluate_video(
     mask_seeds: list[str],
     *,
     progress: bool = True,
+    ray: str = "off",
 ) -> dict[str, Any]:
     """Every video row over ``clips`` (motion region: the clips' robot masks); also returns the
-    arrays for predictions.npz."""
+    arrays for predictions.npz. ``ray``: :func:`score_video`."""
     regions = [motion_region(c.masks[:, 0]) for c in clips]  # type: ignore[index]
     inputs = VideoInputs(cache, geometry_pred, geometry_gt, regions, mask_seeds)
-    scores, arrays = score_video(model, clips, inputs, progress=progress)
+    scores, arrays = score_video(model, clips, inputs, progress=progress, ray=ray)
     return {"rows": scores.summary(), "arrays": arrays}
 
 
@@ -166,38 +174,118 @@ class VideoInputs:
 
 
 def score_video(
-    model: AcrossVAM, clips: list[Clip], inputs: VideoInputs, *, progress: bool = True
+    model: AcrossVAM, clips: list[Clip], inputs: VideoInputs, *, progress: bool = True, ray: str = "off"
 ) -> tuple[VideoScores, dict[str, np.ndarray]]:
-    """Per-clip scores of every video row over ``clips``, and the arrays for predictions.npz."""
+    """Per-clip scores of every video row over ``clips``, and the arrays for predictions.npz.
+
+    With ``ray`` (``auto`` or a cluster address) the clips are scored in shards of
+    :data:`SHARD_CLIPS` as Ray tasks (each gets the model once and its clips' arrays, so the nodes need
+    no shared disk), and the shards' scores are joined in clip order: the same figures."""
+    from acrossvam_core.cluster import map_ordered, uses_ray
+
+    items = (_video_clip(clip, inputs, i) for i, clip in enumerate(clips))
+    if uses_ray(ray):  # Ray tasks run on the cluster's CPUs: they get a CPU copy of a model on a GPU
+        on_cpu = model if next(model.parameters()).is_cpu else copy.deepcopy(model).cpu()
+        shards = _chunks(items, SHARD_CLIPS)
+        parts = list(map_ordered(_score_shard, shards, target=ray, shared=(on_cpu, inputs.mask_seeds)))
+    else:
+        bar = tqdm(items, total=len(clips), desc="eval video", unit="clip", disable=not progress)
+        parts = [_score_clips(model, DecodeStack.from_model(model), bar, inputs.mask_seeds)]
+    rows, seeds, arrays = parts[0]
+    for more_rows, more_seeds, more_arrays in parts[1:]:  # later shards, in clip order
+        for name, sc in (*more_rows.items(), *more_seeds.items()):
+            (rows if name in rows else seeds)[name].extend(sc)
+        for k, v in more_arrays.items():
+            arrays[k] += v
+    units = inputs.units or resampling_units([c.clip_id for c in clips], [c.group for c in clips])
+    scores = VideoScores(rows, seeds, units, load_lpips("alex") is not None)
+    return scores, {k: np.stack(v) for k, v in arrays.items()}
+
+
+SHARD_CLIPS = 8  # clips per Ray task of the video rows
+
+
+@dataclass(frozen=True)
+class VideoClip:
+    """What the video rows read of one clip: its frames uint8 (T, H, W, 3), motion region (H, W),
+    predicted and true geometry (T, K, 6) and its cached context appearance and background."""
+
+    clip_id: str
+    frames: np.ndarray
+    region: np.ndarray
+    geometry_pred: np.ndarray
+    geometry_gt: np.ndarray
+    appearance: np.ndarray
+    background: np.ndarray
+
+
+def _video_clip(clip: Clip, inputs: VideoInputs, i: int) -> VideoClip:
+    row = int(inputs.cache.index([clip.clip_id])[0])
+    return VideoClip(
+        clip.clip_id,
+        np.asarray(clip.frames),
+        inputs.regions[i],
+        inputs.geometry_pred[i],
+        inputs.geometry_gt[i],
+        np.asarray(inputs.cache.appearance[row, :C]),
+        np.asarray(inputs.cache.background[row, :C]),
+    )
+
+
+def _chunks(items: Iterator[VideoClip], size: int) -> Iterator[list[VideoClip]]:
+    chunk: list[VideoClip] = []
+    for item in items:
+        chunk.append(item)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+ShardScores = tuple[dict[str, FrameScores], dict[str, FrameScores], dict[str, list[np.ndarray]]]
+
+
+def _score_shard(shared: tuple[AcrossVAM, list[str]], items: list[VideoClip]) -> ShardScores:
+    """A Ray task: one shard's video scores (the model arrives once per task, on the CPU)."""
+    model, mask_seeds = shared
+    return _score_clips(model.eval(), DecodeStack.from_model(model), items, mask_seeds)
+
+
+@torch.inference_mode()
+def _score_clips(
+    model: AcrossVAM, stack: DecodeStack, items: Iterable[VideoClip], mask_seeds: list[str]
+) -> ShardScores:
+    """Every video row's per-clip scores of ``items`` (in order), and their arrays for predictions.npz."""
     lp = load_lpips("alex")
-    stack = DecodeStack.from_model(model)
-    mask_seeds, cache = inputs.mask_seeds, inputs.cache
+    dev = next(model.parameters()).device
     rows: dict[str, FrameScores] = {r: FrameScores() for r in ROWS if r != "learned_mask"}
     seeds = {s: FrameScores() for s in mask_seeds}
     arrays: dict[str, list[np.ndarray]] = {"gt": [], "delivered": [], "raw": [], "persistence": []}
-    rows_idx = cache.index([c.clip_id for c in clips])
-    for i, clip in enumerate(tqdm(clips, desc="eval video", unit="clip", disable=not progress)):
-        gt, region = clip.frames[C:], inputs.regions[i]
+
+    def tensor(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(x))[None].to(dev).float()
+
+    for item in items:
+        gt, region = item.frames[C:], item.region
         ctx = encode_context(
             model,
             stack,
-            clip_id=clip.clip_id,
-            frames=clip.frames[:C],
-            geometry=torch.from_numpy(inputs.geometry_pred[i, :C])[None].float(),  # context rows only
-            appearance=torch.from_numpy(cache.appearance[rows_idx[i], :C])[None].float(),
-            background=torch.from_numpy(cache.background[rows_idx[i], :C])[None].float(),
+            clip_id=item.clip_id,
+            frames=item.frames[:C],
+            geometry=tensor(item.geometry_pred[:C]),  # context rows only
+            appearance=tensor(item.appearance),
+            background=tensor(item.background),
         )
-        future = torch.from_numpy(inputs.geometry_pred[i, C:])[None].float()
-        out = decode_future(model, stack, ctx, future, mask_seeds=mask_seeds)
-        pers = persistence_frames(clip.frames)
+        out = decode_future(model, stack, ctx, tensor(item.geometry_pred[C:]), mask_seeds=mask_seeds)
+        pers = persistence_frames(item.frames)
         raw = to_uint8(out["raw"])
         rows["persistence"].add(pers, gt, region, lp)
         rows["raw_generation"].add(raw, gt, region, lp)
         rows["fixed_alpha"].add(to_uint8(out["fixed_alpha"]), gt, region, lp)
         for s in mask_seeds:
             seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
-        true_future = torch.from_numpy(inputs.geometry_gt[i, C:])[None].float()
-        oracle = decode_future(model, stack, ctx, true_future, mask_seeds=mask_seeds[:1])
+        oracle = decode_future(model, stack, ctx, tensor(item.geometry_gt[C:]), mask_seeds=mask_seeds[:1])
         rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
         rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp)
@@ -208,9 +296,7 @@ def score_video(
             ("persistence", pers),
         ):
             arrays[k].append(v)
-    units = inputs.units or resampling_units([c.clip_id for c in clips], [c.group for c in clips])
-    scores = VideoScores(rows, seeds, units, lp is not None)
-    return scores, {k: np.stack(v) for k, v in arrays.items()}
+    return rows, seeds, arrays
 
 
 def _psnr_gains(
@@ -276,6 +362,8 @@ def run_evaluation(
     protocol: str = "standard",
     particles: str = "auto",
     progress: bool = True,
+    device: str | torch.device = "cpu",
+    ray: str = "off",
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on one split; writes metrics.json, report.md, plots and predictions.npz.
 
@@ -285,6 +373,9 @@ def run_evaluation(
     adds the mask-free path with the masks withheld (``proposal_path``), ``masks`` leaves it out.
     A split whose clips have no masks (real video) is scored on the proposal path against a
     stand-in truth (:mod:`acrossvam_core.eval.mask_free`).
+
+    The model runs on ``device``; ``ray`` (``auto`` or a cluster address) scores the video rows'
+    clips as Ray tasks on the CPUs of a cluster (:func:`score_video`), with the same metrics.
     """
     t0 = time.perf_counter()
     # Every input is checked before anything is computed or written.
@@ -292,7 +383,7 @@ def run_evaluation(
     ds: Dataset = full.split(split)
     masked = any(c.has_masks for c in ds)
     _check_something_to_score(full, ds, split, particles)
-    loaded = load_checkpoint(checkpoint)
+    loaded = load_checkpoint(checkpoint, device=device)
     model = loaded.model
     missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
     if missing:
@@ -309,10 +400,10 @@ def run_evaluation(
     mask_seeds = [f"seed{s}" for s in seeds]
     if masked:
         sc = _score_masked(
-            model, full, ds, mask_seeds, protocol=protocol, particles=particles, progress=progress
+            model, full, ds, mask_seeds, protocol=protocol, particles=particles, progress=progress, ray=ray
         )
     else:
-        sc = _score_mask_free(model, list(ds), mask_seeds, protocol=protocol, progress=progress)
+        sc = _score_mask_free(model, list(ds), mask_seeds, protocol=protocol, progress=progress, ray=ray)
     lp = load_lpips("alex")
     metrics: dict[str, Any] = {
         "schema_version": METRICS_SCHEMA_VERSION,
@@ -331,6 +422,7 @@ def run_evaluation(
         "seconds": None,
         "particles_fields": list(PARTICLE_FIELDS),
         "frame_step": step,
+        "device": str(device),
     }
     metrics["leave_one_robot_out"] = _leave_one_robot_out(model, sc.ws)
     metrics.update(sc.extra)
@@ -380,6 +472,7 @@ def _score_masked(
     protocol: str,
     particles: str,
     progress: bool,
+    ray: str = "off",
 ) -> Scored:
     """The main table on mask particles (and the proposal path with the masks withheld)."""
     cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
@@ -388,7 +481,7 @@ def _score_masked(
     pred = traj.pop("predictions")
     sel = [i for i, p in enumerate(ws.protocols) if p == protocol] or list(range(len(ws.clip_ids)))
     clips = [ds[ws.clip_ids[i]] for i in sel]
-    video = evaluate_video(model, clips, cache, pred[sel], ws.y[sel], mask_seeds, progress=progress)
+    video = evaluate_video(model, clips, cache, pred[sel], ws.y[sel], mask_seeds, progress=progress, ray=ray)
     extra: dict[str, Any] = {}
     if particles == "proposals" or (particles == "auto" and model.proposals is not None):
         extra["proposal_path"] = evaluate_proposal_path(
@@ -399,7 +492,13 @@ def _score_masked(
 
 
 def _score_mask_free(
-    model: AcrossVAM, clips: list[Clip], mask_seeds: list[str], *, protocol: str, progress: bool
+    model: AcrossVAM,
+    clips: list[Clip],
+    mask_seeds: list[str],
+    *,
+    protocol: str,
+    progress: bool,
+    ray: str = "off",
 ) -> Scored:
     """Every clip on the proposal path against the stand-in truth; the headline over static-camera
     clips, the wrist camera apart, every view's rows in ``by_view``."""
@@ -415,7 +514,7 @@ def _score_mask_free(
             trajs[name] = evaluate_trajectories(model, pw.ws.subset(idx), text=text)
             pred[idx] = trajs[name].pop("predictions")
     inputs = VideoInputs(pw.cache, pred, pw.ws.y, pw.regions, mask_seeds, units=pw.ws.units())
-    scores, arrays = score_video(model, clips, inputs, progress=progress)
+    scores, arrays = score_video(model, clips, inputs, progress=progress, ray=ray)
     extra = mask_free_summary(pw, head)
     if wrist:
         extra["wrist_camera"] = {

@@ -84,7 +84,7 @@ def episode_tracking(model: AcrossVAM, ep: DroidEpisode, fit: str) -> dict[str, 
     fd = frame_difference(frames[:n])
     tracks = track(
         propose(model.proposals, model.codec, fit_frames(frames[:n], fit)),
-        model.proposals.prototypes.numpy(),
+        model.proposals.prototypes.cpu().numpy(),
         alignment=model.config.alignment,
     )
     pos = tracks.geometry[:, GRIPPER, :2].astype(np.float64)

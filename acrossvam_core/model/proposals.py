@@ -213,14 +213,16 @@ def proposal_loss(
     present = (masks.flatten(2).sum(-1) > 0) & torch.isfinite(part_depth)
     pairs = match_targets(out, target, present)
     n, p = out.label_logits.shape[:2]
-    labels = torch.full((n, p), NONE_LABEL, dtype=torch.long)
+    labels = torch.full((n, p), NONE_LABEL, dtype=torch.long, device=masks.device)
     bi, pi, ki = [], [], []
     for b, (rows, cols) in enumerate(pairs):
-        labels[b, torch.as_tensor(rows, dtype=torch.long)] = torch.as_tensor(cols, dtype=torch.long)
+        labels[b, torch.as_tensor(rows, dtype=torch.long)] = torch.as_tensor(
+            cols, dtype=torch.long, device=labels.device
+        )
         bi += [b] * len(rows)
         pi += list(rows)
         ki += list(cols)
-    weight = torch.ones(K + 1)
+    weight = torch.ones(K + 1, device=masks.device)
     weight[NONE_LABEL] = none_weight
     l_cls = F.cross_entropy(out.label_logits.float().reshape(n * p, -1), labels.reshape(-1), weight=weight)
     b_idx, p_idx, k_idx = (torch.as_tensor(v, dtype=torch.long) for v in (bi, pi, ki))
@@ -238,10 +240,13 @@ def proposal_loss(
 def propose(encoder: ProposalEncoder, codec: ParticleCodec, frames: np.ndarray) -> Proposals:
     """Frames uint8 (T, H, W, 3) → the clip's unordered :class:`Proposals`, with each proposal's
     geometry from its binarised mask and its appearance from the codec's glimpse encoder."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+    dev = encoder.queries.device
+    x = torch.from_numpy(np.ascontiguousarray(frames)).to(dev).permute(0, 3, 1, 2).float() / 255.0
     out = encoder(x)
     masks = out.masks(x.shape[-1])
-    depth = out.depth.float().numpy()
-    geometry = proposal_geometry(masks.numpy(), depth)
-    appearance, _ = codec.encode(x, masks >= MASK_THRESHOLD, torch.from_numpy(geometry))
-    return Proposals(masks.numpy(), out.labels().numpy(), depth, geometry, appearance.float().numpy())
+    depth = out.depth.float().cpu().numpy()
+    geometry = proposal_geometry(masks.cpu().numpy(), depth)
+    appearance, _ = codec.encode(x, masks >= MASK_THRESHOLD, torch.from_numpy(geometry).to(dev))
+    return Proposals(
+        masks.cpu().numpy(), out.labels().cpu().numpy(), depth, geometry, appearance.float().cpu().numpy()
+    )

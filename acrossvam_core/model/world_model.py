@@ -103,8 +103,9 @@ def save_model(model: AcrossVAM, folder: str | Path, extra: dict[str, Any]) -> P
     return Path(folder)
 
 
-def load_checkpoint(folder: str | Path) -> LoadedCheckpoint:
-    """Rebuild the model from a checkpoint folder; missing or mismatched weights raise one clear line."""
+def load_checkpoint(folder: str | Path, *, device: str | torch.device | None = None) -> LoadedCheckpoint:
+    """Rebuild the model from a checkpoint folder, on ``device`` (default: the CPU); missing or
+    mismatched weights raise one clear line."""
     folder = Path(folder)
     config, states, extra = ckpt.load_checkpoint(folder)
     model = build_model(config)
@@ -123,4 +124,6 @@ def load_checkpoint(folder: str | Path) -> LoadedCheckpoint:
     # Convolution weights in channels_last: with bf16 autocast the decoder runs ~1.5x faster on the CPU.
     for part in (model.decoder, model.masks):
         part.to(memory_format=torch.channels_last)
+    if device is not None:
+        model.to(device)
     return LoadedCheckpoint(model=model, extra=extra, folder=folder, hash=ckpt.checkpoint_hash(folder))

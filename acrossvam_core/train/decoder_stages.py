@@ -7,6 +7,7 @@ future particles). Future frames are targets; future robot masks only weight the
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,7 @@ from acrossvam_core.model.decoder import DecoderInputs
 from acrossvam_core.model.delivery import BlendMask, deliver, mask_features
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.model.world_model import AcrossVAM
+from acrossvam_core.runtime import autocast
 from acrossvam_core.train.loop import LoopResult, StageRun, fit
 from acrossvam_core.train.losses import AppearanceLoss
 
@@ -91,14 +93,15 @@ class DecoderBatch:
 
 @torch.no_grad()
 def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray) -> DecoderBatch:
-    """Decoder inputs and targets for clips ``idx`` at frame indices ``t`` (C ≤ t < T)."""
-    i = torch.from_numpy(idx)
-    app, bg = bank.app_c[i], bank.bg_c[i]
-    r_c, a_c, _ = codec.render(bank.geom_c[i], app, bg)
-    r_t, a_t, _ = codec.render(bank.rollout[i, torch.from_numpy(t)], app, bg)
-    x_c = frames_tensor(bank.frames[idx, C - 1])
-    x_t = frames_tensor(bank.frames[idx, t])
-    region = torch.from_numpy(bank.robot[idx, C - 1] | bank.robot[idx, t]).float()[:, None]
+    """Decoder inputs and targets for clips ``idx`` at frame indices ``t`` (C ≤ t < T), on the
+    codec's device."""
+    i, dev = torch.from_numpy(idx), codec.slot_embed.device
+    app, bg = bank.app_c[i].to(dev), bank.bg_c[i].to(dev)
+    r_c, a_c, _ = codec.render(bank.geom_c[i].to(dev), app, bg)
+    r_t, a_t, _ = codec.render(bank.rollout[i, torch.from_numpy(t)].to(dev), app, bg)
+    x_c = frames_tensor(bank.frames[idx, C - 1], dev)
+    x_t = frames_tensor(bank.frames[idx, t], dev)
+    region = torch.from_numpy(bank.robot[idx, C - 1] | bank.robot[idx, t]).to(dev).float()[:, None]
     region = F.max_pool2d(region, 2 * MOTION_DILATION + 1, stride=1, padding=MOTION_DILATION)
     inputs = DecoderInputs(
         x_c=x_c,
@@ -106,7 +109,7 @@ def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarr
         a_c=a_c.float(),
         r_t=r_t.float(),
         a_t=a_t.float(),
-        step=torch.from_numpy(t - (C - 1)).long(),
+        step=torch.from_numpy(t - (C - 1)).long().to(dev),
     )
     return DecoderBatch(inputs, x_t, region)
 
@@ -125,7 +128,10 @@ def train_decoder(
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
     sched, bf16 = run.schedule, run.bf16
+    dev = model.codec.slot_embed.device
     loss_fn = AppearanceLoss()
+    if dev.type != "cpu":  # a copy: the LPIPS net is shared with the CPU metrics (load_lpips caches it)
+        loss_fn = copy.deepcopy(loss_fn).to(dev)
     decoder = model.decoder.to(memory_format=torch.channels_last)
     vi, vt = _val_index(val)
 
@@ -140,7 +146,7 @@ def train_decoder(
         scores = []
         for s in range(0, len(vi), 64):
             batch = renders(model.codec, val, vi[s : s + 64], vt[s : s + 64])
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            with autocast(dev, bf16):
                 g, _ = decoder(batch.inputs)
             scores.append(psnr(to_uint8(g), to_uint8(batch.x_t)))
         return float(np.mean(np.concatenate(scores)))
@@ -165,7 +171,7 @@ def mask_bank(model: AcrossVAM, bank: RenderBank, *, bf16: bool, progress: bool 
     feats, gs, xcs, xts = [], [], [], []
     for s in tqdm(range(0, len(idx), 64), desc="mask candidates", unit="batch", disable=not progress):
         batch = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64])
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with autocast(batch.x_t.device, bf16):
             g = model.decoder(batch.inputs)[0].float()
         feats.append(mask_features(g, batch.inputs).half())
         gs.append((g * 255 + 0.5).to(torch.uint8))

@@ -2,7 +2,10 @@
 
 A stage supplies ``step(batch_index) -> (loss, logs)`` and ``validate() -> score`` (higher is better);
 the loop owns the optimiser, the schedule, the progress bar, the best-on-validation copy of the
-weights and a resumable state file. Selection uses validation data only.
+weights and a resumable state file. Selection uses validation data only. The loop runs on the
+device of the model's weights (bf16 autocast of that device's type); under ``torchrun`` the step
+runs through DistributedDataParallel and rank 0 validates, saves and shows progress
+(:mod:`acrossvam_core.train.distributed`).
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from acrossvam_core import runtime
+from acrossvam_core.train import distributed
 from acrossvam_core.train.config import StageSchedule
 
 
@@ -49,9 +54,10 @@ class LoopResult:
         return self.steps / self.seconds if self.seconds > 0 else float("nan")
 
 
-def autocast(enabled: bool) -> torch.autocast:
-    """bf16 autocast on the CPU (a codec training step at batch 32 measured ~8x faster here than fp32)."""
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+def autocast(enabled: bool, device: torch.device | str = "cpu") -> torch.autocast:
+    """bf16 autocast on ``device`` (on the CPU a codec training step at batch 32 measured ~8x faster
+    here than fp32)."""
+    return runtime.autocast(device, enabled)
 
 
 def learning_rate(cfg: StageSchedule, i: int) -> float:
@@ -77,7 +83,7 @@ class _Progress:
         """The saved state at ``path`` (loaded into ``model`` and ``opt``), or a fresh start."""
         if path is None or not path.is_file():
             return cls(copy.deepcopy(model.state_dict()))
-        saved = torch.load(path, weights_only=True)
+        saved = torch.load(path, weights_only=True, map_location=runtime.module_device(model))
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["opt"])
         return cls(saved["best"], int(saved["step"]), float(saved["best_score"]), int(saved["best_step"]),
@@ -106,10 +112,12 @@ def fit(
 
     With ``run.state_path`` the loop saves its state at every evaluation and resumes from it.
     """
-    cfg, state_path, progress = run.schedule, run.state_path, run.progress
+    cfg, state_path = run.schedule, run.state_path if distributed.is_main() else None
+    progress, device = run.progress and distributed.is_main(), runtime.module_device(model)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=run.weight_decay)
-    st = _Progress.load(state_path, model, opt)
+    st = _Progress.load(run.state_path, model, opt)
+    train_step = distributed.wrap(model, step)
     t0, elapsed0 = time.perf_counter(), float(st.history[-1]["elapsed"]) if st.history else 0.0
     bar = tqdm(range(st.start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=st.start,
                total=cfg.steps)  # fmt: skip
@@ -118,8 +126,8 @@ def fit(
         model.train()
         for g in opt.param_groups:
             g["lr"] = learning_rate(cfg, i)
-        with autocast(run.bf16):
-            loss, logs = step(i)
+        with autocast(run.bf16, device):
+            loss, logs = train_step(i)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if run.grad_clip:
@@ -131,7 +139,7 @@ def fit(
         if (i + 1) % cfg.eval_every == 0 or i + 1 == cfg.steps:
             model.eval()
             with torch.inference_mode():
-                score = validate()
+                score = distributed.main_score(validate)
             st.history.append({"step": i + 1, "val": score, "elapsed": elapsed0 + time.perf_counter() - t0,
                                **running})  # fmt: skip
             if score > st.best_score:

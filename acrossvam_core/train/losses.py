@@ -22,7 +22,7 @@ def _gauss(size: int = 11, sigma: float = 1.5) -> Tensor:
 def ssim_map(x: Tensor, y: Tensor) -> Tensor:
     """Gaussian-window SSIM map (B, C, H', W') of images in [0, 1] (valid region, σ = 1.5)."""
     c = x.shape[1]
-    g = _gauss().to(x.dtype)
+    g = _gauss().to(x.device, x.dtype)
     kx = g.view(1, 1, 1, -1).repeat(c, 1, 1, 1)
     ky = g.view(1, 1, -1, 1).repeat(c, 1, 1, 1)
 
@@ -42,7 +42,7 @@ def lpips_loss(model: Any, x: Tensor, y: Tensor) -> Tensor:  # model: an ``lpips
     exactly zero (frequent after ReLU); ``f · rsqrt(Σ f² + ε)`` has the same value there and a finite
     gradient. Runs in fp32 whatever the surrounding autocast.
     """
-    with torch.autocast("cpu", enabled=False):
+    with torch.autocast(x.device.type, enabled=False):
         fx = model.net.forward(model.scaling_layer(x.float()))
         fy = model.net.forward(model.scaling_layer(y.float()))
         total = x.new_zeros(x.shape[0], 1, 1, 1, dtype=torch.float32)
@@ -76,7 +76,7 @@ class AppearanceLoss(nn.Module):
         Computed in fp32 whatever the surrounding autocast: SSIM's variances (E[x²] − E[x]²) cancel
         catastrophically in bf16 and turn the loss into −inf.
         """
-        with torch.autocast("cpu", enabled=False):
+        with torch.autocast(pred.device.type, enabled=False):
             return self._forward(pred.float(), target.float(), region.float())
 
     def _forward(self, pred: Tensor, target: Tensor, region: Tensor) -> tuple[Tensor, dict[str, float]]:

@@ -7,6 +7,10 @@ controls); (iv) ``decoder`` residual prior and
 refiner on rollout particles; (v) ``mask`` learned blend masks, one per mask seed. The checkpoint is
 rewritten after every stage, so ``--stages dynamics`` continues from a checkpoint whose codec is
 trained; the codec's and the dynamics' loop states are kept under ``OUT/state/`` for ``--resume``.
+
+``device`` is where every stage trains; under ``torchrun`` each process runs this same pipeline on
+its slice of every batch (:mod:`acrossvam_core.train.distributed`), and rank 0 alone writes the
+particle cache, the checkpoint, the state files and the report.
 """
 
 from __future__ import annotations
@@ -34,7 +38,8 @@ from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
 from acrossvam_core.model.proposals import ProposalEncoder
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
-from acrossvam_core.train import decoder_stages
+from acrossvam_core.runtime import module_device
+from acrossvam_core.train import decoder_stages, distributed
 from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
 from acrossvam_core.train.loop import StageRun
 from acrossvam_core.train.proposal_stage import appearance_prototypes, train_proposals
@@ -83,25 +88,30 @@ def run_training(
     resume: bool = False,
     loro: Sequence[str] = (),
     progress: bool = True,
+    device: str | torch.device = "cpu",
 ) -> TrainReport:
-    """Run the requested stages; returns where the checkpoint went and the validation metrics.
+    """Run the requested stages on ``device``; returns where the checkpoint went and the validation
+    metrics.
 
     ``loro`` names robots for leave-one-robot-out dynamics variants (``dynamics@loro_<robot>``),
     trained on the train/val clips of every other robot; they need a trained codec (cache).
     """
-    data, out = Path(data), Path(out)
+    data, out, device = Path(data), Path(out), torch.device(device)
+    distributed.init(device)
+    progress = progress and distributed.is_main()
     ds = open_dataset(data)
     tcfg = get_train_preset(preset)
     ckpt_dir = out / CHECKPOINT_DIR
     state = out / "state"
-    if not resume and state.exists():
+    if not resume and state.exists() and distributed.is_main():
         for f in state.glob("*.pt"):
             f.unlink()
     model, extra = _initial_model(preset, ckpt_dir, fresh="codec" in stages)
+    model.to(device)
     train, val = ds.split("train"), ds.split("val")
     if not len(train) or not len(val):
         raise ValueError(f"{data}: training needs clips in both the train and val splits")
-    extra.setdefault("provenance", {}).update(_provenance(ds, preset, seed, tcfg))
+    extra.setdefault("provenance", {}).update(_provenance(ds, preset, seed, tcfg), device=device.type)
     t_start = time.perf_counter()
     if "codec" in stages:
         _stage_codec(model, train, val, tcfg, seed, state if resume else None, progress, extra)
@@ -119,7 +129,7 @@ def run_training(
         fresh = dataclasses.replace(get_preset(preset).dynamics, text_dim=model.config.dynamics.text_dim)
         model.config = dataclasses.replace(model.config, dynamics=fresh)
         torch.manual_seed(seed)
-        model.dynamics = ParticleDynamics(model.config.dynamics)
+        model.dynamics = ParticleDynamics(model.config.dynamics).to(device)
         model.variants.clear()
         _stage_dynamics(
             model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra
@@ -128,7 +138,7 @@ def run_training(
     for robot in loro:
         assert cache is not None
         _stage_loro(model, train, val, cache, tcfg, seed, robot, progress, extra)
-        save_model(model, ckpt_dir, extra)
+        _save(model, ckpt_dir, extra, None)
     if "decoder" in stages or "mask" in stages:
         assert cache is not None
         if "decoder" in stages:
@@ -136,7 +146,7 @@ def run_training(
             # a checkpoint: a rerun retrains the decoder rather than fine-tuning the previous one.
             model.config = dataclasses.replace(model.config, decoder=get_preset(preset).decoder)
             torch.manual_seed(seed)
-            model.decoder = MotionAppearanceDecoder(model.config.decoder)
+            model.decoder = MotionAppearanceDecoder(model.config.decoder).to(device)
         _stage_decoder(model, train, val, cache, tcfg, seed, set(stages), progress, extra)
         for stage in ("decoder", "mask"):
             if stage in stages:
@@ -146,8 +156,9 @@ def run_training(
         _stage_proposals(model, train, val, cache, tcfg, seed, progress, extra)
         _save(model, ckpt_dir, extra, "proposals")
     extra["metrics"]["train_seconds_this_run"] = round(time.perf_counter() - t_start, 1)
-    save_model(model, ckpt_dir, extra)
-    (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
+    _save(model, ckpt_dir, extra, None)
+    if distributed.is_main():
+        (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
     return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
 
 
@@ -165,7 +176,10 @@ def _seen_cache(ds: Dataset, model: AcrossVAM, progress: bool, extra: dict[str, 
     """The particle cache of the train and val clips only: the test split is never read in training."""
     t0 = time.perf_counter()
     seen = Dataset(ds.root, [c for c in ds if c.split in ("train", "val")], ds.info)
-    cache = build_particle_cache(seen, model.codec, model.codec_hash(), ds.root / ".cache", progress=progress)
+    with distributed.main_first():  # rank 0 builds and saves it; the others load that file
+        cache = build_particle_cache(
+            seen, model.codec, model.codec_hash(), ds.root / ".cache", progress=progress
+        )
     extra["metrics"]["cache_seconds"] = round(time.perf_counter() - t0, 2)
     return cache
 
@@ -215,7 +229,11 @@ def _stage_dynamics(
     jobs = _dynamics_jobs(model, train, val, cache, seed, variants, tcfg.paraphrase)
     for name, s, text_kind, tbank, vbank in jobs:
         torch.manual_seed(s)
-        net = model.dynamics if name == "main" else ParticleDynamics(model.config.dynamics)
+        net = (
+            model.dynamics
+            if name == "main"
+            else ParticleDynamics(model.config.dynamics).to(module_device(model))
+        )
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
         path = state / f"dynamics-{name}.pt" if state else None
         sched = tcfg.dynamics
@@ -300,7 +318,7 @@ def _stage_loro(
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
     tr = trajectory_bank(Dataset(train.root, keep, train.info), cache, text, paraphrase=tcfg.paraphrase)
     va = trajectory_bank(Dataset(val.root, keep_val, val.info), cache, text)
-    net = ParticleDynamics(model.config.dynamics)
+    net = ParticleDynamics(model.config.dynamics).to(module_device(model))
     torch.manual_seed(seed)
     sched = dataclasses.replace(
         tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps)
@@ -350,7 +368,7 @@ def _stage_decoder(
         mval = decoder_stages.mask_bank(model, vbank, bf16=tcfg.bf16, progress=progress)
         for s in range(tcfg.mask_seeds):
             torch.manual_seed(seed + s)
-            mask = BlendMask(model.config.decoder.mask_width)
+            mask = BlendMask(model.config.decoder.mask_width).to(module_device(model))
             run = StageRun(tcfg.mask, seed + s, bf16=False, progress=progress)
             res = decoder_stages.train_mask(mask, mtrain, mval, run)
             model.masks[f"seed{s}"] = mask.requires_grad_(False)
@@ -371,7 +389,9 @@ def _stage_proposals(
 ) -> None:
     """The mask-free proposal encoder on randomised train frames, selected by validation IoU."""
     torch.manual_seed(seed)
-    encoder = ProposalEncoder(model.config.proposals, model.config.codec.appearance_dim)
+    encoder = ProposalEncoder(model.config.proposals, model.config.codec.appearance_dim).to(
+        module_device(model)
+    )
     tbank = frame_bank(train, tcfg.proposal_frames_per_clip, seed, progress=progress)
     vbank = frame_bank(val, tcfg.proposal_frames_per_clip, seed + 1, progress=progress)
     res = train_proposals(encoder, tbank, vbank, StageRun(tcfg.proposals, seed, tcfg.bf16, progress=progress))
@@ -386,10 +406,12 @@ def _stage_proposals(
     extra["history"]["proposals"] = res.history
 
 
-def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str) -> None:
-    if stage not in extra["stages_done"]:
+def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str | None) -> None:
+    """Note ``stage`` as done and write the checkpoint (rank 0 only under torchrun)."""
+    if stage is not None and stage not in extra["stages_done"]:
         extra["stages_done"].append(stage)
-    save_model(model, folder, extra)
+    if distributed.is_main():
+        save_model(model, folder, extra)
 
 
 def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig) -> dict[str, Any]:
@@ -407,5 +429,6 @@ def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig) -> dict[
         "torch": torch.__version__,
         "python": platform.python_version(),
         "machine": f"{platform.machine()} {torch.get_num_threads()} threads",
+        "processes": distributed.world_size(),
         "date": time.strftime("%Y-%m-%d"),
     }

@@ -37,7 +37,7 @@ def part_depth(bank: FrameBank, idx: np.ndarray) -> Tensor:
     """(N, K) median part depth of the bank's frames; NaN where a part is not visible."""
     d = bank.geometry[idx, :, 4].astype(np.float32)
     visible = bank.masks[idx].reshape(len(idx), K, -1).any(-1)
-    return torch.from_numpy(np.where(visible, d, np.nan).astype(np.float32))
+    return torch.from_numpy(np.where(visible, d, np.nan).astype(np.float32))  # on the CPU
 
 
 def _texture(n: int, size: int, gen: torch.Generator) -> Tensor:
@@ -118,10 +118,10 @@ def named_iou(encoder: ProposalEncoder, bank: FrameBank, batch: int = 64) -> flo
     scores = []
     for i in range(0, len(bank.frames), batch):
         idx = np.arange(i, min(i + batch, len(bank.frames)))
-        frames, masks, _ = bank.batch(idx)
+        frames, masks, _ = bank.batch(idx, encoder.queries.device)
         out = encoder(frames)
         prob = out.masks(frames.shape[-1]) >= 0.5
-        logp = torch.log(out.labels()[..., :K] + 1e-6).numpy()
+        logp = torch.log(out.labels()[..., :K] + 1e-6).cpu().numpy()
         for b in range(len(idx)):
             rows, cols = linear_sum_assignment(-logp[b])
             for r, c in zip(rows, cols, strict=True):
@@ -146,15 +146,18 @@ def train_proposals(encoder: ProposalEncoder, train: FrameBank, val: FrameBank, 
     gen = torch.Generator().manual_seed(run.seed)
     schedule = run.schedule
 
+    dev = encoder.queries.device
+
     def step(_step: int) -> tuple[Tensor, dict[str, float]]:
         idx = rng.choice(len(train.frames), size=schedule.batch, replace=False)
-        frames, masks, _ = train.batch(idx)
+        frames, masks, _ = train.batch(idx)  # randomised on the CPU (its generator), then moved
         with torch.autocast("cpu", enabled=False):
             frames, masks = randomise(frames.float().contiguous(), masks, gen)
+        frames, masks = frames.to(dev), masks.to(dev)
         out = encoder(
             frames.contiguous()
         )  # contiguous: a bf16 step measured several times slower in channels_last
-        with torch.autocast("cpu", enabled=False):
-            return proposal_loss(out, masks, part_depth(train, idx))
+        with torch.autocast(dev.type, enabled=False):
+            return proposal_loss(out, masks, part_depth(train, idx).to(dev))
 
     return fit(encoder, step, lambda: named_iou(encoder, val), run, desc="proposals")

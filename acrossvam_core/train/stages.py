@@ -5,7 +5,7 @@ Each stage selects its weights on the validation split only; the test split is n
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -18,6 +18,7 @@ from acrossvam_core.data.simvrs.instructions import paraphrases
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
 from acrossvam_core.model.text import TextEmbeddingCache
+from acrossvam_core.train import distributed
 from acrossvam_core.train.loop import LoopResult, StageRun, fit
 
 
@@ -30,9 +31,13 @@ class FrameBank:
     masks: np.ndarray
     geometry: np.ndarray
 
-    def batch(self, idx: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        frames = frames_tensor(self.frames[idx]).contiguous(memory_format=torch.channels_last)
-        return frames, torch.from_numpy(self.masks[idx]), torch.from_numpy(self.geometry[idx])
+    def batch(
+        self, idx: np.ndarray, device: torch.device | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Frames, masks and geometry of rows ``idx`` as tensors on ``device`` (default: the CPU)."""
+        frames = frames_tensor(self.frames[idx], device).contiguous(memory_format=torch.channels_last)
+        masks = torch.from_numpy(self.masks[idx]).to(device)
+        return frames, masks, torch.from_numpy(self.geometry[idx]).to(device)
 
 
 def frame_bank(ds: Dataset, per_clip: int, seed: int, *, progress: bool = True) -> FrameBank:
@@ -53,11 +58,11 @@ def frame_bank(ds: Dataset, per_clip: int, seed: int, *, progress: bool = True) 
 
 
 def recon_psnr(codec: ParticleCodec, bank: FrameBank, batch: int = 32) -> float:
-    """Mean reconstruction PSNR (dB) over a frame bank."""
+    """Mean reconstruction PSNR (dB) over a frame bank (on the codec's device)."""
     out = []
     for i in range(0, len(bank.frames), batch):
         idx = np.arange(i, min(i + batch, len(bank.frames)))
-        frames, masks, geom = bank.batch(idx)
+        frames, masks, geom = bank.batch(idx, codec.slot_embed.device)
         recon, _, _ = codec(frames, masks, geom)
         mse = ((recon.float().clamp(0, 1) - frames) ** 2).mean(dim=(1, 2, 3)).clamp_min(1e-10)
         out.append(10 * torch.log10(1 / mse))
@@ -65,15 +70,18 @@ def recon_psnr(codec: ParticleCodec, bank: FrameBank, batch: int = 32) -> float:
 
 
 def train_codec(codec: ParticleCodec, train: FrameBank, val: FrameBank, run: StageRun) -> LoopResult:
-    """Stage (i): autoencoder training; selection by validation reconstruction PSNR."""
+    """Stage (i): autoencoder training; selection by validation reconstruction PSNR. Under torchrun
+    each rank takes its slice of every step's batch (:func:`distributed.shard`)."""
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
     sched = run.schedule
     codec.to(memory_format=torch.channels_last)
 
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
-        frames, masks, geom = train.batch(rng.integers(0, len(train.frames), sched.batch))
-        return codec_loss(codec, frames, masks, geom)
+        idx = rng.integers(0, len(train.frames), sched.batch)
+        part = distributed.shard(len(idx))  # this rank's rows of the global batch (all in one process)
+        loss, logs = codec_loss(codec, *train.batch(idx[part.rows], codec.slot_embed.device))
+        return loss * part.weight, logs
 
     return fit(codec, step, lambda: recon_psnr(codec, val), run, desc="stage i: codec")
 
@@ -184,16 +192,22 @@ def train_dynamics(
 ) -> LoopResult:
     """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error.
     Each step's text comes from :meth:`TrajectoryBank.text` (a random phrasing where the bank has
-    them; the empty instruction with probability ``text_dropout``, so "no instruction" is learnt)."""
+    them; the empty instruction with probability ``text_dropout``, so "no instruction" is learnt).
+    Under torchrun every rank draws the same global batch and text, then takes its slice of it
+    (:func:`distributed.shard`), so N processes take the steps of one."""
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
     sched = run.schedule
     n = len(train.clip_ids)
+    dev = next(model.parameters()).device
+    train, val = replace(train, y=train.y.to(dev)), replace(val, y=val.y.to(dev), e=val.e.to(dev))
 
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
         idx = torch.from_numpy(rng.integers(0, n, min(sched.batch, n)))
         e = train.text(idx, rng, text_dropout)
+        part = distributed.shard(len(idx))  # this rank's rows of the global batch (all in one process)
+        idx, e = idx[part.rows], e[part.rows].to(dev)
         loss, parts = dynamics_loss(model, train.y[idx], e, return_parts=True)  # type: ignore[misc]
-        return loss, parts
+        return loss * part.weight, parts
 
     return fit(model, step, lambda: -rollout_error(model, val), run, desc="stage iii: dynamics")

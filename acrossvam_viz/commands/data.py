@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from acrossvam_core.data.format import SPLITS
 from acrossvam_core.data.importing import FITS
 from acrossvam_core.errors import UsageError
+from acrossvam_viz.commands.scale_flags import add_ray_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -38,6 +39,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     gen.add_argument("--splits", default=None, help=f"comma-separated subset of {','.join(SPLITS)}")
     gen.add_argument("--clips", type=int, default=None, help="at most this many clips per split")
     gen.add_argument("--holdout-robot", default=None, help="keep this embodiment out of train/val")
+    add_ray_arg(gen, "the simulation units (instead of --workers)")
     gen.set_defaults(func=_generate)
 
     imp = dsub.add_parser("import-droid", help="import DROID-style episodes (no masks)")
@@ -89,7 +91,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _fit_and_replace(parser: argparse.ArgumentParser) -> None:
-    """The options every importer shares: how frames fit 128², and whether clips may be replaced."""
+    """The options every importer shares: how frames fit 128², whether clips may be replaced, and a
+    Ray cluster to decode the sources on."""
     parser.add_argument(
         "--fit",
         default="letterbox",
@@ -99,9 +102,11 @@ def _fit_and_replace(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--replace", action="store_true", help="overwrite clips already in --out (default: refuse)"
     )
+    add_ray_arg(parser, "the source episodes")
 
 
 def _generate(args: argparse.Namespace) -> int:
+    from acrossvam_core.cluster import check_ray
     from acrossvam_core.data.simvrs import generate
 
     splits = args.splits.split(",") if args.splits else None
@@ -113,6 +118,7 @@ def _generate(args: argparse.Namespace) -> int:
         splits=splits,
         clips=args.clips,
         holdout_robot=args.holdout_robot,
+        ray=check_ray(args.ray),
     )
     print_generate_report(report)
     return 0
@@ -140,6 +146,7 @@ def _import_droid(args: argparse.Namespace) -> int:
         fit=args.fit,
         wrist_views=_int_list(args.wrist_views, "--wrist-views"),
         replace=args.replace,
+        ray=_ray(args),
     )
     _log_import(rep, args.out, "episodes")
     return 0
@@ -158,6 +165,7 @@ def _import_lerobot(args: argparse.Namespace) -> int:
         max_windows=args.max_windows,
         fit=args.fit,
         replace=args.replace,
+        ray=_ray(args),
     )
     _log_import(rep, args.out, f"episodes of camera {args.camera}")
     return 0
@@ -175,6 +183,7 @@ def _import_video(args: argparse.Namespace) -> int:
         max_windows=args.max_windows,
         fit=args.fit,
         replace=args.replace,
+        ray=_ray(args),
     )
     _log_import(rep, args.out, "videos")
     return 0
@@ -186,6 +195,12 @@ def _log_import(rep: ImportReport, out: Path, what: str) -> None:
         log.info(f"  {note}")
     for name in rep.empty_instructions:
         log.info(f"  {name}: empty instruction, kept empty and flagged 'empty_instruction'")
+
+
+def _ray(args: argparse.Namespace) -> str:
+    from acrossvam_core.cluster import check_ray
+
+    return check_ray(args.ray)
 
 
 def _int_list(text: str, option: str) -> list[int]:

@@ -12,6 +12,7 @@ from acrossvam_core.data.format import PROTOCOLS
 from acrossvam_core.data.importing import FITS
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
+from acrossvam_viz.commands.scale_flags import add_device_arg, add_ray_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -37,6 +38,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=PARTICLE_SOURCES,
         help="auto/proposals: also score the mask-free proposal path with masks withheld; masks: only masks",
     )
+    add_device_arg(ev)
+    add_ray_arg(ev, "the video rows' clips")
     ev.set_defaults(func=_eval)
 
     dr = sub.add_parser(
@@ -73,6 +76,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=PARTICLE_SOURCES,
         help="particle source: auto (masks when the clip has them, else proposals), masks, proposals",
     )
+    add_device_arg(pr)
     pr.set_defaults(func=_predict)
 
 
@@ -82,7 +86,9 @@ def _num(value: float | None, spec: str, unit: str = "") -> str:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from acrossvam_core.cluster import check_ray
     from acrossvam_core.eval.protocol import run_evaluation
+    from acrossvam_core.runtime import resolve_device
 
     seeds = tuple(int(s) for s in args.seeds.split(",") if s.strip())
     m = run_evaluation(
@@ -93,6 +99,8 @@ def _eval(args: argparse.Namespace) -> int:
         seeds=seeds,
         protocol=args.protocol,
         particles=args.particles,
+        device=resolve_device(args.device),
+        ray=check_ray(args.ray),
     )
     rows = m["rows"]
     log.info(
@@ -171,12 +179,14 @@ def _predict(args: argparse.Namespace) -> int:
     from acrossvam_core.data import open_dataset
     from acrossvam_core.inference import InferenceSession
     from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_core.runtime import resolve_device
 
     ds = open_dataset(args.data)
     if args.clip not in ds:
         raise FileNotFoundError(f"no clip {args.clip!r} in {args.data}")
     clip = ds[args.clip]
-    session = InferenceSession(load_checkpoint(args.checkpoint).model)
+    device = resolve_device(args.device)
+    session = InferenceSession(load_checkpoint(args.checkpoint, device=device).model)
     ctx = session.encode(clip, args.particles)
     text = clip.instruction if args.instruction is None else args.instruction
     p = session.predict(text)[0]

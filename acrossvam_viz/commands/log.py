@@ -9,6 +9,8 @@ Rerun output takes Rerun's standard flags (:mod:`.rerun_flags`: ``--save`` alias
 ``--stdout``, ``--serve``/``--serve-web``, ``--connect``, ``--headless``). ``--checkpoint`` repeated
 compares checkpoints: every clip's rollouts of each run go into the same recording and archive as
 ``<run>/<label>`` (``--run-name`` names the runs in order; by default ``<folder>-<short hash>``).
+``--ray`` computes the clips as Ray tasks and merges their recordings into the same two files
+(:mod:`acrossvam_viz.sharded_log`); ``--device`` is where the checkpoints run in this process.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from typing import TYPE_CHECKING
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.commands.rerun_flags import add_rerun_args, reports_to_stderr, rerun_targets
+from acrossvam_viz.commands.scale_flags import add_device_arg, add_ray_arg
 from acrossvam_viz.sinks.images import IMAGE_MODES
 
 log = logging.getLogger("acrossvam")
@@ -111,6 +114,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="finish an interrupted run of the same command: keep its logged clips, log the rest",
     )
     add_rerun_args(log)
+    add_device_arg(log)
+    add_ray_arg(log)
     log.set_defaults(func=_log)
 
     rep = sub.add_parser("replay", help="rebuild the Rerun recording of a session from its MCAP archive")
@@ -128,7 +133,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _log(args: argparse.Namespace) -> int:
+    from acrossvam_core.cluster import uses_ray
     from acrossvam_core.model.checkpoint import CheckpointError
+    from acrossvam_core.runtime import resolve_device
     from acrossvam_viz.sessions import SessionError, open_inputs
     from acrossvam_viz.sessions import provenance as make_provenance
 
@@ -141,11 +148,14 @@ def _log(args: argparse.Namespace) -> int:
         )
     if args.rrd and args.mcap and args.rrd.resolve() == args.mcap.resolve():
         raise UsageError(f"{args.rrd}: --save/--rrd and --mcap name the same file")
+    sharded = uses_ray(args.ray)
+    if sharded:
+        _check_ray_outputs(args)
     reports_to_stderr(args)
     _check_outputs(args)
     try:
         spec = _spec(args)
-        inputs = open_inputs(spec)
+        inputs = open_inputs(spec, device=resolve_device(args.device))
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     session_id = f"log-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{uuid.uuid4().hex[:8]}"
@@ -159,7 +169,10 @@ def _log(args: argparse.Namespace) -> int:
         f"particles {args.particles}; run {prov['run_name']}"
     )
     total, labels = len(inputs.clips), inputs.labels(spec.labels)
-    _write(args, _resumed(inputs, kept, resume_parts), prov, session_id, labels, resume_parts, total)
+    if sharded:
+        _write_ray(args, spec, inputs, prov, labels)
+    else:
+        _write(args, _resumed(inputs, kept, resume_parts), prov, session_id, labels, resume_parts, total)
     for path in (args.rrd, args.mcap):
         if path:
             log.info(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -318,6 +331,41 @@ def _write(
                 "run the same command with --resume to finish"
             )
         raise
+
+
+def _check_ray_outputs(args: argparse.Namespace) -> None:
+    """``--ray`` merges shard files: it writes --save/--rrd and --mcap only, and starts a whole run."""
+    live = set(args.rerun or {}) - {"headless"}
+    if live or (args.rerun is not None and args.rrd is None):
+        raise UsageError(
+            "--ray writes files: give --save/--rrd and/or --mcap (not --stdout, --serve, --connect or a "
+            "spawned viewer; open the .rrd afterwards)"
+        )
+    if args.resume:
+        raise UsageError("--ray starts a whole run: resume an interrupted one without --ray")
+
+
+def _write_ray(
+    args: argparse.Namespace, spec: SessionSpec, inputs: Inputs, prov: dict[str, str], labels: list[str]
+) -> None:
+    """The clips as Ray tasks, their recordings merged into the session's .rrd and .mcap."""
+    from acrossvam_core.cluster import check_ray
+    from acrossvam_viz.sharded_log import Session, write_sharded
+    from acrossvam_viz.sinks.base import MultiSink, Sink
+    from acrossvam_viz.sinks.mcap_sink import McapSink
+    from acrossvam_viz.sinks.rerun_sink import RerunSink
+
+    rerun = mcap = None
+    if args.rrd:
+        rerun = RerunSink(args.rrd, provenance=prov, session_id=prov["session_id"], labels=labels,
+                          images=args.images)  # fmt: skip
+    if args.mcap:
+        mcap = McapSink(args.mcap, provenance=prov, images=args.images)
+    session = Session(spec, prov["session_id"], prov, labels, rerun is not None, mcap is not None)
+    sinks: list[Sink] = [s for s in (rerun, mcap) if s is not None]
+    log.info(f"  sharding {len(inputs.clips)} clips over the Ray cluster {args.ray}")
+    with MultiSink(*sinks):
+        write_sharded(session, inputs, rerun, mcap, target=check_ray(args.ray))
 
 
 def _replay(args: argparse.Namespace) -> int:

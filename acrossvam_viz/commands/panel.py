@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from acrossvam_core.sources import PARTICLE_SOURCES, check_particles
+from acrossvam_viz.commands.scale_flags import add_device_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -37,6 +38,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="CKPT2",
         help="a second checkpoint: its correct-text rollout is shown as a row beside the main one",
     )
+    add_device_arg(panel)
     panel.set_defaults(func=_panel)
 
 
@@ -47,6 +49,7 @@ def _panel(args: argparse.Namespace) -> int:
     from acrossvam_core.inference import InferenceSession
     from acrossvam_core.model.checkpoint import CheckpointError
     from acrossvam_core.model.world_model import load_checkpoint
+    from acrossvam_core.runtime import resolve_device
     from acrossvam_viz.names import default_run_name
     from acrossvam_viz.panel import Compared, PanelApp, check_port_free
 
@@ -60,9 +63,10 @@ def _panel(args: argparse.Namespace) -> int:
     dataset = open_dataset(args.data)
     if len(dataset) == 0:
         raise UsageError(f"{args.data}: the dataset has no clips")
+    device = resolve_device(args.device)
     try:
-        loaded = load_checkpoint(args.checkpoint)
-        other = load_checkpoint(args.compare) if args.compare is not None else None
+        loaded = load_checkpoint(args.checkpoint, device=device)
+        other = load_checkpoint(args.compare, device=device) if args.compare is not None else None
     except CheckpointError as err:
         raise UsageError(str(err)) from None
     compare = None

@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from acrossvam_viz.commands.rerun_flags import add_rerun_args, rerun_targets
+from acrossvam_viz.commands.scale_flags import add_device_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -26,12 +27,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     run.add_argument("--force", action="store_true", help="replace the session already in the folder")
     add_rerun_args(run, save_alias=None)
+    add_device_arg(run)
     run.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from acrossvam_core.errors import UsageError
     from acrossvam_core.model.checkpoint import CheckpointError
+    from acrossvam_core.runtime import resolve_device
     from acrossvam_viz.sessions import SessionError, load_spec, run_session
 
     if args.save or args.stdout:
@@ -41,7 +44,7 @@ def _run(args: argparse.Namespace) -> int:
         spec = load_spec(args.spec)
         out = args.out or spec.out_dir
         log.info(f"session {spec.name}: {spec.data} split {spec.split!r} with {spec.checkpoint} -> {out}")
-        result = run_session(spec, out=out, live=live, force=args.force)
+        result = run_session(spec, out=out, live=live, force=args.force, device=resolve_device(args.device))
     except (SessionError, CheckpointError) as err:
         raise UsageError(str(err)) from None
     m = result.manifest

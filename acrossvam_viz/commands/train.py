@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from acrossvam_core.model.registry import PRESET_NAMES
+from acrossvam_viz.commands.scale_flags import add_device_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -38,10 +39,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--loro", default="", help="comma list of robots for leave-one-robot-out dynamics variants"
     )
     p.add_argument("--resume", action="store_true", help="continue interrupted stages from OUT/state")
+    add_device_arg(p)
     p.set_defaults(func=_train)
+    p.epilog = (
+        "several processes: torchrun --nproc-per-node N -m acrossvam_viz.cli train ... (the same "
+        "options; DistributedDataParallel, gloo on the CPU, nccl on GPUs; rank 0 writes the checkpoint)"
+    )
 
 
 def _train(args: argparse.Namespace) -> int:
+    from acrossvam_core.runtime import resolve_device
+    from acrossvam_core.train import distributed
     from acrossvam_core.train.pipeline import parse_stages, run_training
 
     report = run_training(
@@ -53,7 +61,9 @@ def _train(args: argparse.Namespace) -> int:
         variants=not args.no_variants,
         resume=args.resume,
         loro=[r for r in args.loro.split(",") if r],
+        device=resolve_device(args.device),
     )
-    for line in report.lines():
-        log.info(line)
+    if distributed.is_main():
+        for line in report.lines():
+            log.info(line)
     return 0

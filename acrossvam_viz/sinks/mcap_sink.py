@@ -54,6 +54,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.message import Message
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
@@ -279,9 +280,20 @@ def image_annotations(
     return ann
 
 
+def clip_end_clock(start_ns: int, num_frames: int, fps: float) -> int:
+    """Where the next clip starts on the message clock after a clip of ``num_frames`` at ``fps``
+    that started at ``start_ns`` (its last frame, then :data:`CLIP_GAP_NS`)."""
+    return start_ns + round((num_frames - 1) * 1e9 / fps) + CLIP_GAP_NS
+
+
 class McapSink(SinkBase):
     """Write records to one MCAP file; ``provenance`` becomes the ``acrossvam.session`` metadata record;
-    ``images`` is how images are stored (``raw``, ``jpeg`` or ``h264``)."""
+    ``images`` is how images are stored (``raw``, ``jpeg`` or ``h264``).
+
+    Sharded logging (``log --ray``): a shard's sink starts at its first clip's place on the session
+    clock (``start_ns``, :func:`clip_end_clock`) and index (``first_index``), and the session's sink
+    copies each shard's messages in clip order with :meth:`merge_shard`, so the merged archive holds
+    the messages a single process writes."""
 
     def __init__(
         self,
@@ -292,6 +304,7 @@ class McapSink(SinkBase):
         flush_interval: float = 1.0,
         chunk_size: int = 1 << 20,
         images: ImageMode = "raw",
+        first_index: int = 0,
     ) -> None:
         super().__init__(flush_interval=flush_interval)
         self.path = Path(path)
@@ -315,7 +328,7 @@ class McapSink(SinkBase):
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.counts: dict[str, int] = {}
-        self.count = 0
+        self.count = first_index
         self._w.flush()
 
     # Channels ----------------------------------------------------------------------------------
@@ -513,6 +526,27 @@ class McapSink(SinkBase):
             ns,
         )
 
+    def merge_shard(self, shard: str | Path) -> None:
+        """Append a shard archive's clips (written from this sink's clock and clip count on): its
+        messages in file order, byte for byte, each topic's sequence numbers going on from here."""
+        self._check_open()
+        with open(shard, "rb") as f:
+            for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+                if channel.topic not in self._channels:
+                    name = schema.name if schema is not None else ""
+                    if name not in self._schemas:
+                        encoding, data = (schema.encoding, schema.data) if schema is not None else ("", b"")
+                        self._schemas[name] = self._w.register_schema(name, encoding, data)
+                    cid = self._w.register_channel(
+                        channel.topic, channel.message_encoding, self._schemas[name]
+                    )
+                    self._channels[channel.topic] = cid
+                self._add(self._channels[channel.topic], channel.topic, message.data, message.log_time)
+                self._clock = message.log_time + CLIP_GAP_NS  # the last frame of the last clip, then the gap
+                self.count += int(channel.topic == n.CLIP)
+        if self.flush_due():
+            self._w.flush()
+
     def _log(self, level: int, message: str, ns: int) -> None:
         self._pb(n.LOG, Log(timestamp=_stamp(ns), level=level, message=message, name="acrossvam"), ns)  # type: ignore[arg-type]
 
@@ -528,6 +562,11 @@ class McapSink(SinkBase):
         self._clock += 1_000_000  # keep log times strictly increasing
         if self.flush_due():
             self._w.flush()
+
+    @property
+    def clock(self) -> int:
+        """Where the next clip starts on the message clock (ns)."""
+        return self._clock
 
     @property
     def partial(self) -> Path:

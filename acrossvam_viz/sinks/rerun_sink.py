@@ -281,6 +281,11 @@ class RerunSink(SinkBase):
     successful ``close()`` shuts the server (``--serve``: until Ctrl-C). ``resume_parts`` keeps that
     many leading clip parts of an interrupted run (same ``session_id``) and goes on after them; any
     other leftover parts are removed.
+
+    Sharded logging (``log --ray``): a shard's sink has ``parts_only`` (its clips' part files stay in
+    ``PATH.parts/``, numbered from ``first_index``, with no blueprint and no merge) and the session's
+    sink takes each part in clip order with :meth:`adopt_part`, so the joined file is the one a single
+    process writes.
     """
 
     def __init__(
@@ -295,6 +300,8 @@ class RerunSink(SinkBase):
         flush_interval: float = 1.0,
         keep_parts: bool = False,
         resume_parts: int = 0,
+        first_index: int = 0,
+        parts_only: bool = False,
         images: ImageMode = "raw",
         stdout: bool = False,
         spawn_port: int | None = None,
@@ -323,7 +330,8 @@ class RerunSink(SinkBase):
         self.blueprint = blueprint([n.check_label(lab) for lab in labels])
         self.keep_parts = keep_parts
         self.images = check_mode(images)
-        self.count = resume_parts
+        self.count = resume_parts or first_index
+        self.parts_only = parts_only
         self.urls = [connect] if connect else []
         self._server: rr.RecordingStream | None = None
         self._events: rr.RecordingStream | None = None
@@ -356,6 +364,8 @@ class RerunSink(SinkBase):
                 if p.name not in kept:
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
             parts.mkdir(exist_ok=True)
+            if parts_only:
+                return
             self._merge = PipedMerge(self.path)
             for p in _clip_parts(self.path):
                 self._merge.add(p)
@@ -422,6 +432,18 @@ class RerunSink(SinkBase):
         self.count += 1
         self.flush_due()
 
+    def adopt_part(self, data: bytes) -> None:
+        """Take clip :attr:`count`'s complete part file, written by a shard's ``parts_only`` sink with
+        this session id and that ``first_index``, as if this sink had logged the clip."""
+        self._check_open()
+        if self.path is None or self._merge is None:
+            raise ValueError("adopt_part needs a sink that writes a file")
+        self._settle()
+        part = parts_dir(self.path) / f"{self.count:05d}.rrd"
+        part.write_bytes(data)
+        self._merge.add(part)
+        self.count += 1
+
     def _settle(self) -> None:
         """Wait until the clip in flight is on disk (re-raising its error, if any), then hand its part
         to the merge."""
@@ -474,7 +496,7 @@ class RerunSink(SinkBase):
             self.hold()
         super().close()
         self._disconnect()
-        if self.path is None or self._merge is None:
+        if self.path is None or self._merge is None:  # live only, or a shard's parts (kept)
             return
         parts = parts_dir(self.path)
         if self._events is not None:

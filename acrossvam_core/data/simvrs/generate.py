@@ -1,9 +1,11 @@
 """The SimVRS generation job: plan the splits, simulate units in a worker pool, resume, manifest.
 
 Workers write clips themselves through :func:`format.write_clip` (atomic); clips already on disk
-are skipped, so an interrupted run resumes where it stopped. The command line is ``acrossvam data
-generate``. Presets live in :mod:`.presets`, the plan in :mod:`.plan`, one unit's simulation in
-:mod:`.simulate`.
+are skipped, so an interrupted run resumes where it stopped. With ``ray`` (a cluster:
+:mod:`acrossvam_core.cluster`) each unit is a Ray task that returns its missing clips, and this
+process writes them, so the nodes need no shared disk and the bytes are those of a local run.
+The command line is ``acrossvam data generate``. Presets live in :mod:`.presets`, the plan in
+:mod:`.plan`, one unit's simulation in :mod:`.simulate`.
 """
 
 from __future__ import annotations
@@ -63,6 +65,32 @@ def _run_unit(job: Job) -> UnitResult:
     return UnitResult(unit.split, unit.robot, sum(todo), unit.size - sum(todo), time.perf_counter() - t)
 
 
+def _simulate_missing(task: tuple[Job, list[bool]]) -> tuple[UnitResult, list[tuple[fmt.ClipRecord, dict]]]:
+    """Ray task: simulate a unit and return the clips flagged missing (the driver writes them)."""
+    (_, unit, seed, preset), todo = task
+    _gl.use_default_gl()
+    t = time.perf_counter()
+    clips = simulate_unit(_world(unit.robot), unit, seed, preset)
+    kept = [clip for clip, need in zip(clips, todo, strict=True) if need]
+    return UnitResult(unit.split, unit.robot, len(kept), unit.size - len(kept), time.perf_counter() - t), kept
+
+
+def _ray_results(jobs: list[Job], target: str) -> Iterator[UnitResult]:
+    """The jobs as Ray tasks on ``target``; each unit's missing clips are written here, in job order."""
+    from acrossvam_core.cluster import map_ordered
+
+    todo = [[not fmt.clip_done(job[0], cid) for cid in job[1].clip_ids()] for job in jobs]
+    tasks = [(job, need) for job, need in zip(jobs, todo, strict=True) if any(need)]
+    for job, need in zip(jobs, todo, strict=True):
+        if not any(need):
+            yield UnitResult(job[1].split, job[1].robot, 0, job[1].size, 0.0)
+    results = map_ordered(_simulate_missing, tasks, target=target)
+    for ((out, *_), _), (result, clips) in zip(tasks, results, strict=True):
+        for record, arrays in clips:
+            fmt.write_clip(out, record, arrays)
+        yield result
+
+
 @dataclass(frozen=True)
 class GenerateReport:
     """What a :func:`generate` call did. ``clips_per_s`` counts written clips per wall second;
@@ -101,9 +129,12 @@ def _check_target(out: Path, preset: str, seed: int, holdout: str | None) -> Non
 
 
 @contextlib.contextmanager
-def _unit_results(jobs: list[Job], workers: int) -> Iterator[Iterable[UnitResult]]:
-    """The jobs' results as they finish: run in this process, or in a spawn-context pool of
-    ``workers`` (terminated on exit)."""
+def _unit_results(jobs: list[Job], workers: int, ray: str = "off") -> Iterator[Iterable[UnitResult]]:
+    """The jobs' results as they finish: run in this process, in a spawn-context pool of ``workers``
+    (terminated on exit), or as Ray tasks on the cluster ``ray`` (unless ``off``)."""
+    if ray != "off":
+        yield _ray_results(jobs, ray)
+        return
     if workers <= 1:
         yield map(_run_unit, jobs)
         return
@@ -111,11 +142,11 @@ def _unit_results(jobs: list[Job], workers: int) -> Iterator[Iterable[UnitResult
         yield pool.imap_unordered(_run_unit, jobs, chunksize=1)
 
 
-def _execute(jobs: list[Job], workers: int, progress: bool) -> list[UnitResult]:
+def _execute(jobs: list[Job], workers: int, progress: bool, ray: str = "off") -> list[UnitResult]:
     """Run every job with a progress bar; results in completion order."""
     results: list[UnitResult] = []
     bar = tqdm(total=sum(j[1].size for j in jobs), desc="simvrs", unit="clip", disable=not progress)
-    with bar, _unit_results(jobs, workers) as done:
+    with bar, _unit_results(jobs, workers, ray) as done:
         for r in done:
             results.append(r)
             bar.update(r.written + r.skipped)
@@ -131,12 +162,15 @@ def generate(
     clips: int | None = None,
     holdout_robot: str | None = None,
     progress: bool = True,
+    ray: str = "off",
 ) -> GenerateReport:
     """Generate (or resume) a SimVRS dataset in ``out`` and rebuild its manifest.
 
     ``splits`` picks a subset of train/val/test; ``clips`` caps EACH split at that many clips (the
     first ones of the full preset's split, identical bytes); ``holdout_robot`` keeps one robot out
-    of train and val (test keeps every robot). ``workers`` > 1 runs a spawn-context process pool.
+    of train and val (test keeps every robot). ``workers`` > 1 runs a spawn-context process pool;
+    ``ray`` (``auto`` or a cluster address; :mod:`acrossvam_core.cluster`) runs one Ray task per unit
+    instead, with the same bytes.
     """
     p = get_preset(preset)
     splits = list(fmt.SPLITS if splits is None else splits)
@@ -155,7 +189,7 @@ def generate(
     units = [u for s in splits for u in plan_split(preset, seed, s, holdout_robot, clips)]
     t0 = time.perf_counter()
     jobs = sorted(units, key=lambda u: (u.robot, fmt.SPLITS.index(u.split), u.index))
-    results = _execute([(str(out), u, seed, preset) for u in jobs], workers, progress)
+    results = _execute([(str(out), u, seed, preset) for u in jobs], workers, progress, ray)
     seconds = time.perf_counter() - t0
     info = {
         "name": f"simvrs-{preset}",
