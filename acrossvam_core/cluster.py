@@ -92,6 +92,19 @@ def cluster_cpus(ray: Any) -> int:
     return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
 
+def shard_size(n: int, cpus: int, most: int = 16) -> int:
+    """Items per task for ``n`` items on ``cpus`` CPUs: about two tasks per CPU (a slow task then
+    rarely runs alone at the end), at most ``most`` items (what one task holds in memory)."""
+    return max(1, min(most, -(-n // (2 * max(1, cpus)))))
+
+
+def chunks(items: Iterable[T], size: int) -> Iterator[list[T]]:
+    """``items`` in consecutive lists of ``size`` (the last may be shorter), read lazily."""
+    it = iter(items)
+    while chunk := list(itertools.islice(it, size)):
+        yield chunk
+
+
 def map_ordered(
     fn: Callable[..., R],
     items: Iterable[Any],

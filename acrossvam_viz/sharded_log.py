@@ -1,16 +1,16 @@
 """``acrossvam log --ray``: the clips logged as Ray tasks, their recordings merged into one .rrd and one
 .mcap.
 
-The clips are cut into contiguous shards of :data:`SHARD_CLIPS`. Each task opens the spec's inputs for
-its clips (the dataset and checkpoints are read from the same paths on every node), computes their
-records and writes them with the session's sinks in shard mode: the Rerun sink keeps one part file
-per clip, numbered by the clip's place in the session, under the session id
+The clips are cut into contiguous shards (about two per CPU of the cluster, at most 8 clips). Each task
+opens the spec's inputs for its clips (the dataset and checkpoints are read from the same paths on every
+node), computes their records and writes them with the session's sinks in shard mode: the Rerun sink keeps
+one part file per clip, numbered by the clip's place in the session, under the session id
 (:class:`~acrossvam_viz.sinks.rerun_sink.RerunSink` ``parts_only``), and the MCAP sink starts at the
-clip's place on the session clock (:func:`~acrossvam_viz.sinks.mcap_sink.clip_end_clock`) and index.
-The task returns those files' bytes. This process hands every part, in clip order, to the session's
-Rerun sink (its blueprint and the ``rerun rrd route`` join as for any run) and copies every shard
-archive's messages into the session's archive (:meth:`McapSink.merge_shard`): the recordings and
-messages of a run without Ray, not a concatenation of separate sessions.
+clip's place on the session clock (:func:`~acrossvam_viz.sinks.mcap_sink.clip_end_clock`) and index. The
+task returns those files' bytes. This process hands every part, in clip order, to the session's Rerun sink
+(its blueprint and the ``rerun rrd route`` join as for any run) and copies every shard archive's messages
+into the session's archive (:meth:`McapSink.merge_shard`): the recordings and messages of a run without
+Ray, not a concatenation of separate sessions.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from acrossvam_core.cluster import contiguous_shards, map_ordered
+from acrossvam_core.cluster import cluster_cpus, connected, contiguous_shards, map_ordered, shard_size
 from acrossvam_viz.session_report import ClipSummary
 from acrossvam_viz.sessions import Inputs, SessionSpec, iter_records, log_progress, log_records, open_inputs
 from acrossvam_viz.sinks.base import MultiSink, Sink
@@ -31,7 +31,7 @@ from acrossvam_viz.sinks.mcap_sink import McapSink, clip_end_clock
 from acrossvam_viz.sinks.rerun_sink import RerunSink, parts_dir
 
 log = logging.getLogger("acrossvam")
-SHARD_CLIPS = 4  # clips per Ray task
+SHARD_CLIPS: int | None = None  # clips per Ray task (None: by the cluster's CPUs)
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,7 @@ class Session:
     labels: list[str]
     rrd: bool
     mcap: bool
+    threads: int = 1  # torch intra-op threads: the driver's, so metrics' float sums match its own
 
 
 @dataclass(frozen=True)
@@ -65,8 +66,8 @@ class ShardFiles:
     summaries: list[ClipSummary]
 
 
-def shards(inputs: Inputs, start_ns: int, size: int = SHARD_CLIPS) -> list[Shard]:
-    """The session's clips in contiguous shards, each with its place in the session."""
+def shards(inputs: Inputs, start_ns: int, size: int) -> list[Shard]:
+    """The session's clips in contiguous shards of about ``size``, each with its place in the session."""
     out, clock = [], start_ns
     for piece in contiguous_shards(len(inputs.clips), -(-len(inputs.clips) // size)):
         clips = [inputs.clips[i] for i in piece]
@@ -78,6 +79,9 @@ def shards(inputs: Inputs, start_ns: int, size: int = SHARD_CLIPS) -> list[Shard
 
 def log_shard(session: Session, shard: Shard) -> ShardFiles:
     """A Ray task: one shard's records into a temporary part folder and archive, returned as bytes."""
+    import torch
+
+    torch.set_num_threads(session.threads)
     spec = dataclasses.replace(session.spec, clips=shard.clip_ids)
     inputs = open_inputs(spec)
     with tempfile.TemporaryDirectory(prefix="acrossvam-shard-") as tmp:
@@ -103,8 +107,9 @@ def write_sharded(session: Session, inputs: Inputs, rerun: RerunSink | None, mca
     start = mcap.clock if mcap is not None else time.time_ns()
     kept: list[ClipSummary] = []
     t0, total = time.perf_counter(), len(inputs.clips)
-    with tempfile.TemporaryDirectory(prefix="acrossvam-merge-") as tmp:
-        for files in map_ordered(log_shard, shards(inputs, start), target=target, shared=session):
+    with tempfile.TemporaryDirectory(prefix="acrossvam-merge-") as tmp, connected(target) as cluster:
+        size = SHARD_CLIPS or shard_size(total, cluster_cpus(cluster), most=8)
+        for files in map_ordered(log_shard, shards(inputs, start, size), target=target, shared=session):
             for part in files.parts:
                 assert rerun is not None
                 rerun.adopt_part(part)

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Set up AcrossVAM on a fresh machine: Debian packages (when missing), then .venv/ at the repo root.
 #   scripts/setup.sh          runtime only
-#   scripts/setup.sh --dev    plus the test and lint tools
+#   scripts/setup.sh --dev    plus the test and lint tools and the optional Ray extra
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras=""
-[ "${1:-}" = "--dev" ] && extras="[dev]"
+[ "${1:-}" = "--dev" ] && extras="[dev,ray]"
 
 # Debian packages: an OpenGL fallback for MuJoCo (EGL via Mesa works out of the box; OSMesa needs
 # libosmesa6), Chromium for the browser tests, Vulkan drivers for headless Rerun viewer screenshots.

@@ -178,16 +178,17 @@ def score_video(
 ) -> tuple[VideoScores, dict[str, np.ndarray]]:
     """Per-clip scores of every video row over ``clips``, and the arrays for predictions.npz.
 
-    With ``ray`` (``auto`` or a cluster address) the clips are scored in shards of
-    :data:`SHARD_CLIPS` as Ray tasks (each gets the model once and its clips' arrays, so the nodes need
-    no shared disk), and the shards' scores are joined in clip order: the same figures."""
-    from acrossvam_core.cluster import map_ordered, uses_ray
+    With ``ray`` (``auto`` or a cluster address) the clips are scored in shards (of
+    :func:`~acrossvam_core.cluster.shard_size`, or :data:`SHARD_CLIPS` where set) as Ray tasks (each
+    gets the model once and its clips' arrays, so the nodes need no shared disk), and the shards'
+    scores are joined in clip order: the same figures. Each task runs torch with this process's
+    intra-op thread count: the CPU convolutions' float sums depend on it (LPIPS moved by ~1e-9 with one
+    thread instead of two)."""
+    from acrossvam_core.cluster import uses_ray
 
     items = (_video_clip(clip, inputs, i) for i, clip in enumerate(clips))
-    if uses_ray(ray):  # Ray tasks run on the cluster's CPUs: they get a CPU copy of a model on a GPU
-        on_cpu = model if next(model.parameters()).is_cpu else copy.deepcopy(model).cpu()
-        shards = _chunks(items, SHARD_CLIPS)
-        parts = list(map_ordered(_score_shard, shards, target=ray, shared=(on_cpu, inputs.mask_seeds)))
+    if uses_ray(ray):
+        parts = _score_on_ray(model, items, len(clips), inputs.mask_seeds, ray)
     else:
         bar = tqdm(items, total=len(clips), desc="eval video", unit="clip", disable=not progress)
         parts = [_score_clips(model, DecodeStack.from_model(model), bar, inputs.mask_seeds)]
@@ -202,7 +203,21 @@ def score_video(
     return scores, {k: np.stack(v) for k, v in arrays.items()}
 
 
-SHARD_CLIPS = 8  # clips per Ray task of the video rows
+SHARD_CLIPS: int | None = None  # clips per Ray task of the video rows (None: by the cluster's CPUs)
+
+
+def _score_on_ray(
+    model: AcrossVAM, items: Iterator[VideoClip], n: int, mask_seeds: list[str], ray: str
+) -> list[ShardScores]:
+    """The clips' scores as Ray tasks, one per shard, in clip order. The tasks run on the cluster's
+    CPUs (a model on a GPU is sent as a CPU copy) with this process's torch thread count."""
+    from acrossvam_core.cluster import chunks, cluster_cpus, connected, map_ordered, shard_size
+
+    on_cpu = model if next(model.parameters()).is_cpu else copy.deepcopy(model).cpu()
+    with connected(ray) as cluster:
+        shards = chunks(items, SHARD_CLIPS or shard_size(n, cluster_cpus(cluster)))
+        shared = (on_cpu, mask_seeds, torch.get_num_threads())
+        return list(map_ordered(_score_shard, shards, target=ray, shared=shared))
 
 
 @dataclass(frozen=True)
@@ -232,23 +247,13 @@ def _video_clip(clip: Clip, inputs: VideoInputs, i: int) -> VideoClip:
     )
 
 
-def _chunks(items: Iterator[VideoClip], size: int) -> Iterator[list[VideoClip]]:
-    chunk: list[VideoClip] = []
-    for item in items:
-        chunk.append(item)
-        if len(chunk) == size:
-            yield chunk
-            chunk = []
-    if chunk:
-        yield chunk
-
-
 ShardScores = tuple[dict[str, FrameScores], dict[str, FrameScores], dict[str, list[np.ndarray]]]
 
 
-def _score_shard(shared: tuple[AcrossVAM, list[str]], items: list[VideoClip]) -> ShardScores:
-    """A Ray task: one shard's video scores (the model arrives once per task, on the CPU)."""
-    model, mask_seeds = shared
+def _score_shard(shared: tuple[AcrossVAM, list[str], int], items: list[VideoClip]) -> ShardScores:
+    """A Ray task: one shard's video scores (the model arrives on the CPU; the driver's thread count)."""
+    model, mask_seeds, threads = shared
+    torch.set_num_threads(threads)
     return _score_clips(model.eval(), DecodeStack.from_model(model), items, mask_seeds)
 
 

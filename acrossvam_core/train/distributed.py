@@ -113,8 +113,9 @@ def wrap(model: nn.Module, step: StepFn) -> StepFn:
     device = next(model.parameters()).device
     init(device)
     ids = [device.index] if device.type == "cuda" else None
-    # find_unused_parameters: a stage may leave some weights out of a step's graph.
-    ddp = nn.parallel.DistributedDataParallel(_Step(model, step), device_ids=ids, find_unused_parameters=True)
+    # static_graph: every step of a stage uses the same weights (some, never: a frozen or unused part),
+    # which DDP then learns from the first step instead of searching the graph at every step.
+    ddp = nn.parallel.DistributedDataParallel(_Step(model, step), device_ids=ids, static_graph=True)
 
     def run(i: int) -> tuple[Tensor, dict[str, float]]:
         loss = ddp(i)

@@ -361,7 +361,10 @@ def _write_ray(
                           images=args.images)  # fmt: skip
     if args.mcap:
         mcap = McapSink(args.mcap, provenance=prov, images=args.images)
-    session = Session(spec, prov["session_id"], prov, labels, rerun is not None, mcap is not None)
+    import torch
+
+    session = Session(spec, prov["session_id"], prov, labels, rerun is not None, mcap is not None,
+                      torch.get_num_threads())  # fmt: skip
     sinks: list[Sink] = [s for s in (rerun, mcap) if s is not None]
     log.info(f"  sharding {len(inputs.clips)} clips over the Ray cluster {args.ray}")
     with MultiSink(*sinks):
