@@ -101,11 +101,9 @@ def run_training(
     progress = progress and distributed.is_main()
     ds = open_dataset(data)
     tcfg = get_train_preset(preset)
-    ckpt_dir = out / CHECKPOINT_DIR
-    state = out / "state"
-    if not resume and state.exists() and distributed.is_main():
-        for f in state.glob("*.pt"):
-            f.unlink()
+    ckpt_dir, state = out / CHECKPOINT_DIR, out / "state"
+    if not resume and distributed.is_main():
+        _clear_states(state)
     model, extra = _initial_model(preset, ckpt_dir, fresh="codec" in stages)
     model.to(device)
     train, val = ds.split("train"), ds.split("val")
@@ -160,6 +158,12 @@ def run_training(
     if distributed.is_main():
         (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
     return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
+
+
+def _clear_states(state: Path) -> None:
+    """Remove the loop states of an earlier run (a run without ``--resume`` starts every stage afresh)."""
+    for f in state.glob("*.pt") if state.is_dir() else ():
+        f.unlink()
 
 
 def _initial_model(preset: str, ckpt_dir: Path, *, fresh: bool) -> tuple[AcrossVAM, dict[str, Any]]:

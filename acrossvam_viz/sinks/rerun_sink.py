@@ -364,14 +364,18 @@ class RerunSink(SinkBase):
                 if p.name not in kept:
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
             parts.mkdir(exist_ok=True)
-            if parts_only:
-                return
-            self._merge = PipedMerge(self.path)
-            for p in _clip_parts(self.path):
-                self._merge.add(p)
-            sinks = [rr.GrpcSink(url) for url in self.urls]
-            write_blueprint_part(parts / BLUEPRINT_PART, f"{self.session_id}-00000", self.blueprint, sinks)
-            self._merge.add(parts / BLUEPRINT_PART)
+            if not parts_only:
+                self._start_merge(parts)
+
+    def _start_merge(self, parts: Path) -> None:
+        """The join of the parts folder into the file, fed the kept parts and the blueprint part first."""
+        assert self.path is not None
+        self._merge = PipedMerge(self.path)
+        for p in _clip_parts(self.path):
+            self._merge.add(p)
+        sinks = [rr.GrpcSink(url) for url in self.urls]
+        write_blueprint_part(parts / BLUEPRINT_PART, f"{self.session_id}-00000", self.blueprint, sinks)
+        self._merge.add(parts / BLUEPRINT_PART)
 
     def _stream(self, recording_id: str, part: str, name: str) -> rr.RecordingStream:
         stream = rr.RecordingStream(n.APPLICATION_ID, recording_id=recording_id)
