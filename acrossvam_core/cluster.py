@@ -112,15 +112,21 @@ def map_ordered(
     target: str,
     shared: Any = _NONE,
     in_flight: int | None = None,
+    pool: str | None = None,
 ) -> Iterator[R]:
     """``fn(item)`` (``fn(shared, item)`` when ``shared`` is given: an object every task reads, a
     model, sent to the cluster once) for every item as Ray tasks, one CPU each, on the cluster
     ``target``; yielded in item order as each becomes available. ``items`` is read as tasks are
     submitted, at most ``in_flight`` (default: twice the cluster's CPUs) ahead of the caller, so
     neither the inputs nor the results pile up. A task's exception is raised here (its own type
-    where it pickles)."""
+    where it pickles). ``pool`` names a worker pool of its own (Ray keeps workers apart by runtime
+    environment): SimVRS tasks hold an EGL context, after which importing ``torch._dynamo`` (LPIPS,
+    the text tower) crashes a process, so no other task may run in their workers."""
     with connected(target) as ray:
-        remote = ray.remote(num_cpus=1, max_retries=0)(_call)
+        options: dict[str, Any] = {"num_cpus": 1, "max_retries": 0}
+        if pool is not None:
+            options["runtime_env"] = {"env_vars": {**worker_env(), "ACROSSVAM_RAY_POOL": pool}}
+        remote = ray.remote(**options)(_call)
         head = () if shared is _NONE else (ray.put(shared),)
         limit = in_flight or 2 * cluster_cpus(ray)
         pending: deque[Any] = deque()

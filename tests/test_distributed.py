@@ -74,3 +74,48 @@ def test_torchrun_two_processes_match_one(tmp_path: Path) -> None:
     assert max(diffs.values()) < TOLERANCE, sorted(diffs.items(), key=lambda kv: -kv[1])[:3]
     moved = max((a["weights"][k] - a["initial"][k]).abs().max().item() for k in a["weights"])
     assert moved > 1000 * TOLERANCE  # the steps did change the weights: agreeing is not trivial
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_session_on_cuda_matches_the_cpu(tiny_checkpoint: Path, simvrs_small: Path) -> None:
+    """The same clip and text on both devices: the rollout agrees to 1e-3, the frames to ~1 level."""
+    import numpy as np
+
+    from acrossvam_core.data import open_dataset
+    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.model.world_model import load_checkpoint
+
+    clip = open_dataset(simvrs_small).split("test")[0]
+    preds = {}
+    for device in ("cpu", "cuda"):
+        session = InferenceSession(load_checkpoint(tiny_checkpoint, device=device).model)
+        assert session.device.type == device
+        session.encode(clip)
+        preds[device] = session.predict(clip.instruction)[0]
+    cpu, gpu = preds["cpu"], preds["cuda"]
+    assert np.abs(cpu.geometry - gpu.geometry).max() < 1e-3
+    assert np.abs(cpu.delivered.astype(np.int16) - gpu.delivered).mean() < 2.0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_dynamics_steps_on_cuda_match_the_cpu() -> None:
+    from acrossvam_core.model.config import get_preset
+    from acrossvam_core.model.dynamics import ParticleDynamics
+    from acrossvam_core.train.config import StageSchedule
+    from acrossvam_core.train.loop import StageRun
+    from acrossvam_core.train.stages import TrajectoryBank, train_dynamics
+
+    cfg = get_preset("tiny").dynamics
+    gen = torch.Generator().manual_seed(0)
+    y, e = torch.rand(8, cfg.steps, cfg.slots, 6, generator=gen), torch.randn(8, cfg.text_dim, generator=gen)
+    bank = TrajectoryBank([f"c{i}" for i in range(8)], y, e, empty=torch.zeros(cfg.text_dim))
+    weights = {}
+    for device in ("cpu", "cuda"):
+        torch.manual_seed(0)
+        net = ParticleDynamics(cfg).to(device)
+        run = StageRun(
+            StageSchedule(steps=3, batch=8, lr=1e-3, eval_every=3, warmup=1), bf16=False, progress=False
+        )
+        train_dynamics(net, bank, bank, run, text_dropout=0.2)
+        weights[device] = {k: v.cpu() for k, v in net.state_dict().items()}
+    assert max((weights["cpu"][k] - weights["cuda"][k]).abs().max().item() for k in weights["cpu"]) < 1e-3

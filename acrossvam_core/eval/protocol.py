@@ -22,7 +22,7 @@ import logging
 import math
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -254,7 +254,10 @@ def _score_shard(shared: tuple[AcrossVAM, list[str], int], items: list[VideoClip
     """A Ray task: one shard's video scores (the model arrives on the CPU; the driver's thread count)."""
     model, mask_seeds, threads = shared
     torch.set_num_threads(threads)
-    return _score_clips(model.eval(), DecodeStack.from_model(model), items, mask_seeds)
+    # Arrays from Ray's object store are read-only; torch wants to own writable ones.
+    arrays = [f.name for f in fields(VideoClip)[1:]]
+    writable = [VideoClip(it.clip_id, *(np.array(getattr(it, a)) for a in arrays)) for it in items]
+    return _score_clips(model.eval(), DecodeStack.from_model(model), writable, mask_seeds)
 
 
 @torch.inference_mode()

@@ -84,7 +84,7 @@ def _ray_results(jobs: list[Job], target: str) -> Iterator[UnitResult]:
     for job, need in zip(jobs, todo, strict=True):
         if not any(need):
             yield UnitResult(job[1].split, job[1].robot, 0, job[1].size, 0.0)
-    results = map_ordered(_simulate_missing, tasks, target=target)
+    results = map_ordered(_simulate_missing, tasks, target=target, pool="simvrs-egl")
     for ((out, *_), _), (result, clips) in zip(tasks, results, strict=True):
         for record, arrays in clips:
             fmt.write_clip(out, record, arrays)
