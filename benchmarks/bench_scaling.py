@@ -4,9 +4,10 @@ evaluation's cost grows with its work (10, 100 and 1,000 windows).
 Writes ``benchmarks/results/scaling.json``:
 
 * ``generation``: the small preset's test split (``--gen-clips`` clips in whole simulation units)
-  rendered with ``--workers 1``, ``--workers 2`` (a process pool) and on a local 2-CPU Ray cluster
-  (``--ray auto``; the cluster's start is timed apart), each into a fresh folder: wall seconds, the
-  1-worker / 2-worker ratio, and whether the three folders hold the same bytes;
+  rendered by ``acrossvam data generate`` with ``--workers 1``, ``--workers 2`` (a process pool) and
+  on a local 2-CPU Ray cluster (``--ray auto``; the cluster's start is timed apart), each a fresh
+  process writing a fresh folder: wall seconds, the 1-worker / 2-worker ratio, and whether the three
+  folders hold the same bytes;
 * ``evaluation``: ``run_evaluation`` of ``--checkpoint`` on those clips in this process and on local
   Ray clusters of 1 and 2 CPUs (only the video rows are sharded; trajectory metrics, the particle
   cache, which a warm-up run builds first, and the mask-free path run in this process): seconds,
@@ -29,6 +30,9 @@ import json
 import os
 import platform
 import shutil
+import signal
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -41,7 +45,6 @@ import torch
 from _machine import speed_reference
 
 from acrossvam_core.data import format as fmt
-from acrossvam_core.data.simvrs import generate
 from acrossvam_core.eval.protocol import run_evaluation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,22 +77,51 @@ def local_ray(cpus: int) -> float:
     return t
 
 
-def bench_generation(tmp: Path, clips: int) -> dict[str, Any]:
-    import ray
+def cli(args: list[str]) -> float:
+    """Seconds of ``acrossvam ARGS`` in a fresh process (SimVRS rendering leaves an EGL context in its
+    process, after which importing ``torch._dynamo`` crashes it: never render in this one)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "acrossvam_viz.cli", "-q", *args], check=True, cwd=ROOT)
+    return round(time.perf_counter() - t0, 2)
 
-    kw = {"preset": "small", "seed": 0, "splits": ["test"], "clips": clips, "progress": False}
+
+def ray_head(cpus: int) -> tuple[subprocess.Popen[str], float]:
+    """A local Ray head of ``cpus`` CPUs (``ray start --head --block``, its own process group) and
+    the seconds it took to come up."""
+    cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--num-cpus", str(cpus),
+           "--include-dashboard", "false", "--disable-usage-stats"]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if "Ray runtime started" in line:
+            break
+    else:
+        raise RuntimeError("ray start --head exited before the cluster came up")
+    return proc, round(time.perf_counter() - t0, 2)
+
+
+def bench_generation(tmp: Path, clips: int) -> dict[str, Any]:
+    base = ["data", "generate", "--preset", "small", "--seed", "0", "--splits", "test", "--clips", str(clips)]
     rows: dict[str, Any] = {}
-    for name, extra in (("workers_1", {"workers": 1}), ("workers_2", {"workers": 2})):
-        secs, rep = timed(lambda extra=extra, name=name: generate(tmp / name, **kw, **extra))  # type: ignore[arg-type]
-        rows[name] = {"seconds": secs, "clips": rep.written}
-    start = local_ray(2)
-    secs, rep = timed(lambda: generate(tmp / "ray_2", **kw, ray="auto"))  # type: ignore[arg-type]
-    ray.shutdown()
-    rows["ray_2_cpus"] = {"seconds": secs, "clips": rep.written, "cluster_start_seconds": start}
+    for name, extra in (("workers_1", ["--workers", "1"]), ("workers_2", ["--workers", "2"])):
+        rows[name] = {"seconds": cli([*base, "--out", str(tmp / name), *extra])}
+    head, start = ray_head(2)
+    try:
+        rows["ray_2_cpus"] = {"seconds": cli([*base, "--out", str(tmp / "ray_2"), "--ray", "auto"]),
+                              "cluster_start_seconds": start}  # fmt: skip
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)  # `ray start --block` stops its cluster on SIGTERM
+        head.wait(timeout=120)
     ref = files(tmp / "workers_1")
     return {
         "data": f"small preset, test split, first {clips} clips (whole simulation units)",
+        "how": "`acrossvam data generate` in a fresh process each; Ray: a local 2-CPU head started "
+        "first (`ray start --head --num-cpus 2`, timed apart), the command connecting with --ray auto",
         **rows,
+        "clips": sum(1 for _ in (tmp / "workers_1" / fmt.CLIPS_DIR).iterdir()),
         "ratio_1_over_2_workers": round(rows["workers_1"]["seconds"] / rows["workers_2"]["seconds"], 3),
         "ratio_1_worker_over_ray_2": round(rows["workers_1"]["seconds"] / rows["ray_2_cpus"]["seconds"], 3),
         "identical_bytes": all(files(tmp / n) == ref for n in ("workers_2", "ray_2")),
