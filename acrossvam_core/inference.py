@@ -128,14 +128,23 @@ class InferenceSession:
     The session outlives many texts and clips (the panel: a new text per keystroke), so its own text
     cache keeps the :data:`TEXT_CACHE_TEXTS` and its encoded contexts the :data:`CONTEXT_CACHE_CLIPS`
     most recently used.
+
+    ``device`` moves the model there (default: where its weights are); the context, the rollouts and
+    the decode run on it, and every :class:`Prediction` comes back as numpy arrays on the CPU.
     """
 
     def __init__(
-        self, model: AcrossVAM, text: TextEmbeddingCache | None = None, *, decode_workers: int = 1
+        self,
+        model: AcrossVAM,
+        text: TextEmbeddingCache | None = None,
+        *,
+        decode_workers: int = 1,
+        device: torch.device | str | None = None,
     ) -> None:
         if decode_workers not in (1, 2):
             raise ValueError(f"decode_workers must be 1 or 2, got {decode_workers}")
-        self.model = model.eval()
+        self.model = (model if device is None else model.to(device)).eval()
+        self.device = next(self.model.parameters()).device
         self.stack = DecodeStack.from_model(model)
         self.text = text or TextEmbeddingCache(
             build_text_tower(model.config.text_tower), capacity=TEXT_CACHE_TEXTS
@@ -165,9 +174,9 @@ class InferenceSession:
             return self.context
         c = CONTEXT_FRAMES
         sourced = source_particles(self.model, clip, c, source)
-        geom = torch.from_numpy(sourced.geometry)[None]
-        frames = frames_tensor(clip.frames[:c])[None]
-        masks = torch.from_numpy(sourced.masks)[None]
+        geom = torch.from_numpy(sourced.geometry)[None].to(self.device)
+        frames = frames_tensor(clip.frames[:c], self.device)[None]
+        masks = torch.from_numpy(sourced.masks)[None].to(self.device)
         parts, background = self.model.codec.particles(frames, masks, geom)
         self.context = encode_context(
             self.model,
@@ -180,15 +189,17 @@ class InferenceSession:
             sourced=sourced,
         )
         if source == "masks" and clip.record.has_objects:
-            self.context = dataclasses.replace(self.context, **context_objects(clip, c))
+            objs = context_objects(clip, c)
+            objs["objects"] = objs["objects"].to(self.device)
+            self.context = dataclasses.replace(self.context, **objs)
         self._contexts[key] = self.context
         while len(self._contexts) > CONTEXT_CACHE_CLIPS:
             self._contexts.popitem(last=False)
         return self.context
 
     def embed(self, instructions: Sequence[str]) -> torch.Tensor:
-        """(N, E) embeddings, cached by (tower id, text)."""
-        return torch.from_numpy(self.text.encode(list(instructions)))
+        """(N, E) embeddings on the session's device, cached by (tower id, text)."""
+        return torch.from_numpy(self.text.encode(list(instructions))).to(self.device)
 
     @torch.inference_mode()
     def rollout(self, instructions: str | Sequence[str], steps: int = FUTURE_FRAMES) -> Particles:
@@ -227,11 +238,11 @@ class InferenceSession:
             raise RuntimeError("encode a clip before rolling out")
         y = self.context.particles.geometry
         c = y.shape[1]
-        padded = torch.cat([y, y[:, -1:].expand(-1, steps, -1, -1)], dim=1).numpy()
+        padded = torch.cat([y, y[:, -1:].expand(-1, steps, -1, -1)], dim=1).cpu().numpy()
         out = {"constant_velocity": constant_velocity(padded)[0].astype(np.float32)}
         if "text_free" in self.model.variants:
             free = self.rollout_with_objects([text_sources.TEXT_FREE], steps, variant="text_free")
-            out["text_free"] = free[0, :, : y.shape[2]].numpy()
+            out["text_free"] = free[0, :, : y.shape[2]].cpu().numpy()
         assert all(g.shape[0] == c + steps for g in out.values())
         return out
 
@@ -244,7 +255,7 @@ class InferenceSession:
         preds = self.decode(texts, Particles(geometry=full[:, :, :k]), mask_seed=mask_seed)
         if full.shape[2] == k:
             return preds
-        return [dataclasses.replace(p, objects=full[i, :, k:].numpy()) for i, p in enumerate(preds)]
+        return [dataclasses.replace(p, objects=full[i, :, k:].cpu().numpy()) for i, p in enumerate(preds)]
 
     @torch.inference_mode()
     def decode(
@@ -263,7 +274,7 @@ class InferenceSession:
         decoded: each frame is decoded independently of the others (the prior is conditioned on its
         step only), so the frames equal a full decode's. An edit of one particle at one step decodes
         one frame."""
-        geometry = particles.geometry
+        geometry = particles.geometry.to(self.device)
         ctx = self.context
         if ctx is None:
             raise RuntimeError("encode a clip before predicting")
@@ -275,7 +286,7 @@ class InferenceSession:
         preds = []
         for i, text in enumerate(instructions):
             sl = slice(i * f, (i + 1) * f)
-            preds.append(_prediction(text, geometry[i].numpy(), out, rows=sl, last=ctx.last_frame))
+            preds.append(_prediction(text, geometry[i].cpu().numpy(), out, rows=sl, last=ctx.last_frame))
         return preds
 
     def _decode_run(self, future: torch.Tensor, first_step: int, mask_seed: str) -> dict[str, Any]:
@@ -300,7 +311,7 @@ class InferenceSession:
         if geometry.shape[0] != 1 or len(instructions) != 1:
             raise ValueError("decode(reuse=...) takes one instruction and one row of particles")
         c = CONTEXT_FRAMES
-        geom = geometry[0].numpy()
+        geom = geometry[0].cpu().numpy()
         if geom.shape != reuse.geometry.shape:
             raise ValueError(f"reuse has geometry {reuse.geometry.shape}, the particles {geom.shape}")
         changed = [
@@ -341,8 +352,8 @@ def _prediction(
         raw=to_uint8(out["raw"][rows]),
         fixed_alpha=to_uint8(out["fixed_alpha"][rows]),
         proposal=to_uint8(out["proposal"][rows]),
-        mask=out["mask"][rows, 0].float().numpy(),
-        alpha=out["alpha"][rows, 0].float().numpy(),
+        mask=out["mask"][rows, 0].float().cpu().numpy(),
+        alpha=out["alpha"][rows, 0].float().cpu().numpy(),
         persistence=last,
     )
 
@@ -386,7 +397,7 @@ def encode_context(
         background_rgb=bg_rgb,
         glimpses=glimpses,
     )
-    x_c = frames_tensor(frames[c - 1])[None]
+    x_c = frames_tensor(frames[c - 1], geometry.device)[None]
     return EncodedContext(
         clip_id,
         Particles(geometry=geometry, appearance=appearance),
@@ -449,7 +460,7 @@ def _generate(
         glimpses=ctx.glimpses.expand(n * f, -1, -1, -1, -1),
     )
     x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
-    step = torch.arange(first_step, first_step + f).repeat(n)
+    step = torch.arange(first_step, first_step + f, device=future.device).repeat(n)
     inputs = DecoderInputs(x_c=x_c, r_c=r_c, a_c=a_c, r_t=r_t, a_t=a_t, step=step, h_c=h_c)
     low = inputs.images(stack.image)
     g_low, _ = stack.decoder(low)

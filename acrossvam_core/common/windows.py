@@ -167,12 +167,14 @@ def rollout_all(
     batch: int = 512,
 ) -> np.ndarray:
     """Roll ``net`` out from the context rows of y (N, T, K, 6) under text embeddings e (N, D), with
-    the windows' object slots where given (a parts-only model ignores them) → (N, T, K, 6)."""
+    the windows' object slots where given (a parts-only model ignores them), on the device of
+    ``net``'s weights → (N, T, K, 6)."""
     c = CONTEXT_FRAMES
     out = []
+    dev = next(net.parameters()).device
     for i in range(0, len(y), batch):
-        yy = torch.from_numpy(y[i : i + batch, :c]).float()
-        ee = torch.from_numpy(e[i : i + batch]).float()
-        objs = None if objects is None else objects.index_batch(slice(i, i + batch))
-        out.append(net.rollout(yy, ee, steps=y.shape[1] - c, objects=objs).numpy())
+        yy = torch.from_numpy(y[i : i + batch, :c]).to(dev).float()
+        ee = torch.from_numpy(e[i : i + batch]).to(dev).float()
+        objs = None if objects is None else objects.index_batch(slice(i, i + batch)).to(dev)
+        out.append(net.rollout(yy, ee, steps=y.shape[1] - c, objects=objs).cpu().numpy())
     return np.concatenate(out)

@@ -28,16 +28,17 @@ MOVED = 0.02  # image fraction an object must travel over the future to count as
 def object_rollouts(model: AcrossVAM, y: np.ndarray, e: np.ndarray, objects: ObjectInputs) -> np.ndarray:
     """The main dynamics' object rows (N, T, M, 6), rolled out with the parts."""
     c, k = CONTEXT_FRAMES, model.config.dynamics.slots
+    dev = next(model.dynamics.parameters()).device
     out = []
     for i in range(0, len(y), 512):
         roll = model.dynamics.rollout(
-            torch.from_numpy(y[i : i + 512, :c]).float(),
-            torch.from_numpy(e[i : i + 512]).float(),
+            torch.from_numpy(y[i : i + 512, :c]).float().to(dev),
+            torch.from_numpy(e[i : i + 512]).float().to(dev),
             steps=y.shape[1] - c,
-            objects=objects.index_batch(slice(i, i + 512)),
+            objects=objects.index_batch(slice(i, i + 512)).to(dev),
             return_objects=True,
         )
-        out.append(roll[:, :, k:].numpy())
+        out.append(roll[:, :, k:].cpu().numpy())
     return np.concatenate(out)
 
 

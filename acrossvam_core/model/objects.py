@@ -69,6 +69,10 @@ class ObjectInputs:
         """No objects (every slot padding)."""
         return cls(torch.zeros(batch, steps, slots, 6), torch.zeros(batch, slots, APPEARANCE_DIM))
 
+    def to(self, device: torch.device | str) -> ObjectInputs:
+        """Both fields on ``device``."""
+        return ObjectInputs(self.geometry.to(device), self.appearance.to(device))
+
     def index_time(self, index: slice) -> ObjectInputs:
         return ObjectInputs(self.geometry[:, index], self.appearance)
 
