@@ -22,7 +22,8 @@ def cluster() -> Iterator[None]:
     """A local Ray cluster of 2 CPUs for this module (``--ray auto`` finds it already running)."""
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # "local": a cluster of its own, never a head that happens to run on the machine
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 

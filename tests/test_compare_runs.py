@@ -40,7 +40,7 @@ class FakeRuns:
     def __init__(self) -> None:
         self.base = [synthetic_record(i, size=16) for i in range(2)]
 
-    def open_inputs(self, spec: Any) -> Inputs:
+    def open_inputs(self, spec: Any, **_: Any) -> Inputs:
         names = [
             spec.run_name or "A",
             *(spec.compare_names or [f"run{i + 2}" for i in range(len(spec.compare))]),

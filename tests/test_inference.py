@@ -188,7 +188,11 @@ def test_decode_reuses_the_frames_of_unchanged_steps(
     (part,) = session.decode(["what if"], Particles(geometry=geom), reuse=base)
     assert calls == [(1, 2), (1, 5)]
     for name in ("delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha"):
-        np.testing.assert_array_equal(getattr(part, name), getattr(full, name), err_msg=name)
+        # A one-frame decode and a five-frame one take different bf16 kernel paths: equal up to
+        # rounding (at most one uint8 level, on a few pixels); the reused frames are the base's own.
+        a, b = getattr(part, name).astype(np.float64), getattr(full, name).astype(np.float64)
+        scale = 1.0 if getattr(part, name).dtype == np.uint8 else 1 / 64
+        assert np.abs(a - b).max() <= scale and (a != b).mean() < 1e-3, name
         np.testing.assert_array_equal(getattr(part, name)[[0, 2, 3]], getattr(base, name)[[0, 2, 3]])
     assert not np.array_equal(part.proposal[4], base.proposal[4])  # the moved particle is rendered
     np.testing.assert_array_equal(part.geometry, geom[0].numpy())

@@ -33,7 +33,7 @@ class FakeModel:
         self.computed: list[str] = []
         self.base = [synthetic_record(i, size=16) for i in range(2)]
 
-    def open_inputs(self, spec: Any) -> Any:
+    def open_inputs(self, spec: Any, **_: Any) -> Any:
         from acrossvam_viz.sessions import Inputs
 
         clips = [FakeClip(f"clip-{i}") for i in range(4)]

@@ -122,14 +122,7 @@ def run_training(
             _save(model, ckpt_dir, extra, "cache")
     if "dynamics" in stages:
         assert cache is not None
-        # Like stage iv: a fresh dynamics of the preset's config, also when continuing from a
-        # checkpoint, so the main model and its controls start alike (same init, same budget) and
-        # no variant of an earlier run survives.
-        fresh = dataclasses.replace(get_preset(preset).dynamics, text_dim=model.config.dynamics.text_dim)
-        model.config = dataclasses.replace(model.config, dynamics=fresh)
-        torch.manual_seed(seed)
-        model.dynamics = ParticleDynamics(model.config.dynamics).to(device)
-        model.variants.clear()
+        _fresh_dynamics(model, preset, seed, device)
         _stage_dynamics(
             model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra
         )
@@ -159,6 +152,17 @@ def run_training(
     if distributed.is_main():
         (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
     return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
+
+
+def _fresh_dynamics(model: AcrossVAM, preset: str, seed: int, device: torch.device) -> None:
+    """Like stage iv: a fresh dynamics of the preset's config, also when continuing from a
+    checkpoint, so the main model and its controls start alike (same init, same budget) and no
+    variant of an earlier run survives."""
+    fresh = dataclasses.replace(get_preset(preset).dynamics, text_dim=model.config.dynamics.text_dim)
+    model.config = dataclasses.replace(model.config, dynamics=fresh)
+    torch.manual_seed(seed)
+    model.dynamics = ParticleDynamics(model.config.dynamics).to(device)
+    model.variants.clear()
 
 
 def _clear_states(state: Path) -> None:
