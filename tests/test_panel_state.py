@@ -264,7 +264,7 @@ def test_views_draw_particles_and_trajectories() -> None:
     traj = np.random.default_rng(0).random((9, 3, 6))
     seg = views.trajectory_segments(traj, 0.1)
     assert seg.shape == (8 * 3, 2, 3) and np.allclose(seg[0, 0], [traj[0, 0, 0], 1 - traj[0, 0, 1], 0])
-    data, series = views.plot_data({"ground_truth": traj, "edited": traj}, slot=2, axis=1)
+    data, series = views.plot_data({"ground_truth": traj, "edited": traj.copy()}, slot=2, axis=1)
     assert len(data) == len(series) == 3 and np.allclose(data[2], traj[:, 2, 1])
 
 
@@ -400,4 +400,5 @@ def test_second_checkpoint_adds_its_correct_text_row(
     assert again.predictions["compare"] is res.predictions["compare"]  # from the compare run's own cache
     assert "compare" in to_record(res, st.clip).rollouts  # type: ignore[arg-type]
     _, series = views.plot_data({k: p.geometry for k, p in res.predictions.items()}, slot=2, axis=0)
-    assert [s["label"] for s in series[1:]] == list(res.predictions)
+    # the edited text is the correct one here: one line for both (one cached prediction), then compare
+    assert [s["label"] for s in series[1:]] == ["correct = edited", "shuffled", "compare"]

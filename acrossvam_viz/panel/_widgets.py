@@ -111,12 +111,12 @@ class ZoomViewer:
     """The "Zoom" tab: one frame of a chosen row, four times larger, with a frame slider."""
 
     def __init__(self, gui: viser.GuiApi, rows: dict[str, str], scale: int = 4) -> None:
-        self.rows = {**rows, **RENDER_ROWS}
+        self.rows = {**{r: label for r, label in rows.items() if r != "context"}, **RENDER_ROWS}
         self.labels = {label: row for row, label in self.rows.items()}
         self.scale = scale
         self.row = gui.add_dropdown("Row", tuple(self.labels), initial_value=self.rows["edited"])
-        self.frame = gui.add_slider("Frame t", CONTEXT_FRAMES + 1, CONTEXT_FRAMES + FUTURE_FRAMES, 1,
-                                    CONTEXT_FRAMES + FUTURE_FRAMES)  # fmt: skip
+        last = CONTEXT_FRAMES + FUTURE_FRAMES
+        self.frame = gui.add_slider("Frame t", min=CONTEXT_FRAMES + 1, max=last, step=1, initial_value=last)
         blank = np.full((128 * scale, 128 * scale, 3), 255, np.uint8)
         self.image = gui.add_image(blank, format="png")
         self.shown: tuple[object, ...] = ()
@@ -132,8 +132,6 @@ class ZoomViewer:
             return frames[t], ref, None, frames
         if row == "persistence":
             return frames[CONTEXT_FRAMES - 1], None if gt is None else persistence(gt)[t], ref, frames
-        if row == "context":
-            return None
         preds = result.predictions if result is not None else {}
         name = row.removesuffix("_render").removesuffix("_raw")
         pred = preds.get(name if row != "mask" else "edited")
