@@ -30,8 +30,10 @@ from acrossvam_core.model.objects import ObjectInputs, clip_objects
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
+from acrossvam_core.runtime import native_bf16
 from acrossvam_core.sources import SourcedParticles, resolve_source, source_particles
 
+DECODE_DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
 TEXT_CACHE_TEXTS = 4096  # embeddings kept by a session's own text cache (~1.5 kB each at 384-d)
 CONTEXT_CACHE_CLIPS = 32  # encoded clip contexts kept by a session
 
@@ -39,9 +41,11 @@ CONTEXT_CACHE_CLIPS = 32  # encoded clip contexts kept by a session
 @dataclass(frozen=True)
 class DecodeStack:
     """The decoder and the blend masks as inference runs them: a copy with bf16 weights in
-    channels_last. Native bf16 runs the 5-frame decode ~1.3x faster on this CPU than the fp32 weights
-    under autocast, which re-casts every weight per call and keeps GroupNorm in fp32. Built once per
-    session or evaluation from a trained model; the model itself keeps its fp32 weights."""
+    channels_last. Native bf16 runs the 5-frame decode ~1.3x faster than the fp32 weights under
+    autocast, which re-casts every weight per call and keeps GroupNorm in fp32, on a CPU with native
+    bf16 (AMX or AVX512-BF16); where oneDNN emulates bf16 (AVX2 only), fp32 weights are ~8x faster
+    (:func:`fast_decode_dtype`). Built once per session or evaluation from a trained model; the model
+    itself keeps its fp32 weights."""
 
     decoder: MotionAppearanceDecoder
     masks: Mapping[str, BlendMask]
@@ -62,6 +66,22 @@ class DecodeStack:
     def image(self, x: torch.Tensor) -> torch.Tensor:
         """An fp32 (B, C, H, W) input in the stack's dtype and memory format."""
         return x.to(self.dtype).contiguous(memory_format=torch.channels_last)
+
+
+def fast_decode_dtype() -> torch.dtype:
+    """The faster decode precision on this CPU: bf16 where it is native (or unknown: the default
+    stack's), fp32 where oneDNN would emulate it (the 5-frame decode: 2.4 s of CPU in bf16, 0.3 s in
+    fp32 on an AVX2-only AMD EPYC; ~1.3x faster in bf16 than fp32 where bf16 is native)."""
+    return torch.float32 if native_bf16() is False else torch.bfloat16
+
+
+def decode_dtype(name: str) -> torch.dtype:
+    """``auto`` (:func:`fast_decode_dtype`), ``bf16`` or ``fp32`` → the torch dtype."""
+    if name == "auto":
+        return fast_decode_dtype()
+    if name not in DECODE_DTYPES:
+        raise ValueError(f"decode precision must be auto, {' or '.join(DECODE_DTYPES)}, got {name!r}")
+    return DECODE_DTYPES[name]
 
 
 @dataclass(frozen=True)
@@ -153,6 +173,14 @@ class InferenceSession:
         self._contexts: OrderedDict[str, EncodedContext] = OrderedDict()
         self.decode_workers = decode_workers
         self._pool: ThreadPoolExecutor | None = None
+
+    def set_decode_dtype(self, dtype: torch.dtype) -> None:
+        """Decode in ``dtype`` from now on (a new :class:`DecodeStack`); the encoded contexts hold the
+        stack's residual codes, so they are dropped and re-encoded on use."""
+        if dtype != self.stack.dtype:
+            self.stack = DecodeStack.from_model(self.model, dtype)
+            self._contexts.clear()
+            self.context = None
 
     def close(self) -> None:
         """Stop the decode threads (a later predict starts them again)."""

@@ -49,6 +49,29 @@ def keep_freed_memory() -> bool:
     )
 
 
+BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16", "bf16"})  # x86 (AMX, AVX-512) and ARM cpuinfo names
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU feature flags Linux reports (``flags``, or ``Features`` on ARM); empty where unknown."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return frozenset(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def native_bf16() -> bool | None:
+    """Whether the CPU computes bf16 natively (AMX-BF16, AVX512-BF16 or ARM BF16), None where the flags
+    are unknown. Without it oneDNN emulates bf16: on an AVX2-only AMD EPYC a 16-channel 3×3 conv over
+    5 × 128² ran 11x slower in bf16 than in fp32 (67.6 vs 5.9 ms)."""
+    flags = cpu_flags()
+    return bool(flags & BF16_FLAGS) if flags else None
+
+
 def verbose() -> bool:
     """Whether the ``acrossvam`` logger shows debug messages (the CLI's ``-v``)."""
     return logging.getLogger("acrossvam").isEnabledFor(logging.DEBUG)

@@ -39,6 +39,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="a second checkpoint: its correct-text rollout is shown as a row beside the main one",
     )
     add_device_arg(panel)
+    panel.add_argument(
+        "--decode",
+        default="auto",
+        choices=("auto", "bf16", "fp32"),
+        help="decode precision: auto (bf16 where the CPU has it natively, else fp32, ~8x faster there), "
+        "bf16 (the evaluation's frames exactly) or fp32",
+    )
     panel.set_defaults(func=_panel)
 
 
@@ -95,6 +102,7 @@ def _panel(args: argparse.Namespace) -> int:
             threads=args.threads,
             particles=args.particles,
             compare=compare,
+            decode=args.decode,
         )
     except OSError as err:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {err}") from None

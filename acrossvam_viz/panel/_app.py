@@ -39,7 +39,7 @@ from viser._messages import RemoveNotificationMessage
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES, PROTOCOLS, SPLITS
 from acrossvam_core.errors import UsageError
-from acrossvam_core.inference import InferenceSession
+from acrossvam_core.inference import InferenceSession, decode_dtype
 from acrossvam_core.runtime import keep_freed_memory
 from acrossvam_core.sources import check_particles
 from acrossvam_viz.display_text import display_options, display_text
@@ -524,7 +524,10 @@ class PanelApp:
     (``auto``, ``masks``, ``proposals``) is where every clip's particles come from.
 
     ``compare`` (a second checkpoint's :class:`~._state.Compared`) adds its correct-text row beside
-    the main one (and its line to the plots and the 3D scene).
+    the main one (and its line to the plots and the 3D scene). ``decode`` is the decode precision
+    while the app runs: ``auto`` (bf16 where the CPU has it natively, else fp32: ~8x faster there;
+    :func:`~acrossvam_core.inference.fast_decode_dtype`), ``bf16`` (the evaluation's frames, bit for
+    bit) or ``fp32``.
 
     A taken ``port`` raises :class:`~acrossvam_core.errors.UsageError` (viser would move on to the
     next port). Only the panel's own pages may open its WebSocket, and with ``token`` (default) only
@@ -535,8 +538,8 @@ class PanelApp:
                  host: str = "127.0.0.1", port: int = 8080, record_dir: str | Path = "runs/panel",
                  open_sink: Callable[[], Sink] | None = None, provenance: Mapping[str, str] | None = None,
                  threads: int | None = 1, decode_workers: int = 2, verbose: bool = False,
-                 particles: str = "auto", token: bool = True,
-                 compare: Compared | None = None) -> None:  # fmt: skip
+                 particles: str = "auto", token: bool = True, compare: Compared | None = None,
+                 decode: str = "auto") -> None:  # fmt: skip
         check_port_free(host, port)
         self.particles = check_particles(session.model, particles)
         self.compare = compare
@@ -549,6 +552,10 @@ class PanelApp:
         if threads is not None:
             torch.set_num_threads(threads)
         session.decode_workers = decode_workers
+        self._dtype = session.stack.dtype
+        session.set_decode_dtype(decode_dtype(decode))
+        if compare is not None:
+            compare.session.set_decode_dtype(session.stack.dtype)
         keep_freed_memory()
         self.session, self.catalog, self.split = session, ClipCatalog(dataset), split
         self.worker, self.cache = InferenceWorker(), PredictionCache()
@@ -605,6 +612,7 @@ class PanelApp:
         self.server.stop()
         torch.set_num_threads(self._threads)
         self.session.decode_workers = self._decode_workers
+        self.session.set_decode_dtype(self._dtype)
         self.session.close()
         if self.compare is not None:
             self.compare.session.close()
