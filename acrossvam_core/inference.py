@@ -300,9 +300,8 @@ class InferenceSession:
         ``reuse``, an earlier prediction of this context and mask seed (one instruction only), lends
         its frames to every future step whose geometry it shares, and only the other steps are
         decoded: each frame is decoded independently of the others (the prior is conditioned on its
-        step only), so the frames equal a full decode's up to bf16 rounding (a one-frame batch takes
-        other kernel paths: at most one uint8 level, on a few pixels). An edit of one particle at one
-        step decodes one frame."""
+        step only), so the frames are a full decode's (up to the rounding bf16 kernels give a smaller
+        batch, ±2 of 255). An edit of one particle at one step decodes one frame."""
         geometry = particles.geometry.to(self.device)
         ctx = self.context
         if ctx is None:

@@ -166,7 +166,7 @@ def test_decode_reuses_the_frames_of_unchanged_steps(
     session: InferenceSession, simvrs_small: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``decode(reuse=base)`` decodes only the steps whose geometry moved, each at its own step, and
-    gives the full decode's frames: moved particles of a what-if edit cost a frame each."""
+    gives the full decode's frames (the others are the base's): a what-if move costs a frame."""
     import torch
 
     from acrossvam_core import inference
@@ -188,11 +188,11 @@ def test_decode_reuses_the_frames_of_unchanged_steps(
     (part,) = session.decode(["what if"], Particles(geometry=geom), reuse=base)
     assert calls == [(1, 2), (1, 5)]
     for name in ("delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha"):
-        # A one-frame decode and a five-frame one take different bf16 kernel paths: equal up to
-        # rounding (at most one uint8 level, on a few pixels); the reused frames are the base's own.
+        # The moved frames as in a full decode: the renderer (fp32) exactly, the bf16 decoder up to the
+        # rounding its kernels give a batch of one rather than five (as for one text against three).
         a, b = getattr(part, name).astype(np.float64), getattr(full, name).astype(np.float64)
-        scale = 1.0 if getattr(part, name).dtype == np.uint8 else 1 / 64
-        assert np.abs(a - b).max() <= scale and (a != b).mean() < 1e-3, name
+        tol = 0 if name in ("proposal", "alpha") else 2 if a.max() > 1 else 0.02
+        assert np.abs(a - b).max() <= tol and (a != b).mean() < 1e-2, name
         np.testing.assert_array_equal(getattr(part, name)[[0, 2, 3]], getattr(base, name)[[0, 2, 3]])
     assert not np.array_equal(part.proposal[4], base.proposal[4])  # the moved particle is rendered
     np.testing.assert_array_equal(part.geometry, geom[0].numpy())

@@ -472,11 +472,12 @@ class ClientPanel:
         return gt | {k: p.geometry for k, p in result.predictions.items()}
 
     def _show_3d(self, result: PanelResult) -> bool:
-        """The 3D trajectories and the what-if handle, and the zoom: the views that catch up."""
+        """The 3D trajectories and the what-if handle, and the zoom: the views that catch up.
+        ``scene_at`` is stamped first, so whoever sees the new trajectories sees their time."""
+        self.scene_at = time.perf_counter()
         views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
         self.what_if.place(result, self.state)
         self._show_zoom()
-        self.scene_at = time.perf_counter()
         return False
 
     def _show_zoom(self) -> bool:
