@@ -41,8 +41,9 @@ from typing import Any
 import torch
 
 from acrossvam_core.data import open_dataset
-from acrossvam_core.inference import InferenceSession
+from acrossvam_core.inference import InferenceSession, decode_dtype
 from acrossvam_core.model.world_model import load_checkpoint
+from acrossvam_core.runtime import native_bf16
 from acrossvam_viz.panel import PanelApp
 from acrossvam_viz.panel._app import PAUSE_3D_S
 from acrossvam_viz.panel._state import PanelState
@@ -84,6 +85,14 @@ MOVE_X = 'xpath=//label[normalize-space()="Move x (px)"]/following::input[1]'
 TIMINGS = ("round_trip", "server_compute", "input_to_request", "request_to_push", "push_to_shown")
 PAINTED_JS = """() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(
   () => r(performance.timeOrigin + performance.now()))))"""
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln.partition(":")[2].strip() for ln in f if ln.startswith("model name")), "unknown")
+    except OSError:
+        return "unknown"
 
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
@@ -233,7 +242,7 @@ def measure(
     session = InferenceSession(load_checkpoint(args.checkpoint).model)
     app = PanelApp(
         session, open_dataset(args.data), port=_free_port(), open_sink=lambda: None, threads=args.threads,
-        decode_workers=args.decode_workers,
+        decode_workers=args.decode_workers, decode=args.decode,
     )  # type: ignore[arg-type, return-value]  # fmt: skip
     load0 = os.getloadavg()
     default_pass = not (follow_typing or cached)
@@ -289,6 +298,7 @@ def main() -> None:
     ap.add_argument("--chromium", default="/usr/bin/chromium")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads in the panel (default 1)")
     ap.add_argument("--decode-workers", type=int, default=2, help="the panel's decode threads (default 2)")
+    ap.add_argument("--decode", default="auto", choices=("auto", "bf16", "fp32"), help="decode precision")
     ap.add_argument("--pauses", type=int, default=8, help="typing pauses for the 3D catch-up timing")
     ap.add_argument("--what-if-edits", type=int, default=22, help="what-if particle moves to time")
     ap.add_argument(
@@ -299,8 +309,10 @@ def main() -> None:
     args = ap.parse_args()
     full = measure(args, screenshot_to=args.screenshot)
     out: dict[str, Any] = {
-        "machine": {"cpu": platform.machine(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                    "torch_threads_in_panel": args.threads, "decode_workers": args.decode_workers},
+        "machine": {"cpu": platform.machine(), "cpu_model": _cpu_model(), "native_bf16": native_bf16(),
+                    "cpu_count": os.cpu_count(), "torch": torch.__version__,
+                    "torch_threads_in_panel": args.threads, "decode_workers": args.decode_workers,
+                    "decode": f"{args.decode} → {str(decode_dtype(args.decode)).removeprefix('torch.')}"},
         "setup": {"data": str(args.data), "checkpoint": str(args.checkpoint), "edits": args.edits,
                   "browser": "headless Chromium (Playwright), software WebGL, same 2 cores as the server",
                   "edit": "new text in the Instruction box"},

@@ -199,3 +199,30 @@ def test_decode_reuses_the_frames_of_unchanged_steps(
     assert part.instruction == "what if" and base.geometry[5, 0, 0] != part.geometry[5, 0, 0]
     with pytest.raises(ValueError, match="one instruction"):
         session.decode(["a", "b"], Particles(geometry=geom.expand(2, -1, -1, -1)), reuse=base)
+
+
+def test_decode_precision_follows_the_cpu(
+    session: InferenceSession, simvrs_small: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``auto`` decodes in fp32 where the CPU has no native bf16 (oneDNN would emulate it), else in
+    bf16; switching re-encodes the contexts, and the frames agree up to bf16 rounding."""
+    import torch
+
+    from acrossvam_core import inference
+
+    monkeypatch.setattr(inference, "native_bf16", lambda: False)
+    assert inference.decode_dtype("auto") == torch.float32
+    monkeypatch.setattr(inference, "native_bf16", lambda: None)  # flags unknown: the default stack's
+    assert inference.decode_dtype("auto") == inference.decode_dtype("bf16") == torch.bfloat16
+    with pytest.raises(ValueError, match="decode precision"):
+        inference.decode_dtype("fp16")
+    clip = open_dataset(simvrs_small).split("test")[0]
+    other = InferenceSession(session.model)
+    other.encode(clip)
+    (a,) = other.predict("lift the arm")
+    other.set_decode_dtype(torch.float32)
+    assert other.context is None and other.stack.dtype == torch.float32 and not other._contexts
+    other.encode(clip)
+    (b,) = other.predict("lift the arm")
+    np.testing.assert_array_equal(a.geometry, b.geometry)  # the dynamics never ran in the stack's dtype
+    assert np.abs(a.delivered.astype(float) - b.delivered).mean() < 2.0
