@@ -298,7 +298,7 @@ def test_gui_wiring_from_python(
         assert first is not None and "Rollout #" in panel.status.content
         panel.text.value = "lift the arm 🤖"
         assert app.worker.wait_idle(60)
-        res = app.states[7].result
+        res, pushed = app.states[7].result, panel.pushed_at  # delivered before the worker reports idle
         assert res is not None and res.seq > first.seq and res.request.texts["edited"] == "lift the arm 🤖"
         assert not np.array_equal(panel.images["edited"].image, views.message_strip(5, 128, "rolling out…"))
         # Typing leaves the 3D scene to catch up after a pause; the 2-D views are already there.
@@ -307,7 +307,7 @@ def test_gui_wiring_from_python(
         while panel.lines["edited"][0] is not res.predictions["edited"].geometry:
             assert time.monotonic() < deadline, "the 3D scene never caught up"
             time.sleep(0.05)
-        assert panel.scene_at - panel.pushed_at >= pause * 0.9
+        assert panel.scene_at - pushed >= pause * 0.9
         panel.live3d.value = True  # "3D follows typing": the next keystroke redraws it in the same batch
         panel.text.value = "lift the arm slowly"
         assert app.worker.wait_idle(60)

@@ -92,6 +92,7 @@ class ClientPanel:
         self.pushed_at = 0.0  # perf_counter when the last result's views were queued for the browser
         self.scene_at = 0.0  # perf_counter when the 3D trajectories were last queued
         self._catch_up: threading.Timer | None = None
+        self.closed = False
         self.lines: views.Lines = {}
         # Dataset text is shown through display_text: each dropdown maps its labels back to indices,
         # and the Instruction box remembers (what it shows, the raw text it stands for).
@@ -496,7 +497,7 @@ class ClientPanel:
 
     def _catch_up_3d(self, result: PanelResult) -> None:
         with self.lock:
-            if self.state.result is result:  # still the one shown: nothing newer arrived meanwhile
+            if not self.closed and self.state.result is result:  # nothing newer arrived meanwhile
                 with self.client.atomic():
                     self._show_3d(result)
 
@@ -504,6 +505,13 @@ class ClientPanel:
         if self._catch_up is not None:
             self._catch_up.cancel()
             self._catch_up = None
+
+    def close(self) -> None:
+        """No more writes to this client: a catch-up timer already waiting for the lock finds it closed
+        (the server may be stopping)."""
+        with self.lock:
+            self.closed = True
+            self.cancel_catch_up()
 
     def _show_plots(self, result: PanelResult) -> bool:
         slot = views.slot_names(self.state.slots).index(self.slot.value)
@@ -608,7 +616,7 @@ class PanelApp:
     def close(self) -> None:
         self.worker.close()
         for panel in list(self.panels.values()):
-            panel.cancel_catch_up()
+            panel.close()
         self.recorder.close()
         self.server.stop()
         torch.set_num_threads(self._threads)
@@ -625,4 +633,4 @@ class PanelApp:
         self.worker.discard(client.client_id)
         panel = self.panels.pop(client.client_id, None)
         if panel is not None:
-            panel.cancel_catch_up()
+            panel.close()
