@@ -73,7 +73,9 @@ def local_ray(cpus: int) -> float:
     """Start a local Ray cluster of ``cpus`` CPUs; returns its start-up seconds."""
     import ray
 
-    t, _ = timed(lambda: ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False))
+    t, _ = timed(
+        lambda: ray.init(address="local", num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+    )
     return t
 
 
@@ -85,11 +87,14 @@ def cli(args: list[str]) -> float:
     return round(time.perf_counter() - t0, 2)
 
 
+HEAD_PORT = 6391  # the benchmark's own head, named by address (another cluster may run here too)
+
+
 def ray_head(cpus: int) -> tuple[subprocess.Popen[str], float]:
-    """A local Ray head of ``cpus`` CPUs (``ray start --head --block``, its own process group) and
-    the seconds it took to come up."""
+    """A local Ray head of ``cpus`` CPUs on :data:`HEAD_PORT` (``ray start --head --block``, its own
+    process group) and the seconds it took to come up."""
     cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--num-cpus", str(cpus),
-           "--include-dashboard", "false", "--disable-usage-stats"]  # fmt: skip
+           "--port", str(HEAD_PORT), "--include-dashboard", "false", "--disable-usage-stats"]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
@@ -110,7 +115,8 @@ def bench_generation(tmp: Path, clips: int) -> dict[str, Any]:
         rows[name] = {"seconds": cli([*base, "--out", str(tmp / name), *extra])}
     head, start = ray_head(2)
     try:
-        rows["ray_2_cpus"] = {"seconds": cli([*base, "--out", str(tmp / "ray_2"), "--ray", "auto"]),
+        address = ["--ray", f"127.0.0.1:{HEAD_PORT}"]
+        rows["ray_2_cpus"] = {"seconds": cli([*base, "--out", str(tmp / "ray_2"), *address]),
                               "cluster_start_seconds": start}  # fmt: skip
     finally:
         os.killpg(head.pid, signal.SIGTERM)  # `ray start --block` stops its cluster on SIGTERM
@@ -119,7 +125,7 @@ def bench_generation(tmp: Path, clips: int) -> dict[str, Any]:
     return {
         "data": f"small preset, test split, first {clips} clips (whole simulation units)",
         "how": "`acrossvam data generate` in a fresh process each; Ray: a local 2-CPU head started "
-        "first (`ray start --head --num-cpus 2`, timed apart), the command connecting with --ray auto",
+        "first (`ray start --head --num-cpus 2`, timed apart), the command connecting with --ray HOST:PORT",
         **rows,
         "clips": sum(1 for _ in (tmp / "workers_1" / fmt.CLIPS_DIR).iterdir()),
         "ratio_1_over_2_workers": round(rows["workers_1"]["seconds"] / rows["workers_2"]["seconds"], 3),
