@@ -63,7 +63,7 @@ EDIT_JS = """async ([xpath, text, seq, row]) => {
     .singleNodeValue;
   const imgs = () => [Array.from(document.querySelectorAll('img[src^="blob:"]'))
     .find(i => (i.parentElement?.parentElement?.innerText || '').trim().startsWith(row))];
-  const before = imgs().map(i => i.src);
+  const before = imgs().map(i => i?.src);  // a row not shown yet has no image
   const status = () => Array.from(document.querySelectorAll('p'))
     .some(p => p.textContent.startsWith(`Rollout #${seq} ·`));
   const done = () => status() && imgs().every((im, i) => im && im.src !== before[i]);
@@ -165,7 +165,7 @@ def server_breakdown(app: PanelApp, edits: int = 12) -> dict[str, Any]:
         t.append(time.perf_counter())
         jpeg = encode("jpeg", strips["mask"], None, "rgb")
         t.append(time.perf_counter())
-        for k, a, b in zip(stages, t, t[1:], strict=True):
+        for k, a, b in zip(stages, t[:-1], t[1:], strict=True):
             stages[k].append((b - a) * 1e3)
         html = views.metrics_html(res.request.texts, res.errors, res.gap_percent)
         sizes = {
@@ -267,8 +267,8 @@ def measure(
             catch_up = [] if follow_typing or cached else [
                 _catch_up(page, app, cid, f"reach toward the cube, pause {i}") for i in range(args.pauses)
             ]  # fmt: skip
-            # What-if moves of the gripper's last future position, alternating in 0.5 px steps.
-            moves = [_move(page, app, cid, 4.0 + (i % 8) * 0.5 + (i // 8) * 0.25)
+            # What-if moves of the gripper's last future position in the input's 0.5 px steps.
+            moves = [_move(page, app, cid, 4.0 + (i % 16) * 0.5)
                      for i in range(args.what_if_edits if default_pass else 0)]  # fmt: skip
             if screenshot_to is not None:
                 screenshot(page, app, cid, screenshot_to)
