@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from acrossvam_core.model.config import DynamicsConfig, get_preset
-from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable, dynamics_loss
+from acrossvam_core.model.dynamics import REF_DIM, ParticleDynamics, count_trainable, dynamics_loss
 from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs
 from acrossvam_core.model.text import RandomLabelTower
 
@@ -39,8 +39,9 @@ def test_parameter_count_matches_paper() -> None:
     assert 252_000 <= n768 <= 308_000, n768
     assert n384 < n768
     assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384
-    # The objects preset adds the object slots: one shared embedding and the appearance projection.
-    objects = 64 + (APPEARANCE_DIM + 1) * 64
+    # The objects preset adds the object slots: one shared embedding, the appearance projection and
+    # the referring score (text and appearance maps, its vector).
+    objects = 64 + (APPEARANCE_DIM + 1) * 64 + (384 + APPEARANCE_DIM) * REF_DIM + 64
     assert count_trainable(ParticleDynamics(get_preset("objects").dynamics)) == n384 + objects
 
 
@@ -238,6 +239,7 @@ def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert out["modules"]["text_tower:openclip-convnext_large_d_320"]["frozen"] > 100_000_000
     assert out["modules"]["codec"]["trainable"] == 0 and out["modules"]["codec"]["frozen"] > 0
     assert out["dynamics_object_slots"] == MAX_OBJECTS
-    assert out["dynamics_object_trainable"] == 64 + (APPEARANCE_DIM + 1) * 64
+    ref = 768 * REF_DIM + APPEARANCE_DIM * REF_DIM + 64  # the referring score: text, appearance, vector
+    assert out["dynamics_object_trainable"] == 64 + (APPEARANCE_DIM + 1) * 64 + ref
     parts = ("dynamics", "decoder.app_encoder", "decoder.prior", "decoder.refiner", "mask")
     assert out["total_trainable"] == sum(out["modules"][p]["trainable"] for p in parts)

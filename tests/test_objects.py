@@ -149,3 +149,41 @@ def test_record_and_sinks_carry_the_objects(
     entities = next(iter(read_rrd(path).values()))
     assert n.overlay(n.GT_OBJECTS, n.BOXES) in entities
     assert n.overlay(n.prediction_objects("correct"), n.BOXES) in entities
+
+
+def test_untrained_object_model_holds_objects_still_and_extrapolates_parts() -> None:
+    """With the velocity prior and a silent head the parts move at constant velocity while the
+    objects stay where the context left them: objects get no velocity prior (they move only when
+    pushed), so a mask's jittering centre is not extrapolated."""
+    net = _trained_like()
+    y, e, obj = _batch()
+    torch.nn.init.zeros_(net.head.weight)
+    torch.nn.init.zeros_(net.head.bias)
+    y[..., 2:4], obj.geometry[..., 2:4] = 0.2, 0.2  # no scale clamping
+    out = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    step = y[:, 3, :, :2] - y[:, 2, :, :2]
+    torch.testing.assert_close(out[:, 8, :3, :2], y[:, 3, :, :2] + 5 * step, rtol=0, atol=1e-5)
+    held = obj.geometry[:, 3:4].expand(-1, 5, -1, -1)
+    torch.testing.assert_close(out[:, 4:, 3:], held, rtol=0, atol=0)
+    assert (obj.geometry[:, 3, :, :2] - obj.geometry[:, 2, :, :2]).abs().max() > 1e-2  # they did move
+
+
+def test_referring_score_ties_text_to_an_objects_appearance() -> None:
+    """The referring score is bilinear in text and appearance; with its vector zero (initialisation)
+    the object tokens ignore it, and with it set the predictions depend on which object the text
+    matches, not only on the text (an object-order-free, per-slot signal)."""
+    net = _trained_like()
+    y, e, obj = _batch()
+    scores = net.referring_scores(e, obj)
+    assert scores.shape == (3, MAX_OBJECTS)
+    torch.testing.assert_close(net.referring_scores(2 * e, obj), 2 * scores)  # linear in the text
+    with torch.no_grad():
+        net.ref_vec.zero_()
+    silent = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    with torch.no_grad():
+        net.ref_text.weight.mul_(-1.0)  # flips every score: no effect while the vector is zero
+    torch.testing.assert_close(net.rollout(y[:, :4], e, objects=obj, return_objects=True), silent)
+    with torch.no_grad():
+        net.ref_vec.normal_(0.0, 0.5)
+    flipped = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    assert (flipped - silent).abs().max() > 1e-3

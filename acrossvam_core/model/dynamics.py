@@ -20,8 +20,12 @@ velocity. Predicted presence is clamped to ``[0, 1]`` and scale to ``>= min_scal
 With ``object_slots > 0`` the scene's objects (:mod:`acrossvam_core.model.objects`) join the K robot
 slots: every object slot shares one learned embedding plus a projection of its appearance descriptor
 (so the model is permutation-equivariant over objects), padding slots are masked out of the slot
-attention, and objects are predicted like parts (a pushed object moves). Without objects — or with
-every slot padding — the robot slots see exactly the parts-only computation.
+attention, and objects are predicted like parts (a pushed object moves). A *referring score* per
+object, ``⟨P e_c, Q a_n⟩ / √R`` of the text and the object's appearance ``a_n``, scales one learned
+vector added to that object's token: which object the instruction names is one number per slot the
+attention can use (FiLM alone modulates every slot alike). Objects get no velocity prior: they stand
+still unless pushed, so the context's jitter of a mask's centre is not extrapolated. Without objects —
+or with every slot padding — the robot slots see exactly the parts-only computation.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from acrossvam_core.model.objects import APPEARANCE_DIM, ObjectInputs
 from acrossvam_core.model.particles import DEPTH, GEOM_DIM, PRESENCE
 
 IN_DIM = GEOM_DIM + 4  # geometry + (Δp, Δs)
+REF_DIM = 8  # the text–appearance space of the objects' referring score
 
 FiLM = tuple[torch.Tensor, torch.Tensor]  # (1 + γ, β), each (B, 1, 1, W)
 
@@ -156,6 +161,9 @@ class ParticleDynamics(nn.Module):
         if config.object_slots:
             self.obj_emb = nn.Parameter(torch.randn(w) * 0.02)
             self.obj_app = nn.Linear(APPEARANCE_DIM, w)
+            self.ref_text = nn.Linear(config.text_dim, REF_DIM, bias=False)
+            self.ref_app = nn.Linear(APPEARANCE_DIM, REF_DIM, bias=False)
+            self.ref_vec = nn.Parameter(torch.zeros(w))  # zero: an untrained model ignores the score
         self.time_emb = nn.Parameter(torch.randn(config.steps, w) * 0.02)
         self.blocks = nn.ModuleList(_Block(config) for _ in range(config.layers))
         self.norm_out = nn.LayerNorm(w)
@@ -173,19 +181,28 @@ class ParticleDynamics(nn.Module):
             raise ValueError(f"text embedding must be (B, {self.config.text_dim}), got {tuple(e.shape)}")
         return [cast(_Block, blk).film_params(e) for blk in self.blocks]
 
-    def _slots(self, objects: ObjectInputs | None) -> _Slots:
+    def referring_scores(self, e: torch.Tensor, objects: ObjectInputs) -> torch.Tensor:
+        """``(B, N)``: how strongly the text ``e: (B, E)`` names each object (its appearance)."""
+        t = self.ref_text(e)[:, None]  # (B, 1, R)
+        return (t * self.ref_app(objects.appearance)).sum(-1) / REF_DIM**0.5
+
+    def _slots(self, objects: ObjectInputs | None, e: torch.Tensor) -> _Slots:
         """Slot embeddings and attention keys: parts only, or parts then ``objects``' slots."""
         parts = self.config.slots
         if objects is None:
             return _Slots(self.slot_emb[None], None, parts)
         b = objects.appearance.shape[0]
-        obj = self.obj_emb + self.obj_app(objects.appearance)  # (B, N, W)
+        score = self.referring_scores(e, objects)[..., None]  # (B, N, 1)
+        obj = self.obj_emb + self.obj_app(objects.appearance) + score * self.ref_vec  # (B, N, W)
         embed = torch.cat([self.slot_emb[None].expand(b, -1, -1), obj], dim=1)
         keys = torch.cat([torch.ones(b, parts, dtype=torch.bool, device=obj.device), objects.valid], dim=1)
         return _Slots(embed, keys, parts)
 
-    def _with_objects(self, y: torch.Tensor, objects: ObjectInputs | None) -> tuple[torch.Tensor, _Slots]:
-        """``y: (B, L, K, 6)`` -> ``(B, L, K+N, 6)`` with the objects' first L steps (if any)."""
+    def _with_objects(
+        self, y: torch.Tensor, objects: ObjectInputs | None, e: torch.Tensor
+    ) -> tuple[torch.Tensor, _Slots]:
+        """``y: (B, L, K, 6)`` -> ``(B, L, K+N, 6)`` with the objects' first L steps (if any), and
+        the slots (their embeddings depend on the text ``e: (B, E)`` through the referring score)."""
         if objects is not None and not self.config.object_slots:
             objects = None  # a parts-only model ignores objects
         if objects is not None:
@@ -194,7 +211,7 @@ class ParticleDynamics(nn.Module):
                     f"objects have {objects.geometry.shape[1]} steps, need at least {y.shape[1]}"
                 )
             y = torch.cat([y, objects.geometry[:, : y.shape[1]].to(y.dtype)], dim=2)
-        return y, self._slots(objects)
+        return y, self._slots(objects, e)
 
     def _features(self, y: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:
         """``y: (B, L, S, 6)`` -> ``(B, L, S, 10)``; ``prev: (B, S, 6)`` is the step before ``y[:, 0]``."""
@@ -238,13 +255,13 @@ class ParticleDynamics(nn.Module):
         ``(B, L, S, 6)``: the change of position and scale over the last observed step, i.e.
         ``y_t − y_{t−1}`` while ``t`` is a context step and the last context step's change after it
         (so a correction the network makes is never extrapolated again); zero at the first step and
-        everywhere without ``velocity_prior``."""
+        everywhere without ``velocity_prior``, and for the object slots (after the K parts)."""
         out = torch.zeros_like(y)
         if not self.config.velocity_prior or y.shape[1] < 2:
             return out
-        c = min(self.config.context, y.shape[1])
-        out[:, 1:c, :, :4] = y[:, 1:c, :, :4] - y[:, : c - 1, :, :4]
-        out[:, c:, :, :4] = out[:, c - 1 : c, :, :4]
+        c, k = min(self.config.context, y.shape[1]), self.config.slots
+        out[:, 1:c, :k, :4] = y[:, 1:c, :k, :4] - y[:, : c - 1, :k, :4]
+        out[:, c:, :k, :4] = out[:, c - 1 : c, :k, :4]
         return out
 
     def _check_y(self, y: torch.Tensor, name: str) -> None:
@@ -257,7 +274,7 @@ class ParticleDynamics(nn.Module):
         """Residual updates ``Δy: (B, L, S, 6)`` for every step of ``y: (B, L, K, 6)`` (causal);
         ``S = K`` without objects, ``K + N`` with them (parts first)."""
         self._check_y(y, "y")
-        full, slots = self._with_objects(y, objects)
+        full, slots = self._with_objects(y, objects, e)
         h = self._trunk(self._features(full), self.film_params(e), slots)
         return self._head(h).transpose(1, 2)
 
@@ -270,7 +287,7 @@ class ParticleDynamics(nn.Module):
         ``j+1`` (of the parts, then of the objects when given).
         """
         self._check_y(y, "y")
-        full, _ = self._with_objects(y, objects)
+        full, _ = self._with_objects(y, objects, e)
         prefix = full[:, :-1]
         return self._constrain(prefix + self._prior(prefix) + self.forward(y[:, :-1], e, objects))
 
@@ -302,7 +319,7 @@ class ParticleDynamics(nn.Module):
             raise ValueError(f"batch mismatch: y_ctx has {y_ctx.shape[0]}, e has {e.shape[0]}")
         ctx = contextlib.nullcontext() if differentiable else torch.inference_mode()
         with ctx:
-            full, slots = self._with_objects(y_ctx, objects)
+            full, slots = self._with_objects(y_ctx, objects, e)
             film = self.film_params(e)
             window = self.config.steps
             feats = self._features(full)
@@ -355,7 +372,7 @@ class ParticleDynamics(nn.Module):
             return tf, self.rollout(
                 y[:, :c], e, steps, differentiable=True, objects=objects, return_objects=True
             )
-        full, slots = self._with_objects(y, objects)
+        full, slots = self._with_objects(y, objects, e)
         film = self.film_params(e)
         prefix = full[:, :-1]
         caches = [_KV() for _ in self.blocks]
@@ -397,7 +414,7 @@ def dynamics_loss(
     if not c.object_slots:
         objects = None
     k = c.slots
-    full, _ = model._with_objects(y, objects)
+    full, _ = model._with_objects(y, objects, e)
     tf, roll = model.teacher_and_rollout(y, e, objects)
     err_tr = (tf[:, ctx - 1 :] - full[:, ctx:]).abs()
     err_ro = (roll[:, ctx:] - full[:, ctx:]).abs()

@@ -110,11 +110,14 @@ def model_summary(config: ModelConfig) -> dict[str, Any]:
     summary["text_tower"] = config.text_tower
     summary["text_dim"] = config.dynamics.text_dim
     summary["dynamics_config"] = config.to_dict()["dynamics"]
-    # The object slots (one shared embedding and the appearance projection); the paper has none.
+    # The object slots (one shared embedding, the appearance projection and the referring score's
+    # text and appearance maps and vector); the paper has none.
     dyn = model.dynamics
     summary["dynamics_object_slots"] = config.dynamics.object_slots
     summary["dynamics_object_trainable"] = (
-        sum(p.numel() for p in (dyn.obj_emb, *dyn.obj_app.parameters()))
+        sum(p.numel() for m in (dyn.obj_app, dyn.ref_text, dyn.ref_app) for p in m.parameters())
+        + dyn.obj_emb.numel()
+        + dyn.ref_vec.numel()
         if config.dynamics.object_slots
         else 0
     )

@@ -87,14 +87,9 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         name="default",
     ),
 }
-# ``objects``: the ``default`` schedules with a 2,000-step dynamics (a step with 7 slots costs 2.6x
-# one with 3 on this CPU) and 700-step seeds; the main model and its controls share that budget.
-TRAIN_PRESETS["objects"] = dataclasses.replace(
-    TRAIN_PRESETS["default"],
-    dynamics=StageSchedule(steps=2000, batch=128, lr=1e-3, eval_every=250, warmup=100),
-    seed_steps=700,
-    name="objects",
-)
+# ``objects``: the ``default`` schedules (3,000 dynamics steps, 1,000 for each extra seed); the main
+# model and its controls share that budget. A step with 7 slots costs ~0.3 s at batch 128 here.
+TRAIN_PRESETS["objects"] = dataclasses.replace(TRAIN_PRESETS["default"], name="objects")
 
 
 def get_train_preset(name: str) -> TrainConfig:
