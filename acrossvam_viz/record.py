@@ -13,6 +13,8 @@ masks where the clip has them.
 from __future__ import annotations
 
 import dataclasses
+import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,11 +28,12 @@ from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, PART_NAMES
 from acrossvam_core.inference import EncodedContext, InferenceSession, Prediction
 from acrossvam_core.model.geometry import mask_geometry
-from acrossvam_core.model.objects import object_masks_onehot
+from acrossvam_core.model.objects import ObjectInputs, object_masks_onehot
 from acrossvam_core.model.tracking import Proposals, Tracks, identity_scores
 from acrossvam_core.sources import PARTICLE_SOURCES, resolve_source, source_particles
 from acrossvam_viz.names import PERSISTENCE_SERIES
 
+CUTS = 64  # SceneObjects.cut remembers this many rollouts' rows
 METRIC_NAMES = ("psnr", "ssim", "lpips", "motion_psnr", "trajectory_error")
 LABEL_NAMES = (*PART_NAMES, "none")  # a proposal's label distribution, in this order
 NO_MASKS = "no masks: mask-based particles and predictions do not exist for this clip"
@@ -212,18 +215,60 @@ def add_proposal_diagnostics(
     )
 
 
+@dataclass(frozen=True, eq=False)
+class SceneObjects:
+    """The objects seen in a clip's context, as every view draws them (Rerun, MCAP, the panel):
+    ``names`` of the N seen objects, ``colors`` uint8 (N, 3) their mean context colour, ``truth``
+    float32 (T, N, 6) their geometry from every frame's label maps (read after prediction only) and
+    ``slots`` int64 (N,) their indices among the context's M object slots."""
+
+    names: tuple[str, ...]
+    colors: np.ndarray
+    truth: np.ndarray
+    slots: np.ndarray
+    _cuts: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @classmethod
+    def of(cls, clip: Clip, objects: ObjectInputs, names: Sequence[str]) -> SceneObjects | None:
+        """The seen objects of ``clip`` (maybe none) from its context's object slots
+        (``EncodedContext.objects`` / ``object_names``, or
+        :func:`~acrossvam_core.inference.context_objects`); None for a clip without label maps."""
+        if clip.object_masks is None:
+            return None
+        seen = np.flatnonzero(objects.valid[0].cpu().numpy())
+        colors = (objects.appearance[0, seen, :3].cpu().numpy() * 255).round().astype(np.uint8)
+        labels = object_masks_onehot(clip.object_masks, objects.geometry.shape[2])
+        truth = mask_geometry(labels, clip.depth)[:, seen]
+        return cls(tuple(names[i] for i in seen), colors, truth, seen.astype(np.int64))
+
+    def cut(self, objects: np.ndarray | None) -> np.ndarray | None:
+        """A rollout's object rows (T, M, 6) → those of the seen objects (T, N, 6); None stays None.
+        The same rows give the very same array (remembered for the last :data:`CUTS` rollouts), so a
+        view that skips an array it already shows skips a cached prediction's objects too."""
+        if objects is None:
+            return None
+        with self._lock:
+            hit = self._cuts.get(id(objects))
+            if hit is not None and hit[0] is objects:
+                return hit[1]
+            while len(self._cuts) >= CUTS:
+                self._cuts.pop(next(iter(self._cuts)))
+            rows = objects[:, self.slots]
+            self._cuts[id(objects)] = (objects, rows)
+            return rows
+
+
 def add_objects(
     rec: DiagnosticRecord, clip: Clip, ctx: EncodedContext, preds: list[Prediction]
 ) -> list[Prediction]:
     """The objects seen in the context: names, colours, ground truth from every frame's label maps
     (read after prediction), and each prediction's object rows cut to those objects."""
     assert ctx.objects is not None and clip.object_masks is not None
-    seen = np.flatnonzero(ctx.objects.valid[0].numpy())
-    rec.object_names = [ctx.object_names[i] for i in seen]
-    rec.object_colors = (ctx.objects.appearance[0, seen, :3].numpy() * 255).round().astype(np.uint8)
-    labels = object_masks_onehot(clip.object_masks, ctx.objects.geometry.shape[2])
-    rec.gt_objects = mask_geometry(labels, clip.depth)[:, seen]
-    return [p if p.objects is None else dataclasses.replace(p, objects=p.objects[:, seen]) for p in preds]
+    seen = SceneObjects.of(clip, ctx.objects, ctx.object_names)
+    assert seen is not None
+    rec.object_names, rec.object_colors, rec.gt_objects = list(seen.names), seen.colors, seen.truth
+    return [p if p.objects is None else dataclasses.replace(p, objects=seen.cut(p.objects)) for p in preds]
 
 
 def record_source(session: InferenceSession | None, clip: Clip, particles: str = "auto") -> str | None:

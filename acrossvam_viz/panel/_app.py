@@ -58,6 +58,7 @@ from acrossvam_viz.panel._state import (
 )
 from acrossvam_viz.panel._widgets import WhatIfControls, ZoomViewer
 from acrossvam_viz.panel._worker import InferenceWorker
+from acrossvam_viz.record import SceneObjects
 from acrossvam_viz.sinks.base import Sink
 
 ANY = "all"
@@ -138,6 +139,10 @@ class ClientPanel:
             self.clip = gui.add_dropdown("Clip", st.clip_ids or ("(none)",))
             self.browse = gui.add_button_group("Browse", ("Previous", "Next"))
             self.info = gui.add_html("")  # HTML with every field escaped (views.clip_info_html)
+            self.show_objects = gui.add_checkbox(
+                "Show objects", True, visible=False, hint="the scene's objects (object slots of this "
+                "checkpoint) in the frame strips, the plots' Slot list and the 3D scene"
+            )  # fmt: skip
         with gui.add_folder("Text"):
             self.text = gui.add_text("Instruction", display_text(st.instruction))
             self.sibling = gui.add_dropdown("Sibling instruction", (PICK,), visible=False)
@@ -156,6 +161,7 @@ class ClientPanel:
         panel.set_width(690)
         with panel.add_tab("Views, t = 5…9"):
             gui.add_html(views.legend_html())
+            self.objects_legend = gui.add_html("")  # the clip's objects, names escaped
             blank = np.full((128, 656, 3), 255, np.uint8)
             # PNG keeps the 1-pixel overlays crisp (JPEG's chroma subsampling smears their colours).
             self.images = {r: gui.add_image(blank, label=self.app.row_labels[r], format="png")
@@ -165,7 +171,8 @@ class ClientPanel:
         with panel.add_tab("Zoom"):
             self.zoom = ZoomViewer(gui, {r: self.app.row_labels[r] for r in self.app.rows})
         with panel.add_tab("Plots"):
-            self.slot = gui.add_dropdown("Slot", views.slot_names(self.state.slots), initial_value="gripper")
+            self.slot_labels = views.plot_slots(self.state.slots, None)
+            self.slot = gui.add_dropdown("Slot", tuple(self.slot_labels), initial_value="gripper")
             self.live3d = gui.add_checkbox(
                 "3D follows typing",
                 False,
@@ -194,6 +201,7 @@ class ClientPanel:
         self._bind(self.record, "view", self._toggle_record)
         self._bind(self.slot, "view", lambda: st.result is not None and self._show_plots(st.result))
         self._bind(self.live3d, "view", lambda: st.result is not None and self._show_3d(st.result))
+        self._bind(self.show_objects, "view", self._toggle_objects)
         moves: tuple[Any, ...] = (wi.dx, wi.dy)
         for h in moves:
             self._bind(h, "move", self._move)
@@ -348,7 +356,9 @@ class ClientPanel:
             self.shown.clear()
             self.context_for = None
             self._unmark_stale()
-            for row, img in views.clip_strips(clip.frames, gt).items():
+            self.show_objects.visible = self.app.has_objects and self.app.catalog.objects(clip) is not None
+            self._show_slots()
+            for row, img in views.clip_strips(clip.frames, gt, self._objects()).items():
                 self.images[row].image = img
             note = "rolling out..." if st.source is not None else "no masks:\nno particles"
             for row in (*(r for r in self.app.rows if r not in CLIP_ROWS), "context"):
@@ -428,14 +438,10 @@ class ClientPanel:
         scene when it follows). Measured here, alternating per edit: round trip p50 163 → 145 ms.
         sleep(0) hands viser's send loop the GIL to take the first batch before the second opens
         (without it 20–80 % merged). A row whose prediction is the one it shows is not redrawn."""
-        new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
-        strips = views.prediction_strips(new, result.gt_geometry)  # the mask row with "edited"
         with self.client.atomic():
-            for row, img in strips.items():
-                self.images[row].image = img
-                self.shown[row] = result.predictions["edited" if row == "mask" else row]
+            drawn = self._show_strips(result)
             self._unmark_stale()
-            if "mask" in strips:
+            if "mask" in drawn:
                 uniform = bool(result.predictions["edited"].mask.min() > 0.99)
                 self.images["mask"].label = self.app.row_labels["mask"] + (
                     " · m_t = 1 everywhere here: the delivered frame is g_t" if uniform else "")  # fmt: skip
@@ -457,6 +463,7 @@ class ClientPanel:
                 result.gap_percent,
                 result.sibling,
                 what_if=result.what_if,
+                objects=result.object_errors,
             ) + (views.paragraph(result.note, True) if result.note else "")
             self.metrics.content = self.metrics_body
             if scene:
@@ -465,6 +472,59 @@ class ClientPanel:
             self.status.content = views.paragraph(
                 f"Rollout #{result.seq} · server {result.compute_ms:.0f} ms{note}"
             )
+
+    def _show_strips(self, result: PanelResult) -> set[str]:
+        """The prediction rows' strips (with the objects' boxes while shown); a row whose prediction
+        is the one it shows is not redrawn. Returns the rows drawn."""
+        new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
+        objects = self._objects()
+        strips = views.prediction_strips(new, result.gt_geometry, objects=objects)  # mask row: "edited"
+        for row, img in strips.items():
+            self.images[row].image = img
+            self.shown[row] = result.predictions["edited" if row == "mask" else row]
+        return set(strips)
+
+    def _objects(self) -> SceneObjects | None:
+        """The current clip's objects while they are drawn: the checkpoint has object slots, the clip
+        has objects and "Show objects" is on."""
+        clip = self.state.clip
+        if not self.app.has_objects or clip is None or not self.show_objects.value:
+            return None
+        return self.app.catalog.objects(clip)
+
+    def _show_slots(self) -> None:
+        """The plots' Slot list: the parts, then the drawn objects (the choice kept where it stays)."""
+        before = self.slot.value
+        self.slot_labels = views.plot_slots(self.state.slots, self._objects())
+        with self._writing():
+            self.slot.options = tuple(self.slot_labels)
+            _put(self.slot, before if before in self.slot_labels else "gripper")
+        self.objects_legend.content = views.objects_legend_html(self._objects())
+
+    def _toggle_objects(self) -> bool:
+        """The "Show objects" toggle: redraw the ground-truth and prediction strips, the Slot list, the
+        plots and the 3D objects from the shown rollout (no new rollout)."""
+        clip, res = self.state.clip, self.state.result
+        if clip is None:
+            return False
+        with self.client.atomic():
+            self._show_slots()
+            strips = views.clip_strips(clip.frames, self.app.catalog.ground_truth(clip), self._objects())
+            self.images["ground_truth"].image = strips["ground_truth"]
+            if res is not None:
+                self.shown.clear()
+                self._show_strips(res)
+                self._show_plots(res)
+                self._show_3d(res)
+        return False
+
+    def _object_geometries(self, result: PanelResult) -> dict[str, np.ndarray]:
+        """Ground truth and each prediction's object rows (T, N, 6) while the objects are drawn."""
+        objects = self._objects()
+        if objects is None:
+            return {}
+        rows = {k: objects.cut(p.objects) for k, p in result.predictions.items()}
+        return {"ground_truth": objects.truth} | {k: g for k, g in rows.items() if g is not None}
 
     def _geometries(self, result: PanelResult) -> dict[str, np.ndarray]:
         gt = {} if result.gt_geometry is None else {"ground_truth": result.gt_geometry}
@@ -477,6 +537,9 @@ class ClientPanel:
         ``scene_at`` is stamped first, so whoever sees the new trajectories sees their time."""
         self.scene_at = time.perf_counter()
         views.show_trajectories(self.client.scene, self._geometries(result), self.lines, Z_SCALE)
+        views.show_object_trajectories(
+            self.client.scene, self._object_geometries(result), self._objects(), self.lines, Z_SCALE
+        )
         self.what_if.place(result, self.state)
         self._show_zoom()
         return False
@@ -514,9 +577,13 @@ class ClientPanel:
             self.cancel_catch_up()
 
     def _show_plots(self, result: PanelResult) -> bool:
-        slot = views.slot_names(self.state.slots).index(self.slot.value)
+        """The x / y plots of the chosen slot: a part, or an object (truth vs predictions)."""
+        kind, slot = self.slot_labels.get(self.slot.value, ("parts", 0))
+        geometries = self._geometries(result) if kind == "parts" else self._object_geometries(result)
+        if not geometries:  # an object's slot while the objects are not drawn: back to the parts
+            slot, geometries = 0, self._geometries(result)
         for axis, plot in enumerate(self.plots):
-            plot.data, plot.series = views.plot_data(self._geometries(result), slot, axis)
+            plot.data, plot.series = views.plot_data(geometries, slot, axis)
             plot.visible = True
         return False
 
@@ -551,6 +618,7 @@ class PanelApp:
                  decode: str = "auto") -> None:  # fmt: skip
         check_port_free(host, port)
         self.particles = check_particles(session.model, particles)
+        self.has_objects = session.model.config.dynamics.object_slots > 0  # "Show objects" can show
         self.compare = compare
         i = ROWS.index("correct") + 1
         self.rows = (*ROWS[:i], "compare", *ROWS[i:]) if compare is not None else ROWS

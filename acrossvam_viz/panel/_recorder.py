@@ -12,6 +12,7 @@ write, from a timer: every recorded event is on disk within a second.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -38,7 +39,8 @@ class Flushable(Protocol):
 
 def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
     """The diagnostic record of one panel rollout (what the Record toggle hands to the sink): frames,
-    ground-truth and predicted particles, PSNR/SSIM and trajectory error per text and step."""
+    ground-truth and predicted particles (and the scene's objects where the rollout has them),
+    PSNR/SSIM and trajectory error per text and step."""
     c = CONTEXT_FRAMES
     future = clip.frames[c:]
     region = motion_region(clip.masks[:, 0]) if clip.masks is not None else None
@@ -55,10 +57,15 @@ def to_record(result: PanelResult, clip: Clip) -> DiagnosticRecord:
         rec.notes.append(result.note)
     if "persistence" in result.errors:
         rec.persistence_metrics["trajectory_error"] = result.errors["persistence"]
+    obj = result.objects  # the seen objects, in the records' form (names, colours, truth)
+    if obj is not None:
+        rec.object_names, rec.object_colors, rec.gt_objects = list(obj.names), obj.colors, obj.truth
     for label, pred in result.predictions.items():
         metrics = frame_scores(pred.delivered, future, region, None)
         if label in result.errors:
             metrics["trajectory_error"] = result.errors[label]
+        if obj is not None:
+            pred = dataclasses.replace(pred, objects=obj.cut(pred.objects))
         rec.rollouts[label] = Rollout(label, pred, metrics)
     return rec
 

@@ -23,11 +23,13 @@ from acrossvam_core.common.windows import per_step_error, persistence
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.data.simvrs.instructions import intent_key, parse_instruction
 from acrossvam_core.errors import AcrossVAMError
-from acrossvam_core.inference import InferenceSession, Prediction
+from acrossvam_core.eval.objects import object_errors
+from acrossvam_core.inference import InferenceSession, Prediction, context_objects
 from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.panel import _whatif as whatif
 from acrossvam_viz.panel._whatif import Moves, WhatIfScore
+from acrossvam_viz.record import SceneObjects
 
 MAX_INSTRUCTION_CHARS = 1000
 LABELS = ("correct", "edited", "shuffled")
@@ -88,13 +90,14 @@ class Filters:
 
 
 class ClipCatalog:
-    """The dataset as the panel sees it: filtering, counterfactual siblings, shuffle pools and
-    ground-truth particles (computed from the masks once per clip, after prediction only)."""
+    """The dataset as the panel sees it: filtering, counterfactual siblings, shuffle pools,
+    ground-truth particles and the scene's objects (each computed from the masks once per clip)."""
 
     def __init__(self, dataset: Dataset) -> None:
         self.dataset = dataset
         self._groups = dataset.groups()
         self._gt: dict[str, np.ndarray | None] = {}
+        self._objects: dict[str, SceneObjects | None] = {}
         self._lock = threading.Lock()
 
     def ids(self, filters: Filters) -> list[str]:
@@ -133,6 +136,33 @@ class ClipCatalog:
                 self._gt[clip.clip_id] = None if clip.masks is None else mask_geometry(clip.masks, clip.depth)
             return self._gt[clip.clip_id]
 
+    def objects(self, clip: Clip) -> SceneObjects | None:
+        """The objects seen in the clip's context (names, colours, truth from every frame's label
+        maps: the records' :class:`~acrossvam_viz.record.SceneObjects`), or None where it has none."""
+        with self._lock:
+            if clip.clip_id not in self._objects:
+                seen = None
+                if clip.record.has_objects and clip.object_masks is not None:
+                    ctx = context_objects(clip)
+                    seen = SceneObjects.of(clip, ctx["objects"], ctx["object_names"])
+                self._objects[clip.clip_id] = seen if seen is not None and seen.names else None
+            return self._objects[clip.clip_id]
+
+
+def object_scores(objects: SceneObjects, pred: Prediction) -> dict[str, float]:
+    """Mean future position error of ``pred``'s seen objects against their truth (``edited``) and of
+    persistence (``persistence``: each object held at its last context position, the prediction's own
+    context rows): the evaluation's :func:`~acrossvam_core.eval.objects.object_errors`; empty where
+    the prediction has no object rows."""
+    rows = objects.cut(pred.objects)
+    if rows is None:
+        return {}
+    truth, valid = objects.truth[None], np.ones((1, len(objects.names)), bool)
+    return {
+        "edited": float(object_errors(rows[None], truth, valid)[0]),
+        "persistence": float(object_errors(persistence(rows)[None], truth, valid)[0]),
+    }
+
 
 @dataclass(frozen=True)
 class RolloutRequest:
@@ -160,7 +190,9 @@ class PanelResult:
     note saying so; with moves, the ``what_if`` prediction (scored with the texts) and its
     :class:`~._whatif.WhatIfScore`; ``context_geometry`` (C, K, 6), the particles the rollout starts
     from (masks' or proposals'), the sibling's ground truth (T, K, 6) when the edited text is its, and
-    for particles from proposals the tracked masks they came from (C, K, H, W) bool."""
+    for particles from proposals the tracked masks they came from (C, K, H, W) bool. ``objects``: the
+    scene's objects where the checkpoint has object slots and the predictions carry them (their rows
+    in each ``Prediction.objects``), with ``object_errors`` (:func:`object_scores`)."""
 
     request: RolloutRequest
     predictions: dict[str, Prediction]
@@ -176,6 +208,8 @@ class PanelResult:
     context_geometry: np.ndarray | None = None
     sibling_geometry: np.ndarray | None = None
     context_masks: np.ndarray | None = None
+    objects: SceneObjects | None = None
+    object_errors: dict[str, float] = field(default_factory=dict)
 
     @property
     def seq(self) -> int:
@@ -316,10 +350,13 @@ def compute_result(
     if sib is not None and sib_gt is not None:
         errors["sibling"] = per_step_error(by_label["edited"].geometry, sib_gt)
     sib_id = sib.clip_id if "sibling" in errors and sib is not None else None
-    ms = (time.perf_counter() - t0) * 1e3
     masks = ctx.sourced.masks if ctx.sourced is not None and source == "proposals" else None
+    objects = catalog.objects(clip) if by_label["edited"].objects is not None else None
+    obj_err = object_scores(objects, by_label["edited"]) if objects is not None else {}
+    ms = (time.perf_counter() - t0) * 1e3
     return PanelResult(request, by_label, gt, errors, gap, ms, sib_id, source, note, baselines, score,
-                       ctx.particles.geometry[0].numpy(), sib_gt if sib_id else None, masks)  # fmt: skip
+                       ctx.particles.geometry[0].numpy(), sib_gt if sib_id else None, masks, objects,
+                       obj_err)  # fmt: skip
 
 
 def _predict_texts(

@@ -7,6 +7,7 @@ type (5 future steps side by side) and the browser receives six small images, no
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -19,8 +20,9 @@ from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES, PART_NAMES
 from acrossvam_core.inference import Prediction
 from acrossvam_core.palette import PART_COLOR_NAMES, PART_COLORS, SOURCE_COLORS, hex_color, series_color
-from acrossvam_viz.display_text import html_text
+from acrossvam_viz.display_text import display_options, display_text, html_text
 from acrossvam_viz.panel._whatif import WhatIfScore
+from acrossvam_viz.record import SceneObjects
 
 # Plot / 3D sources, in drawing order; their colours and the parts' are the shared palette's.
 SOURCES = ("ground_truth", "sibling_ground_truth", "correct", "edited", "what_if", "shuffled")
@@ -48,12 +50,21 @@ _DASH = {"ground_truth": None, "sibling_ground_truth": (2.0, 3.0), "what_if": (2
 
 
 def slot_names(k: int) -> tuple[str, ...]:
-    """The names of ``k`` particle slots, in geometry order: the robot parts (``PART_NAMES``).
-
-    Hook for object particles (being added elsewhere): slots past the parts will be named here, and
-    every slot list of the panel (the Slot dropdowns, the what-if controls, the boxes, the legend)
-    takes its names from this function; their colours would join the palette's ``PART_COLORS``."""
+    """The names of ``k`` particle slots, in geometry order: the robot parts (``PART_NAMES``). The
+    scene's objects are not slots of the parts' geometry: they come with their own names and colours
+    (:class:`~acrossvam_viz.record.SceneObjects`, as in the records) and join the plots' Slot list
+    through :func:`plot_slots`."""
     return tuple(PART_NAMES[:k])
+
+
+def plot_slots(k: int, objects: SceneObjects | None) -> dict[str, tuple[str, int]]:
+    """The plots' Slot options → (``parts`` or ``objects``, index): the ``k`` parts, then each object
+    by its dataset name (shown through ``display_text``; look-alike names kept apart as in
+    :func:`~acrossvam_viz.display_text.display_options`)."""
+    parts = slot_names(k)
+    names = [*parts, *(objects.names if objects is not None else ())]
+    return {label: ("parts", i) if i < len(parts) else ("objects", i - len(parts))
+            for label, i in display_options(names).items()}  # fmt: skip
 
 
 def source_label(source: str) -> str:
@@ -106,15 +117,54 @@ def draw_particles(
     return out
 
 
-def strip(
-    tiles: np.ndarray, geometry: np.ndarray | None = None, reference: np.ndarray | None = None
-) -> np.ndarray:
-    """(F, H, W, 3) uint8 tiles (optional (F, K, 6) particles and reference) → one (H, F·W + gaps, 3)."""
+OBJECT_FONT = 0.3  # cv2 font scale of an object's name on a frame (~7 px high)
+LABEL_MIN_W = 64  # a tile narrower than this gets no object names
+
+
+@dataclass(frozen=True)
+class ObjectBoxes:
+    """Object boxes for a strip: ``geometry`` (F, N, 6) per tile, of ``objects``' N seen objects."""
+
+    geometry: np.ndarray
+    objects: SceneObjects
+
+
+def draw_objects(frame: np.ndarray, geometry: np.ndarray, objects: SceneObjects, *, line: int = 1
+                 ) -> np.ndarray:  # fmt: skip
+    """Copy of ``frame`` (H, W, 3) uint8 with each object of ``geometry`` (N, 6) as a box in its own
+    colour (none below presence 0.05) around a centre dot, labelled with its name above the box (or
+    below it) where the name fits inside the frame; the name is drawn as pixels, never as HTML."""
+    out = np.ascontiguousarray(frame).copy()
+    h, w = out.shape[:2]
+    for (px, py, sx, sy, _, q), name, rgb in zip(geometry, objects.names, objects.colors, strict=True):
+        if not np.isfinite([px, py, sx, sy]).all():
+            continue
+        color = tuple(int(c) for c in rgb)
+        x0, y0 = round((px - sx / 2) * w), round((py - sy / 2) * h)
+        x1, y1 = round((px + sx / 2) * w), round((py + sy / 2) * h)
+        if q >= MIN_PRESENCE:
+            cv2.rectangle(out, (x0, y0), (x1, y1), color, line, lineType=cv2.LINE_4)
+        cv2.circle(out, (round(px * w), round(py * h)), line, color, -1, lineType=cv2.LINE_4)
+        text = display_text(name)
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, OBJECT_FONT * line, line)
+        y = y0 - 2 if y0 - 2 - th >= 0 else y1 + 2 + th
+        if w < LABEL_MIN_W * line or tw > w or y > h - 1:
+            continue  # no room for the name here
+        at = (min(max(x0, 0), w - tw), y)
+        cv2.putText(out, text, at, cv2.FONT_HERSHEY_SIMPLEX, OBJECT_FONT * line, color, line, cv2.LINE_AA)
+    return out
+
+
+def strip(tiles: np.ndarray, geometry: np.ndarray | None = None, reference: np.ndarray | None = None,
+          objects: ObjectBoxes | None = None) -> np.ndarray:  # fmt: skip
+    """(F, H, W, 3) uint8 tiles (optional (F, K, 6) particles and reference, and object boxes) → one
+    (H, F·W + gaps, 3)."""
     f, h, w = tiles.shape[:3]
     out = np.full((h, f * w + (f - 1) * GAP, 3), GAP_COLOR, np.uint8)
     for i in range(f):
+        tile = tiles[i] if objects is None else draw_objects(tiles[i], objects.geometry[i], objects.objects)
         ref = None if reference is None else reference[i]
-        tile = tiles[i] if geometry is None else draw_particles(tiles[i], geometry[i], ref)
+        tile = tile if geometry is None else draw_particles(tile, geometry[i], ref)
         out[:, i * (w + GAP) : i * (w + GAP) + w] = tile
     return out
 
@@ -140,25 +190,33 @@ def future_geometry(geometry: np.ndarray) -> np.ndarray:
     return geometry[CONTEXT_FRAMES:]
 
 
-def clip_strips(frames: np.ndarray, gt_geometry: np.ndarray | None) -> dict[str, np.ndarray]:
-    """Ground-truth future and persistence strips of a clip (T, H, W, 3), with particles where known."""
+def clip_strips(frames: np.ndarray, gt_geometry: np.ndarray | None, objects: SceneObjects | None = None
+                ) -> dict[str, np.ndarray]:  # fmt: skip
+    """Ground-truth future and persistence strips of a clip (T, H, W, 3), with particles where known
+    and, given ``objects``, the objects' true boxes on the ground truth."""
     future = frames[CONTEXT_FRAMES:]
     pers = persistence_frames(frames)
+    boxes = None if objects is None else ObjectBoxes(future_geometry(objects.truth), objects)
     if gt_geometry is None:
-        return {"ground_truth": strip(future), "persistence": strip(pers)}
+        return {"ground_truth": strip(future, objects=boxes), "persistence": strip(pers)}
     return {
-        "ground_truth": strip(future, future_geometry(gt_geometry)),
+        "ground_truth": strip(future, future_geometry(gt_geometry), objects=boxes),
         "persistence": strip(pers, future_geometry(persistence(gt_geometry)), future_geometry(gt_geometry)),
     }
 
 
-def prediction_strips(
-    predictions: Mapping[str, Prediction], gt_geometry: np.ndarray | None, mask_label: str = "edited"
-) -> dict[str, np.ndarray]:
-    """One strip per text (delivered frames with predicted boxes and ground-truth crosses) plus the
-    colour-mapped blend mask of ``mask_label``."""
+def prediction_strips(predictions: Mapping[str, Prediction], gt_geometry: np.ndarray | None,
+                      mask_label: str = "edited", objects: SceneObjects | None = None
+                      ) -> dict[str, np.ndarray]:  # fmt: skip
+    """One strip per text (delivered frames with predicted boxes and ground-truth crosses; given
+    ``objects``, each prediction's object boxes too) plus the colour-mapped blend mask of
+    ``mask_label``."""
     ref = None if gt_geometry is None else future_geometry(gt_geometry)
-    out = {label: strip(p.delivered, future_geometry(p.geometry), ref) for label, p in predictions.items()}
+    out = {}
+    for label, p in predictions.items():
+        rows = None if objects is None else objects.cut(p.objects)
+        boxes = None if rows is None or objects is None else ObjectBoxes(future_geometry(rows), objects)
+        out[label] = strip(p.delivered, future_geometry(p.geometry), ref, boxes)
     if mask_label in predictions:
         out["mask"] = strip(mask_colors(predictions[mask_label].mask))
     return out
@@ -280,12 +338,14 @@ def clip_info_html(clip: Clip, source: str | None) -> str:
 
 
 def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap: float | None,
-                 sibling: str | None = None, *, what_if: WhatIfScore | None = None) -> str:  # fmt: skip
+                 sibling: str | None = None, *, what_if: WhatIfScore | None = None,
+                 objects: Mapping[str, float] | None = None) -> str:  # fmt: skip
     """The numbers of one rollout as HTML: mean trajectory error over the 5 future steps per text
     (and the what-if particles, persistence, constant velocity and the text-free control: the
-    baselines that could explain the figure) with the change against the correct text, then the
-    correct–shuffled gap and, with what-if moves, their frames' PSNR / SSIM and follow-through. HTML
-    rather than markdown: the browser sets it as is, with no markdown pipeline per edit."""
+    baselines that could explain the figure) with the change against the correct text, then, given
+    ``objects`` (:func:`~._state.object_scores`), the edited text's object error beside persistence's,
+    the correct–shuffled gap and, with what-if moves, their frames' PSNR / SSIM and follow-through.
+    HTML rather than markdown: the browser sets it as is, with no markdown pipeline per edit."""
     if not errors:
         body = paragraph("No ground-truth particles: trajectory errors do not exist for this clip.")
         return body + (_follow_html(what_if) if what_if is not None else "")
@@ -310,10 +370,38 @@ def metrics_html(texts: Mapping[str, str], errors: Mapping[str, np.ndarray], gap
         )
     gap_text = "n/a" if gap is None else f"{gap:+.1f} %"
     return (
-        f'<div style="{_BLOCK}"><table {_TABLE}>{"".join(rows)}</table>'
+        f'<div style="{_BLOCK}"><table {_TABLE}>{"".join(rows)}</table>{objects_line(objects or {})}'
         f'<p style="margin:0.5em 0"><b>Correct–shuffled gap: {gap_text}</b> (relative trajectory-error '
         "increase under the shuffled text, this clip; positive = the model uses the text)</p></div>"
     ) + (_follow_html(what_if) if what_if is not None else "")
+
+
+def objects_line(scores: Mapping[str, float]) -> str:
+    """The metrics' objects line: the edited text's object error beside persistence's (each object
+    held at its last context position), with the change against persistence; empty without objects."""
+    if "edited" not in scores or "persistence" not in scores:
+        return ""
+    e, p = scores["edited"], scores["persistence"]
+    rel = f" ({(e - p) / p * 100:+.1f} % vs persistence)" if p > 0 else ""
+    return (
+        f'<p data-objects="1" style="margin:0.5em 0"><b>objects</b>: edited text {e:.4f} · '
+        f"persistence {p:.4f}{rel} (mean future position error of the objects seen in the context)</p>"
+    )
+
+
+def objects_legend_html(objects: SceneObjects | None) -> str:
+    """Each object's colour and name (dataset text: escaped) for the Views tab; empty without any."""
+    if objects is None:
+        return ""
+    marks = " ".join(
+        f'<span style="color:{hex_color((int(c[0]), int(c[1]), int(c[2])))};font-weight:bold">□</span>'
+        f"&nbsp;{html_text(name)}"
+        for name, c in zip(objects.names, objects.colors, strict=True)
+    )
+    return (
+        f'<p style="margin:0.3em 0;{_BLOCK}"><b>Objects</b> (boxes in each object\'s mean context '
+        f"colour; plots and 3D: thin lines): {marks}</p>"
+    )
 
 
 def _follow_html(score: WhatIfScore) -> str:
@@ -420,3 +508,37 @@ def show_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray
                 f"/trajectories/{source}", seg, color, thickness=2.0, thickness_units="screen"
             )
             lines[source] = (geom, handle)
+
+
+OBJECT_LINES = "objects/"  # key prefix in :data:`Lines` of a source's object trajectories
+
+
+def show_object_trajectories(scene: viser.SceneApi, geometries: Mapping[str, np.ndarray],
+                             objects: SceneObjects | None, lines: Lines, z_scale: float) -> None:  # fmt: skip
+    """Each source's object trajectories ``geometries`` (T, N, 6) of ``objects`` as thin (x, y, t)
+    lines, every object in its own colour (the ground truth slightly thicker); a source holding the
+    very array of an earlier one, or already shown, is not sent again; object lines of sources not in
+    ``geometries`` (or all, with ``objects`` None) are removed."""
+    wanted: dict[str, np.ndarray] = {}
+    if objects is not None:
+        for source, geom in geometries.items():
+            if all(g is not geom for g in wanted.values()):
+                wanted[OBJECT_LINES + source] = geom
+    for key in [k for k in lines if k.startswith(OBJECT_LINES) and k not in wanted]:
+        lines.pop(key)[1].remove()
+    for key, geom in wanted.items():
+        if key in lines and lines[key][0] is geom:
+            continue
+        assert objects is not None
+        seg = trajectory_segments(geom, z_scale)
+        colors = np.broadcast_to(objects.colors[None, :, None, :], (geom.shape[0] - 1, geom.shape[1], 2, 3))
+        colors = np.ascontiguousarray(colors.reshape(-1, 2, 3))
+        if key in lines:
+            handle = lines[key][1]
+            handle.points, handle.colors = seg, colors
+        else:
+            width = 1.5 if key == OBJECT_LINES + "ground_truth" else 1.0
+            handle = scene.add_line_segments(
+                f"/{key}", seg, colors, thickness=width, thickness_units="screen"
+            )
+        lines[key] = (geom, handle)

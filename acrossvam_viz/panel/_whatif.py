@@ -15,6 +15,7 @@ text's frame in the what-if frame). A decoder that ignores the particles shows `
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -63,10 +64,11 @@ def apply_moves(geometry: np.ndarray, moves: Moves) -> np.ndarray:
 
 def what_if_prediction(session: InferenceSession, base: Prediction, moves: Moves) -> Prediction:
     """The decoder's frames of ``base`` (the edited text's prediction, of the session's current
-    context) with ``moves`` applied; only the moved steps are decoded."""
+    context) with ``moves`` applied; only the moved steps are decoded. Moves move parts only, so the
+    object rows are the base's (the very array)."""
     geom = torch.from_numpy(apply_moves(base.geometry, moves))[None]
     (pred,) = session.decode([f"{base.instruction} + moves"], Particles(geometry=geom), reuse=base)
-    return pred
+    return pred if base.objects is None else dataclasses.replace(pred, objects=base.objects)
 
 
 def decoded_shift(
