@@ -240,7 +240,7 @@ class SceneObjects:
         colors = (objects.appearance[0, seen, :3].cpu().numpy() * 255).round().astype(np.uint8)
         labels = object_masks_onehot(clip.object_masks, objects.geometry.shape[2])
         truth = mask_geometry(labels, clip.depth)[:, seen]
-        return cls(tuple(names[i] for i in seen), colors, truth, seen.astype(np.int64))
+        return cls(tuple(names[int(i)] for i in seen), colors, truth, seen.astype(np.int64))
 
     def cut(self, objects: np.ndarray | None) -> np.ndarray | None:
         """A rollout's object rows (T, M, 6) → those of the seen objects (T, N, 6); None stays None.
