@@ -53,13 +53,14 @@ def _panel(app: PanelApp) -> ClientPanel:
 
 
 def _box_band(geom: np.ndarray, name: str, w: int, h: int) -> tuple[slice, slice]:
-    """Rows and columns an object's box, dot and name may take on a (h, w) tile (a loose hull)."""
+    """Rows and columns an object's box, dot and name may take on a (h, w) tile: the box, grown by
+    the name's size on every side (the name goes above, below, right or left of it)."""
     (tw, th), base = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, views.OBJECT_FONT, 1)
     px, py, sx, sy = (float(v) for v in geom[:4])
     x0, x1 = round((px - sx / 2) * w), round((px + sx / 2) * w)
     y0, y1 = round((py - sy / 2) * h), round((py + sy / 2) * h)
-    rows = slice(max(0, y0 - th - base - 4), min(h, y1 + th + base + 4))
-    cols = slice(max(0, min(x0, w - tw) - 2), min(w, max(x1, min(max(x0, 0), w - tw) + tw) + 2))
+    rows = slice(max(0, y0 - th - 2 * base - 4), min(h, y1 + th + base + 4))
+    cols = slice(max(0, x0 - tw - 5), min(w, x1 + tw + 5))
     return rows, cols
 
 

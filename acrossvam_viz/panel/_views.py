@@ -129,30 +129,53 @@ class ObjectBoxes:
     objects: SceneObjects
 
 
+Box = tuple[int, int, int, int]  # x0, y0, x1, y1 in pixels, inclusive
+
+
 def draw_objects(frame: np.ndarray, geometry: np.ndarray, objects: SceneObjects, *, line: int = 1
                  ) -> np.ndarray:  # fmt: skip
     """Copy of ``frame`` (H, W, 3) uint8 with each object of ``geometry`` (N, 6) as a box in its own
-    colour (none below presence 0.05) around a centre dot, labelled with its name above the box (or
-    below it) where the name fits inside the frame; the name is drawn as pixels, never as HTML."""
+    colour (none below presence 0.05) around a centre dot, labelled with its name where there is room
+    (:func:`_label`); the name is drawn as pixels, never as HTML."""
     out = np.ascontiguousarray(frame).copy()
     h, w = out.shape[:2]
+    boxes: list[tuple[Box, tuple[int, int, int], str]] = []
     for (px, py, sx, sy, _, q), name, rgb in zip(geometry, objects.names, objects.colors, strict=True):
         if not np.isfinite([px, py, sx, sy]).all():
             continue
-        color = tuple(int(c) for c in rgb)
+        color = (int(rgb[0]), int(rgb[1]), int(rgb[2]))
         x0, y0 = round((px - sx / 2) * w), round((py - sy / 2) * h)
-        x1, y1 = round((px + sx / 2) * w), round((py + sy / 2) * h)
+        box = (x0, y0, round((px + sx / 2) * w), round((py + sy / 2) * h))
         if q >= MIN_PRESENCE:
-            cv2.rectangle(out, (x0, y0), (x1, y1), color, line, lineType=cv2.LINE_4)
+            cv2.rectangle(out, box[:2], box[2:], color, line, lineType=cv2.LINE_4)
         cv2.circle(out, (round(px * w), round(py * h)), line, color, -1, lineType=cv2.LINE_4)
-        text = display_text(name)
-        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, OBJECT_FONT * line, line)
-        y = y0 - 2 if y0 - 2 - th >= 0 else y1 + 2 + th
-        if w < LABEL_MIN_W * line or tw > w or y > h - 1:
-            continue  # no room for the name here
-        at = (min(max(x0, 0), w - tw), y)
-        cv2.putText(out, text, at, cv2.FONT_HERSHEY_SIMPLEX, OBJECT_FONT * line, color, line, cv2.LINE_AA)
+        boxes.append((box, color, display_text(name)))
+    if w >= LABEL_MIN_W * line:
+        taken = [b for b, _, _ in boxes]  # a name covers no object and no other name
+        for box, color, text in boxes:
+            _label(out, text, box, color, taken, line)
     return out
+
+
+def _label(out: np.ndarray, text: str, box: Box, color: tuple[int, int, int], taken: list[Box],
+           line: int) -> None:  # fmt: skip
+    """``text`` on a darkened tag just above ``box``, else below, right or left of it: the first of
+    those that fits inside the frame and overlaps none of the ``taken`` boxes (then taken too);
+    no room, no name."""
+    h, w = out.shape[:2]
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, OBJECT_FONT * line
+    (tw, th), base = cv2.getTextSize(text, font, scale, line)
+    x0, y0, x1, y1 = box
+    mid = (y0 + y1 + th) // 2
+    spots = ((x0, y0 - 2 - base), (x0, y1 + 2 + th), (x1 + 3, mid), (x0 - 3 - tw, mid))  # text origins
+    for x, y in spots:
+        tag = (x - 1, y - th - 1, x + tw + 1, y + base)
+        inside = tag[0] >= 0 and tag[1] >= 0 and tag[2] < w and tag[3] < h
+        if inside and all(tag[2] < a or c < tag[0] or tag[3] < b or d < tag[1] for a, b, c, d in taken):
+            out[tag[1] : tag[3] + 1, tag[0] : tag[2] + 1] //= 3
+            cv2.putText(out, text, (x, y), font, scale, color, line, cv2.LINE_AA)
+            taken.append(tag)
+            return
 
 
 def strip(tiles: np.ndarray, geometry: np.ndarray | None = None, reference: np.ndarray | None = None,
