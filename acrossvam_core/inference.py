@@ -24,13 +24,14 @@ from acrossvam_core.common.frames import frames_tensor, to_uint8
 from acrossvam_core.common.windows import constant_velocity
 from acrossvam_core.data.dataset import Clip
 from acrossvam_core.data.format import CONTEXT_FRAMES, FUTURE_FRAMES
+from acrossvam_core.errors import UsageError
 from acrossvam_core.model.decoder import DecoderInputs, MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask, deliver, fixed_alpha_mask, mask_features
 from acrossvam_core.model.objects import ObjectInputs, clip_objects
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
-from acrossvam_core.runtime import native_bf16
+from acrossvam_core.runtime import DECODE_PRECISIONS, native_bf16
 from acrossvam_core.sources import SourcedParticles, resolve_source, source_particles
 
 DECODE_DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
@@ -76,12 +77,21 @@ def fast_decode_dtype() -> torch.dtype:
 
 
 def decode_dtype(name: str) -> torch.dtype:
-    """``auto`` (:func:`fast_decode_dtype`), ``bf16`` or ``fp32`` → the torch dtype."""
+    """``auto`` (:func:`fast_decode_dtype`), ``bf16`` or ``fp32`` → the torch dtype; any other name is
+    a UsageError (one line)."""
     if name == "auto":
         return fast_decode_dtype()
     if name not in DECODE_DTYPES:
-        raise ValueError(f"decode precision must be auto, {' or '.join(DECODE_DTYPES)}, got {name!r}")
+        raise UsageError(
+            f"decode precision must be {', '.join(DECODE_PRECISIONS[:-1])} or {DECODE_PRECISIONS[-1]}, "
+            f"got {name!r}"
+        )
     return DECODE_DTYPES[name]
+
+
+def precision_name(dtype: torch.dtype) -> str:
+    """A decode dtype as metrics and manifests record it: ``bfloat16`` or ``float32``."""
+    return str(dtype).removeprefix("torch.")
 
 
 @dataclass(frozen=True)
@@ -151,6 +161,8 @@ class InferenceSession:
 
     ``device`` moves the model there (default: where its weights are); the context, the rollouts and
     the decode run on it, and every :class:`Prediction` comes back as numpy arrays on the CPU.
+    ``decode`` is the :class:`DecodeStack`'s dtype (bf16: the evaluation's frames; see
+    :func:`decode_dtype`).
     """
 
     def __init__(
@@ -160,12 +172,13 @@ class InferenceSession:
         *,
         decode_workers: int = 1,
         device: torch.device | str | None = None,
+        decode: torch.dtype = torch.bfloat16,
     ) -> None:
         if decode_workers not in (1, 2):
             raise ValueError(f"decode_workers must be 1 or 2, got {decode_workers}")
         self.model = (model if device is None else model.to(device)).eval()
         self.device = next(self.model.parameters()).device
-        self.stack = DecodeStack.from_model(model)
+        self.stack = DecodeStack.from_model(model, decode)
         self.text = text or TextEmbeddingCache(
             build_text_tower(model.config.text_tower), capacity=TEXT_CACHE_TEXTS
         )

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     import torch
 
 DEVICES = ("auto", "cpu", "cuda")
+DECODE_PRECISIONS = ("auto", "bf16", "fp32")  # auto: bf16 where the CPU has it natively, else fp32
 _M_TRIM_THRESHOLD = -1  # glibc's mallopt parameter numbers (malloc.h)
 _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 32 << 20  # glibc's ceiling on 64-bit; a typed edit's largest activation is ~13 MB
@@ -62,6 +63,18 @@ def cpu_flags() -> frozenset[str]:
     except OSError:
         pass
     return frozenset()
+
+
+def cpu_model() -> str:
+    """The CPU's model name as Linux reports it (``model name``), ``unknown`` where it does not."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return "unknown"
 
 
 def native_bf16() -> bool | None:

@@ -36,6 +36,8 @@ class SessionSpec(Protocol):
     def particles(self) -> str: ...
     @property
     def evaluate(self) -> bool: ...
+    @property
+    def decode(self) -> str: ...
 
 
 PROTOCOL = "acrossvam_core.eval.protocol.run_evaluation"
@@ -163,6 +165,7 @@ def evaluate(
                 split=spec.split,
                 particles=spec.particles,
                 progress=progress,
+                decode=spec.decode,
                 **where,
             )
         except (ValueError, OSError, TypeError) as err:  # e.g. a checkpoint without the mask seeds

@@ -12,6 +12,7 @@ Spec (paths relative to the spec file)::
     evaluate = true                  # run acrossvam_core.eval.protocol.run_evaluation for the report
     particles = "auto"               # auto (masks where a clip has them, else proposals), masks, proposals
     images = "raw"                   # how the .rrd and .mcap store images: raw (lossless), jpeg, h264
+    decode = "bf16"                  # decode precision: bf16 (the committed metrics'), fp32 or auto
     run_name = "tiny-v2"             # names the checkpoint's run (default: <folder>-<short hash>)
     compare = ["../runs/other/checkpoint"]  # more checkpoints, side by side in the same recordings
     compare_names = ["other"]        # their run names, in order (default: derived as for run_name)
@@ -43,6 +44,7 @@ from typing import Any
 
 from acrossvam_core.data.format import SPLITS
 from acrossvam_core.errors import SessionError
+from acrossvam_core.runtime import DECODE_PRECISIONS
 from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.names import (
     APPLICATION_ID,
@@ -85,6 +87,7 @@ SPEC_TYPES: dict[str, tuple[type, ...]] = {
     "evaluate": (bool,),
     "particles": (str,),
     "images": (str,),
+    "decode": (str,),
     "run_name": (str,),
     "compare": (list,),
     "compare_names": (list,),
@@ -103,7 +106,9 @@ def check_name(name: str, what: str = "session name") -> str:
 @dataclass(frozen=True)
 class SessionSpec:
     """What to log: ``clips`` is a count (first N of the split) or explicit clip ids; ``particles``
-    where each clip's particles come from (:data:`~acrossvam_core.sources.PARTICLE_SOURCES`)."""
+    where each clip's particles come from (:data:`~acrossvam_core.sources.PARTICLE_SOURCES`);
+    ``decode`` the decoder's precision (:data:`~acrossvam_core.runtime.DECODE_PRECISIONS`), for the
+    records and the evaluation alike."""
 
     name: str
     data: Path
@@ -116,6 +121,7 @@ class SessionSpec:
     evaluate: bool = True
     particles: str = "auto"
     images: str = "raw"
+    decode: str = "bf16"
     run_name: str | None = None
     compare: tuple[Path, ...] = ()
     compare_names: tuple[str, ...] = ()
@@ -137,6 +143,8 @@ class SessionSpec:
             )
         if self.images not in IMAGE_MODES:
             raise SessionError(f"images must be one of {', '.join(IMAGE_MODES)}, got {self.images!r}")
+        if self.decode not in DECODE_PRECISIONS:
+            raise SessionError(f"decode must be one of {', '.join(DECODE_PRECISIONS)}, got {self.decode!r}")
         check_name(self.name)
         check_label(self.name.replace(".", "-"))
         try:
@@ -161,8 +169,9 @@ class SessionSpec:
         return (self.checkpoint, *self.compare)
 
     def config(self) -> dict[str, Any]:
-        """The spec as plain JSON (paths as given, resolved against the spec file); the run name and
-        the comparison only when given, so a spec without them keeps its config hash."""
+        """The spec as plain JSON (paths as given, resolved against the spec file); the run name, the
+        comparison and a decode precision other than bf16 only when given, so a spec without them
+        keeps its config hash."""
         d = asdict(self)
         d.pop("source")
         d["data"], d["checkpoint"] = str(self.data), str(self.checkpoint)
@@ -172,6 +181,8 @@ class SessionSpec:
         for key in ("run_name", "compare", "compare_names"):
             if not d[key]:
                 del d[key]
+        if d["decode"] == "bf16":
+            del d["decode"]
         return d
 
     def config_hash(self) -> str:
@@ -209,6 +220,7 @@ def load_spec(path: str | Path) -> SessionSpec:
             evaluate=raw.get("evaluate", True),
             particles=raw.get("particles", "auto"),
             images=raw.get("images", "raw"),
+            decode=raw.get("decode", "bf16"),
             run_name=raw.get("run_name"),
             compare=tuple(Path(os.path.normpath(path.parent / c)) for c in raw.get("compare", ())),
             compare_names=tuple(raw.get("compare_names", ())),
@@ -301,7 +313,7 @@ def open_inputs(spec: SessionSpec, *, device: Any = None) -> Inputs:
     from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
     from acrossvam_core.common.text_sources import shuffled
     from acrossvam_core.data.dataset import open_dataset
-    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.inference import InferenceSession, decode_dtype, precision_name
 
     split = open_dataset(spec.data).split(spec.split)
     if not len(split):
@@ -315,6 +327,7 @@ def open_inputs(spec: SessionSpec, *, device: Any = None) -> Inputs:
     else:
         clips = list(split)[: spec.clips]
     runs = load_runs(spec, device=device)
+    dtype = decode_dtype(spec.decode)
     lpips = load_lpips() if spec.lpips else None
     info = {
         "checkpoint_hash": runs[0][0]["checkpoint_hash"],
@@ -324,9 +337,10 @@ def open_inputs(spec: SessionSpec, *, device: Any = None) -> Inputs:
         "dataset": str(spec.data),
         "lpips": lpips.backbone if lpips is not None else (lpips_unavailable_reason() or "disabled"),
         "particles": spec.particles,
+        "decode_precision": precision_name(dtype),
     }
     extra = {f"probe_{i + 1}": text for i, text in enumerate(spec.instructions)}
-    sessions = [InferenceSession(ckpt.model) for _, ckpt in runs]
+    sessions = [InferenceSession(ckpt.model, decode=dtype) for _, ckpt in runs]
     compare = {run["run_name"]: sess for (run, _), sess in zip(runs[1:], sessions[1:], strict=True)}
     return Inputs(
         clips, sessions[0], lpips, texts, extra, info, spec.particles, runs[0][0]["run_name"], compare

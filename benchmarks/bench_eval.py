@@ -7,13 +7,18 @@ benchmark times the validation split by default and reads the test evaluation's 
 ``seconds`` from the committed metrics; both are written to ``benchmarks/results/eval.json`` with the
 machine-speed reference of the same run.
 
-    .venv/bin/python benchmarks/bench_eval.py [--data data/simvrs-default] [--split val]
+``--decode`` is the video rows' decode precision (``acrossvam eval --decode``; default bf16, the
+committed metrics'): on a CPU without native bf16 (AVX2 only) oneDNN emulates bf16 convolutions ~8x
+slower than fp32, so the result records the precision, whether the CPU has native bf16 and its model.
+
+    .venv/bin/python benchmarks/bench_eval.py [--data data/simvrs-default] [--split val] [--decode fp32]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import platform
 import sys
 import tempfile
 import time
@@ -21,6 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _machine import speed_reference
+
+from acrossvam_core.runtime import DECODE_PRECISIONS
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = Path(__file__).parent / "results" / "eval.json"
@@ -34,13 +41,22 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "simvrs-default")
     ap.add_argument("--split", default="val", choices=("train", "val"), help="never test: see the docstring")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--decode", default="bf16", choices=DECODE_PRECISIONS, help="decode precision")
     args = ap.parse_args()
     from acrossvam_core.eval.protocol import run_evaluation
+    from acrossvam_core.runtime import cpu_model, native_bf16
 
     before = speed_reference()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        m = run_evaluation(args.data, args.checkpoint, Path(tmp) / "eval", split=args.split, progress=False)
+        m = run_evaluation(
+            args.data,
+            args.checkpoint,
+            Path(tmp) / "eval",
+            split=args.split,
+            progress=False,
+            decode=args.decode,
+        )
         seconds = time.perf_counter() - t0
     test = json.loads(TEST_METRICS.read_text()) if TEST_METRICS.is_file() else {}
     result = {
@@ -49,6 +65,7 @@ def main() -> None:
         "windows": m["n_clips"],
         "seconds": round(seconds, 1),
         "seconds_per_window": round(seconds / max(m["n_clips"], 1), 3),
+        "decode": f"{args.decode} → {m['decode_precision']}",
         "test_split": {
             "windows": test.get("n_clips"),
             "seconds": test.get("seconds"),
@@ -56,6 +73,7 @@ def main() -> None:
         },
         "target_s": TARGET_S,
         "meets_target": bool(seconds < TARGET_S and (test.get("seconds") or 0) < TARGET_S),
+        "machine": {"cpu": platform.machine(), "cpu_model": cpu_model(), "native_bf16": native_bf16()},
         "machine_reference": {"before": before, "after": speed_reference()},
     }
     args.out.write_text(json.dumps(result, indent=1) + "\n")

@@ -115,9 +115,9 @@ def test_evaluation_protocol_writes_the_report_when_available(
     calls = []
 
     def fake_run_evaluation(
-        data: Path, checkpoint: Path, out: Path, *, split: str, particles: str, progress: bool
+        data: Path, checkpoint: Path, out: Path, *, split: str, particles: str, progress: bool, decode: str
     ) -> dict:
-        calls.append((data, checkpoint, out, split, particles))
+        calls.append((data, checkpoint, out, split, particles, decode))
         (out / "metrics.json").write_text("{}")
         (out / "report.md").write_text("# AcrossVAM evaluation\n")
         return {}
@@ -127,7 +127,7 @@ def test_evaluation_protocol_writes_the_report_when_available(
     clips = [ClipSummary.of(synthetic_record(0))]
     manifest = {"session_id": "e-1", "config_hash": "0" * 64, "spec": spec.config(), "start_time": "now"}
     how = evaluate(tmp_path, clips, spec, info={}, manifest=manifest, model_run=True, progress=False)
-    assert calls == [(Path("d"), Path("c"), tmp_path, "test", "auto")] and how.startswith(PROTOCOL)
+    assert calls == [(Path("d"), Path("c"), tmp_path, "test", "auto", "bf16")] and how.startswith(PROTOCOL)
     report = (tmp_path / "report.md").read_text()
     assert report.startswith("# AcrossVAM evaluation") and "## Logged clips (session e-1)" in report
     assert json.loads((tmp_path / "clips.json").read_text())["per_clip"][0]["clip_id"] == "synth-0-0000"

@@ -58,7 +58,7 @@ from acrossvam_core.eval.mask_free import (
 )
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
 from acrossvam_core.eval.trajectory import evaluate_trajectories
-from acrossvam_core.inference import DecodeStack, decode_future, encode_context
+from acrossvam_core.inference import DecodeStack, decode_dtype, decode_future, encode_context, precision_name
 from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
 from acrossvam_core.sources import check_particles
@@ -150,11 +150,12 @@ def evaluate_video(
     *,
     progress: bool = True,
     ray: str = "off",
+    decode: torch.dtype = torch.bfloat16,
 ) -> dict[str, Any]:
-    """Every video row over ``clips`` (motion region: the clips' robot masks); also returns the
-    arrays for predictions.npz. ``ray``: :func:`score_video`."""
+    """Every video row over ``clips`` (motion region: the clips' robot masks), decoded in ``decode``;
+    also returns the arrays for predictions.npz. ``ray``: :func:`score_video`."""
     regions = [motion_region(c.masks[:, 0]) for c in clips]  # type: ignore[index]
-    inputs = VideoInputs(cache, geometry_pred, geometry_gt, regions, mask_seeds)
+    inputs = VideoInputs(cache, geometry_pred, geometry_gt, regions, mask_seeds, decode=decode)
     scores, arrays = score_video(model, clips, inputs, progress=progress, ray=ray)
     return {"rows": scores.summary(), "arrays": arrays}
 
@@ -163,7 +164,8 @@ def evaluate_video(
 class VideoInputs:
     """What the video rows read besides the clips: the particle cache (context appearance and
     background), predicted and true geometry (N, T, K, 6), each clip's motion region (H, W) bool,
-    the learned-mask seeds and, optionally, each clip's resampling unit (default: clip or group)."""
+    the learned-mask seeds, optionally each clip's resampling unit (default: clip or group), and the
+    decoder's dtype (:class:`~acrossvam_core.inference.DecodeStack`; bf16: the committed metrics)."""
 
     cache: Any
     geometry_pred: np.ndarray
@@ -171,6 +173,7 @@ class VideoInputs:
     regions: list[np.ndarray]
     mask_seeds: list[str]
     units: list[str] | None = None
+    decode: torch.dtype = torch.bfloat16
 
 
 def score_video(
@@ -188,10 +191,10 @@ def score_video(
 
     items = (_video_clip(clip, inputs, i) for i, clip in enumerate(clips))
     if uses_ray(ray):
-        parts = _score_on_ray(model, items, len(clips), inputs.mask_seeds, ray)
+        parts = _score_on_ray(model, items, len(clips), inputs, ray)
     else:
         bar = tqdm(items, total=len(clips), desc="eval video", unit="clip", disable=not progress)
-        parts = [_score_clips(model, DecodeStack.from_model(model), bar, inputs.mask_seeds)]
+        parts = [_score_clips(model, DecodeStack.from_model(model, inputs.decode), bar, inputs.mask_seeds)]
     rows, seeds, arrays = parts[0]
     for more_rows, more_seeds, more_arrays in parts[1:]:  # later shards, in clip order
         for name, sc in (*more_rows.items(), *more_seeds.items()):
@@ -207,16 +210,17 @@ SHARD_CLIPS: int | None = None  # clips per Ray task of the video rows (None: by
 
 
 def _score_on_ray(
-    model: AcrossVAM, items: Iterator[VideoClip], n: int, mask_seeds: list[str], ray: str
+    model: AcrossVAM, items: Iterator[VideoClip], n: int, inputs: VideoInputs, ray: str
 ) -> list[ShardScores]:
     """The clips' scores as Ray tasks, one per shard, in clip order. The tasks run on the cluster's
-    CPUs (a model on a GPU is sent as a CPU copy) with this process's torch thread count."""
+    CPUs (a model on a GPU is sent as a CPU copy) with this process's torch thread count and decode
+    in ``inputs.decode``."""
     from acrossvam_core.cluster import chunks, cluster_cpus, connected, map_ordered, shard_size
 
     on_cpu = model if next(model.parameters()).is_cpu else copy.deepcopy(model).cpu()
     with connected(ray) as cluster:
         shards = chunks(items, SHARD_CLIPS or shard_size(n, cluster_cpus(cluster)))
-        shared = (on_cpu, mask_seeds, torch.get_num_threads())
+        shared = ShardShared(on_cpu, inputs.mask_seeds, torch.get_num_threads(), inputs.decode)
         return list(map_ordered(_score_shard, shards, target=ray, shared=shared))
 
 
@@ -250,14 +254,25 @@ def _video_clip(clip: Clip, inputs: VideoInputs, i: int) -> VideoClip:
 ShardScores = tuple[dict[str, FrameScores], dict[str, FrameScores], dict[str, list[np.ndarray]]]
 
 
-def _score_shard(shared: tuple[AcrossVAM, list[str], int], items: list[VideoClip]) -> ShardScores:
+@dataclass(frozen=True)
+class ShardShared:
+    """What every Ray task of the video rows gets once: the model (on the CPU), the mask seeds, the
+    driver's torch thread count and the decode dtype."""
+
+    model: AcrossVAM
+    mask_seeds: list[str]
+    threads: int
+    decode: torch.dtype
+
+
+def _score_shard(shared: ShardShared, items: list[VideoClip]) -> ShardScores:
     """A Ray task: one shard's video scores (the model arrives on the CPU; the driver's thread count)."""
-    model, mask_seeds, threads = shared
-    torch.set_num_threads(threads)
+    model, mask_seeds = shared.model, shared.mask_seeds
+    torch.set_num_threads(shared.threads)
     # Arrays from Ray's object store are read-only; torch wants to own writable ones.
     arrays = [f.name for f in fields(VideoClip)[1:]]
     writable = [VideoClip(it.clip_id, *(np.array(getattr(it, a)) for a in arrays)) for it in items]
-    return _score_clips(model.eval(), DecodeStack.from_model(model), writable, mask_seeds)
+    return _score_clips(model.eval(), DecodeStack.from_model(model, shared.decode), writable, mask_seeds)
 
 
 @torch.inference_mode()
@@ -372,6 +387,7 @@ def run_evaluation(
     progress: bool = True,
     device: str | torch.device = "cpu",
     ray: str = "off",
+    decode: str = "bf16",
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on one split; writes metrics.json, report.md, plots and predictions.npz.
 
@@ -384,9 +400,13 @@ def run_evaluation(
 
     The model runs on ``device``; ``ray`` (``auto`` or a cluster address) scores the video rows'
     clips as Ray tasks on the CPUs of a cluster (:func:`score_video`), with the same metrics.
+    ``decode`` (``bf16``, ``fp32`` or ``auto``: :func:`~acrossvam_core.inference.decode_dtype`) is
+    the video rows' decode precision, recorded as ``decode_precision``: the committed metrics were
+    decoded in bf16; fp32 is ~8x faster where the CPU emulates bf16, with PSNR within ~0.05 dB.
     """
     t0 = time.perf_counter()
     # Every input is checked before anything is computed or written.
+    dtype = decode_dtype(decode)
     full = open_dataset(data)
     ds: Dataset = full.split(split)
     masked = any(c.has_masks for c in ds)
@@ -406,12 +426,11 @@ def run_evaluation(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     mask_seeds = [f"seed{s}" for s in seeds]
+    how = VideoRun(protocol=protocol, progress=progress, ray=ray, decode=dtype)
     if masked:
-        sc = _score_masked(
-            model, full, ds, mask_seeds, protocol=protocol, particles=particles, progress=progress, ray=ray
-        )
+        sc = _score_masked(model, full, ds, mask_seeds, how=how, particles=particles)
     else:
-        sc = _score_mask_free(model, list(ds), mask_seeds, protocol=protocol, progress=progress, ray=ray)
+        sc = _score_mask_free(model, list(ds), mask_seeds, how=how)
     lp = load_lpips("alex")
     metrics: dict[str, Any] = {
         "schema_version": METRICS_SCHEMA_VERSION,
@@ -431,6 +450,7 @@ def run_evaluation(
         "particles_fields": list(PARTICLE_FIELDS),
         "frame_step": step,
         "device": str(device),
+        "decode_precision": precision_name(dtype),
     }
     metrics["leave_one_robot_out"] = _leave_one_robot_out(model, sc.ws)
     metrics.update(sc.extra)
@@ -471,25 +491,39 @@ def frame_step_check(extra: dict[str, Any], clips: list[Clip]) -> dict[str, Any]
     return out
 
 
+@dataclass(frozen=True)
+class VideoRun:
+    """How the video rows run: the ``protocol`` whose clips they score, a progress bar, the Ray
+    target (:func:`score_video`) and the decode dtype."""
+
+    protocol: str = "standard"
+    progress: bool = True
+    ray: str = "off"
+    decode: torch.dtype = torch.bfloat16
+
+
 def _score_masked(
-    model: AcrossVAM,
-    full: Dataset,
-    ds: Dataset,
-    mask_seeds: list[str],
-    *,
-    protocol: str,
-    particles: str,
-    progress: bool,
-    ray: str = "off",
+    model: AcrossVAM, full: Dataset, ds: Dataset, mask_seeds: list[str], *, how: VideoRun, particles: str
 ) -> Scored:
     """The main table on mask particles (and the proposal path with the masks withheld)."""
+    protocol, progress = how.protocol, how.progress
     cache = build_particle_cache(ds, model.codec, model.codec_hash(), full.root / ".cache", progress=progress)
     ws = window_set(ds, cache)
     traj = evaluate_trajectories(model, ws)
     pred = traj.pop("predictions")
     sel = [i for i, p in enumerate(ws.protocols) if p == protocol] or list(range(len(ws.clip_ids)))
     clips = [ds[ws.clip_ids[i]] for i in sel]
-    video = evaluate_video(model, clips, cache, pred[sel], ws.y[sel], mask_seeds, progress=progress, ray=ray)
+    video = evaluate_video(
+        model,
+        clips,
+        cache,
+        pred[sel],
+        ws.y[sel],
+        mask_seeds,
+        progress=progress,
+        ray=how.ray,
+        decode=how.decode,
+    )
     extra: dict[str, Any] = {}
     if particles == "proposals" or (particles == "auto" and model.proposals is not None):
         extra["proposal_path"] = evaluate_proposal_path(
@@ -499,20 +533,13 @@ def _score_masked(
     return Scored(ws, traj, video["rows"], len(clips), vp, (cache, ws, pred, sel, video["arrays"]), extra)
 
 
-def _score_mask_free(
-    model: AcrossVAM,
-    clips: list[Clip],
-    mask_seeds: list[str],
-    *,
-    protocol: str,
-    progress: bool,
-    ray: str = "off",
-) -> Scored:
+def _score_mask_free(model: AcrossVAM, clips: list[Clip], mask_seeds: list[str], *, how: VideoRun) -> Scored:
     """Every clip on the proposal path against the stand-in truth; the headline over static-camera
     clips, the wrist camera apart, every view's rows in ``by_view``."""
     from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 
-    pw = proposal_windows(model, clips, progress=progress)
+    protocol = how.protocol
+    pw = proposal_windows(model, clips, progress=how.progress)
     head, wrist = camera_groups(pw)
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
     pred = np.empty_like(pw.ws.y)
@@ -521,8 +548,10 @@ def _score_mask_free(
         if idx:
             trajs[name] = evaluate_trajectories(model, pw.ws.subset(idx), text=text)
             pred[idx] = trajs[name].pop("predictions")
-    inputs = VideoInputs(pw.cache, pred, pw.ws.y, pw.regions, mask_seeds, units=pw.ws.units())
-    scores, arrays = score_video(model, clips, inputs, progress=progress, ray=ray)
+    inputs = VideoInputs(
+        pw.cache, pred, pw.ws.y, pw.regions, mask_seeds, units=pw.ws.units(), decode=how.decode
+    )
+    scores, arrays = score_video(model, clips, inputs, progress=how.progress, ray=how.ray)
     extra = mask_free_summary(pw, head)
     if wrist:
         extra["wrist_camera"] = {

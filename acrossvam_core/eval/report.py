@@ -482,6 +482,13 @@ def plots(m: dict[str, Any], out: Path) -> list[str]:
     return names
 
 
+def _decoded_in(m: dict[str, Any]) -> str:
+    """``, frames decoded in bfloat16`` (the committed metrics' precision) or ``… in float32``; nothing
+    for metrics written before the precision was recorded."""
+    precision = m.get("decode_precision")
+    return f", frames decoded in {precision}" if precision else ""
+
+
 def write_report(m: dict[str, Any], out: Path) -> Path:
     """Write report.md (and its plots) next to metrics.json."""
     pics = plots(m, out)
@@ -491,7 +498,7 @@ def write_report(m: dict[str, Any], out: Path) -> Path:
         "",
         f"Checkpoint `{m['checkpoint_path']}` (hash `{m['checkpoint']}`); {m['n_clips']} windows "
         f"{'without masks (stand-in truth, below)' if 'truth' in m else 'with masks'}; "
-        f"evaluated in {m['seconds']} s.",
+        f"evaluated in {m['seconds']} s{_decoded_in(m)}.",
         "",
         *mask_free_report.report_lines(m),
     ]

@@ -12,7 +12,7 @@ from acrossvam_core.data.format import PROTOCOLS
 from acrossvam_core.data.importing import FITS
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
-from acrossvam_viz.commands.scale_flags import add_device_arg, add_ray_arg
+from acrossvam_viz.commands.scale_flags import add_decode_arg, add_device_arg, add_ray_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -40,6 +40,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     add_device_arg(ev)
     add_ray_arg(ev, "the video rows' clips")
+    add_decode_arg(ev)
     ev.set_defaults(func=_eval)
 
     dr = sub.add_parser(
@@ -77,6 +78,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="particle source: auto (masks when the clip has them, else proposals), masks, proposals",
     )
     add_device_arg(pr)
+    add_decode_arg(pr)
     pr.set_defaults(func=_predict)
 
 
@@ -101,10 +103,12 @@ def _eval(args: argparse.Namespace) -> int:
         particles=args.particles,
         device=resolve_device(args.device),
         ray=check_ray(args.ray),
+        decode=args.decode,
     )
     rows = m["rows"]
     log.info(
-        f"evaluated {m['n_clips']} windows of {args.data} ({args.split}) in {m['seconds']} s -> {args.out}"
+        f"evaluated {m['n_clips']} windows of {args.data} ({args.split}) in {m['seconds']} s, decoded in "
+        f"{m['decode_precision']} -> {args.out}"
     )
     for name in ("persistence", "raw_generation", "learned_mask"):
         r = rows[name]
@@ -177,16 +181,17 @@ def _predict(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from acrossvam_core.data import open_dataset
-    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.inference import InferenceSession, decode_dtype, precision_name
     from acrossvam_core.model.world_model import load_checkpoint
     from acrossvam_core.runtime import resolve_device
 
+    dtype = decode_dtype(args.decode)
     ds = open_dataset(args.data)
     if args.clip not in ds:
         raise FileNotFoundError(f"no clip {args.clip!r} in {args.data}")
     clip = ds[args.clip]
     device = resolve_device(args.device)
-    session = InferenceSession(load_checkpoint(args.checkpoint, device=device).model)
+    session = InferenceSession(load_checkpoint(args.checkpoint, device=device).model, decode=dtype)
     ctx = session.encode(clip, args.particles)
     text = clip.instruction if args.instruction is None else args.instruction
     p = session.predict(text)[0]
@@ -229,6 +234,7 @@ def _predict(args: argparse.Namespace) -> int:
                 "rows": ["ground truth", "delivered", "raw", "mask"],
                 "particles": ctx.sourced.source if ctx.sourced else "masks",
                 "objects": list(ctx.object_names) if p.objects is not None else [],
+                "decode_precision": precision_name(dtype),
             },
             indent=1,
         )

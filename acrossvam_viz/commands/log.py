@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 from acrossvam_core.errors import UsageError
 from acrossvam_core.sources import PARTICLE_SOURCES
 from acrossvam_viz.commands.rerun_flags import add_rerun_args, reports_to_stderr, rerun_targets
-from acrossvam_viz.commands.scale_flags import add_device_arg, add_ray_arg
+from acrossvam_viz.commands.scale_flags import add_decode_arg, add_device_arg, add_ray_arg
 from acrossvam_viz.sinks.images import IMAGE_MODES
 
 log = logging.getLogger("acrossvam")
@@ -116,6 +116,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_rerun_args(log)
     add_device_arg(log)
     add_ray_arg(log)
+    add_decode_arg(log)
     log.set_defaults(func=_log)
 
     rep = sub.add_parser("replay", help="rebuild the Rerun recording of a session from its MCAP archive")
@@ -204,6 +205,7 @@ def _spec(args: argparse.Namespace) -> SessionSpec:
         compare=tuple(ckpts[1:]),
         compare_names=tuple(names[1:]),
         images=args.images,
+        decode=args.decode,
     )
 
 

@@ -1,11 +1,12 @@
-"""The options that pick where a command runs: ``--device`` (the torch device) and ``--ray`` (a Ray
-cluster to shard clips over). Neither imports torch or ray here: the parser stays light."""
+"""The options that pick where and how a command runs: ``--device`` (the torch device), ``--ray`` (a
+Ray cluster to shard clips over) and ``--decode`` (the decoder's precision). None imports torch or ray
+here: the parser stays light."""
 
 from __future__ import annotations
 
 import argparse
 
-from acrossvam_core.runtime import DEVICES
+from acrossvam_core.runtime import DECODE_PRECISIONS, DEVICES
 
 
 def add_device_arg(parser: argparse.ArgumentParser) -> None:
@@ -27,4 +28,17 @@ def add_ray_arg(parser: argparse.ArgumentParser, what: str = "clips") -> None:
         help=f"shard {what} over a Ray cluster: off (this machine), auto (the cluster this machine "
         "joined with `ray start`, else a local one) or its address (HOST:PORT); results equal a run "
         "without it (needs pip install -e '.[ray]')",
+    )
+
+
+def add_decode_arg(parser: argparse.ArgumentParser, default: str = "bf16") -> None:
+    """``--decode {auto,bf16,fp32}``: the decoder's precision. Not argparse ``choices``: a bad value is
+    the CLI's one error line (:func:`~acrossvam_core.inference.decode_dtype`), checked before any work."""
+    parser.add_argument(
+        "--decode",
+        default=default,
+        metavar="{" + ",".join(DECODE_PRECISIONS) + "}",
+        help="decode precision: bf16 (the committed metrics' frames, bit for bit), fp32 (~8x faster "
+        "where the CPU lacks native bf16 and oneDNN emulates it, e.g. AVX2-only CPUs) or auto (bf16 "
+        "where the CPU has it natively, else fp32)",
     )

@@ -1,0 +1,96 @@
+"""``acrossvam eval --decode``: the decoder's precision changes the video rows by a rounding's worth
+and nothing else (the dynamics never run in it), is recorded in metrics.json and report.md, and a
+bad value is the CLI's one error line before anything is written."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from acrossvam_viz.cli import main
+
+# The largest |PSNR(bf16) − PSNR(fp32)| of any video row (dB). Measured on the tiny fixture model:
+# 0.0x dB (fp32 frames are the bf16 ones up to bf16's 8-bit mantissa, then rounded to uint8).
+PSNR_TOLERANCE_DB = 0.05
+VIDEO_METRICS = ("psnr", "ssim", "motion_psnr")
+
+
+def _eval(data: Path, ckpt: Path, out: Path, decode: str) -> dict[str, Any]:
+    from acrossvam_core.eval.protocol import run_evaluation
+
+    return run_evaluation(data, ckpt, out, seeds=(0,), particles="masks", progress=False, decode=decode)
+
+
+@pytest.fixture(scope="module")
+def both(simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """metrics.json of the tiny fixture model's test evaluation decoded in bf16 and in fp32."""
+    root = tmp_path_factory.mktemp("precision")
+    return {
+        d: _eval(simvrs_small, tiny_checkpoint, root / d, d) | {"out": root / d} for d in ("bf16", "fp32")
+    }
+
+
+def test_precision_is_recorded(both: dict) -> None:
+    assert both["bf16"]["decode_precision"] == "bfloat16"
+    assert both["fp32"]["decode_precision"] == "float32"
+    for d, word in (("bf16", "bfloat16"), ("fp32", "float32")):
+        assert json.loads((both[d]["out"] / "metrics.json").read_text())["decode_precision"] == word
+        header = (both[d]["out"] / "report.md").read_text().splitlines()[2]
+        assert header.startswith("Checkpoint ") and f"frames decoded in {word}." in header
+
+
+def test_only_the_video_rows_move_and_by_a_rounding(both: dict) -> None:
+    a, b = (dict(both[d]) for d in ("bf16", "fp32"))
+    for m in (a, b):
+        for key in ("seconds", "test_evaluation", "decode_precision", "out"):
+            m.pop(key)
+    rows_a, rows_b = a.pop("rows"), b.pop("rows")
+    assert a == b  # trajectories, language controls, baselines, budgets: exactly equal
+    assert rows_a["persistence"] == rows_b["persistence"]  # copies x_C: never decoded
+    moved = []
+    for name in rows_a:
+        for k in VIDEO_METRICS:
+            x, y = rows_a[name][k], rows_b[name][k]
+            assert (x is None) == (y is None), (name, k)
+            if x is not None:
+                moved.append(abs(x - y))
+                assert abs(x - y) <= (PSNR_TOLERANCE_DB if "psnr" in k else 1e-3), (name, k, x, y)
+    assert max(moved) > 0  # the two precisions did decode differently
+
+
+def test_bad_precision_is_one_line_before_anything_is_written(
+    simvrs_small: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    argv = [
+        "eval",
+        "--data",
+        str(simvrs_small),
+        "--checkpoint",
+        "nope",
+        "--out",
+        str(out),
+        "--decode",
+        "fp16",
+    ]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["acrossvam: error: decode precision must be auto, bf16 or fp32, got 'fp16'"]
+    assert not out.exists()
+
+
+def test_session_spec_checks_its_precision(tmp_path: Path) -> None:
+    from acrossvam_core.errors import SessionError
+    from acrossvam_viz.sessions import SessionSpec, load_spec
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('data = "d"\ncheckpoint = "c"\ndecode = "fp32"\n')
+    loaded = load_spec(spec)
+    assert loaded.decode == "fp32" and loaded.config()["decode"] == "fp32"
+    plain = SessionSpec(name="s", data=Path("d"), checkpoint=Path("c"))
+    assert "decode" not in plain.config()  # bf16, the default: an older spec keeps its config hash
+    with pytest.raises(SessionError, match="decode must be one of auto, bf16, fp32"):
+        SessionSpec(name="s", data=Path("d"), checkpoint=Path("c"), decode="half")
