@@ -400,9 +400,8 @@ def run_evaluation(
 
     The model runs on ``device``; ``ray`` (``auto`` or a cluster address) scores the video rows'
     clips as Ray tasks on the CPUs of a cluster (:func:`score_video`), with the same metrics.
-    ``decode`` (``bf16``, ``fp32`` or ``auto``: :func:`~acrossvam_core.inference.decode_dtype`) is
-    the video rows' decode precision, recorded as ``decode_precision``: the committed metrics were
-    decoded in bf16; fp32 is ~8x faster where the CPU emulates bf16, with PSNR within ~0.05 dB.
+    ``decode`` (:func:`~acrossvam_core.inference.decode_dtype`: bf16, the committed metrics', fp32 or
+    auto) is the decoder's precision, recorded as ``decode_precision``.
     """
     t0 = time.perf_counter()
     # Every input is checked before anything is computed or written.
@@ -413,10 +412,7 @@ def run_evaluation(
     _check_something_to_score(full, ds, split, particles)
     loaded = load_checkpoint(checkpoint, device=device)
     model = loaded.model
-    missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
-    if missing:
-        raise UsageError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
-    check_particles(model, particles)
+    _check_checkpoint(model, checkpoint, seeds, particles)
     if not masked and model.proposals is None:
         raise UsageError(
             f"{data}: split {split!r} has {len(ds)} clips and none with masks, and checkpoint "
@@ -459,6 +455,16 @@ def run_evaluation(
     _ledger(full.root, loaded.hash, split, metrics)
     _write_outputs(metrics, out)
     return metrics
+
+
+def _check_checkpoint(
+    model: AcrossVAM, checkpoint: str | Path, seeds: tuple[int, ...], particles: str
+) -> None:
+    """One line (UsageError) for a checkpoint without a requested blend mask or particle source."""
+    missing = [f"seed{s}" for s in seeds if f"seed{s}" not in model.masks]
+    if missing:
+        raise UsageError(f"checkpoint {checkpoint} has no blend mask(s) {', '.join(missing)}")
+    check_particles(model, particles)
 
 
 def _check_something_to_score(full: Dataset, ds: Dataset, split: str, particles: str) -> None:
