@@ -12,10 +12,12 @@ import pytest
 
 from acrossvam_viz.cli import main
 
-# The largest |PSNR(bf16) − PSNR(fp32)| of any video row (dB). Measured on the tiny fixture model:
-# 0.0x dB (fp32 frames are the bf16 ones up to bf16's 8-bit mantissa, then rounded to uint8).
+# The largest |bf16 − fp32| of any video row. Measured on the tiny fixture model (9 test windows, 4
+# video clips, seed 0): PSNR 0.028 dB (raw generation; delivered rows ≤ 0.005), motion PSNR 0.010 dB,
+# SSIM 8e-5, LPIPS 4.5e-4.
 PSNR_TOLERANCE_DB = 0.05
-VIDEO_METRICS = ("psnr", "ssim", "motion_psnr")
+OTHER_TOLERANCE = 1e-3  # SSIM, LPIPS
+VIDEO_METRICS = ("psnr", "ssim", "lpips", "motion_psnr")
 
 
 def _eval(data: Path, ckpt: Path, out: Path, decode: str) -> dict[str, Any]:
@@ -25,27 +27,27 @@ def _eval(data: Path, ckpt: Path, out: Path, decode: str) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def both(simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """metrics.json of the tiny fixture model's test evaluation decoded in bf16 and in fp32."""
+def both(
+    simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, tuple[dict[str, Any], Path]]:
+    """The tiny fixture model's test evaluation decoded in bf16 and in fp32: (metrics, output folder)."""
     root = tmp_path_factory.mktemp("precision")
-    return {
-        d: _eval(simvrs_small, tiny_checkpoint, root / d, d) | {"out": root / d} for d in ("bf16", "fp32")
-    }
+    return {d: (_eval(simvrs_small, tiny_checkpoint, root / d, d), root / d) for d in ("bf16", "fp32")}
 
 
-def test_precision_is_recorded(both: dict) -> None:
-    assert both["bf16"]["decode_precision"] == "bfloat16"
-    assert both["fp32"]["decode_precision"] == "float32"
+def test_precision_is_recorded(both: dict[str, tuple[dict[str, Any], Path]]) -> None:
     for d, word in (("bf16", "bfloat16"), ("fp32", "float32")):
-        assert json.loads((both[d]["out"] / "metrics.json").read_text())["decode_precision"] == word
-        header = (both[d]["out"] / "report.md").read_text().splitlines()[2]
-        assert header.startswith("Checkpoint ") and f"frames decoded in {word}." in header
+        metrics, out = both[d]
+        assert metrics["decode_precision"] == word
+        assert json.loads((out / "metrics.json").read_text())["decode_precision"] == word
+        header = (out / "report.md").read_text().splitlines()[2]
+        assert header.startswith("Checkpoint ") and header.endswith(f"frames decoded in {word}.")
 
 
-def test_only_the_video_rows_move_and_by_a_rounding(both: dict) -> None:
-    a, b = (dict(both[d]) for d in ("bf16", "fp32"))
+def test_only_the_video_rows_move_and_by_a_rounding(both: dict[str, tuple[dict[str, Any], Path]]) -> None:
+    a, b = (dict(both[d][0]) for d in ("bf16", "fp32"))
     for m in (a, b):
-        for key in ("seconds", "test_evaluation", "decode_precision", "out"):
+        for key in ("seconds", "test_evaluation", "decode_precision"):
             m.pop(key)
     rows_a, rows_b = a.pop("rows"), b.pop("rows")
     assert a == b  # trajectories, language controls, baselines, budgets: exactly equal
@@ -57,7 +59,7 @@ def test_only_the_video_rows_move_and_by_a_rounding(both: dict) -> None:
             assert (x is None) == (y is None), (name, k)
             if x is not None:
                 moved.append(abs(x - y))
-                assert abs(x - y) <= (PSNR_TOLERANCE_DB if "psnr" in k else 1e-3), (name, k, x, y)
+                assert abs(x - y) <= (PSNR_TOLERANCE_DB if "psnr" in k else OTHER_TOLERANCE), (name, k, x, y)
     assert max(moved) > 0  # the two precisions did decode differently
 
 
