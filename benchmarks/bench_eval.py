@@ -9,7 +9,8 @@ machine-speed reference of the same run.
 
 ``--decode`` is the video rows' decode precision (``acrossvam eval --decode``; default bf16, the
 committed metrics'): on a CPU without native bf16 (AVX2 only) oneDNN emulates bf16 convolutions ~8x
-slower than fp32, so the result records the precision, whether the CPU has native bf16 and its model.
+slower than fp32, so the result records the precision, whether the CPU has native bf16 and its model,
+and the video rows' PSNR (a bf16 and an fp32 run side by side show what the precision moves).
 
     .venv/bin/python benchmarks/bench_eval.py [--data data/simvrs-default] [--split val] [--decode fp32]
 """
@@ -66,6 +67,7 @@ def main() -> None:
         "seconds": round(seconds, 1),
         "seconds_per_window": round(seconds / max(m["n_clips"], 1), 3),
         "decode": f"{args.decode} → {m['decode_precision']}",
+        "psnr": {row: m["rows"][row]["psnr"] for row in ("raw_generation", "fixed_alpha", "learned_mask")},
         "test_split": {
             "windows": test.get("n_clips"),
             "seconds": test.get("seconds"),

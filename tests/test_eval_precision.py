@@ -12,12 +12,22 @@ import pytest
 
 from acrossvam_viz.cli import main
 
-# The largest |bf16 − fp32| of any video row. Measured on the tiny fixture model (9 test windows, 4
-# video clips, seed 0): PSNR 0.028 dB (raw generation; delivered rows ≤ 0.005), motion PSNR 0.010 dB,
-# SSIM 8e-5, LPIPS 4.5e-4.
-PSNR_TOLERANCE_DB = 0.05
+# |bf16 − fp32| allowed per video row. The tiny fixture model is retrained each test session and
+# not bit for bit the same each time; over four of them (9 test windows, 4 video clips, seed 0) the
+# largest gaps were: PSNR of the raw generation g_t 0.028 / 0.098 / 0.103 / 0.247 dB (fp32 always
+# higher), fixed alpha ≤ 0.063, pixel oracle ≤ 0.010, the delivered learned mask and particle oracle
+# ≤ 0.003; motion PSNR ≤ 0.074; SSIM ≤ 8e-5; LPIPS ≤ 4.5e-4.
+PSNR_TOLERANCE_DB = 0.5  # any row (the raw generation's gap varies most between trainings)
+DELIVERED_PSNR_TOLERANCE_DB = 0.02  # the headline rows, delivered through a learned mask
+DELIVERED = ("learned_mask", "particle_oracle")
 OTHER_TOLERANCE = 1e-3  # SSIM, LPIPS
 VIDEO_METRICS = ("psnr", "ssim", "lpips", "motion_psnr")
+
+
+def _tolerance(row: str, metric: str) -> float:
+    if "psnr" not in metric:
+        return OTHER_TOLERANCE
+    return DELIVERED_PSNR_TOLERANCE_DB if row in DELIVERED else PSNR_TOLERANCE_DB
 
 
 def _eval(data: Path, ckpt: Path, out: Path, decode: str) -> dict[str, Any]:
@@ -59,7 +69,7 @@ def test_only_the_video_rows_move_and_by_a_rounding(both: dict[str, tuple[dict[s
             assert (x is None) == (y is None), (name, k)
             if x is not None:
                 moved.append(abs(x - y))
-                assert abs(x - y) <= (PSNR_TOLERANCE_DB if "psnr" in k else OTHER_TOLERANCE), (name, k, x, y)
+                assert abs(x - y) <= _tolerance(name, k), (name, k, x, y)
     assert max(moved) > 0  # the two precisions did decode differently
 
 
