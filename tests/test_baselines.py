@@ -179,6 +179,14 @@ def test_eval_reports_the_baselines_controls_and_intervals(evals: dict) -> None:
     assert m["language"]["standard"]["text_rows"]["sibling"]["windows"] == 0
     assert m["dynamics_budgets"]["text_free"]["steps"] == m["dynamics_budgets"]["main"]["steps"]
     assert len(m["rows"]["learned_mask"]["psnr_vs_persistence_ci95"]) == 2
+    raw = m["rows"]["raw_generation"]  # the motion-region gain, over the clips that have a region
+    lo, hi = raw["motion_psnr_vs_persistence_ci95"]
+    assert lo <= raw["motion_psnr_vs_persistence"] <= hi
+    assert (
+        raw["motion_psnr_vs_persistence"]
+        == pytest.approx(raw["motion_psnr"] - m["rows"]["persistence"]["motion_psnr"], abs=1e-9)
+        or raw["motion_psnr_clips"] < raw["n_clips"]
+    )
     assert "Text adds over the text-free control" in report and "### Where the model loses" in report
     assert "### Per instruction type" in report
 
@@ -199,3 +207,22 @@ def test_eval_without_the_text_free_control_says_so(evals: dict) -> None:
         a, b = m["trajectory"][proto], with_m["trajectory"][proto]
         assert a["persistence_error"] == b["persistence_error"]
         assert a["baselines"]["constant_velocity"] == b["baselines"]["constant_velocity"]
+
+
+def test_the_motion_region_gain_leaves_out_clips_without_a_region() -> None:
+    from acrossvam_core.eval.protocol import FrameScores, _psnr_gains
+
+    def scores(motion: list[list[float]]) -> FrameScores:
+        ones = [np.ones(2) for _ in motion]
+        return FrameScores(ones, ones, ones, [np.array(m) for m in motion])
+
+    nan = float("nan")
+    rows = {
+        "persistence": scores([[10, 10], [nan, nan], [12, 12]]),
+        "raw_generation": scores([[11, 11], [nan, nan], [12, 14]]),
+    }
+    summary: dict = {"raw_generation": {}, "learned_mask": {}}
+    _psnr_gains(summary, rows, {"seed0": rows["raw_generation"]}, ["a", "b", "c"])
+    assert summary["raw_generation"]["motion_psnr_vs_persistence"] == pytest.approx(1.0)  # (1 + 1) / 2 clips
+    assert summary["learned_mask"]["motion_psnr_vs_persistence"] == pytest.approx(1.0)
+    assert summary["raw_generation"]["psnr_vs_persistence"] == 0.0

@@ -57,6 +57,12 @@ class ParticleCache:
             geometry=torch.from_numpy(self.geometry[rows]), appearance=torch.from_numpy(self.appearance[rows])
         )
 
+    def subset(self, clip_ids: list[str]) -> ParticleCache:
+        """The rows of ``clip_ids``, in that order."""
+        r = self.index(clip_ids)
+        arrays = (self.geometry, self.appearance, self.background, self.objects, self.object_appearance)
+        return ParticleCache(self.codec_hash, list(clip_ids), *(a[r] for a in arrays))
+
     def index(self, clip_ids: list[str]) -> np.ndarray:
         pos = {c: i for i, c in enumerate(self.clip_ids)}
         return np.array([pos[c] for c in clip_ids], dtype=np.int64)

@@ -70,25 +70,66 @@ class DroidEpisode:
 
 @dataclass(frozen=True)
 class DroidOptions:
-    """How episodes become clips: ``split`` (None: the source's), at most ``max_windows`` per
-    episode and view, the ``fit`` into 128² (``letterbox`` or ``crop``) and which views are wrist
-    cameras."""
+    """How episodes become clips: ``split`` (None: the source's) or, per episode, ``assign``
+    (``(split, episode)`` pairs, an episode named ``episode`` or ``source_split/episode``; it wins
+    over ``split``), at most ``max_windows`` per episode and view, one train-split window every
+    ``train_hop`` steps (None: non-overlapping; val and test windows never overlap), the ``fit``
+    into 128² (``letterbox`` or ``crop``) and which views are wrist cameras."""
 
     split: str | None = None
     max_windows: int | None = None
     fit: str = "letterbox"
     wrist_views: tuple[int, ...] = DROID_WRIST_VIEWS
+    assign: tuple[tuple[str, str], ...] = ()
+    train_hop: int | None = None
 
     def __post_init__(self) -> None:
         check_fit(self.fit)
-        if self.split is not None and self.split not in SPLITS:
-            raise DataError(f"split must be one of {', '.join(SPLITS)}, got {self.split!r}")
+        for split in (self.split, *(s for s, _ in self.assign)):
+            if split is not None and split not in SPLITS:
+                raise DataError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
         if self.max_windows is not None and self.max_windows < 1:
             raise DataError(f"max_windows must be at least 1, got {self.max_windows}")
 
     def camera(self, view: int) -> str:
         """``wrist`` or ``exterior``: the kind of camera a view is."""
         return WRIST if view in self.wrist_views else "exterior"
+
+    def split_of(self, ep: DroidEpisode) -> str:
+        """The split an episode's clips go to: its ``assign`` entry, else ``split``, else the
+        source's split (``test`` for a source split the format does not have)."""
+        for split, name in self.assign:
+            if name in (ep.episode, f"{ep.split}/{ep.episode}"):
+                return split
+        return self.split or (ep.split if ep.split in SPLITS else "test")
+
+
+def parse_assign(specs: Sequence[str]) -> tuple[tuple[str, str], ...]:
+    """``SPLIT=EP[,EP...]`` specs (``--assign val=train/5``) as ``(split, episode)`` pairs; an
+    episode named twice is a DataError."""
+    pairs: list[tuple[str, str]] = []
+    for spec in specs:
+        split, sep, names = spec.partition("=")
+        if not sep or not names.strip():
+            raise DataError(f"--assign {spec!r}: expected SPLIT=EPISODE[,EPISODE...], e.g. test=val/199")
+        pairs += [(split.strip(), n.strip()) for n in names.split(",") if n.strip()]
+    seen = [n for _, n in pairs]
+    twice = sorted({n for n in seen if seen.count(n) > 1})
+    if twice:
+        raise DataError(f"--assign names episode(s) {', '.join(twice)} more than once")
+    return tuple(pairs)
+
+
+def check_assigned(opts: DroidOptions, episodes: Sequence[DroidEpisode]) -> None:
+    """Every episode ``opts.assign`` names exists in the source, and a bare name is not ambiguous
+    (the same episode name under two source splits): DataError naming it otherwise."""
+    for _, name in opts.assign:
+        hits = {(ep.split, ep.episode) for ep in episodes if name in (ep.episode, f"{ep.split}/{ep.episode}")}
+        if not hits:
+            raise DataError(f"--assign names episode {name!r}, which the source does not have")
+        if len(hits) > 1:
+            where = ", ".join(f"{s}/{e}" for s, e in sorted(hits))
+            raise DataError(f"--assign episode {name!r} is ambiguous ({where}): name it as SPLIT/EPISODE")
 
 
 def find_views(src: Path) -> list[int]:
@@ -161,13 +202,14 @@ def episode_clips(ep: DroidEpisode, opts: DroidOptions) -> list[tuple[ClipRecord
         raise DataError(
             f"{ep.annotation}: episode {ep.split}/{ep.episode} has {got}; they must match (view {ep.view})"
         )
-    windows = window_indices(len(frames), fps, str(ep.video), opts.max_windows)
+    out_split = opts.split_of(ep)
+    hop = opts.train_hop if out_split == "train" else None
+    windows = window_indices(len(frames), fps, str(ep.video), opts.max_windows, hop)
     fit = fit_provenance(frames.shape, opts.fit)
     frames = fit_frames(frames, opts.fit)
     instruction = ann["texts"][0] if ann["texts"] else ""
     camera = opts.camera(ep.view)
     flags = instruction_flags(instruction, wrist=camera == WRIST)
-    out_split = opts.split or (ep.split if ep.split in SPLITS else "test")
     clips = []
     for w, idx in enumerate(windows):
         arrays: dict[str, np.ndarray] = {
@@ -233,16 +275,27 @@ def import_droid(
     replace: bool = False,
     progress: bool = True,
     ray: str = "off",
+    assign: Sequence[tuple[str, str]] = (),
+    train_hop: int | None = None,
 ) -> ImportReport:
     """Import ``views`` (default: every view the source has) of every episode of ``src`` into the
     dataset folder ``out`` (created or extended, atomically; an existing clip id is an error unless
-    ``replace``). ``split``, ``max_windows``, ``fit`` and ``wrist_views``: :class:`DroidOptions`.
+    ``replace``). ``split``, ``assign``, ``max_windows``, ``train_hop``, ``fit`` and ``wrist_views``:
+    :class:`DroidOptions`.
     ``ray`` (``auto`` or a cluster address) decodes the episodes as Ray tasks; the clips are written
     here, in the same order, with the same bytes."""
     src = Path(src)
-    opts = DroidOptions(split=split, max_windows=max_windows, fit=fit, wrist_views=tuple(wrist_views))
+    opts = DroidOptions(
+        split=split,
+        max_windows=max_windows,
+        fit=fit,
+        wrist_views=tuple(wrist_views),
+        assign=tuple(assign),
+        train_hop=train_hop,
+    )
     chosen = source_views(src, views)
     jobs = [ep for view in chosen for ep in find_episodes(src, view)]
+    check_assigned(opts, jobs)
     steps: dict[float, float] = {}
     decoded = ordered_map(functools.partial(episode_clips, opts=opts), jobs, ray=ray)
     with StagedImport(out, replace=replace) as stage:

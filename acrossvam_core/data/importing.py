@@ -139,14 +139,20 @@ def warn_uneven_rate(fps: float, where: str) -> float:
     return step
 
 
-def window_indices(n: int, fps: float, where: str, max_windows: int | None = None) -> list[np.ndarray]:
-    """Source frame indices of the non-overlapping 9-frame windows of an ``n``-frame episode at the
-    stride :func:`matching_stride` picks; DataError (naming ``where``) if not even one window fits."""
+def window_indices(
+    n: int, fps: float, where: str, max_windows: int | None = None, hop: int | None = None
+) -> list[np.ndarray]:
+    """Source frame indices of the 9-frame windows of an ``n``-frame episode at the stride
+    :func:`matching_stride` picks, one starting every ``hop`` window steps (default: 9, windows that
+    do not overlap; fewer make overlapping training windows); DataError (naming ``where``) if not
+    even one window fits."""
     stride = matching_stride(fps)
     span = (WINDOW - 1) * stride + 1
+    if hop is not None and not 1 <= hop <= WINDOW:
+        raise DataError(f"the window hop must be 1..{WINDOW} steps, got {hop}")
     if n < span:
         raise DataError(f"{where}: {n} frames, a {WINDOW}-frame window at stride {stride} needs {span}")
-    starts = list(range(0, n - span + 1, span))[:max_windows]
+    starts = list(range(0, n - span + 1, span if hop is None else hop * stride))[:max_windows]
     return [np.arange(s, s + span, stride) for s in starts]
 
 

@@ -59,13 +59,15 @@ class ProposalWindows:
     """Mask-free windows: ``cache`` (geometry: the stand-in truth of all T frames; appearance and
     background: context rows from the context-only tracks), ``ws`` (geometry y with context rows
     from the context-only tracks, future rows the stand-in truth; one resampling unit per episode),
-    each clip's motion region (H, W) bool, its view and its camera kind."""
+    each clip's motion region (H, W) bool, its view, its camera kind and its tracked robot masks
+    of all T frames (T, H, W) bool (training's loss weights)."""
 
     cache: ParticleCache
     ws: WindowSet
     regions: list[np.ndarray]
     views: list[str]
     cameras: list[str]
+    robot: list[np.ndarray]
 
 
 @torch.inference_mode()
@@ -74,7 +76,7 @@ def proposal_windows(model: AcrossVAM, clips: list[Clip], *, progress: bool = Tr
     require_proposal_encoder(model)
     assert model.proposals is not None
     protos, align = model.proposals.prototypes.cpu().numpy(), model.config.alignment
-    geo, app, bg, ctx_geo, regions = [], [], [], [], []
+    geo, app, bg, ctx_geo, regions, robot = [], [], [], [], [], []
     model.codec.eval()
     for clip in tqdm(clips, desc="proposal tracks", unit="clip", disable=not progress):
         props = propose(model.proposals, model.codec, clip.frames)
@@ -99,6 +101,7 @@ def proposal_windows(model: AcrossVAM, clips: list[Clip], *, progress: bool = Tr
         bg.append(b.astype(np.float16))
         ctx_geo.append(ctx.geometry)
         regions.append(motion_region(full.masks[:, 0]))
+        robot.append(full.masks[:, 0].astype(bool))
     ids = [c.clip_id for c in clips]
     n, t = len(ids), np.stack(geo).shape[1]
     no_objects = (
@@ -121,7 +124,7 @@ def proposal_windows(model: AcrossVAM, clips: list[Clip], *, progress: bool = Tr
     )
     views = [str(c.record.provenance.get("view", "?")) for c in clips]
     cameras = [camera_kind(c.record.provenance, c.record.flags) for c in clips]
-    return ProposalWindows(cache, ws, regions, views, cameras)
+    return ProposalWindows(cache, ws, regions, views, cameras, robot)
 
 
 def episode_unit(clip: Clip) -> str:
@@ -153,8 +156,8 @@ def view_groups(pw: ProposalWindows) -> dict[str, list[int]]:
 def compact_rows(rows: dict[str, Any]) -> dict[str, Any]:
     """A row table without the per-seed and per-step detail (for the per-view breakdown)."""
     keep = ("psnr", "ssim", "lpips", "motion_psnr", "n_clips", "motion_psnr_clips")
-    gains = ("psnr_vs_persistence", "psnr_vs_persistence_ci95", "ssim_vs_persistence")
-    extra = (*gains, "ssim_vs_persistence_ci95", "psnr_above_persistence_share")
+    gains = tuple(f"{m}_vs_persistence{ci}" for m in ("psnr", "ssim", "motion_psnr") for ci in ("", "_ci95"))
+    extra = (*gains, "psnr_above_persistence_share")
     return {name: {k: r[k] for k in (*keep, *extra) if k in r} for name, r in rows.items()}
 
 

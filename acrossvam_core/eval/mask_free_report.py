@@ -21,22 +21,28 @@ def report_lines(m: dict[str, Any]) -> list[str]:
         f"{cams['wrist_clips']} wrist-camera clip(s). {cams['note']}.",
         "",
         "| view | camera | clips | persistence PSNR / SSIM | raw PSNR | delivered PSNR / SSIM "
-        "| delivered − persistence PSNR [95% CI] | trajectory reduction (stand-in) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| delivered − persistence PSNR [95% CI] | raw − persistence, motion region [95% CI] "
+        "| trajectory reduction (stand-in) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for view, v in m.get("by_view", {}).items():
         p, r, d = v["rows"]["persistence"], v["rows"]["raw_generation"], v["rows"]["learned_mask"]
-        ci = d.get("psnr_vs_persistence_ci95")
-        ci_txt = f"[{ci[0]:+.2f}, {ci[1]:+.2f}]" if ci else "n/a"
         red = v["trajectory"]["reduction_pct"]
         lines.append(
             f"| {view} | {v['camera']} | {v['clips']} | {_f(p['psnr'], 2)} / {_f(p['ssim'], 3)} "
             f"| {_f(r['psnr'], 2)} | {_f(d['psnr'], 2)} / {_f(d['ssim'], 3)} "
-            f"| {_f(d.get('psnr_vs_persistence'), 2, '+')} {ci_txt} | {_f(red, 1, '+')}% |"
+            f"| {_gain(d, 'psnr')} | {_gain(r, 'motion_psnr')} | {_f(red, 1, '+')}% |"
         )
     if "frame_step" in m and not m["frame_step"]["matches"]:
         lines += ["", f"Warning: {m['frame_step']['note']}"]
     return [*lines, ""]
+
+
+def _gain(row: dict[str, Any], metric: str) -> str:
+    """``+x.xx [lo, hi]``: a row's ``metric`` difference over persistence with its interval."""
+    ci = row.get(f"{metric}_vs_persistence_ci95")
+    ci_txt = f"[{ci[0]:+.2f}, {ci[1]:+.2f}]" if ci else "n/a"
+    return f"{_f(row.get(f'{metric}_vs_persistence'), 2, '+')} {ci_txt}"
 
 
 def _f(x: Any, nd: int, sign: str = "") -> str:

@@ -325,22 +325,37 @@ def _score_clips(
 def _psnr_gains(
     summary: dict[str, Any], rows: dict[str, FrameScores], seeds: dict[str, FrameScores], units: list[str]
 ) -> None:
-    """Each row's PSNR and SSIM difference over persistence (``psnr_vs_persistence``, the mean over
-    clips of the clip differences; ``ssim_vs_persistence`` alike), their bootstrap ``…_ci95`` and the
-    share of clips where the row's PSNR is above persistence's; learned_mask: seeds averaged."""
-    boot = Bootstrap.over(units)
-    for metric in ("psnr", "ssim"):
-        per_clip = {name: np.stack(getattr(sc, metric)).mean(axis=1) for name, sc in rows.items()}
-        per_clip["learned_mask"] = np.mean(
-            [np.stack(getattr(sc, metric)).mean(axis=1) for sc in seeds.values()], axis=0
-        )
+    """Each row's PSNR, SSIM and motion-region PSNR difference over persistence
+    (``psnr_vs_persistence``, the mean over clips of the clip differences; ``ssim_…`` and
+    ``motion_psnr_…`` alike, the latter over the clips with a motion region), their bootstrap
+    ``…_ci95`` and the share of clips where the row's PSNR is above persistence's; learned_mask:
+    seeds averaged."""
+    for metric in ("psnr", "ssim", "motion_psnr"):
+        per_clip = {name: _clip_means(sc, metric) for name, sc in rows.items()}
+        per_clip["learned_mask"] = np.mean([_clip_means(sc, metric) for sc in seeds.values()], axis=0)
         base = per_clip["persistence"]
+        keep = np.flatnonzero(np.isfinite(base) & np.isfinite(per_clip["learned_mask"]))
+        if not keep.size:
+            continue
+        boot = Bootstrap.over([units[i] for i in keep])
         for name, v in per_clip.items():
             if name != "persistence":
-                summary[name][f"{metric}_vs_persistence"] = float((v - base).mean())
-                summary[name][f"{metric}_vs_persistence_ci95"] = boot.ci(difference, v, base)
+                a, b = v[keep], base[keep]
+                summary[name][f"{metric}_vs_persistence"] = float((a - b).mean())
+                summary[name][f"{metric}_vs_persistence_ci95"] = boot.ci(difference, a, b)
                 if metric == "psnr":
-                    summary[name]["psnr_above_persistence_share"] = float((v > base).mean())
+                    summary[name]["psnr_above_persistence_share"] = float((a > b).mean())
+
+
+def _clip_means(sc: FrameScores, metric: str) -> np.ndarray:
+    """Per clip, the mean of ``metric`` over its frames; motion PSNR over the frames that have a
+    motion region (NaN for a clip with none)."""
+    v = np.stack(getattr(sc, metric)).astype(np.float64)
+    if metric != "motion_psnr":
+        return v.mean(axis=1)
+    n = np.isfinite(v).sum(axis=1)
+    total = np.where(np.isfinite(v), v, 0.0).sum(axis=1)
+    return np.where(n > 0, total / np.maximum(n, 1), np.nan)
 
 
 def _mean_std(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 STAGES = ("codec", "cache", "dynamics", "decoder", "mask", "proposals")
+ADAPT = "adapt"  # fine-tuning a trained checkpoint on real clips; never part of "all"
 
 
 @dataclass(frozen=True)
@@ -97,3 +98,56 @@ def get_train_preset(name: str) -> TrainConfig:
         return TRAIN_PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown training preset {name!r}; known: {', '.join(TRAIN_PRESETS)}") from None
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """Schedules of ``--stages adapt`` (fine-tuning a trained checkpoint on real, mask-free clips):
+    ``dynamics`` on the stand-in tracks, ``decoder`` (prior + refiner) on real frames, the
+    ``fold_decoder`` runs that render out-of-fold candidates over ``folds`` groups of train episodes,
+    and ``mask_seeds`` blend masks on those candidates (``mask``)."""
+
+    dynamics: StageSchedule
+    decoder: StageSchedule
+    fold_decoder: StageSchedule
+    mask: StageSchedule
+    folds: int = 2
+    mask_seeds: int = 3
+    bf16: bool = True
+    text_dropout: float = 0.15
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.folds < 2:
+            raise ValueError(f"adapt folds must be at least 2 (out-of-fold candidates), got {self.folds}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+ADAPT_PRESETS: dict[str, AdaptConfig] = {
+    "tiny": AdaptConfig(
+        dynamics=StageSchedule(steps=20, batch=8, lr=3e-4, eval_every=10, warmup=2),
+        decoder=StageSchedule(steps=6, batch=4, lr=3e-4, eval_every=3, warmup=1),
+        fold_decoder=StageSchedule(steps=4, batch=4, lr=3e-4, eval_every=4, warmup=1),
+        mask=StageSchedule(steps=10, batch=8, lr=3e-3, eval_every=5, warmup=2),
+        mask_seeds=2,
+        name="tiny",
+    ),
+    # Sized for a 2-core CPU (~40 min on ~250 train windows); a GPU affords more decoder steps.
+    "default": AdaptConfig(
+        dynamics=StageSchedule(steps=600, batch=64, lr=3e-4, eval_every=100, warmup=30),
+        decoder=StageSchedule(steps=500, batch=16, lr=3e-4, eval_every=100, warmup=25),
+        fold_decoder=StageSchedule(steps=250, batch=16, lr=3e-4, eval_every=250, warmup=25),
+        mask=StageSchedule(steps=400, batch=16, lr=2e-3, eval_every=100, warmup=20),
+        name="default",
+    ),
+}
+ADAPT_PRESETS["objects"] = dataclasses.replace(ADAPT_PRESETS["default"], name="objects")
+
+
+def get_adapt_preset(name: str) -> AdaptConfig:
+    try:
+        return ADAPT_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown adaptation preset {name!r}; known: {', '.join(ADAPT_PRESETS)}") from None

@@ -133,7 +133,6 @@ def train_decoder(
     if dev.type != "cpu":  # a copy: the LPIPS net is shared with the CPU metrics (load_lpips caches it)
         loss_fn = copy.deepcopy(loss_fn).to(dev)
     decoder = model.decoder.to(memory_format=torch.channels_last)
-    vi, vt = _val_index(val)
 
     def step(_: int) -> tuple[Tensor, dict[str, float]]:
         idx = rng.integers(0, len(train), sched.batch)
@@ -142,17 +141,22 @@ def train_decoder(
         g, _ = decoder(batch.inputs)
         return loss_fn(g, batch.x_t, batch.region)
 
-    def validate() -> float:
-        scores = []
-        for s in range(0, len(vi), 64):
-            batch = renders(model.codec, val, vi[s : s + 64], vt[s : s + 64])
-            with autocast(dev, bf16):
-                g, _ = decoder(batch.inputs)
-            scores.append(psnr(to_uint8(g), to_uint8(batch.x_t)))
-        return float(np.mean(np.concatenate(scores)))
-
-    res = fit(decoder, step, validate, run, desc="stage iv: prior+refiner")
+    res = fit(decoder, step, lambda: raw_psnr(model, val, bf16), run, desc="stage iv: prior+refiner")
     return res, loss_fn.has_lpips
+
+
+@torch.inference_mode()
+def raw_psnr(model: AcrossVAM, bank: RenderBank, bf16: bool) -> float:
+    """Stage iv's validation score: mean PSNR (dB) of the raw generation over every future step of
+    ``bank``'s clips."""
+    vi, vt = _val_index(bank)
+    dev, scores = model.codec.slot_embed.device, []
+    for s in range(0, len(vi), 64):
+        batch = renders(model.codec, bank, vi[s : s + 64], vt[s : s + 64])
+        with autocast(dev, bf16):
+            g, _ = model.decoder(batch.inputs)
+        scores.append(psnr(to_uint8(g), to_uint8(batch.x_t)))
+    return float(np.mean(np.concatenate(scores)))
 
 
 @dataclass

@@ -15,6 +15,7 @@ particle cache, the checkpoint, the state files and the report.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import platform
@@ -25,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from acrossvam_core.common import text_sources
@@ -40,7 +42,8 @@ from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
 from acrossvam_core.runtime import module_device
 from acrossvam_core.train import decoder_stages, distributed
-from acrossvam_core.train.config import STAGES, TrainConfig, get_train_preset
+from acrossvam_core.train.adapt_stage import run_adapt
+from acrossvam_core.train.config import ADAPT, STAGES, TrainConfig, get_adapt_preset, get_train_preset
 from acrossvam_core.train.loop import StageRun
 from acrossvam_core.train.proposal_stage import appearance_prototypes, train_proposals
 from acrossvam_core.train.stages import (
@@ -69,13 +72,16 @@ class TrainReport:
 
 
 def parse_stages(text: str) -> list[str]:
-    """``all`` or a comma list of stage names, returned in pipeline order."""
+    """``all`` or a comma list of stage names, returned in pipeline order; ``adapt`` (fine-tuning a
+    trained checkpoint on real clips) runs alone."""
     names = list(STAGES) if text == "all" else [s.strip() for s in text.split(",") if s.strip()]
-    unknown = [s for s in names if s not in STAGES]
+    unknown = [s for s in names if s not in (*STAGES, ADAPT)]
     if unknown:
-        known = ", ".join(STAGES)
+        known = ", ".join((*STAGES, ADAPT))
         raise UsageError(f"unknown stage(s) {', '.join(unknown)}; the training stages are {known}, all")
-    return [s for s in STAGES if s in names]
+    if ADAPT in names and len(set(names)) > 1:
+        raise UsageError("the adapt stage runs alone, on a trained checkpoint: --stages adapt --init CKPT")
+    return [ADAPT] if ADAPT in names else [s for s in STAGES if s in names]
 
 
 def run_training(
@@ -90,13 +96,19 @@ def run_training(
     loro: Sequence[str] = (),
     progress: bool = True,
     device: str | torch.device = "cpu",
+    init: str | Path | None = None,
 ) -> TrainReport:
     """Run the requested stages on ``device``; returns where the checkpoint went and the validation
-    metrics.
+    metrics. ``stages == ["adapt"]`` fine-tunes the checkpoint ``init`` (default: OUT's) on the
+    real clips of ``data`` instead (:func:`run_adaptation`).
 
     ``loro`` names robots for leave-one-robot-out dynamics variants (``dynamics@loro_<robot>``),
     trained on the train/val clips of every other robot; they need a trained codec (cache).
     """
+    if list(stages) == [ADAPT]:
+        return run_adaptation(data, out, init, preset=preset, seed=seed, progress=progress, device=device)
+    if init is not None:
+        raise UsageError("--init starts the adapt stage from a checkpoint: use it with --stages adapt")
     data, out, device = Path(data), Path(out), torch.device(device)
     distributed.init(device)
     progress = progress and distributed.is_main()
@@ -152,6 +164,66 @@ def run_training(
     if distributed.is_main():
         (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
     return TrainReport(ckpt_dir, list(extra["stages_done"]), extra["metrics"])
+
+
+def run_adaptation(
+    data: str | Path,
+    out: str | Path,
+    init: str | Path | None,
+    *,
+    preset: str = "default",
+    seed: int = 0,
+    progress: bool = True,
+    device: str | torch.device = "cpu",
+) -> TrainReport:
+    """``--stages adapt``: the checkpoint ``init`` (default: OUT/checkpoint) fine-tuned on the
+    mask-free clips of ``data`` (:mod:`acrossvam_core.train.adapt_stage`), written to
+    OUT/checkpoint with what it started from, its data and its validation figures."""
+    data, out, device = Path(data), Path(out), torch.device(device)
+    src = Path(init) if init is not None else out / CHECKPOINT_DIR
+    if not (src / "config.json").is_file():
+        raise FileNotFoundError(f"{src}: no checkpoint to adapt (pass --init CHECKPOINT)")
+    ds = open_dataset(data)
+    train, val = ds.split("train"), ds.split("val")
+    if not len(train) or not len(val):
+        raise ValueError(f"{data}: adaptation needs clips in both the train and val splits")
+    loaded = load_checkpoint(src)
+    model, extra = loaded.model.to(device), copy.deepcopy(loaded.extra)
+    acfg = get_adapt_preset(preset)
+    t0 = time.perf_counter()
+    runs = extra.get("provenance", {}).get("dynamics_runs", {})
+    rec = run_adapt(model, train, val, acfg, seed, progress, runs)
+    seconds = round(time.perf_counter() - t0, 1)
+    steps = sorted({float(s) for s in np.atleast_1d(ds.info.get("frame_step_s") or [])})
+    extra.setdefault("provenance", {})["adapt"] = {
+        "init": str(src),
+        "init_hash": loaded.hash,
+        "init_data": extra.get("provenance", {}).get("data"),
+        **_provenance(ds, preset, seed, get_train_preset("tiny")),
+        "adapt_config": acfg.to_dict(),
+    }
+    extra["provenance"]["adapt"].pop("train_config", None)
+    if len(steps) == 1:
+        extra["provenance"]["frame_step_s"] = steps[0]
+    history = {k: rec[k].pop("history") for k in rec if isinstance(rec[k], dict) and "history" in rec[k]}
+    extra.setdefault("history", {}).update({f"adapt_{k}": v for k, v in history.items()})
+    extra.setdefault("metrics", {})["adapt"] = {**rec, "seconds": seconds}
+    extra.setdefault("stages_done", []).append(ADAPT)
+    ckpt_dir = out / CHECKPOINT_DIR
+    _save(model, ckpt_dir, extra, None)
+    (out / "train_report.json").write_text(json.dumps(extra, indent=1, default=str))
+    report = TrainReport(ckpt_dir, list(extra["stages_done"]), {"adapt_seconds": seconds})
+    report.metrics.update({f"adapt_{k}": v for k, v in _adapt_headline(rec).items()})
+    return report
+
+
+def _adapt_headline(rec: dict[str, Any]) -> dict[str, Any]:
+    """The one-line figures of an adaptation: each part's validation score before and after."""
+    out: dict[str, Any] = {}
+    for part in ("dynamics", "decoder"):
+        out[f"{part}_val"] = f"{rec[part]['val_before']} -> {rec[part]['val_after']}"
+    out["mask_val_ssim"] = [rec[k]["val_ssim"] for k in sorted(rec) if k.startswith("mask_seed")]
+    return out
 
 
 def _fresh_dynamics(model: AcrossVAM, preset: str, seed: int, device: torch.device) -> None:

@@ -50,7 +50,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     imp.add_argument("--wrist-views", default="2", help="views that are wrist cameras (flagged; '' for none)")
     imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
+    imp.add_argument(
+        "--assign",
+        action="append",
+        default=[],
+        metavar="SPLIT=EP[,EP]",
+        help="put these episodes (EPISODE or SOURCE_SPLIT/EPISODE) in SPLIT, over --split and the "
+        "source's split; repeat per split, e.g. --assign val=train/3 --assign test=val/199,val/899",
+    )
     imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
+    imp.add_argument(
+        "--train-hop",
+        type=int,
+        default=None,
+        help="start a train-split window every HOP steps (1..9; default 9: windows do not overlap); "
+        "overlapping windows give more training clips; val and test windows never overlap",
+    )
     _fit_and_replace(imp)
     imp.set_defaults(func=_import_droid)
 
@@ -135,7 +150,7 @@ def print_generate_report(report: GenerateReport) -> None:
 
 
 def _import_droid(args: argparse.Namespace) -> int:
-    from acrossvam_core.data.droid import import_droid
+    from acrossvam_core.data.droid import import_droid, parse_assign
 
     rep = import_droid(
         args.src,
@@ -147,6 +162,8 @@ def _import_droid(args: argparse.Namespace) -> int:
         wrist_views=_int_list(args.wrist_views, "--wrist-views"),
         replace=args.replace,
         ray=_ray(args),
+        assign=parse_assign(args.assign),
+        train_hop=args.train_hop,
     )
     _log_import(rep, args.out, "episodes")
     return 0

@@ -6,11 +6,16 @@
 3. records a diagnostic session under ``sessions/demo/``: the evaluation report, a Rerun recording
    and an MCAP archive;
 4. prints how to open each, then serves the panel on 127.0.0.1 until Ctrl-C (``--no-panel`` skips it).
+
+``--data`` naming an imported folder (real clips: ``import-droid``, ``import-lerobot``,
+``import-video``) skips step 1 and opens those clips as they are, e.g. ``acrossvam demo --data
+data/droid-adapt --checkpoint checkpoints/droid-adapted``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
 from pathlib import Path
@@ -18,6 +23,7 @@ from pathlib import Path
 log = logging.getLogger("acrossvam")
 
 DEFAULT_DATA = Path("data/simvrs-demo-v2")
+SIMVRS_MAKER = "acrossvam data generate"
 DEFAULT_CHECKPOINT = Path("checkpoints/simvrs-default")
 DEFAULT_SESSION = Path("sessions/demo")
 PROBES = ("move the gripper to the left", "move the gripper up", "open the gripper")
@@ -27,7 +33,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = sub.add_parser(
         "demo", help="run the main job on the embedded default (data, eval, session, panel)"
     )
-    demo.add_argument("--data", type=Path, default=DEFAULT_DATA, help="dataset folder (made once)")
+    demo.add_argument(
+        "--data",
+        type=Path,
+        default=DEFAULT_DATA,
+        help="dataset folder (made once; an imported folder of your own clips is opened as it is)",
+    )
     demo.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT, help="checkpoint folder")
     demo.add_argument("--out", type=Path, default=DEFAULT_SESSION, help="session folder")
     demo.add_argument("--clips", type=int, default=24, help="test clips to generate")
@@ -48,10 +59,16 @@ def _demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if not (args.checkpoint / "config.json").is_file():
         raise UsageError(f"{args.checkpoint}: no checkpoint (config.json) — pass --checkpoint FOLDER")
-    log.info(f"demo [1/4] SimVRS test clips in {args.data} (made once, then reused)")
-    print_generate_report(
-        generate(args.data, preset="default", seed=0, workers=args.workers, splits=["test"], clips=args.clips)
-    )
+    made_by = _made_by(args.data)
+    if made_by not in (None, SIMVRS_MAKER):  # an imported folder (real clips): opened as it is
+        log.info(f"demo [1/4] clips in {args.data} (made by {made_by}; nothing generated)")
+    else:
+        log.info(f"demo [1/4] SimVRS test clips in {args.data} (made once, then reused)")
+        print_generate_report(
+            generate(
+                args.data, preset="default", seed=0, workers=args.workers, splits=["test"], clips=args.clips
+            )
+        )
     log.info(
         f"demo [2/4] checkpoint {args.checkpoint}; [3/4] evaluating and recording a session in {args.out}"
     )
@@ -78,6 +95,17 @@ def _demo(args: argparse.Namespace) -> int:
         log.info(f"  panel       acrossvam panel --data {args.data} --checkpoint {args.checkpoint}")
         return 0
     return _serve_panel(args, t0)
+
+
+def _made_by(folder: Path) -> str | None:
+    """``created_by`` of an existing clip folder's dataset.json (None where there is none yet)."""
+    info = folder / "dataset.json"
+    if not info.is_file():
+        return None
+    try:
+        return str(json.loads(info.read_text()).get("created_by") or "an unknown tool")
+    except (OSError, ValueError, AttributeError):
+        return "an unreadable dataset.json"
 
 
 def _serve_panel(args: argparse.Namespace, t0: float) -> int:

@@ -27,7 +27,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--stages",
         default="all",
         help="comma list of codec,cache,dynamics,decoder,mask,proposals, or 'all'; "
-        "'' with --loro adds only those",
+        "'' with --loro adds only those; 'adapt' (alone, with --init) fine-tunes a trained checkpoint "
+        "on the real, mask-free clips of --data",
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="checkpoint the adapt stage starts from (e.g. checkpoints/simvrs-default)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch sampling")
     p.add_argument(
@@ -62,6 +69,7 @@ def _train(args: argparse.Namespace) -> int:
         resume=args.resume,
         loro=[r for r in args.loro.split(",") if r],
         device=resolve_device(args.device),
+        init=args.init,
     )
     if distributed.is_main():
         for line in report.lines():
