@@ -89,6 +89,13 @@ def decode_dtype(name: str) -> torch.dtype:
     return DECODE_DTYPES[name]
 
 
+def decode_name(name: str) -> str:
+    """``auto`` resolved on this CPU (``bf16`` or ``fp32``, as :func:`decode_dtype`); ``bf16`` and
+    ``fp32`` as given; any other name is a UsageError (one line)."""
+    dtype = decode_dtype(name)
+    return next(word for word, d in DECODE_DTYPES.items() if d == dtype)
+
+
 def precision_name(dtype: torch.dtype) -> str:
     """A decode dtype as metrics and manifests record it: ``bfloat16`` or ``float32``."""
     return str(dtype).removeprefix("torch.")

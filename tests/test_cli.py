@@ -126,3 +126,39 @@ def test_non_utf8_manifest(simvrs_small: Path, tmp_path: Path, capsys: pytest.Ca
     manifest = ds / "manifest.jsonl"
     manifest.write_bytes(manifest.read_bytes().replace(b'"robot"', b'"r\xffbot"', 1))
     _fails_in_one_line(["data", "validate", str(ds)], capsys, "UTF-8")
+
+
+def test_decode_is_one_option_and_defaults_to_auto() -> None:
+    """Every command that decodes frames takes the one ``--decode`` (default ``auto``, one help text)."""
+    from acrossvam_viz.commands.scale_flags import DECODE_HELP
+
+    found = {path: a for path, a in _walk(build_parser()) if "--decode" in a.option_strings}
+    assert {"acrossvam eval", "acrossvam predict", "acrossvam log", "acrossvam panel"} <= set(found)
+    assert {(a.default, a.help, a.metavar, a.choices) for a in found.values()} == {
+        ("auto", DECODE_HELP, "{auto,bf16,fp32}", None)
+    }
+    for words in ("auto", "natively", "bit for bit", "fp32", "0.02 dB", "tests/test_eval_precision.py"):
+        assert words in DECODE_HELP, words
+
+
+@pytest.mark.parametrize(("native", "word"), [(True, "bf16"), (False, "fp32"), (None, "bf16")])
+def test_log_records_the_precision_it_decodes_in(
+    native: bool | None, word: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``log``'s spec (its config hash, and every Ray shard) holds ``auto`` resolved on this CPU."""
+    from acrossvam_core import inference
+    from acrossvam_viz.commands.log import _spec
+
+    monkeypatch.setattr(inference, "native_bf16", lambda: native)
+    args = build_parser().parse_args(["log", "--data", "d", "--checkpoint", "c", "--headless"])
+    spec = _spec(args)
+    assert spec.decode == word
+    assert ("decode" in spec.config()) == (word != "bf16")  # bf16: a spec's default, the same hash
+
+
+def test_a_bad_decode_is_one_line_before_the_panel_loads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["panel", "--data", str(tmp_path / "none"), "--checkpoint", str(tmp_path / "none"), "--decode"]
+    line = _fails_in_one_line([*argv, "half"], capsys)
+    assert line == "acrossvam: error: decode precision must be auto, bf16 or fp32, got 'half'"

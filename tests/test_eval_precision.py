@@ -1,6 +1,7 @@
 """``acrossvam eval --decode``: the decoder's precision changes the video rows by a rounding's worth
-and nothing else (the dynamics never run in it), is recorded in metrics.json and report.md, and a
-bad value is the CLI's one error line before anything is written."""
+and nothing else (the dynamics never run in it), the default ``auto`` is fp32 on a CPU without native
+bf16, the precision used (never ``auto``) is recorded in metrics.json and report.md, and a bad value
+is the CLI's one error line before anything is written."""
 
 from __future__ import annotations
 
@@ -30,26 +31,39 @@ def _tolerance(row: str, metric: str) -> float:
     return DELIVERED_PSNR_TOLERANCE_DB if row in DELIVERED else PSNR_TOLERANCE_DB
 
 
-def _eval(data: Path, ckpt: Path, out: Path, decode: str) -> dict[str, Any]:
+def _eval(data: Path, ckpt: Path, out: Path, decode: str) -> None:
     from acrossvam_core.eval.protocol import run_evaluation
 
-    return run_evaluation(data, ckpt, out, seeds=(0,), particles="masks", progress=False, decode=decode)
+    run_evaluation(data, ckpt, out, seeds=(0,), particles="masks", progress=False, decode=decode)
+
+
+def _cli_eval_default_decode(data: Path, ckpt: Path, out: Path, native: bool) -> None:
+    """``acrossvam eval`` without ``--decode`` on a CPU that reports native bf16 or not."""
+    from acrossvam_core import inference
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(inference, "native_bf16", lambda: native)
+        argv = ["-q", "eval", "--data", str(data), "--checkpoint", str(ckpt), "--out", str(out)]
+        assert main([*argv, "--seeds", "0", "--particles", "masks"]) == 0
 
 
 @pytest.fixture(scope="module")
 def both(
     simvrs_small: Path, tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> dict[str, tuple[dict[str, Any], Path]]:
-    """The tiny fixture model's test evaluation decoded in bf16 and in fp32: (metrics, output folder)."""
+    """The tiny fixture model's test evaluation decoded in bf16 (``decode="bf16"``) and in fp32 (the
+    CLI's default, ``auto``, on a CPU without native bf16): (metrics.json, output folder)."""
     root = tmp_path_factory.mktemp("precision")
-    return {d: (_eval(simvrs_small, tiny_checkpoint, root / d, d), root / d) for d in ("bf16", "fp32")}
+    _eval(simvrs_small, tiny_checkpoint, root / "bf16", "bf16")
+    _cli_eval_default_decode(simvrs_small, tiny_checkpoint, root / "fp32", native=False)
+    return {d: (json.loads((root / d / "metrics.json").read_text()), root / d) for d in ("bf16", "fp32")}
 
 
 def test_precision_is_recorded(both: dict[str, tuple[dict[str, Any], Path]]) -> None:
+    """The precision used, never ``auto``: the default resolved to fp32 on a CPU without native bf16."""
     for d, word in (("bf16", "bfloat16"), ("fp32", "float32")):
         metrics, out = both[d]
         assert metrics["decode_precision"] == word
-        assert json.loads((out / "metrics.json").read_text())["decode_precision"] == word
         header = (out / "report.md").read_text().splitlines()[2]
         assert header.startswith("Checkpoint ") and header.endswith(f"frames decoded in {word}.")
 

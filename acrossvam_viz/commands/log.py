@@ -184,7 +184,9 @@ def _log(args: argparse.Namespace) -> int:
 
 def _spec(args: argparse.Namespace) -> SessionSpec:
     """The session spec of a ``log`` command line: the first ``--checkpoint`` and the compared ones,
-    each with its ``--run-name`` where given."""
+    each with its ``--run-name`` where given; ``--decode auto`` resolved here (bf16 or fp32), so the
+    spec, its config hash and every Ray shard hold the precision this process decodes in."""
+    from acrossvam_core.inference import decode_name
     from acrossvam_viz.sessions import SessionSpec
 
     names, ckpts = list(args.run_name), list(args.checkpoint)
@@ -205,7 +207,7 @@ def _spec(args: argparse.Namespace) -> SessionSpec:
         compare=tuple(ckpts[1:]),
         compare_names=tuple(names[1:]),
         images=args.images,
-        decode=args.decode,
+        decode=decode_name(args.decode),
     )
 
 

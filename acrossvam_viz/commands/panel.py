@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 
 from acrossvam_core.sources import PARTICLE_SOURCES, check_particles
-from acrossvam_viz.commands.scale_flags import add_device_arg
+from acrossvam_viz.commands.scale_flags import add_decode_arg, add_device_arg
 
 log = logging.getLogger("acrossvam")
 
@@ -39,13 +39,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="a second checkpoint: its correct-text rollout is shown as a row beside the main one",
     )
     add_device_arg(panel)
-    panel.add_argument(
-        "--decode",
-        default="auto",
-        choices=("auto", "bf16", "fp32"),
-        help="decode precision: auto (bf16 where the CPU has it natively, else fp32, ~8x faster there), "
-        "bf16 (the evaluation's frames exactly) or fp32",
-    )
+    add_decode_arg(panel)
     panel.set_defaults(func=_panel)
 
 
@@ -53,7 +47,7 @@ def _panel(args: argparse.Namespace) -> int:
     from acrossvam_core.data.dataset import open_dataset
     from acrossvam_core.data.format import SPLITS
     from acrossvam_core.errors import UsageError
-    from acrossvam_core.inference import InferenceSession
+    from acrossvam_core.inference import InferenceSession, decode_dtype, precision_name
     from acrossvam_core.model.checkpoint import CheckpointError
     from acrossvam_core.model.world_model import load_checkpoint
     from acrossvam_core.runtime import resolve_device
@@ -66,6 +60,7 @@ def _panel(args: argparse.Namespace) -> int:
         raise UsageError(f"--threads must be at least 1, got {args.threads}")
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must be in 1..65535, got {args.port}")
+    dtype = decode_dtype(args.decode)  # a bad --decode is one line before anything loads
     check_port_free(args.host, args.port)  # before loading anything (PanelApp checks again)
     dataset = open_dataset(args.data)
     if len(dataset) == 0:
@@ -82,7 +77,8 @@ def _panel(args: argparse.Namespace) -> int:
         log.info(f"panel: comparing with {args.compare} as {compare.name}")
     check_particles(loaded.model, args.particles)
     log.info(
-        f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]})"
+        f"panel: {len(dataset)} clips from {args.data}, checkpoint {args.checkpoint} ({loaded.hash[:12]}); "
+        f"decoding in {precision_name(dtype)}"
     )
     try:
         app = PanelApp(

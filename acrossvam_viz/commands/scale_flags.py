@@ -31,14 +31,22 @@ def add_ray_arg(parser: argparse.ArgumentParser, what: str = "clips") -> None:
     )
 
 
-def add_decode_arg(parser: argparse.ArgumentParser, default: str = "bf16") -> None:
-    """``--decode {auto,bf16,fp32}``: the decoder's precision. Not argparse ``choices``: a bad value is
-    the CLI's one error line (:func:`~acrossvam_core.inference.decode_dtype`), checked before any work."""
+DECODE_HELP = (
+    "decode precision: auto is bf16 where the CPU computes bf16 natively (the committed "
+    "metrics were decoded in bf16, and bf16 gives their frames bit for bit), else fp32 (within 0.02 dB "
+    "of bf16 on the delivered rows, tests/test_eval_precision.py, and ~7x faster where oneDNN emulates "
+    "bf16, e.g. AVX2-only CPUs); bf16 or fp32 force one. The precision used is recorded "
+    "(decode_precision)"
+)
+
+
+def add_decode_arg(parser: argparse.ArgumentParser) -> None:
+    """``--decode {auto,bf16,fp32}`` (default auto): the decoder's precision, for every command that
+    decodes frames. Not argparse ``choices``: a bad value is the CLI's one error line
+    (:func:`~acrossvam_core.inference.decode_dtype`), checked before any work."""
     parser.add_argument(
         "--decode",
-        default=default,
+        default="auto",
         metavar="{" + ",".join(DECODE_PRECISIONS) + "}",
-        help="decode precision: bf16 (the committed metrics' frames, bit for bit), fp32 (~8x faster "
-        "where the CPU lacks native bf16 and oneDNN emulates it, e.g. AVX2-only CPUs) or auto (bf16 "
-        "where the CPU has it natively, else fp32)",
+        help=DECODE_HELP,
     )
