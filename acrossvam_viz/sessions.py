@@ -12,7 +12,8 @@ Spec (paths relative to the spec file)::
     evaluate = true                  # run acrossvam_core.eval.protocol.run_evaluation for the report
     particles = "auto"               # auto (masks where a clip has them, else proposals), masks, proposals
     images = "raw"                   # how the .rrd and .mcap store images: raw (lossless), jpeg, h264
-    decode = "bf16"                  # decode precision: bf16 (the committed metrics'), fp32 or auto
+    decode = "auto"                  # decode precision: bf16 (the default here; the committed metrics'),
+                                     # fp32, or auto (the commands' default: bf16 where native, else fp32)
     run_name = "tiny-v2"             # names the checkpoint's run (default: <folder>-<short hash>)
     compare = ["../runs/other/checkpoint"]  # more checkpoints, side by side in the same recordings
     compare_names = ["other"]        # their run names, in order (default: derived as for run_name)
