@@ -92,8 +92,8 @@ class FrameScores:
     def summary(self, lpips_available: bool) -> dict[str, Any]:
         per_clip = {k: np.stack(getattr(self, k)) for k in SCORE_FIELDS}
         out: dict[str, Any] = {}
-        for k, v in per_clip.items():
-            clip_means = np.nanmean(v, axis=1) if k == "motion_psnr" else v.mean(axis=1)
+        for k in per_clip:
+            clip_means = _clip_means(self, k)  # motion PSNR: NaN for a clip without a motion region
             valid = clip_means[np.isfinite(clip_means)]
             out[k] = float(valid.mean()) if valid.size else None
         if not lpips_available:

@@ -42,32 +42,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_ray_arg(gen, "the simulation units (instead of --workers)")
     gen.set_defaults(func=_generate)
 
-    imp = dsub.add_parser("import-droid", help="import DROID-style episodes (no masks)")
-    imp.add_argument("src", type=Path, help="folder with videos/ and annotation/")
-    imp.add_argument("--out", required=True, type=Path, help="dataset folder to write (made atomically)")
-    imp.add_argument(
-        "--views", default=None, help="comma-separated camera views (video file stems; default: all)"
-    )
-    imp.add_argument("--wrist-views", default="2", help="views that are wrist cameras (flagged; '' for none)")
-    imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
-    imp.add_argument(
-        "--assign",
-        action="append",
-        default=[],
-        metavar="SPLIT=EP[,EP]",
-        help="put these episodes (EPISODE or SOURCE_SPLIT/EPISODE) in SPLIT, over --split and the "
-        "source's split; repeat per split, e.g. --assign val=train/3 --assign test=val/199,val/899",
-    )
-    imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
-    imp.add_argument(
-        "--train-hop",
-        type=int,
-        default=None,
-        help="start a train-split window every HOP steps (1..9; default 9: windows do not overlap); "
-        "overlapping windows give more training clips; val and test windows never overlap",
-    )
-    _fit_and_replace(imp)
-    imp.set_defaults(func=_import_droid)
+    _register_import_droid(dsub)
 
     ler = dsub.add_parser("import-lerobot", help="import LeRobotDataset v3 episodes, one camera (no masks)")
     ler.add_argument("root", type=Path, help="LeRobot v3 dataset folder (meta/info.json, data/, videos/)")
@@ -147,6 +122,35 @@ def print_generate_report(report: GenerateReport) -> None:
     )
     log.info(f"  splits {report.per_split}")
     log.info(f"  robots {report.per_robot}")
+
+
+def _register_import_droid(dsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    imp = dsub.add_parser("import-droid", help="import DROID-style episodes (no masks)")
+    imp.add_argument("src", type=Path, help="folder with videos/ and annotation/")
+    imp.add_argument("--out", required=True, type=Path, help="dataset folder to write (made atomically)")
+    imp.add_argument(
+        "--views", default=None, help="comma-separated camera views (video file stems; default: all)"
+    )
+    imp.add_argument("--wrist-views", default="2", help="views that are wrist cameras (flagged; '' for none)")
+    imp.add_argument("--split", default=None, choices=SPLITS, help="put every clip in this split")
+    imp.add_argument(
+        "--assign",
+        action="append",
+        default=[],
+        metavar="SPLIT=EP[,EP]",
+        help="put these episodes (EPISODE or SOURCE_SPLIT/EPISODE) in SPLIT, over --split and the "
+        "source's split; repeat per split, e.g. --assign val=train/3 --assign test=val/199,val/899",
+    )
+    imp.add_argument("--max-windows", type=int, default=None, help="at most this many windows per episode")
+    imp.add_argument(
+        "--train-hop",
+        type=int,
+        default=None,
+        help="start a train-split window every HOP steps (1..9; default 9: windows do not overlap); "
+        "overlapping windows give more training clips; val and test windows never overlap",
+    )
+    _fit_and_replace(imp)
+    imp.set_defaults(func=_import_droid)
 
 
 def _import_droid(args: argparse.Namespace) -> int:
