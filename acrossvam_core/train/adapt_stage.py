@@ -6,7 +6,10 @@ own proposal encoder and tracker, as in the mask-free evaluation
 first C frames, targets from the tracks of all 9 frames (a stand-in truth). On the static-camera
 clips of the train split (wrist-camera motion is the camera's, not the robot's), in order:
 
-1. **dynamics**: stage iii's loss on the stand-in tracks; selected on val trajectory error;
+1. **dynamics**: stage iii's loss on the stand-in tracks, for the main model and every variant
+   (text-free, pseudo-text and random-label controls, extra seeds) on the same schedule, each with
+   its own text source, so the controls keep the main model's budget; selected on val trajectory
+   error;
 2. **decoder** (prior + refiner): stage iv's loss on rollouts of the adapted dynamics with the real
    future frames as targets; selected by val raw PSNR;
 3. **blend masks**: trained on *out-of-fold* candidates — a decoder fine-tuned on the other folds of
