@@ -77,6 +77,9 @@ def test_a_split_with_nothing_to_score_is_one_line(
     assert main(ev) == 2
     line = _one_error_line(capsys)
     assert "split 'test' has 0 clips: nothing to score (clips: train 1, val 1, test 0)" in line
+    assert line.endswith(
+        "score another with --split val, or re-import with --split test (or --assign test=EPISODE)"
+    )
     assert main([*ev, "--split", "val", "--particles", "masks"]) == 2
     line = _one_error_line(capsys)
     assert "split 'val' has 1 clips and none with masks, so --particles masks has nothing to score" in line

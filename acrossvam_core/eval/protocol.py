@@ -486,7 +486,13 @@ def _check_something_to_score(full: Dataset, ds: Dataset, split: str, particles:
     """One clear line (DataError / UsageError) for a split with nothing to score."""
     if not len(ds):
         counts = ", ".join(f"{s} {len(full.split(s))}" for s in ("train", "val", "test"))
-        raise DataError(f"{full.root}: split {split!r} has 0 clips: nothing to score (clips: {counts})")
+        others = [s for s in ("test", "val", "train") if s != split and len(full.split(s))]
+        hint = f"; score another with --split {others[0]}" if others else ""
+        made_by = str(full.info.get("created_by", ""))
+        if made_by.startswith("acrossvam data import"):
+            assign = f" (or --assign {split}=EPISODE)" if made_by.endswith("import-droid") else ""
+            hint += f", or re-import with --split {split}{assign}"
+        raise DataError(f"{full.root}: split {split!r} has 0 clips: nothing to score (clips: {counts}){hint}")
     if particles == "masks" and not any(c.has_masks for c in ds):
         raise UsageError(
             f"{full.root}: split {split!r} has {len(ds)} clips and none with masks, so --particles "
