@@ -199,10 +199,9 @@ def run_adaptation(
         "init": str(src),
         "init_hash": loaded.hash,
         "init_data": extra.get("provenance", {}).get("data"),
-        **_provenance(ds, preset, seed, get_train_preset("tiny")),
+        **_provenance(ds, preset, seed, None),
         "adapt_config": acfg.to_dict(),
     }
-    extra["provenance"]["adapt"].pop("train_config", None)
     if len(steps) == 1:
         extra["provenance"]["frame_step_s"] = steps[0]
     history = {k: rec[k].pop("history") for k in rec if isinstance(rec[k], dict) and "history" in rec[k]}
@@ -500,8 +499,10 @@ def _save(model: AcrossVAM, folder: Path, extra: dict[str, Any], stage: str | No
         save_model(model, folder, extra)
 
 
-def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig) -> dict[str, Any]:
-    return {
+def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig | None) -> dict[str, Any]:
+    """Where a run came from: command, data, preset, seed, schedules (``tcfg``; None for the adapt
+    stage, which records its own), versions, machine and date."""
+    out = {
         "command": " ".join(["acrossvam", *sys.argv[1:]])
         if sys.argv and "acrossvam" in sys.argv[0]
         else None,
@@ -511,10 +512,13 @@ def _provenance(ds: Dataset, preset: str, seed: int, tcfg: TrainConfig) -> dict[
         "clips": len(ds),
         "preset": preset,
         "seed": seed,
-        "train_config": tcfg.to_dict(),
+        "train_config": tcfg.to_dict() if tcfg is not None else None,
         "torch": torch.__version__,
         "python": platform.python_version(),
         "machine": f"{platform.machine()} {torch.get_num_threads()} threads",
         "processes": distributed.world_size(),
         "date": time.strftime("%Y-%m-%d"),
     }
+    if tcfg is None:
+        del out["train_config"]
+    return out
