@@ -73,6 +73,22 @@ def text_free(n: int) -> list[str]:
     return [TEXT_FREE] * n
 
 
+CONTROLS = ("text_free", "pseudo_text", "random_label")
+
+
+def control_texts(name: str, geometry: np.ndarray, seed: int) -> list[str]:
+    """What the language control ``name`` is fed for windows of geometry (N, T, K, 6): the empty
+    string, the kinematic pseudo-text, or one random label per window (seeded; training draws a
+    label afresh per step on top of these, :func:`label_vocabulary`)."""
+    if name == "text_free":
+        return text_free(len(geometry))
+    if name == "pseudo_text":
+        return pseudo_text(geometry)
+    if name == "random_label":
+        return random_labels(len(geometry), seed)
+    raise ValueError(f"unknown control {name!r}; the controls are {', '.join(CONTROLS)}")
+
+
 def other_intent(texts: Sequence[str], intents: Sequence[str], seed: int) -> list[str] | None:
     """Per clip, the text of a clip drawn uniformly among those of another intent (seeded); None when
     every clip has the same intent (there is nothing to draw from)."""

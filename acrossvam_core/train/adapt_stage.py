@@ -38,7 +38,7 @@ from acrossvam_core.common import text_sources
 from acrossvam_core.common.windows import rollout_all
 from acrossvam_core.data.dataset import Clip, Dataset
 from acrossvam_core.data.format import CONTEXT_FRAMES
-from acrossvam_core.data.importing import WRIST
+from acrossvam_core.data.importing import WRIST, camera_kind
 from acrossvam_core.eval.mask_free import ProposalWindows, episode_unit, proposal_windows
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask
@@ -83,24 +83,25 @@ class RealWindows:
 
 
 def real_windows(model: AcrossVAM, ds: Dataset, text: TextEmbeddingCache, *, progress: bool) -> RealWindows:
-    """Stand-in particles of the static-camera mask-free clips of ``ds``; a ValueError naming the
-    split when it has none (a clip folder of masked clips trains with the SimVRS stages instead)."""
-    clips = [c for c in ds if not c.has_masks]
-    pw = proposal_windows(model, clips, progress=progress) if clips else None
-    static = [i for i, cam in enumerate(pw.cameras) if cam != WRIST] if pw is not None else []
-    if pw is None or not static:
+    """Stand-in particles of the static-camera mask-free clips of ``ds`` (wrist-camera clips are
+    never tracked); a ValueError naming the split when it has none (a clip folder of masked clips
+    trains with the SimVRS stages instead)."""
+    clips = [c for c in ds if not c.has_masks and camera_kind(c.record.provenance, c.record.flags) != WRIST]
+    if not clips:
         split = next(iter(ds)).split if len(ds) else "?"
         raise ValueError(f"the {split} split has no static-camera clips without masks to adapt on")
-    rw = RealWindows(clips, pw, text.encode([c.instruction for c in clips]), [episode_unit(c) for c in clips])
-    return rw.subset(static)
+    pw = proposal_windows(model, clips, progress=progress)
+    return RealWindows(
+        clips, pw, text.encode([c.instruction for c in clips]), [episode_unit(c) for c in clips]
+    )
 
 
 def _bank(rw: RealWindows, text: TextEmbeddingCache, texts: list[str] | None = None) -> TrajectoryBank:
     """Stage iii's bank on the stand-in: context rows from the context-only tracks (what inference
-    sees), future rows from the all-frame tracks; ``texts`` (default: the instructions) through
-    ``text``."""
+    sees), future rows from the all-frame tracks; ``texts`` through ``text`` (default: the
+    instructions, already embedded in ``rw.e``)."""
     ids = list(rw.pw.ws.clip_ids)
-    e = text.encode(texts if texts is not None else [c.instruction for c in rw.clips])
+    e = rw.e if texts is None else text.encode(texts)
     empty = torch.from_numpy(text.encode([""])[0]).float()
     y = torch.from_numpy(rw.pw.ws.y).float()
     return TrajectoryBank(ids, y, torch.from_numpy(e).float(), None, empty, rw.pw.cache.object_inputs(ids))
@@ -156,21 +157,23 @@ def oof_mask_bank(
     model: AcrossVAM,
     start: MotionAppearanceDecoder,
     rw: RealWindows,
+    vbank: decoder_stages.RenderBank,
     acfg: AdaptConfig,
     seed: int,
     bf16: bool,
     progress: bool,
 ) -> decoder_stages.MaskBank:
     """Mask candidates of every train window rendered by a decoder fine-tuned from ``start`` (the
-    checkpoint's decoder, never one that saw the window; ``fold_decoder`` schedule) on the other
-    folds' episodes only."""
+    checkpoint's decoder, never one that saw the window; ``fold_decoder`` schedule, validated on
+    the val split's ``vbank`` like the final decoder) on the other folds' episodes only."""
     final, banks = model.decoder, []
     for f, held in enumerate(folds_of(rw.episodes, acfg.folds)):
-        rest = [i for i in range(len(rw)) if i not in set(held)]
+        held_set = set(held)
+        rest = [i for i in range(len(rw)) if i not in held_set]
         model.decoder = copy.deepcopy(start).requires_grad_(True)
         run = StageRun(acfg.fold_decoder, seed + 10 + f, bf16, progress=progress)
+        decoder_stages.train_decoder(model, render_bank(model, rw.subset(rest)), vbank, run)
         held_bank = render_bank(model, rw.subset(held))
-        decoder_stages.train_decoder(model, render_bank(model, rw.subset(rest)), held_bank, run)
         banks.append(decoder_stages.mask_bank(model, held_bank, bf16=bf16, progress=progress))
     model.decoder = final
     return decoder_stages.MaskBank(
@@ -197,7 +200,7 @@ def run_adapt(
     out["train_episodes"], out["val_episodes"] = sorted(set(tr.episodes)), sorted(set(va.episodes))
     if set(tr.episodes) & set(va.episodes):
         raise ValueError("the val split shares episodes with train; import with --assign val=EPISODE")
-    out["dynamics_runs"] = _adapt_dynamics(model, tr, va, acfg, seed, progress, dynamics_runs or {})
+    out["dynamics_runs"] = _adapt_dynamics(model, text, tr, va, acfg, seed, progress, dynamics_runs or {})
     out["dynamics"] = out["dynamics_runs"]["main"]
     tbank, vbank = render_bank(model, tr), render_bank(model, va)
     run = StageRun(acfg.decoder, seed, bf16, progress=progress)
@@ -208,7 +211,7 @@ def run_adapt(
         model.decoder, score0, lambda: decoder_stages.train_decoder(model, tbank, vbank, run)[0]
     )
     model.decoder.requires_grad_(False)
-    mtrain = oof_mask_bank(model, start, tr, acfg, seed, bf16, progress)
+    mtrain = oof_mask_bank(model, start, tr, vbank, acfg, seed, bf16, progress)
     mval = decoder_stages.mask_bank(model, vbank, bf16=bf16, progress=progress)
     model.masks.clear()
     for s in range(acfg.mask_seeds):
@@ -229,6 +232,7 @@ def run_adapt(
 
 def _adapt_dynamics(
     model: AcrossVAM,
+    text: TextEmbeddingCache,
     tr: RealWindows,
     va: RealWindows,
     acfg: AdaptConfig,
@@ -240,7 +244,7 @@ def _adapt_dynamics(
     schedule, each with its own text source and its training seed's offset, so the controls keep
     exactly the main model's budget."""
     out = {}
-    for name, net, s, tb, vb in _dynamics_jobs(model, tr, va, seed, runs):
+    for name, net, s, tb, vb in _dynamics_jobs(model, text, tr, va, seed, runs):
         net.requires_grad_(True)
         torch.manual_seed(s)
         run = StageRun(acfg.dynamics, s, bf16=False, progress=progress)
@@ -255,34 +259,32 @@ def _adapt_dynamics(
 
 
 def _dynamics_jobs(
-    model: AcrossVAM, tr: RealWindows, va: RealWindows, seed: int, runs: dict[str, dict[str, Any]]
+    model: AcrossVAM,
+    text: TextEmbeddingCache,
+    tr: RealWindows,
+    va: RealWindows,
+    seed: int,
+    runs: dict[str, dict[str, Any]],
 ) -> list[tuple[str, ParticleDynamics, int, TrajectoryBank, TrajectoryBank]]:
     """(name, net, seed, train bank, val bank) of the main dynamics and each variant, the text of
     each as in training (:func:`acrossvam_core.train.pipeline._dynamics_jobs`); ``runs`` is the
     checkpoint's ``provenance.dynamics_runs`` (each variant's seed offset)."""
-    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
     rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
     jobs = [("main", model.dynamics, seed, _bank(tr, text), _bank(va, text))]
     for name in model.variants:
         net = model.dynamics_variant(name)
         s = seed + int(runs.get(name, {}).get("seed", 0)) - int(runs.get("main", {}).get("seed", 0))
-        if name == "text_free":
+        if name in text_sources.CONTROLS:
+            tower = rand if name == "random_label" else text
+            t_tr = text_sources.control_texts(name, tr.pw.ws.y, s)
             banks = (
-                _bank(tr, text, text_sources.text_free(len(tr))),
-                _bank(va, text, text_sources.text_free(len(va))),
+                _bank(tr, tower, t_tr),
+                _bank(va, tower, text_sources.control_texts(name, va.pw.ws.y, s + 1)),
             )
-        elif name == "pseudo_text":
-            banks = (
-                _bank(tr, text, text_sources.pseudo_text(tr.pw.ws.y)),
-                _bank(va, text, text_sources.pseudo_text(va.pw.ws.y)),
-            )
-        elif name == "random_label":
-            banks = (
-                _bank(tr, rand, text_sources.random_labels(len(tr), s)),
-                _bank(va, rand, text_sources.random_labels(len(va), s + 1)),
-            )
-            vocab = rand.encode_tensor(text_sources.label_vocabulary())
-            banks[0].variants = TextVariants.shared(vocab, len(tr))  # a fresh label per step, as in training
+            if name == "random_label":  # a fresh label per step, as in training
+                banks[0].variants = TextVariants.shared(
+                    rand.encode_tensor(text_sources.label_vocabulary()), len(tr)
+                )
         else:
             banks = _bank(tr, text), _bank(va, text)
         jobs.append((name, net, s, *banks))

@@ -134,7 +134,7 @@ ADAPT_PRESETS: dict[str, AdaptConfig] = {
         mask_seeds=2,
         name="tiny",
     ),
-    # Sized for a 2-core CPU (~40 min on ~250 train windows); a GPU affords more decoder steps.
+    # Sized for a 2-core CPU: 59.6 min on 230 train windows (checkpoints/droid-adapted, fp32).
     "default": AdaptConfig(
         dynamics=StageSchedule(steps=600, batch=64, lr=3e-4, eval_every=100, warmup=30),
         decoder=StageSchedule(steps=500, batch=16, lr=3e-4, eval_every=100, warmup=25),

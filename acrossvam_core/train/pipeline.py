@@ -348,22 +348,15 @@ def _dynamics_jobs(
     jobs: list[tuple[str, int, str, Any, Any]] = [("main", seed, "instruction", tr, va)]
     if not variants:
         return jobs
-    n_tr, n_va = len(tr.clip_ids), len(va.clip_ids)
+    n_tr = len(tr.clip_ids)
     rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
     # Language controls (Table 3) and the text-free control (the empty string for every clip): the
     # same model trained on other text sources.
-    controls = (
-        ("text_free", text, text_sources.text_free(n_tr), text_sources.text_free(n_va)),
-        ("pseudo_text", text, text_sources.pseudo_text(tr.y.numpy()), text_sources.pseudo_text(va.y.numpy())),
-        (
-            "random_label",
-            rand,
-            text_sources.random_labels(n_tr, seed),
-            text_sources.random_labels(n_va, seed + 1),
-        ),
-    )
-    for name, tower, t_tr, t_va in controls:
+    for name in text_sources.CONTROLS:
         source = "empty string" if name == "text_free" else name
+        tower = rand if name == "random_label" else text
+        t_tr = text_sources.control_texts(name, tr.y.numpy(), seed)
+        t_va = text_sources.control_texts(name, va.y.numpy(), seed + 1)
         banks = (trajectory_bank(train, cache, tower, t_tr), trajectory_bank(val, cache, tower, t_va))
         if name == "random_label":
             # A label drawn afresh per example and step: a fixed label per clip would let the control
