@@ -28,7 +28,7 @@ from acrossvam_core.model.geometry import mask_geometry
 from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs, clip_objects
 from acrossvam_core.model.particles import Particles
 
-CACHE_VERSION = 3
+CACHE_VERSION = 4  # 4: object appearance gained shading and outline cues
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,8 @@ class DynamicsConfig:
     network predicts a correction to constant-velocity extrapolation rather than the whole step (off
     in the paper and in checkpoints saved before the option existed).
     ``object_slots`` (0: off, as in the paper) is the number N of scene-object slots beside the K
-    parts (:mod:`acrossvam_core.model.objects`); ``lambda_obj`` weighs their loss terms.
+    parts (:mod:`acrossvam_core.model.objects`); ``lambda_obj`` weighs their loss terms and
+    ``lambda_ref`` the referring loss (which object the instruction names, where the data says).
     """
 
     width: int = 64
@@ -61,6 +62,7 @@ class DynamicsConfig:
     velocity_prior: bool = False
     object_slots: int = 0
     lambda_obj: float = 0.5
+    lambda_ref: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("width", "layers", "heads", "steps", "context", "slots", "text_dim"):

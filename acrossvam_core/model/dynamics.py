@@ -21,11 +21,15 @@ With ``object_slots > 0`` the scene's objects (:mod:`acrossvam_core.model.object
 slots: every object slot shares one learned embedding plus a projection of its appearance descriptor
 (so the model is permutation-equivariant over objects), padding slots are masked out of the slot
 attention, and objects are predicted like parts (a pushed object moves). A *referring score* per
-object, ``⟨P e_c, Q a_n⟩ / √R`` of the text and the object's appearance ``a_n``, scales one learned
-vector added to that object's token: which object the instruction names is one number per slot the
-attention can use (FiLM alone modulates every slot alike). Objects get no velocity prior: they stand
-still unless pushed, so the context's jitter of a mask's centre is not extrapolated. Without objects —
-or with every slot padding — the robot slots see exactly the parts-only computation.
+object, ``⟨P e_c, Q a_n⟩ / √R`` of the text and the object's appearance ``a_n``, and a fixed score 0
+for "no object" give a softmax over the valid objects and nothing; each object's probability scales
+one learned vector added to its token: which object the instruction names is one number per slot the
+attention can use (FiLM alone modulates every slot alike). Where the data says which object a
+training instruction names, a cross-entropy on those probabilities (``lambda_ref``) supervises the
+score (an instruction that names none, or the empty one, has "no object" as its target). Objects
+get no velocity prior: they stand still unless pushed, so the context's jitter of a mask's centre is
+not extrapolated. Without objects — or with every slot padding — the robot slots see exactly the
+parts-only computation.
 """
 
 from __future__ import annotations
@@ -186,14 +190,24 @@ class ParticleDynamics(nn.Module):
         t = self.ref_text(e)[:, None]  # (B, 1, R)
         return (t * self.ref_app(objects.appearance)).sum(-1) / REF_DIM**0.5
 
+    def referring_logits(self, e: torch.Tensor, objects: ObjectInputs) -> torch.Tensor:
+        """``(B, N + 1)``: the scores of the valid objects (padding ``-inf``) and 0 for "no object"
+        last — the logits of which object, if any, the text ``e: (B, E)`` names."""
+        scores = self.referring_scores(e, objects).masked_fill(~objects.valid, float("-inf"))
+        return torch.cat([scores, scores.new_zeros(scores.shape[0], 1)], dim=1)
+
+    def referring_probs(self, e: torch.Tensor, objects: ObjectInputs) -> torch.Tensor:
+        """``(B, N)``: the probability that the text names each object (padding 0)."""
+        return self.referring_logits(e, objects).softmax(dim=1)[:, :-1]
+
     def _slots(self, objects: ObjectInputs | None, e: torch.Tensor) -> _Slots:
         """Slot embeddings and attention keys: parts only, or parts then ``objects``' slots."""
         parts = self.config.slots
         if objects is None:
             return _Slots(self.slot_emb[None], None, parts)
         b = objects.appearance.shape[0]
-        score = self.referring_scores(e, objects)[..., None]  # (B, N, 1)
-        obj = self.obj_emb + self.obj_app(objects.appearance) + score * self.ref_vec  # (B, N, W)
+        named = self.referring_probs(e, objects)[..., None]  # (B, N, 1)
+        obj = self.obj_emb + self.obj_app(objects.appearance) + named * self.ref_vec  # (B, N, W)
         embed = torch.cat([self.slot_emb[None].expand(b, -1, -1), obj], dim=1)
         keys = torch.cat([torch.ones(b, parts, dtype=torch.bool, device=obj.device), objects.valid], dim=1)
         return _Slots(embed, keys, parts)
@@ -395,6 +409,7 @@ def dynamics_loss(
     lambda_ro: float | None = None,
     *,
     objects: ObjectInputs | None = None,
+    referent: torch.Tensor | None = None,
     return_parts: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, dict[str, float]]:
     """``L_dyn = λtr·L1(ŷ^TF_{t+1}, y_{t+1}) over t=C..T-1 + λro·L1(ŷ^AR_t, y_t) over t=C+1..T``.
@@ -402,8 +417,9 @@ def dynamics_loss(
     Paper indices are 1-based: with 0-based ``y: (B, T, K, 6)`` both terms target ``y[:, C:]``. Each
     L1 is a mean absolute error over batch, steps, slots and the 6 geometry dims. ``e: (B, E)``.
     With ``objects`` (all T steps) and an object-slot model, ``λobj`` times the same two terms over
-    the valid object slots is added. Lambdas default to the model's config. With ``return_parts``
-    also returns the terms as floats.
+    the valid object slots is added, and with ``referent`` ``(B,)`` long — the slot each example's
+    text names, ``N`` for none, ``-1`` where unknown — ``λref`` times :func:`referring_loss`.
+    Lambdas default to the model's config. With ``return_parts`` also returns the terms as floats.
     """
     c = model.config
     lam_tr = c.lambda_tr if lambda_tr is None else lambda_tr
@@ -428,9 +444,29 @@ def dynamics_loss(
         o_ro = (err_ro[:, :, k:] * w).sum() / denom
         total = total + c.lambda_obj * (lam_tr * o_tr + lam_ro * o_ro)
         parts["objects"] = float((o_tr + o_ro).detach()) / 2
+        if referent is not None:
+            l_ref = referring_loss(model, e, objects, referent)
+            total = total + c.lambda_ref * l_ref
+            parts["referring"] = float(l_ref.detach())
     if return_parts:
         return total, parts
     return total
+
+
+def referring_loss(
+    model: ParticleDynamics, e: torch.Tensor, objects: ObjectInputs, referent: torch.Tensor
+) -> torch.Tensor:
+    """Cross-entropy of :meth:`ParticleDynamics.referring_logits` against ``referent: (B,)`` long
+    (the named slot, ``N`` for "no object"; ``-1`` or a padding slot: left out), mean over the rest
+    (0 when none is left)."""
+    logits = model.referring_logits(e, objects)
+    n = objects.valid.shape[1]
+    ref = referent.to(logits.device).long()
+    named_valid = objects.valid.gather(1, ref.clamp(0, n - 1)[:, None])[:, 0]
+    keep = (ref == n) | ((ref >= 0) & (ref < n) & named_valid)
+    if not bool(keep.any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[keep], ref[keep])
 
 
 def count_trainable(module: nn.Module) -> int:

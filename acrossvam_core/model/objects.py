@@ -9,7 +9,17 @@ appearance descriptor that lets the text pick it out among distractors of the sa
 - shape cues of the mask in the last context frame: fill ratio of its bounding box, bounding-box
   aspect ``h / (w + h)``, and the luminance spread inside the mask (shading differs between a flat
   cube face, a sphere and a cylinder) (3);
+- shading and outline cues there (8): the fractions of the mask's pixels darker than 0.85 and
+  brighter than 1.15 times its mean luminance (a cube's faces are lit in steps, a sphere in a
+  gradient), the minor/major axis ratio of the mask's second moments, the top-half minus bottom-half
+  luminance, the mean and the high fraction of the luminance gradient (edges between faces), the
+  depth spread inside the mask (a sphere curves away, a face is flat; 0 without depth), and the area
+  over the enclosing circle's;
 - ``valid``: the object is visible in at least one context frame (1).
+
+Colour alone cannot tell a red cube from a red sphere: with the first nine cues a bilinear
+text-appearance score found the named object in 65% of the validation clips of SimVRS v2, with the
+shading and outline cues in 96% (25 of 26).
 
 Appearance uses the context frames only, and the context rows of the geometry are recomputed from
 the context masks alone, so nothing leaks from the future. Slots beyond a clip's objects are padding
@@ -27,8 +37,23 @@ import torch
 from acrossvam_core.model.geometry import context_geometry, mask_geometry
 
 MAX_OBJECTS = 4
-APPEARANCE_DIM = 10
+APPEARANCE_DIM = 18
 VALID = APPEARANCE_DIM - 1  # the last appearance column
+NO_REFERENT = MAX_OBJECTS  # the referring target of a text that names no object
+UNKNOWN_REFERENT = -1  # no structured task: what the text names is not known
+
+
+def named_object(task: dict | None, objects: list[dict]) -> int:
+    """The slot of the object a clip's structured ``task`` names (``task["object"]`` among the
+    names of ``objects`` = ``provenance.objects``, slot i = object i); :data:`NO_REFERENT` when the
+    task names none; :data:`UNKNOWN_REFERENT` without a task or when the name is not a slot's."""
+    if not task:
+        return UNKNOWN_REFERENT
+    name = task.get("object")
+    if name is None:
+        return NO_REFERENT
+    names = [o.get("name") for o in objects[:MAX_OBJECTS]]
+    return names.index(name) if name in names else UNKNOWN_REFERENT
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,11 +128,13 @@ def clip_objects(
     masks = object_masks_onehot(labels, slots)
     geometry = mask_geometry(masks, depth)
     geometry[:context] = context_geometry(masks, depth, context)
-    return geometry, object_appearance(frames[:context], masks[:context])
+    ctx_depth = None if depth is None else depth[:context]
+    return geometry, object_appearance(frames[:context], masks[:context], ctx_depth)
 
 
-def object_appearance(frames: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """Context frames uint8 (C, H, W, 3) and object masks bool (C, N, H, W) → (N, APPEARANCE_DIM)."""
+def object_appearance(frames: np.ndarray, masks: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray:
+    """Context frames uint8 (C, H, W, 3), object masks bool (C, N, H, W) and depth (C, H, W) or None
+    → (N, APPEARANCE_DIM)."""
     n = masks.shape[1]
     out = np.zeros((n, APPEARANCE_DIM), np.float32)
     rgb = frames.astype(np.float32) / 255.0
@@ -117,14 +144,47 @@ def object_appearance(frames: np.ndarray, masks: np.ndarray) -> np.ndarray:
             continue
         px = rgb[m]  # (P, 3) over every context frame
         mean = px.mean(axis=0)
-        last = m[int(np.flatnonzero(m.any(axis=(1, 2)))[-1])]
+        t = int(np.flatnonzero(m.any(axis=(1, 2)))[-1])  # the last context frame that shows it
+        last = m[t]
         ys, xs = np.nonzero(last)
         h, w = ys.max() - ys.min() + 1, xs.max() - xs.min() + 1
-        lum = rgb[int(np.flatnonzero(m.any(axis=(1, 2)))[-1])][last].mean(axis=1)
+        lum = rgb[t][last].mean(axis=1)
         out[i, :3] = mean
         out[i, 3:6] = mean / max(float(mean.sum()), 1e-3)
         out[i, 6] = last.sum() / float(h * w)
         out[i, 7] = h / float(h + w)
         out[i, 8] = lum.std() * 4.0  # ~0.05–0.2 → unit scale
+        out[i, 9:17] = _shading_outline(rgb[t].mean(axis=-1), last, None if depth is None else depth[t])
         out[i, VALID] = 1.0
     return out
+
+
+def _shading_outline(lum: np.ndarray, mask: np.ndarray, depth: np.ndarray | None) -> np.ndarray:
+    """The 8 shading and outline cues of one mask (H, W) on a luminance image (H, W) in [0, 1],
+    each scaled to about unit range (module docstring)."""
+    inside = lum[mask]
+    rel = inside / max(float(inside.mean()), 1e-3)
+    ys, xs = np.nonzero(mask)
+    yc, xc = ys.mean(), xs.mean()
+    cov = np.cov(np.stack([ys, xs]).astype(np.float64)) if len(ys) > 2 else np.eye(2)
+    minor, major = np.linalg.eigvalsh(cov + 1e-6 * np.eye(2))
+    upper = ys < yc
+    top = float(inside[upper].mean()) if upper.any() else float(inside.mean())
+    bottom = float(inside[~upper].mean()) if (~upper).any() else float(inside.mean())
+    gy, gx = np.gradient(lum)
+    grad = np.hypot(gy, gx)[mask]
+    spread = float(depth[mask].std()) if depth is not None else 0.0
+    radius = float(np.hypot(ys - yc, xs - xc).max()) + 0.5
+    return np.array(
+        [
+            (rel < 0.85).mean(),
+            (rel > 1.15).mean(),
+            minor / major,
+            (top - bottom) * 4.0,
+            grad.mean() * 10.0,
+            (grad > 0.05).mean(),
+            spread * 100.0,
+            mask.sum() / (np.pi * radius**2),
+        ],
+        np.float32,
+    )

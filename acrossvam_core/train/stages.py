@@ -17,7 +17,7 @@ from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.simvrs.instructions import paraphrases
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
 from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
-from acrossvam_core.model.objects import ObjectInputs
+from acrossvam_core.model.objects import NO_REFERENT, ObjectInputs, named_object
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.train import distributed
 from acrossvam_core.train.loop import LoopResult, StageRun, fit
@@ -113,8 +113,9 @@ class TextVariants:
 @dataclass
 class TrajectoryBank:
     """Cached geometry y (N, T, K, 6), object slots and instruction embeddings e (N, E) of one split;
-    for training, optionally each clip's other phrasings (``variants``) and the tower's embedding of
-    the empty instruction ``empty`` (E,), which text dropout feeds instead of the instruction."""
+    for training, optionally each clip's other phrasings (``variants``), the tower's embedding of
+    the empty instruction ``empty`` (E,), which text dropout feeds instead of the instruction, and
+    ``referent`` (N,) long, the object slot each clip's task names (:func:`named_object`)."""
 
     clip_ids: list[str]
     y: torch.Tensor
@@ -122,22 +123,29 @@ class TrajectoryBank:
     variants: TextVariants | None = None
     empty: torch.Tensor | None = None
     objects: ObjectInputs | None = None
+    referent: torch.Tensor | None = None
 
     def objects_at(self, idx: torch.Tensor | slice) -> ObjectInputs | None:
         """The object slots of rows ``idx`` (None when the bank has none)."""
         return None if self.objects is None else self.objects.index_batch(idx)
 
-    def text(self, idx: torch.Tensor, rng: np.random.Generator, dropout: float = 0.0) -> torch.Tensor:
-        """(B,) clip rows → (B, E) text inputs of a training step: a random phrasing of each clip's
-        instruction (with ``variants``), replaced by the empty instruction with probability ``dropout``.
-        The same random numbers are drawn with or without variants, so runs of one seed (the main
-        model and its controls) see the same batches and the same dropped examples."""
+    def text(
+        self, idx: torch.Tensor, rng: np.random.Generator, dropout: float = 0.0
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B,) clip rows → (B, E) text inputs of a training step and (B,) their referring targets
+        (None without ``referent``): a random phrasing of each clip's instruction (with
+        ``variants``), replaced by the empty instruction — which names no object — with probability
+        ``dropout``. The same random numbers are drawn with or without variants, so runs of one seed
+        (the main model and its controls) see the same batches and the same dropped examples."""
         u = rng.random(len(idx))
         drop = torch.from_numpy(rng.random(len(idx)) < dropout)
         e = self.e[idx] if self.variants is None else self.variants.sample(idx, u)
+        ref = None if self.referent is None else self.referent[idx]
         if dropout > 0 and self.empty is not None:
             e = torch.where(drop[:, None], self.empty[None], e)
-        return e
+            if ref is not None:
+                ref = torch.where(drop, torch.full_like(ref, NO_REFERENT), ref)
+        return e, ref
 
 
 def trajectory_bank(
@@ -150,7 +158,8 @@ def trajectory_bank(
 ) -> TrajectoryBank:
     """Rows of the cache for the clips of ``ds`` with masks, and their (or the given) instructions.
     ``paraphrase`` adds every in-template phrasing of each clip's task (:func:`phrasings`); the
-    empty instruction's embedding is always kept for text dropout."""
+    empty instruction's embedding is always kept for text dropout, and each clip's referring target
+    (the object its task names; the clip's, whatever text a control is given) for the referring loss."""
     clips = [c for c in ds if c.has_masks]
     ids = [c.clip_id for c in clips]
     texts = instructions if instructions is not None else [c.instruction for c in clips]
@@ -160,7 +169,10 @@ def trajectory_bank(
     variants = None
     if paraphrase and instructions is None:
         variants = _variants([phrasings(c.instruction, c.record.task) for c in clips], text)
-    return TrajectoryBank(ids, y, e, variants, empty, cache.object_inputs(ids))
+    referent = torch.tensor(
+        [named_object(c.record.task, c.record.provenance.get("objects", [])) for c in clips], dtype=torch.long
+    )
+    return TrajectoryBank(ids, y, e, variants, empty, cache.object_inputs(ids), referent)
 
 
 def phrasings(instruction: str, task: dict | None) -> list[str]:
@@ -225,11 +237,12 @@ def train_dynamics(
 
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
         idx = torch.from_numpy(rng.integers(0, n, min(sched.batch, n)))
-        e = train.text(idx, rng, text_dropout)
+        e, ref = train.text(idx, rng, text_dropout)
         part = distributed.shard(len(idx))  # this rank's rows of the global batch (all in one process)
         idx, e = idx[part.rows], e[part.rows].to(dev)
+        ref = None if ref is None else ref[part.rows]
         loss, parts = dynamics_loss(  # type: ignore[misc]
-            model, train.y[idx], e, objects=train.objects_at(idx), return_parts=True
+            model, train.y[idx], e, objects=train.objects_at(idx), referent=ref, return_parts=True
         )
         return loss * part.weight, parts
 
