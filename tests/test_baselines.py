@@ -189,6 +189,10 @@ def test_eval_reports_the_baselines_controls_and_intervals(evals: dict) -> None:
     )
     assert "Text adds over the text-free control" in report and "### Where the model loses" in report
     assert "### Per instruction type" in report
+    assert m["rows"]["persistence"]["px_worse_than_persistence"] == 0.0  # by definition
+    worse = [m["rows"][r]["px_worse_than_persistence"] for r in ("raw_generation", "learned_mask")]
+    assert all(0.0 < w < 1.0 for w in worse)  # an untrained-ish decoder loses somewhere, not everywhere
+    assert "pixels worse than persistence" in report
 
 
 def test_eval_without_the_text_free_control_says_so(evals: dict) -> None:

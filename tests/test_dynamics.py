@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from acrossvam_core.model.config import DynamicsConfig, get_preset
-from acrossvam_core.model.dynamics import REF_DIM, ParticleDynamics, count_trainable, dynamics_loss
+from acrossvam_core.model.dynamics import (
+    OFFSET_DIM,
+    REF_DIM,
+    ParticleDynamics,
+    count_trainable,
+    dynamics_loss,
+)
 from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs
 from acrossvam_core.model.text import RandomLabelTower
 
@@ -40,8 +46,8 @@ def test_parameter_count_matches_paper() -> None:
     assert n384 < n768
     assert count_trainable(ParticleDynamics(get_preset("default").dynamics)) == n384
     # The objects preset adds the object slots: one shared embedding, the appearance projection and
-    # the referring score (text and appearance maps, its vector).
-    objects = 64 + (APPEARANCE_DIM + 1) * 64 + (384 + APPEARANCE_DIM) * REF_DIM + 64
+    # the referring score (text and appearance maps, its vector) and the named object's offset input.
+    objects = 64 + (APPEARANCE_DIM + 1) * 64 + (384 + APPEARANCE_DIM) * REF_DIM + 64 + OFFSET_DIM * 64
     assert count_trainable(ParticleDynamics(get_preset("objects").dynamics)) == n384 + objects
 
 
@@ -240,6 +246,6 @@ def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert out["modules"]["codec"]["trainable"] == 0 and out["modules"]["codec"]["frozen"] > 0
     assert out["dynamics_object_slots"] == MAX_OBJECTS
     ref = 768 * REF_DIM + APPEARANCE_DIM * REF_DIM + 64  # the referring score: text, appearance, vector
-    assert out["dynamics_object_trainable"] == 64 + (APPEARANCE_DIM + 1) * 64 + ref
+    assert out["dynamics_object_trainable"] == 64 + (APPEARANCE_DIM + 1) * 64 + ref + OFFSET_DIM * 64
     parts = ("dynamics", "decoder.app_encoder", "decoder.prior", "decoder.refiner", "mask")
     assert out["total_trainable"] == sum(out["modules"][p]["trainable"] for p in parts)

@@ -255,3 +255,17 @@ def test_lpips_heads_equal_lpips_package(lpips_alex: lp.LPIPSMetric) -> None:
     sd = torch.load(path, map_location="cpu", weights_only=True)
     for k, lin in enumerate(lpips_alex.model.lins):
         assert torch.equal(lin.model[-1].weight, sd[f"lin{k}.model.1.weight"])
+
+
+def test_worse_pixel_fraction_counts_only_real_losses() -> None:
+    from acrossvam_core.common.metrics import WORSE_MARGIN, worse_pixel_fraction
+
+    gt = np.full((2, 8, 8, 3), 100, np.uint8)
+    pers = gt.copy()
+    pers[:, :4] = 120  # persistence is off by 20 on the top half
+    pred = gt.copy()
+    pred[0, 6:] = 100 + WORSE_MARGIN  # frame 0: within the margin of persistence's (exact) bottom rows
+    pred[1, 6:] = 110  # frame 1: clearly worse on the bottom two rows (a quarter of the frame)
+    pred[1, :4] = 115  # ...and better than persistence on the top half (not counted)
+    assert worse_pixel_fraction(pred, pers, gt).tolist() == [0.0, 0.25]
+    assert worse_pixel_fraction(pers, pers, gt).tolist() == [0.0, 0.0]

@@ -13,8 +13,17 @@ from acrossvam_core.common.cache import object_slots
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.inference import InferenceSession, context_objects
 from acrossvam_core.model.config import get_preset
-from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
-from acrossvam_core.model.objects import APPEARANCE_DIM, MAX_OBJECTS, ObjectInputs, clip_objects
+from acrossvam_core.model.dynamics import IN_DIM, ParticleDynamics, dynamics_loss, referring_loss
+from acrossvam_core.model.objects import (
+    APPEARANCE_DIM,
+    MAX_OBJECTS,
+    NO_REFERENT,
+    UNKNOWN_REFERENT,
+    ObjectInputs,
+    clip_objects,
+    named_object,
+)
+from acrossvam_core.train.stages import TrajectoryBank
 
 TOL = 1e-5  # float32 reassociation in attention over a different slot order / masked keys
 
@@ -104,6 +113,80 @@ def test_clip_objects_from_label_maps() -> None:
     assert geometry[:4, 1, 5].max() == 0  # context rows from the context masks alone: absent
 
 
+def test_shape_cues_tell_a_disc_from_a_square() -> None:
+    """Same colour, same area: only the outline cues differ (a square fills ~2/π of its enclosing
+    circle, a disc all of it), which is what lets a text tell a red cube from a red sphere."""
+    s = 48
+    yy, xx = np.mgrid[:s, :s]
+    labels = np.zeros((4, s, s), np.uint8)
+    labels[:, 8:20, 8:20] = 1  # a 12x12 square
+    labels[:, ((yy - 30) ** 2 + (xx - 32) ** 2) <= 6.8**2] = 2  # a disc of about the same area
+    frames = np.where(labels[..., None] > 0, np.uint8(180), np.uint8(0)).repeat(3, axis=-1)
+    _, app = clip_objects(frames, labels, None, context=4)
+    square, disc = app[0, 16], app[1, 16]  # area over the enclosing circle's
+    assert square == pytest.approx(144 / (np.pi * (np.hypot(5.5, 5.5) + 0.5) ** 2), rel=1e-4)
+    assert disc > 0.85 > 0.75 > square
+    assert np.allclose(app[0, :6], app[1, :6])  # colour alone cannot tell them apart
+
+
+def test_named_object_slot() -> None:
+    objects = [{"name": "red cube"}, {"name": "red sphere"}]
+    assert named_object({"skill": "push", "object": "red sphere"}, objects) == 1
+    assert named_object({"skill": "move", "direction": "left"}, objects) == NO_REFERENT
+    assert named_object({"skill": "reach", "object": "blue cube"}, objects) == UNKNOWN_REFERENT
+    assert named_object(None, objects) == UNKNOWN_REFERENT
+
+
+def test_referring_loss_learns_which_object_the_text_names() -> None:
+    """Two texts, each naming the object of one appearance; supervision alone teaches the score
+    (shuffled slot order, so position cannot be the answer), and the empty text learns 'none'."""
+    torch.manual_seed(0)
+    net = ParticleDynamics(get_preset("tiny").dynamics)
+    g = torch.Generator().manual_seed(3)
+    texts = torch.randn(3, 384, generator=g)  # text 0 names look 0, text 1 look 1, text 2 nothing
+    looks = torch.rand(2, APPEARANCE_DIM, generator=g)
+    looks[:, -1] = 1.0
+
+    def batch(n: int) -> tuple[torch.Tensor, ObjectInputs, torch.Tensor]:
+        which = torch.randint(0, 3, (n,), generator=g)
+        app = torch.zeros(n, MAX_OBJECTS, APPEARANCE_DIM)
+        order = torch.stack([torch.randperm(2, generator=g) for _ in range(n)])  # (n, 2) slots 0/1
+        app[:, :2] = looks[order]
+        target = torch.where(which < 2, (order == which[:, None]).int().argmax(1), NO_REFERENT)
+        return texts[which], ObjectInputs(torch.zeros(n, 4, MAX_OBJECTS, 6), app), target
+
+    e, obj, target = batch(64)
+    with torch.no_grad():
+        before = float(referring_loss(net, e, obj, target))
+    opt = torch.optim.Adam([net.ref_text.weight, net.ref_app.weight], lr=3e-2)
+    for _ in range(150):
+        eb, ob, tb = batch(32)
+        opt.zero_grad()
+        referring_loss(net, eb, ob, tb).backward()
+        opt.step()
+    with torch.no_grad():
+        pick = net.referring_logits(e, obj).argmax(1)
+        probs = net.referring_probs(e, obj)
+        after = float(referring_loss(net, e, obj, target))
+    assert after < 0.2 * before
+    assert bool((pick == target).all())
+    assert torch.equal(probs[:, 2:], torch.zeros_like(probs[:, 2:]))  # padding is never named
+
+
+def test_dropped_text_names_no_object() -> None:
+    y = torch.zeros(4, 9, 3, 6)
+    bank = TrajectoryBank(
+        ["a", "b", "c", "d"], y, torch.ones(4, 8), empty=torch.zeros(8), referent=torch.tensor([0, 1, 2, 3])
+    )
+    rng = np.random.default_rng(0)
+    e, ref = bank.text(torch.arange(4).repeat(50), rng, dropout=0.5)
+    assert ref is not None
+    dropped = e.abs().sum(1) == 0
+    assert 0 < int(dropped.sum()) < 200
+    assert bool((ref[dropped] == NO_REFERENT).all())
+    assert torch.equal(ref[~dropped], torch.arange(4).repeat(50)[~dropped])
+
+
 def test_simvrs_clip_objects(simvrs_small: Path, dataset: Dataset) -> None:
     clip = next(c for c in dataset if c.record.has_objects)
     geometry, app = object_slots(clip)
@@ -169,21 +252,29 @@ def test_untrained_object_model_holds_objects_still_and_extrapolates_parts() -> 
 
 
 def test_referring_score_ties_text_to_an_objects_appearance() -> None:
-    """The referring score is bilinear in text and appearance; with its vector zero (initialisation)
-    the object tokens ignore it, and with it set the predictions depend on which object the text
-    matches, not only on the text (an object-order-free, per-slot signal)."""
+    """The referring score is bilinear in text and appearance and acts through two paths only: its
+    vector on the object tokens and the named-object offset's input weights. With both zero the
+    predictions ignore it; with either set they depend on which object the text matches, not only
+    on the text (an object-order-free, per-slot signal)."""
     net = _trained_like()
     y, e, obj = _batch()
     scores = net.referring_scores(e, obj)
     assert scores.shape == (3, MAX_OBJECTS)
     torch.testing.assert_close(net.referring_scores(2 * e, obj), 2 * scores)  # linear in the text
+    offset_in = net.inp.weight[:, IN_DIM:]
     with torch.no_grad():
         net.ref_vec.zero_()
+        offset_in.zero_()
     silent = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
     with torch.no_grad():
-        net.ref_text.weight.mul_(-1.0)  # flips every score: no effect while the vector is zero
+        net.ref_text.weight.mul_(-1.0)  # flips every score: no effect while both paths are zero
     torch.testing.assert_close(net.rollout(y[:, :4], e, objects=obj, return_objects=True), silent)
     with torch.no_grad():
         net.ref_vec.normal_(0.0, 0.5)
-    flipped = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
-    assert (flipped - silent).abs().max() > 1e-3
+    by_vector = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    assert (by_vector - silent).abs().max() > 1e-3
+    with torch.no_grad():
+        net.ref_vec.zero_()
+        offset_in.normal_(0.0, 0.5)
+    by_offset = net.rollout(y[:, :4], e, objects=obj, return_objects=True)
+    assert (by_offset[:, :, :3] - silent[:, :, :3]).abs().max() > 1e-3  # the parts read where it is

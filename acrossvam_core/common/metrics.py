@@ -267,6 +267,19 @@ def reduction_pct(model_err: float, persistence_err: float) -> float:
     return 100.0 * (1.0 - float(model_err) / float(persistence_err))
 
 
+WORSE_MARGIN = 2  # levels (of 255) per channel: a pixel is worse only by more than rounding noise
+
+
+def worse_pixel_fraction(pred: ArrayLike, reference: ArrayLike, gt: ArrayLike) -> FloatArray:
+    """(F,): per frame, the fraction of pixels where ``pred``'s error is larger than
+    ``reference``'s (e.g. persistence) by more than :data:`WORSE_MARGIN` levels, the errors being
+    the mean absolute error over the channels; uint8 frames (F, H, W, 3)."""
+    g = np.asarray(gt, np.int16)
+    err = np.abs(np.asarray(pred, np.int16) - g).mean(axis=-1)
+    ref = np.abs(np.asarray(reference, np.int16) - g).mean(axis=-1)
+    return (err > ref + WORSE_MARGIN).mean(axis=(1, 2)).astype(np.float64)
+
+
 # ------------------------------------------------------------------------------------ clip aggregation
 def frame_metrics(
     pred: ArrayLike,

@@ -155,7 +155,8 @@ def view_groups(pw: ProposalWindows) -> dict[str, list[int]]:
 
 def compact_rows(rows: dict[str, Any]) -> dict[str, Any]:
     """A row table without the per-seed and per-step detail (for the per-view breakdown)."""
-    keep = ("psnr", "ssim", "lpips", "motion_psnr", "n_clips", "motion_psnr_clips")
+    scores = ("psnr", "ssim", "lpips", "motion_psnr", "px_worse_than_persistence")
+    keep = (*scores, "n_clips", "motion_psnr_clips")
     gains = tuple(f"{m}_vs_persistence{ci}" for m in ("psnr", "ssim", "motion_psnr") for ci in ("", "_ci95"))
     extra = (*gains, "psnr_above_persistence_share")
     return {name: {k: r[k] for k in (*keep, *extra) if k in r} for name, r in rows.items()}

@@ -22,8 +22,8 @@ def report_lines(m: dict[str, Any]) -> list[str]:
         "",
         "| view | camera | clips | persistence PSNR / SSIM | raw PSNR | delivered PSNR / SSIM "
         "| delivered − persistence PSNR [95% CI] | raw − persistence, motion region [95% CI] "
-        "| trajectory reduction (stand-in) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| delivered pixels worse than persistence | trajectory reduction (stand-in) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for view, v in m.get("by_view", {}).items():
         p, r, d = v["rows"]["persistence"], v["rows"]["raw_generation"], v["rows"]["learned_mask"]
@@ -31,11 +31,17 @@ def report_lines(m: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {view} | {v['camera']} | {v['clips']} | {_f(p['psnr'], 2)} / {_f(p['ssim'], 3)} "
             f"| {_f(r['psnr'], 2)} | {_f(d['psnr'], 2)} / {_f(d['ssim'], 3)} "
-            f"| {_gain(d, 'psnr')} | {_gain(r, 'motion_psnr')} | {_f(red, 1, '+')}% |"
+            f"| {_gain(d, 'psnr')} | {_gain(r, 'motion_psnr')} "
+            f"| {_share(d.get('px_worse_than_persistence'))} "
+            f"| {_f(red, 1, '+')}% |"
         )
     if "frame_step" in m and not m["frame_step"]["matches"]:
         lines += ["", f"Warning: {m['frame_step']['note']}"]
     return [*lines, ""]
+
+
+def _share(x: Any) -> str:
+    return f"{100 * x:.1f}%" if isinstance(x, int | float) and math.isfinite(x) else "n/a"
 
 
 def _gain(row: dict[str, Any], metric: str) -> str:

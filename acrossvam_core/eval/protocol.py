@@ -34,7 +34,7 @@ from acrossvam_core.common.bootstrap import Bootstrap, difference
 from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.common.frames import to_uint8
 from acrossvam_core.common.lpips import load_lpips, lpips_unavailable_reason
-from acrossvam_core.common.metrics import frame_scores, motion_region
+from acrossvam_core.common.metrics import frame_scores, motion_region, worse_pixel_fraction
 from acrossvam_core.common.windows import (
     WindowSet,
     per_window_error,
@@ -68,21 +68,26 @@ C = CONTEXT_FRAMES
 ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
 PARTICLE_FIELDS = ("px", "py", "sx", "sy", "d", "q")  # D = 6 in predictions.npz
 METRICS_SCHEMA_VERSION = 1
-SCORE_FIELDS = ("psnr", "ssim", "lpips", "motion_psnr")
+SCORE_FIELDS = ("psnr", "ssim", "lpips", "motion_psnr", "px_worse_than_persistence")
 
 
 @dataclass
 class FrameScores:
-    """Per-clip, per-future-step scores of one row: arrays (N, F); motion PSNR NaN on static clips."""
+    """Per-clip, per-future-step scores of one row: arrays (N, F); motion PSNR NaN on static clips;
+    ``px_worse_than_persistence`` the fraction of pixels worse than persistence's
+    (:func:`worse_pixel_fraction`)."""
 
     psnr: list[np.ndarray] = field(default_factory=list)
     ssim: list[np.ndarray] = field(default_factory=list)
     lpips: list[np.ndarray] = field(default_factory=list)
     motion_psnr: list[np.ndarray] = field(default_factory=list)
+    px_worse_than_persistence: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, pred: np.ndarray, gt: np.ndarray, region: np.ndarray, lpips: Any) -> None:
+    def add(self, pred: np.ndarray, gt: np.ndarray, region: np.ndarray, lpips: Any, pers: np.ndarray) -> None:
+        """One clip's future frames ``pred`` against ``gt`` (and persistence's ``pers``)."""
         for k, v in frame_scores(pred, gt, region, lpips).items():
             getattr(self, k).append(v)
+        self.px_worse_than_persistence.append(worse_pixel_fraction(pred, pers, gt))
 
     def extend(self, other: FrameScores) -> None:
         """Append ``other``'s clips after these (a later shard of the same rows)."""
@@ -303,15 +308,15 @@ def _score_clips(
         out = decode_future(model, stack, ctx, tensor(item.geometry_pred[C:]), mask_seeds=mask_seeds)
         pers = persistence_frames(item.frames)
         raw = to_uint8(out["raw"])
-        rows["persistence"].add(pers, gt, region, lp)
-        rows["raw_generation"].add(raw, gt, region, lp)
-        rows["fixed_alpha"].add(to_uint8(out["fixed_alpha"]), gt, region, lp)
+        rows["persistence"].add(pers, gt, region, lp, pers)
+        rows["raw_generation"].add(raw, gt, region, lp, pers)
+        rows["fixed_alpha"].add(to_uint8(out["fixed_alpha"]), gt, region, lp, pers)
         for s in mask_seeds:
-            seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp)
+            seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp, pers)
         oracle = decode_future(model, stack, ctx, tensor(item.geometry_gt[C:]), mask_seeds=mask_seeds[:1])
-        rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp)
+        rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp, pers)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
-        rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp)
+        rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp, pers)
         for k, v in (
             ("gt", gt),
             ("delivered", to_uint8(out["delivered"])),
@@ -360,7 +365,7 @@ def _clip_means(sc: FrameScores, metric: str) -> np.ndarray:
 
 def _mean_std(per_seed: dict[str, dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for k in ("psnr", "ssim", "lpips", "motion_psnr"):
+    for k in SCORE_FIELDS:
         vals = [v[k] for v in per_seed.values() if v[k] is not None]
         out[k] = float(np.mean(vals)) if vals else None
         out[f"{k}_std"] = float(np.std(vals, ddof=1)) if len(vals) > 1 else None

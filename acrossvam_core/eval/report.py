@@ -12,6 +12,7 @@ from typing import Any
 
 import matplotlib
 
+from acrossvam_core.common.metrics import WORSE_MARGIN
 from acrossvam_core.eval import mask_free_report
 
 matplotlib.use("Agg")
@@ -80,9 +81,9 @@ def video_table(m: dict[str, Any]) -> list[str]:
         "",
         f"LPIPS backbone: {lp}.",
         "",
-        f"| Method | PSNR↑ | PSNR − persistence [95% CI] | SSIM↑ | LPIPS↓ | Motion PSNR↑ | frames | {PAPER}: "
-        "PSNR / SSIM / LPIPS / motion |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| Method | PSNR↑ | PSNR − persistence [95% CI] | SSIM↑ | LPIPS↓ | Motion PSNR↑ | pixels worse than "
+        f"persistence↓ | frames | {PAPER}: PSNR / SSIM / LPIPS / motion |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, row in m["rows"].items():
         d = row.get("psnr_vs_persistence")
@@ -91,9 +92,19 @@ def video_table(m: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {ROW_NAMES[name]} | {_pm(row, 'psnr', 3)} | {delta} | "
             f"{_pm(row, 'ssim', 4)} | {_pm(row, 'lpips', 4)} | "
-            f"{_pm(row, 'motion_psnr', 3)} | {row['n_frames']} | {PAPER_VIDEO[name]} |"
+            f"{_pm(row, 'motion_psnr', 3)} | {_share(row.get('px_worse_than_persistence'))} | "
+            f"{row['n_frames']} | {PAPER_VIDEO[name]} |"
         )
-    return lines
+    return [
+        *lines,
+        "",
+        f"*Pixels worse than persistence*: the share of future pixels whose error exceeds persistence's by "
+        f"more than {WORSE_MARGIN} levels (mean over channels), averaged over clips.",
+    ]
+
+
+def _share(x: Any) -> str:
+    return f"{100 * x:.1f}%" if _defined(x) else "n/a"
 
 
 def trajectory_table(m: dict[str, Any]) -> list[str]:

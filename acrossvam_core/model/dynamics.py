@@ -26,7 +26,10 @@ for "no object" give a softmax over the valid objects and nothing; each object's
 one learned vector added to its token: which object the instruction names is one number per slot the
 attention can use (FiLM alone modulates every slot alike). Where the data says which object a
 training instruction names, a cross-entropy on those probabilities (``lambda_ref``) supervises the
-score (an instruction that names none, or the empty one, has "no object" as its target). Objects
+score (an instruction that names none, or the empty one, has "no object" as its target). Every
+slot's token also gets the probability-weighted offset to the objects, ``Σ_n p_n (x_n − x_slot)``:
+where the named object is from that part, so "reach the red cube" is a direction the network reads
+rather than a pairing of two tokens it must learn in attention. Objects
 get no velocity prior: they stand still unless pushed, so the context's jitter of a mask's centre is
 not extrapolated. Without objects — or with every slot padding — the robot slots see exactly the
 parts-only computation.
@@ -47,6 +50,8 @@ from acrossvam_core.model.particles import DEPTH, GEOM_DIM, PRESENCE
 
 IN_DIM = GEOM_DIM + 4  # geometry + (Δp, Δs)
 REF_DIM = 8  # the text–appearance space of the objects' referring score
+OFFSET_DIM = 2  # object models: where the named object is from each slot (x, y)
+OFFSET_SCALE = 4.0  # image-plane offsets are ~0.1–0.5: enter at about unit scale
 
 FiLM = tuple[torch.Tensor, torch.Tensor]  # (1 + γ, β), each (B, 1, 1, W)
 
@@ -144,11 +149,14 @@ class _Slots:
     """The slot layout of one batch: the robot parts alone, or parts then objects.
 
     ``embed``: ``(B or 1, S, W)`` slot embeddings; ``keys``: ``(B, S)`` bool attendable slots (None:
-    all); ``parts``: the number K of robot slots, which come first.
+    all); ``parts``: the number K of robot slots, which come first; ``named``: ``(B, N)`` the
+    referring probabilities of the objects (None: parts only).
     """
 
-    def __init__(self, embed: torch.Tensor, keys: torch.Tensor | None, parts: int) -> None:
-        self.embed, self.keys, self.parts = embed, keys, parts
+    def __init__(
+        self, embed: torch.Tensor, keys: torch.Tensor | None, parts: int, named: torch.Tensor | None = None
+    ) -> None:
+        self.embed, self.keys, self.parts, self.named = embed, keys, parts, named
 
 
 class ParticleDynamics(nn.Module):
@@ -160,7 +168,7 @@ class ParticleDynamics(nn.Module):
         super().__init__()
         self.config = config
         w = config.width
-        self.inp = nn.Linear(IN_DIM, w)
+        self.inp = nn.Linear(IN_DIM + (OFFSET_DIM if config.object_slots else 0), w)
         self.slot_emb = nn.Parameter(torch.randn(config.slots, w) * 0.02)
         if config.object_slots:
             self.obj_emb = nn.Parameter(torch.randn(w) * 0.02)
@@ -210,7 +218,7 @@ class ParticleDynamics(nn.Module):
         obj = self.obj_emb + self.obj_app(objects.appearance) + named * self.ref_vec  # (B, N, W)
         embed = torch.cat([self.slot_emb[None].expand(b, -1, -1), obj], dim=1)
         keys = torch.cat([torch.ones(b, parts, dtype=torch.bool, device=obj.device), objects.valid], dim=1)
-        return _Slots(embed, keys, parts)
+        return _Slots(embed, keys, parts, named[..., 0])
 
     def _with_objects(
         self, y: torch.Tensor, objects: ObjectInputs | None, e: torch.Tensor
@@ -227,12 +235,26 @@ class ParticleDynamics(nn.Module):
             y = torch.cat([y, objects.geometry[:, : y.shape[1]].to(y.dtype)], dim=2)
         return y, self._slots(objects, e)
 
-    def _features(self, y: torch.Tensor, prev: torch.Tensor | None = None) -> torch.Tensor:
-        """``y: (B, L, S, 6)`` -> ``(B, L, S, 10)``; ``prev: (B, S, 6)`` is the step before ``y[:, 0]``."""
+    def _features(self, y: torch.Tensor, slots: _Slots, prev: torch.Tensor | None = None) -> torch.Tensor:
+        """``y: (B, L, S, 6)`` -> ``(B, L, S, 10)`` (+2 in an object model); ``prev: (B, S, 6)`` is the
+        step before ``y[:, 0]``."""
         ps = y[..., :4]
         first = torch.zeros_like(ps[:, :1]) if prev is None else ps[:, :1] - prev[:, None, :, :4]
         vel = torch.cat([first, ps[:, 1:] - ps[:, :-1]], dim=1) * self._vel_scale
-        return torch.cat([y, vel], dim=-1)
+        if not self.config.object_slots:
+            return torch.cat([y, vel], dim=-1)
+        return torch.cat([y, vel, self._named_offset(y, slots)], dim=-1)
+
+    def _named_offset(self, y: torch.Tensor, slots: _Slots) -> torch.Tensor:
+        """``(B, L, S, 2)``: for every slot, the referring-probability-weighted offset
+        ``Σ_n p_n (x_n − x_slot)`` to the objects' positions at the same step — where the object the
+        text names is, from that part (zero without objects, or when the text names none)."""
+        if slots.named is None or y.shape[2] == slots.parts:
+            return y.new_zeros(*y.shape[:3], OFFSET_DIM)
+        p = slots.named.to(y.dtype)[:, None, :, None]  # (B, 1, N, 1)
+        target = (p * y[:, :, slots.parts :, :2]).sum(2, keepdim=True)  # (B, L, 1, 2)
+        weight = p.sum(2, keepdim=True)  # (B, 1, 1, 1): ~0 when no object is named
+        return (target - weight * y[..., :2]) * OFFSET_SCALE
 
     def _trunk(
         self,
@@ -289,7 +311,7 @@ class ParticleDynamics(nn.Module):
         ``S = K`` without objects, ``K + N`` with them (parts first)."""
         self._check_y(y, "y")
         full, slots = self._with_objects(y, objects, e)
-        h = self._trunk(self._features(full), self.film_params(e), slots)
+        h = self._trunk(self._features(full, slots), self.film_params(e), slots)
         return self._head(h).transpose(1, 2)
 
     def forward_teacher(
@@ -336,7 +358,7 @@ class ParticleDynamics(nn.Module):
             full, slots = self._with_objects(y_ctx, objects, e)
             film = self.film_params(e)
             window = self.config.steps
-            feats = self._features(full)
+            feats = self._features(full, slots)
             prior = self._prior(full)[:, -1]  # the last observed change, held over the rollout
             seq = [full[:, i] for i in range(full.shape[1])]
             caches = [_KV() for _ in self.blocks] if cached and len(seq) + steps <= window + 1 else None
@@ -364,7 +386,7 @@ class ParticleDynamics(nn.Module):
             seq.append(nxt)
             if i == steps - 1:
                 break
-            new = self._features(nxt[:, None], prev=last)
+            new = self._features(nxt[:, None], slots, prev=last)
             if caches is not None:
                 h = self._trunk(new, film, slots, start=len(seq) - 1, caches=caches)
             else:
@@ -390,7 +412,7 @@ class ParticleDynamics(nn.Module):
         film = self.film_params(e)
         prefix = full[:, :-1]
         caches = [_KV() for _ in self.blocks]
-        feats = self._features(prefix)
+        feats = self._features(prefix, slots)
         h = self._trunk(feats, film, slots, caches=caches)
         tf = self._constrain(prefix + self._prior(prefix) + self._head(h).transpose(1, 2))
         for kv in caches:

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from acrossvam_core.model.config import ModelConfig
+from acrossvam_core.model.dynamics import IN_DIM
 
 # Architecture counts measured with :func:`text_tower_parameter_count` (used only if the tower's
 # package cannot be imported): all-MiniLM-L6-v2 BertModel incl. pooler; OpenCLIP ConvNeXt-L/320 text
@@ -110,14 +111,15 @@ def model_summary(config: ModelConfig) -> dict[str, Any]:
     summary["text_tower"] = config.text_tower
     summary["text_dim"] = config.dynamics.text_dim
     summary["dynamics_config"] = config.to_dict()["dynamics"]
-    # The object slots (one shared embedding, the appearance projection and the referring score's
-    # text and appearance maps and vector); the paper has none.
+    # The object slots (one shared embedding, the appearance projection, the referring score's text
+    # and appearance maps and vector, the named-object offset's input weights); the paper has none.
     dyn = model.dynamics
     summary["dynamics_object_slots"] = config.dynamics.object_slots
     summary["dynamics_object_trainable"] = (
         sum(p.numel() for m in (dyn.obj_app, dyn.ref_text, dyn.ref_app) for p in m.parameters())
         + dyn.obj_emb.numel()
         + dyn.ref_vec.numel()
+        + dyn.inp.weight[:, IN_DIM:].numel()
         if config.dynamics.object_slots
         else 0
     )
