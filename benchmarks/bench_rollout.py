@@ -4,8 +4,9 @@ Writes ``benchmarks/results/rollout.json``:
 
 * 5-step autoregressive rollout (C=4 -> T=9) at batch 1 and batch 16, text embedding from a warm
   :class:`TextEmbeddingCache` (the lookup is inside the timed region): p50/p95 ms over ``--runs``,
-  with the scene's objects (4 object slots, 3 of them holding an object: the default preset as the
-  demo runs it; target p50 <= 10 ms at batch 1) and without (the parts-only path);
+  with the scene's objects (the ``objects`` preset: 4 object slots, 3 of them holding an object;
+  target p50 <= 10 ms at batch 1) and without (the ``default`` preset, the paper's parts-only
+  dynamics, as the committed checkpoint runs it);
 * training steps/s at batch 64 (``dynamics_loss`` + backward + AdamW) in fp32 and with
   ``torch.autocast("cpu", dtype=torch.bfloat16)``.
 
@@ -18,6 +19,7 @@ random unit vectors stand in for its embeddings, which only changes values, not 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -45,6 +47,11 @@ def _tower(dim: int) -> TextTower:
         except Exception:  # pragma: no cover - falls back to same-width random vectors
             pass
     return RandomLabelTower(dim=dim)
+
+
+def _build(preset: str, text_dim: int) -> ParticleDynamics:
+    """The dynamics of a model preset with another text width, in eval mode."""
+    return ParticleDynamics(dataclasses.replace(get_preset(preset).dynamics, text_dim=text_dim)).eval()
 
 
 def _geometry(b: int, t: int) -> torch.Tensor:
@@ -132,21 +139,21 @@ def main() -> None:
             "torch": torch.__version__,
             "loadavg_start": os.getloadavg(),
         },
-        "preset": "default",
+        "presets": {"with_objects": "objects", "parts_only": "default"},
         "speed_reference": speed_reference(),
         "target": "rollout_5_steps_with_objects.batch_1.p50_ms <= 10",
         "by_text_dim": {},
     }
     for dim in (384, 768):
-        cfg = get_preset("default").dynamics
-        model = ParticleDynamics(type(cfg)(**{**cfg.__dict__, "text_dim": dim})).eval()
+        with_objects, model = _build("objects", dim), _build("default", dim)
         cache = TextEmbeddingCache(_tower(dim))
         entry: dict[str, object] = {
             "text_tower": cache.tower_id,
             "trainable_parameters": count_trainable(model),
-            "object_slots": cfg.object_slots,
+            "trainable_parameters_with_objects": count_trainable(with_objects),
+            "object_slots": with_objects.config.object_slots,
             "rollout_5_steps_with_objects": {
-                f"batch_{b}": bench_rollout(model, cache, b, args.runs, objects=True) for b in (1, 16)
+                f"batch_{b}": bench_rollout(with_objects, cache, b, args.runs, objects=True) for b in (1, 16)
             },
             "rollout_5_steps": {f"batch_{b}": bench_rollout(model, cache, b, args.runs) for b in (1, 16)},
             "training_batch_64": {
