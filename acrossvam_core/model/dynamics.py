@@ -29,10 +29,9 @@ training instruction names, a cross-entropy on those probabilities (``lambda_ref
 score (an instruction that names none, or the empty one, has "no object" as its target). Every
 slot's token also gets the probability-weighted offset to the objects, ``Σ_n p_n (x_n − x_slot)``:
 where the named object is from that part, so "reach the red cube" is a direction the network reads
-rather than a pairing of two tokens it must learn in attention. Objects
-get no velocity prior: they stand still unless pushed, so the context's jitter of a mask's centre is
-not extrapolated. Without objects — or with every slot padding — the robot slots see exactly the
-parts-only computation.
+rather than a pairing of two tokens it must learn in attention. Objects get no velocity prior: they
+stand still unless pushed, so the context's jitter of a mask's centre is not extrapolated. Without
+objects — or with every slot padding — the robot slots see exactly the parts-only computation.
 """
 
 from __future__ import annotations
