@@ -34,7 +34,7 @@ def test_variants_draw_only_a_clips_own_phrasings() -> None:
     seen: dict[int, set[int]] = {i: set() for i in range(6)}
     for _ in range(200):
         idx = torch.arange(6)
-        e = bank.text(idx, rng)
+        e, _ = bank.text(idx, rng)
         for i in range(6):
             row = int((bank.variants.table == e[i]).all(dim=1).nonzero()[0])
             seen[i].add(row)
@@ -46,11 +46,11 @@ def test_text_dropout_feeds_the_empty_instruction() -> None:
     bank, rng = _bank(), np.random.default_rng(1)
     idx = torch.arange(6).repeat(50)
     assert bank.empty is not None
-    all_dropped = bank.text(idx, rng, dropout=0.999999)
+    all_dropped, _ = bank.text(idx, rng, dropout=0.999999)
     assert (all_dropped == bank.empty).all()
-    none = bank.text(idx, rng, dropout=0.0)
+    none, _ = bank.text(idx, rng, dropout=0.0)
     assert not (none == bank.empty).all(dim=1).any()
-    some = (bank.text(idx, rng, dropout=0.25) == bank.empty).all(dim=1).float().mean()
+    some = (bank.text(idx, rng, dropout=0.25)[0] == bank.empty).all(dim=1).float().mean()
     assert 0.15 < float(some) < 0.35
 
 
