@@ -32,7 +32,7 @@ def report_lines(m: dict[str, Any]) -> list[str]:
             f"| {view} | {v['camera']} | {v['clips']} | {_f(p['psnr'], 2)} / {_f(p['ssim'], 3)} "
             f"| {_f(r['psnr'], 2)} | {_f(d['psnr'], 2)} / {_f(d['ssim'], 3)} "
             f"| {_gain(d, 'psnr')} | {_gain(r, 'motion_psnr')} "
-            f"| {_share(d.get('px_worse_than_persistence'))} "
+            f"| {share(d.get('px_worse_than_persistence'))} "
             f"| {_f(red, 1, '+')}% |"
         )
     if "frame_step" in m and not m["frame_step"]["matches"]:
@@ -40,7 +40,8 @@ def report_lines(m: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def _share(x: Any) -> str:
+def share(x: Any) -> str:
+    """A fraction as a percentage with one decimal, ``n/a`` when undefined."""
     return f"{100 * x:.1f}%" if isinstance(x, int | float) and math.isfinite(x) else "n/a"
 
 

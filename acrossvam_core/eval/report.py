@@ -92,7 +92,8 @@ def video_table(m: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {ROW_NAMES[name]} | {_pm(row, 'psnr', 3)} | {delta} | "
             f"{_pm(row, 'ssim', 4)} | {_pm(row, 'lpips', 4)} | "
-            f"{_pm(row, 'motion_psnr', 3)} | {_share(row.get('px_worse_than_persistence'))} | "
+            f"{_pm(row, 'motion_psnr', 3)} | "
+            f"{mask_free_report.share(row.get('px_worse_than_persistence'))} | "
             f"{row['n_frames']} | {PAPER_VIDEO[name]} |"
         )
     return [
@@ -101,10 +102,6 @@ def video_table(m: dict[str, Any]) -> list[str]:
         f"*Pixels worse than persistence*: the share of future pixels whose error exceeds persistence's by "
         f"more than {WORSE_MARGIN} levels (mean over channels), averaged over clips.",
     ]
-
-
-def _share(x: Any) -> str:
-    return f"{100 * x:.1f}%" if _defined(x) else "n/a"
 
 
 def trajectory_table(m: dict[str, Any]) -> list[str]:
