@@ -249,3 +249,43 @@ def test_model_summary_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert out["dynamics_object_trainable"] == 64 + (APPEARANCE_DIM + 1) * 64 + ref + OFFSET_DIM * 64
     parts = ("dynamics", "decoder.app_encoder", "decoder.prior", "decoder.refiner", "mask")
     assert out["total_trainable"] == sum(out["modules"][p]["trainable"] for p in parts)
+
+
+def test_stage_run_groups_parameters_by_their_weight_decay() -> None:
+    from acrossvam_core.model.dynamics import FILM_WEIGHTS
+    from acrossvam_core.train.config import StageSchedule
+    from acrossvam_core.train.loop import StageRun
+
+    model = ParticleDynamics(dataclasses.replace(get_preset("tiny").dynamics, text_dim=8))
+    sched = StageSchedule(steps=1, batch=1, lr=1e-3, eval_every=1)
+    (only,) = StageRun(sched, weight_decay=0.01).param_groups(model)
+    assert only["weight_decay"] == 0.01 and len(only["params"]) == len(list(model.parameters()))
+    groups = StageRun(sched, decay=((FILM_WEIGHTS, 2.0),)).param_groups(model)
+    by_wd = {g["weight_decay"]: g["params"] for g in groups}
+    film = {id(b.film.weight) for b in model.blocks}
+    assert set(by_wd) == {0.0, 2.0} and {id(p) for p in by_wd[2.0]} == film
+    assert sum(len(ps) for ps in by_wd.values()) == len(list(model.parameters()))
+
+
+def test_film_decay_keeps_uninformative_text_out_of_the_film_maps() -> None:
+    """Text drawn afresh per step (the random-label control) gives the FiLM maps gradients of mean
+    zero: without decay their noise stays in the weights; with it they end near zero."""
+    from acrossvam_core.train.config import StageSchedule
+    from acrossvam_core.train.loop import StageRun
+    from acrossvam_core.train.stages import TextVariants, TrajectoryBank, train_dynamics
+
+    names = list(DIRECTIONS)
+    labels = torch.from_numpy(RandomLabelTower(dim=384).encode([f"label {i}" for i in range(16)]))
+    y, _ = _batch(torch.zeros(len(names), 384), names, 256, torch.Generator().manual_seed(3))
+    bank = TrajectoryBank([str(i) for i in range(len(y))], y, labels[:1].expand(len(y), -1).clone(),
+                          TextVariants.shared(labels, len(y)))  # fmt: skip
+    cfg = dataclasses.replace(get_preset("tiny").dynamics, text_dim=384)
+    sched = StageSchedule(steps=100, batch=64, lr=3e-3, eval_every=100, warmup=5)
+    norms = {}
+    for decay in (0.0, 20.0):
+        torch.manual_seed(0)
+        model = ParticleDynamics(cfg)
+        run = StageRun(sched, seed=0, bf16=False, progress=False)
+        train_dynamics(model, bank, bank, run, film_decay=decay)
+        norms[decay] = float(sum(b.film.weight.detach().norm() ** 2 for b in model.blocks) ** 0.5)
+    assert norms[20.0] < 0.5 * norms[0.0], norms

@@ -323,3 +323,26 @@ def test_version_1_reproducible_by_name(tmp_path: Path) -> None:
         assert digest == want, cid
         meta = json.loads((folder / "meta.json").read_text())
         assert meta["provenance"]["version"] == 1 and not meta["has_objects"] and meta["task"]
+
+
+def test_version_3_adds_counterfactual_pushes(tmp_path: Path) -> None:
+    """`small-v3`: a held-still group whose third branch pushes a named object a named way (which
+    object and which way only the text says); the object moved that way, the others held still."""
+    out = tmp_path / "v3"
+    generate(out, preset="small-v3", seed=0, workers=1, splits=["val"], clips=3, progress=False)
+    assert json.loads((out / "dataset.json").read_text())["generator_version"] == 3
+    ds = open_dataset(out)
+    group = [c for c in ds if c.protocol == "counterfactual"]
+    assert len(group) == 3 and len({c.record.group for c in group}) == 1
+    push = [c for c in group if (c.record.task or {}).get("skill") == "push"]
+    assert len(push) == 1, [c.record.task for c in group]
+    c = push[0]
+    task, prov = c.record.task, c.record.provenance
+    assert c.objects is not None and task is not None
+    R = np.asarray(prov["base_rotation"], float)
+    u = R @ np.asarray(DIRS[task["direction"]], float)
+    i = [o["name"] for o in prov["objects"]].index(task["object"])
+    moved = c.objects[B] - c.objects[A]
+    assert float(moved[i] @ u) > 0.02, moved[i]
+    assert np.delete(np.linalg.norm(moved, axis=-1), i).max() < 0.01
+    assert np.abs(c.ee[: A + 1] - c.ee[0]).max() < 0.01  # the context holds still

@@ -51,6 +51,7 @@ IN_DIM = GEOM_DIM + 4  # geometry + (Δp, Δs)
 REF_DIM = 8  # the text–appearance space of the objects' referring score
 OFFSET_DIM = 2  # object models: where the named object is from each slot (x, y)
 OFFSET_SCALE = 4.0  # image-plane offsets are ~0.1–0.5: enter at about unit scale
+FILM_WEIGHTS = "film.weight"  # name suffix of every block's FiLM map weight (text -> γ, β)
 
 FiLM = tuple[torch.Tensor, torch.Tensor]  # (1 + γ, β), each (B, 1, 1, W)
 

@@ -34,7 +34,11 @@ class TrainConfig:
     spread that the report marks as not like-for-like).
     ``text_dropout`` is the chance a dynamics training example sees the empty instruction instead
     of its own (every dynamics run, controls included); ``paraphrase`` trains the instruction-fed
-    dynamics on a random in-template phrasing of each clip's task per step.
+    dynamics on a random in-template phrasing of each clip's task per step; ``film_decay`` is AdamW's
+    weight decay on the FiLM maps' weights in every dynamics run (so text that carries nothing
+    leaves them near zero instead of holding the noise of its gradients); ``dynamics_ema`` is the
+    decay of the weights' moving average that every dynamics run validates and keeps (0: the raw
+    weights).
     """
 
     codec: StageSchedule
@@ -52,6 +56,8 @@ class TrainConfig:
     bf16: bool = True
     text_dropout: float = 0.15
     paraphrase: bool = True
+    film_decay: float = 0.0
+    dynamics_ema: float = 0.0
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
 

@@ -10,13 +10,15 @@ runs through DistributedDataParallel and rank 0 validates, saves and shows progr
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -30,7 +32,11 @@ from acrossvam_core.train.config import StageSchedule
 @dataclass(frozen=True)
 class StageRun:
     """How one stage runs: its schedule (steps, batch, lr, warm-up, evaluation interval), the seed of
-    its sampling, bf16 autocast, a state file to save and resume from, and a progress bar."""
+    its sampling, bf16 autocast, a state file to save and resume from, a progress bar, and AdamW's
+    weight decay: ``weight_decay`` for every parameter but those whose name ends with a suffix in
+    ``decay`` (``(suffix, weight_decay)`` pairs, the first match wins). With ``ema`` (a decay, e.g.
+    0.998) validation scores, and the loop keeps, an exponential moving average of the weights
+    instead of the last step's: runs that differ only in noise then end closer together."""
 
     schedule: StageSchedule
     seed: int = 0
@@ -39,6 +45,18 @@ class StageRun:
     progress: bool = True
     weight_decay: float = 0.0
     grad_clip: float = 1.0
+    decay: tuple[tuple[str, float], ...] = ()
+    ema: float = 0.0
+
+    def param_groups(self, model: nn.Module) -> list[dict[str, Any]]:
+        """AdamW parameter groups of ``model``'s trainable parameters, one per weight decay (a
+        single group without ``decay``)."""
+        groups: dict[float, list[nn.Parameter]] = {}
+        for name, p in model.named_parameters():
+            if p.requires_grad:
+                wd = next((w for suffix, w in self.decay if name.endswith(suffix)), self.weight_decay)
+                groups.setdefault(wd, []).append(p)
+        return [{"params": ps, "weight_decay": wd} for wd, ps in groups.items()]
 
 
 @dataclass
@@ -68,15 +86,51 @@ def learning_rate(cfg: StageSchedule, i: int) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
 
 
+class _Ema:
+    """Exponential moving average of a model's floating-point parameters and buffers; the decay
+    ramps as ``min(decay, (1 + t) / (10 + t))`` so the first steps do not dominate it."""
+
+    def __init__(self, model: nn.Module, decay: float) -> None:
+        self.decay, self.t = decay, 0
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+
+    def update(self, model: nn.Module) -> None:
+        self.t += 1
+        d = min(self.decay, (1 + self.t) / (10 + self.t))
+        with torch.no_grad():
+            for k, v in model.state_dict().items():
+                if k in self.shadow:
+                    self.shadow[k].lerp_(v, 1.0 - d)
+
+    @contextlib.contextmanager
+    def applied(self, model: nn.Module) -> Iterator[None]:
+        """``model`` holds the averaged weights inside the block and its own after it."""
+        own = {k: v.detach().clone() for k, v in model.state_dict().items() if k in self.shadow}
+        model.load_state_dict(self.shadow, strict=False)
+        try:
+            yield
+        finally:
+            model.load_state_dict(own, strict=False)
+
+    def state(self) -> dict[str, Any]:
+        return {"t": self.t, "shadow": self.shadow}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.t = int(state["t"])
+        self.shadow = {k: v.clone() for k, v in state["shadow"].items()}
+
+
 @dataclass
 class _Progress:
-    """What a resumed loop needs: next step, best score and step, its weights, the history."""
+    """What a resumed loop needs: next step, best score and step, its weights, the history and the
+    weights' moving average (with ``StageRun.ema``)."""
 
     best_state: dict[str, Tensor]
     start: int = 0
     best_score: float = -math.inf
     best_step: int = -1
     history: list[dict[str, float]] = field(default_factory=list)
+    ema: dict[str, Any] | None = None
 
     @classmethod
     def load(cls, path: Path | None, model: nn.Module, opt: torch.optim.Optimizer) -> _Progress:
@@ -87,15 +141,17 @@ class _Progress:
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["opt"])
         return cls(saved["best"], int(saved["step"]), float(saved["best_score"]), int(saved["best_step"]),
-                   json.loads(saved["history"]))  # fmt: skip
+                   json.loads(saved["history"]), saved.get("ema"))  # fmt: skip
 
-    def save(self, path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int) -> None:
+    def save(
+        self, path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, ema: _Ema | None
+    ) -> None:
         """Write the state after ``step`` steps atomically (a temporary file, then a rename)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         state = {"model": model.state_dict(), "opt": opt.state_dict(), "best": self.best_state, "step": step,
                  "best_score": self.best_score, "best_step": self.best_step,
-                 "history": json.dumps(self.history)}  # fmt: skip
+                 "history": json.dumps(self.history), **({"ema": ema.state()} if ema else {})}  # fmt: skip
         torch.save(state, tmp)
         tmp.replace(path)
 
@@ -115,8 +171,11 @@ def fit(
     cfg, state_path = run.schedule, run.state_path if distributed.is_main() else None
     progress, device = run.progress and distributed.is_main(), runtime.module_device(model)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=run.weight_decay)
+    opt = torch.optim.AdamW(run.param_groups(model), lr=cfg.lr)
     st = _Progress.load(run.state_path, model, opt)
+    ema = _Ema(model, run.ema) if run.ema else None
+    if ema is not None and st.ema is not None:
+        ema.load(st.ema)
     train_step = distributed.wrap(model, step)
     t0, elapsed0 = time.perf_counter(), float(st.history[-1]["elapsed"]) if st.history else 0.0
     bar = tqdm(range(st.start, cfg.steps), desc=desc, unit="step", disable=not progress, initial=st.start,
@@ -133,23 +192,26 @@ def fit(
         if run.grad_clip:
             nn.utils.clip_grad_norm_(params, run.grad_clip)
         opt.step()
+        if ema is not None:
+            ema.update(model)
         for k, v in {"loss": loss.item(), **logs}.items():
             running[k] = 0.9 * running.get(k, v) + 0.1 * v
         bar.set_postfix({k: f"{v:.4f}" for k, v in list(running.items())[:3]}, refresh=False)
         if (i + 1) % cfg.eval_every == 0 or i + 1 == cfg.steps:
             model.eval()
-            with torch.inference_mode():
-                score = distributed.main_score(validate)
+            with ema.applied(model) if ema else contextlib.nullcontext():
+                with torch.inference_mode():
+                    score = distributed.main_score(validate)
+                if score > st.best_score:
+                    st.best_score, st.best_step = score, i + 1
+                    st.best_state = copy.deepcopy(model.state_dict())
             st.history.append({"step": i + 1, "val": score, "elapsed": elapsed0 + time.perf_counter() - t0,
                                **running})  # fmt: skip
-            if score > st.best_score:
-                st.best_score, st.best_step = score, i + 1
-                st.best_state = copy.deepcopy(model.state_dict())
             bar.set_postfix(
                 {"val": f"{score:.4f}", "best": f"{st.best_score:.4f}@{st.best_step}"}, refresh=False
             )
             if state_path is not None:
-                st.save(state_path, model, opt, i + 1)
+                st.save(state_path, model, opt, i + 1, ema)
     bar.close()
     model.load_state_dict(st.best_state)
     model.eval()

@@ -321,8 +321,8 @@ def _stage_dynamics(
             sched = dataclasses.replace(
                 sched, steps=tcfg.seed_steps, eval_every=min(sched.eval_every, tcfg.seed_steps)
             )
-        run = StageRun(sched, s, bf16=False, state_path=path, progress=progress)
-        res = train_dynamics(net, tbank, vbank, run, tcfg.text_dropout)
+        run = StageRun(sched, s, bf16=False, state_path=path, progress=progress, ema=tcfg.dynamics_ema)
+        res = train_dynamics(net, tbank, vbank, run, tcfg.text_dropout, tcfg.film_decay)
         if name != "main":
             model.variants[name] = net
         _record_run(extra, name, sched.steps, sched.batch, s, text_kind)
@@ -372,7 +372,12 @@ def _record_run(extra: dict[str, Any], name: str, steps: int, batch: int, seed: 
     """Note a dynamics run's budget where evaluation reads it (``provenance.dynamics_runs``)."""
     runs = extra.setdefault("provenance", {}).setdefault("dynamics_runs", {})
     tcfg = extra["provenance"].get("train_config", {})
-    recipe = {"text_dropout": tcfg.get("text_dropout", 0.0), "paraphrase": tcfg.get("paraphrase", False)}
+    recipe = {
+        "text_dropout": tcfg.get("text_dropout", 0.0),
+        "paraphrase": tcfg.get("paraphrase", False),
+        "film_decay": tcfg.get("film_decay", 0.0),
+        "ema": tcfg.get("dynamics_ema", 0.0),
+    }
     recipe["paraphrase"] = bool(recipe["paraphrase"]) and text == "instruction"
     runs[name] = {"steps": steps, "batch": batch, "seed": seed, "text": text, **recipe}
 
@@ -401,7 +406,8 @@ def _stage_loro(
     sched = dataclasses.replace(
         tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps)
     )
-    res = train_dynamics(net, tr, va, StageRun(sched, seed, bf16=False, progress=progress), tcfg.text_dropout)
+    run = StageRun(sched, seed, bf16=False, progress=progress, ema=tcfg.dynamics_ema)
+    res = train_dynamics(net, tr, va, run, tcfg.text_dropout, tcfg.film_decay)
     model.variants[f"loro_{robot}"] = net
     _record_run(extra, f"loro_{robot}", sched.steps, sched.batch, seed, "instruction")
     extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)

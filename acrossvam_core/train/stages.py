@@ -16,7 +16,7 @@ from acrossvam_core.common.frames import frames_tensor
 from acrossvam_core.data.dataset import Dataset
 from acrossvam_core.data.simvrs.instructions import paraphrases
 from acrossvam_core.model.codec import ParticleCodec, codec_loss
-from acrossvam_core.model.dynamics import ParticleDynamics, dynamics_loss
+from acrossvam_core.model.dynamics import FILM_WEIGHTS, ParticleDynamics, dynamics_loss
 from acrossvam_core.model.objects import NO_REFERENT, ObjectInputs, named_object
 from acrossvam_core.model.text import TextEmbeddingCache
 from acrossvam_core.train import distributed
@@ -217,14 +217,19 @@ def train_dynamics(
     val: TrajectoryBank,
     run: StageRun,
     text_dropout: float = 0.0,
+    film_decay: float = 0.0,
 ) -> LoopResult:
     """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error.
     Each step's text comes from :meth:`TrajectoryBank.text` (a random phrasing where the bank has
     them; the empty instruction with probability ``text_dropout``, so "no instruction" is learnt).
+    ``film_decay`` is AdamW's weight decay on the FiLM maps' weights (:data:`FILM_WEIGHTS`): text that
+    carries nothing gives them gradients of mean zero, whose noise alone would otherwise stay in them.
     Under torchrun every rank draws the same global batch and text, then takes its slice of it
     (:func:`distributed.shard`), so N processes take the steps of one."""
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
+    if film_decay:
+        run = replace(run, decay=((FILM_WEIGHTS, film_decay), *run.decay))
     sched = run.schedule
     n = len(train.clip_ids)
     dev = next(model.parameters()).device

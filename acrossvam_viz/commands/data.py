@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from acrossvam_core.data.format import SPLITS
 from acrossvam_core.data.importing import FITS
+from acrossvam_core.data.simvrs.presets import PRESETS as SIMVRS_PRESETS
 from acrossvam_core.errors import UsageError
 from acrossvam_viz.commands.scale_flags import add_ray_arg
 
@@ -29,8 +30,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     gen.add_argument(
         "--preset",
         default="small",
-        choices=("small", "default"),
-        help="small: 27 clips, 4 robots; default: 2,310",
+        choices=tuple(SIMVRS_PRESETS),
+        help="small: 27 clips, 4 robots; default: 2,414 (generator version 2); -v1 / -v3: that version",
     )
     gen.add_argument(
         "--seed", type=int, default=0, help="generator seed: the same seed renders the same bytes"

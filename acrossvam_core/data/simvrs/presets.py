@@ -1,6 +1,7 @@
 """SimVRS presets: how many clips each split gets, which robots they are drawn from, and the generator
 version. ``default`` and ``small`` are version 2; ``default-v1`` / ``small-v1`` reproduce version 1
-byte for byte (their random keys use the old preset names)."""
+byte for byte (their random keys use the old preset names); ``default-v3`` / ``small-v3`` are version
+3 (counterfactual pushes), on the same plan of units as version 2."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from dataclasses import dataclass
 
 from .embodiments import ROBOTS
 
-VERSIONS = (1, 2)
+VERSIONS = (1, 2, 3)
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,8 @@ PRESETS: dict[str, Preset] = {
     "default": Preset("default", _DEFAULT, ROBOTS),
     "small-v1": Preset("small-v1", _SMALL, _SMALL_ROBOTS, version=1, key_name="small"),
     "default-v1": Preset("default-v1", _DEFAULT_V1, ROBOTS, version=1, key_name="default"),
+    "small-v3": Preset("small-v3", _SMALL, _SMALL_ROBOTS, version=3, key_name="small"),
+    "default-v3": Preset("default-v3", _DEFAULT, ROBOTS, version=3, key_name="default"),
 }
 
 

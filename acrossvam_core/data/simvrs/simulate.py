@@ -21,7 +21,7 @@ from .presets import get_preset
 from .skills import Branch, Episode, Retry
 
 GENERATOR = "acrossvam simvrs"  # with the preset's version, in every clip's provenance and dataset.json
-VERSION = 2  # the newest generator version (``default``); ``default-v1`` still makes version 1
+VERSION = 3  # the newest generator version (``default-v3``); ``default`` makes 2, ``default-v1`` 1
 MAX_ATTEMPTS = 8
 HELDOUT_FRACTION = 1 / 3  # version 2: test clips phrased from the held-out set
 Result = tuple[Branch, C.Recording, dict[str, float]]
@@ -98,8 +98,10 @@ def _run_grouped(
     if protocol == "redirect":
         ep, context_of, candidates = skills_v2.sample_redirect(rng, world)
     else:
-        sample = skills_v2.sample_counterfactual if version >= 2 else skills.sample_counterfactual
-        ep, candidates = sample(rng, world)
+        if version >= 2:
+            ep, candidates = skills_v2.sample_counterfactual(rng, world, pushes=version >= 3)
+        else:
+            ep, candidates = skills.sample_counterfactual(rng, world)
         grip = C.CLOSED if ep.closed else C.OPEN
         context_of = lambda d: C.hold(world.emb.ee(d), C.CONTEXT_STEPS, grip)  # noqa: E731
     d, qs = _reset(world, ep)

@@ -9,6 +9,8 @@
 - ``redirect`` groups: the context shows the arm moving one way; each branch's instruction sends it
   another way from the context boundary on.
 - counterfactual moves go a little / a medium distance / far, said in the text.
+- version 3 (``default-v3``) adds counterfactual pushes (:func:`_cf_push`): from the held-still
+  context, down behind a named object and along a named direction; one object branch comes third.
 
 Each branch carries its own check (``Branch.check``) of what its motion should show, since a short
 move's future displacement is, by design, small.
@@ -29,6 +31,7 @@ from . import scene, skills
 from .skills import (
     CF_DIST,
     MIN_REACH,
+    PUSH_GAP,
     Branch,
     Episode,
     Retry,
@@ -37,7 +40,9 @@ from .skills import (
     _homes,
     _in_box,
     _nearest_arm,
+    _object_world,
     _offset,
+    _push_path_clear,
     _reach_goal,
     _reach_target,
     _std_gripper,
@@ -51,6 +56,8 @@ LONG_MIN = 0.22  # a "long" move has at least this much room
 CF_DISTANCE = {"short": 0.06, "medium": CF_DIST, "long": 0.19}  # counterfactual move, over 15 steps
 MAX_ONSET = 6  # a standard move starts at a step in [0, MAX_ONSET]
 REDIRECT_SPEED = (0.006, 0.009)  # m per step of the context motion
+CF_PUSH_STEPS = 8  # version 3: future steps from the held EE to the low point behind the object
+CF_PUSH_DIST = 0.09  # m the EE pushes in the remaining future steps
 SKILL_WEIGHTS = {"move": 0.4, "gripper": 0.12, "reach": 0.16, "push": 0.16, "reach_lift": 0.16}
 A, B = CONTEXT_FRAMES - 1, WINDOW - 1  # last context frame, last frame
 CTX_STEP, END_STEP = 3 * CONTEXT_FRAMES - 1, 3 * WINDOW - 1  # control steps of frames A and B
@@ -201,9 +208,50 @@ def _cf_move(world: C.World, direction: str, distance: str, grip: float) -> Bran
     return Branch(task, motion, info={"distance": dist}, check=_move_check(direction, expect))
 
 
-def sample_counterfactual(rng: np.random.Generator, world: C.World) -> tuple[Episode, list[Branch]]:
+def _cf_push(world: C.World, obj: scene.ObjectSpec, i: int, arm: int, direction: str) -> Branch:
+    """From the held-still context, straight down to the low point behind ``obj`` (CF_PUSH_STEPS),
+    then push it CF_PUSH_DIST ``direction`` with the gripper closed: which object and which way only
+    the text says."""
+    v = np.asarray(C.DIRECTIONS[direction], float)
+    low = max(obj.half_height, 0.025) + 0.005
+    n = CF_PUSH_STEPS
+
+    def motion(d: mujoco.MjData) -> C.Motion:
+        u, p0 = world.emb.base_R @ v, world.emb.ee(d)
+        behind = _object_world(world, d, i) - u * (obj.half_height + PUSH_GAP)
+        behind[2] += low - obj.half_height
+        ee = np.repeat(p0[None], C.FUTURE_STEPS, 0)
+        ee[:n, arm] = p0[arm] + C.smooth_profile(n)[:, None] * (behind - p0[arm])
+        ee[n:, arm] = behind + C.ramp_profile(C.FUTURE_STEPS - n, 2)[:, None] * CF_PUSH_DIST * u
+        return C.Motion(ee=ee, grip=np.full(C.FUTURE_STEPS, C.CLOSED))
+
+    task = {"skill": "push", "object": obj.name, "direction": direction}
+    return Branch(task, motion, arm=arm, obj=i, info={"distance": CF_PUSH_DIST})
+
+
+def _cf_pushes(world: C.World, ep: Episode) -> list[Branch]:
+    """Push branches of a held-still start: each object and direction whose path is clear, with
+    the EE on the side it pushes from (so the way down to the object does not cross it) and the low
+    point within 0.25 m."""
+    out = []
+    for i, obj in enumerate(ep.objects):
+        arm = _nearest_arm(world, np.array([*obj.xy, 0.0]))
+        for d in C.PUSH_DIRECTIONS:
+            v = np.asarray(C.DIRECTIONS[d], float)
+            behind = np.asarray(obj.xy) - v[:2] * (obj.half_height + PUSH_GAP)
+            side = (ep.start[arm][:2] - np.asarray(obj.xy)) @ v[:2]
+            near = np.linalg.norm(ep.start[arm][:2] - behind) <= 0.25
+            if side < 0 and near and _push_path_clear(ep.objects, i, v):
+                out.append(_cf_push(world, obj, i, arm, d))
+    return out
+
+
+def sample_counterfactual(
+    rng: np.random.Generator, world: C.World, pushes: bool = False
+) -> tuple[Episode, list[Branch]]:
     """As version 1 (held-still context, the first two branches different move directions), with
-    distractor scenes and each move going a little, a medium distance or far (said in the text)."""
+    distractor scenes and each move going a little, a medium distance or far (said in the text).
+    ``pushes`` (version 3) adds push branches and puts one object branch (a reach or a push) third."""
     cfg = world.emb.cfg
     off = _offset(rng, cfg, margin=CF_DIST / 2)
     ep = _episode(rng, world, _homes(world) + off, bool(rng.random() < 0.3))
@@ -220,8 +268,13 @@ def sample_counterfactual(rng: np.random.Generator, world: C.World) -> tuple[Epi
         arm = _nearest_arm(world, target)
         if np.linalg.norm(ep.start[arm] - target) >= 0.12:
             others.append(_cf_reach(world, obj, i, arm))
+    if pushes and "push" in cfg.skills:
+        others += _cf_pushes(world, ep)
     rest = moves[2:] + others
-    order = rng.permutation(len(rest))
+    order = [int(k) for k in rng.permutation(len(rest))]
+    if pushes:  # one object branch third (the first that works is kept), the rest after it
+        first = [k for k in order if rest[k].obj >= 0]
+        order = first[:1] + [k for k in order if k not in first[:1]]
     return ep, moves[:2] + [rest[k] for k in order]
 
 
