@@ -132,6 +132,7 @@ def test_every_dynamics_variant_runs_the_main_budget(tiny_checkpoint: Path) -> N
         # The same text recipe for every run: dropout everywhere, paraphrases where there is an instruction.
         assert run["text_dropout"] == tcfg.text_dropout > 0, name
         assert run["paraphrase"] == (name in ("main", "seed1", "seed2")), name
+        assert (run["film_decay"], run["ema"]) == (tcfg.film_decay, tcfg.dynamics_ema) != (0.0, 0.0), name
 
 
 @pytest.fixture(scope="module")

@@ -64,6 +64,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.text_dropout < 1.0:
             raise ValueError(f"text_dropout must be in [0, 1), got {self.text_dropout}")
+        if self.film_decay < 0.0 or not 0.0 <= self.dynamics_ema < 1.0:
+            raise ValueError(f"film_decay must be >= 0 and dynamics_ema in [0, 1), got {self}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -81,6 +83,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         mask_seeds=3,
         mask_train_clips=6,
         decoder_val_clips=3,
+        film_decay=3.0,
+        dynamics_ema=0.9,
         name="tiny",
     ),
     "default": TrainConfig(
@@ -96,7 +100,12 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 }
 # ``objects``: the ``default`` schedules (3,000 dynamics steps, 1,000 for each extra seed); the main
 # model and its controls share that budget. A step with 7 slots costs ~0.3 s at batch 128 here.
-TRAIN_PRESETS["objects"] = dataclasses.replace(TRAIN_PRESETS["default"], name="objects")
+# Text dropout 0.3 (0.15 left the empty instruction 35% worse than text-free on the standard protocol,
+# the fourth object model) and a moving average of the dynamics weights (1,000-step validation
+# pilots: text-free and random-label 0.7-2.9% lower error per protocol with it).
+TRAIN_PRESETS["objects"] = dataclasses.replace(
+    TRAIN_PRESETS["default"], text_dropout=0.3, dynamics_ema=0.998, name="objects"
+)
 
 
 def get_train_preset(name: str) -> TrainConfig:
