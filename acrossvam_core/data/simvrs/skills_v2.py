@@ -209,7 +209,7 @@ def _cf_move(world: C.World, direction: str, distance: str, grip: float) -> Bran
 
 
 def _cf_push(world: C.World, obj: scene.ObjectSpec, i: int, arm: int, direction: str) -> Branch:
-    """From the held-still context, straight down to the low point behind ``obj`` (CF_PUSH_STEPS),
+    """From the held-still context, in a straight line down to the low point behind ``obj`` (CF_PUSH_STEPS),
     then push it CF_PUSH_DIST ``direction`` with the gripper closed: which object and which way only
     the text says."""
     v = np.asarray(C.DIRECTIONS[direction], float)
