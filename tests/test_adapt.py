@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from acrossvam_core.common import text_sources
 from acrossvam_core.data import open_dataset
 from acrossvam_core.data.droid import import_droid, parse_assign
 from acrossvam_core.data.format import DataError
@@ -146,7 +147,8 @@ def test_adapt_fine_tunes_what_it_says_and_keeps_the_rest(adapted: Path, tiny_ch
         same = all(torch.equal(v, after[name].state_dict()[k]) for k, v in before[name].state_dict().items())
         assert same == r["kept_checkpoint_weights"], name
         assert r["val_after"] >= r["val_before"], name
-    assert {r["seed"] for k, r in rec["dynamics_runs"].items() if not k.startswith("seed")} == {0}
+    # Each run keeps its seed offset (seed2 and every control at seed 2: 2).
+    assert {r["seed"] - text_sources.seed_offset(k) for k, r in rec["dynamics_runs"].items()} == {0}
     assert sorted(new.model.masks) == ["seed0", "seed1"]
 
 

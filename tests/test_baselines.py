@@ -124,11 +124,20 @@ def test_every_dynamics_variant_runs_the_main_budget(tiny_checkpoint: Path) -> N
     tcfg = get_train_preset("tiny")
     dyn = tcfg.dynamics
     runs = loaded.extra["provenance"]["dynamics_runs"]
-    assert set(runs) == {"main", "seed1", "seed2", "pseudo_text", "random_label", "text_free"}
+    controls = {"pseudo_text", "random_label", "text_free"}
+    # Every control at every seed of the main model: at seed 0 and beside each extra seed.
+    assert set(runs) == {"main", "seed1", "seed2"} | controls | {
+        f"{c}_seed{s}" for c in controls for s in (1, 2)
+    }
+    assert set(runs) == {"main", *loaded.model.variants}
     assert "text_free" in loaded.model.variants and runs["text_free"]["text"] == "empty string"
     for name, run in runs.items():
         assert (run["steps"], run["batch"]) == (dyn.steps, dyn.batch), name
-        assert run["seed"] == {"seed1": 1, "seed2": 2}.get(name, 0), name
+        seed = 1 if name.endswith("seed1") else 2 if name.endswith("seed2") else 0
+        assert run["seed"] == seed, name
+        base = name.removesuffix(f"_seed{seed}")
+        if base in controls:  # a control's text at each seed
+            assert run["text"] == runs[base]["text"], name
         # The same text recipe for every run: dropout everywhere, paraphrases where there is an instruction.
         assert run["text_dropout"] == tcfg.text_dropout > 0, name
         assert run["paraphrase"] == (name in ("main", "seed1", "seed2")), name
@@ -171,6 +180,17 @@ def test_eval_reports_the_baselines_controls_and_intervals(evals: dict) -> None:
         rows = lang["text_rows"]
         assert rows["other_intent"]["draws"] == 5 and len(rows["other_intent"]["gap_pct_draws"]) == 5
         assert rows["shuffled"]["gap_min"] <= rows["shuffled"]["gap_pct"] <= rows["shuffled"]["gap_max"]
+        by_seed = lang["by_seed"]  # each control against the text-free run of its own seed
+        assert by_seed["seeds"] == ["seed0", "seed1", "seed2"]
+        for source in ("text", "pseudo_text", "random_label"):
+            adds = by_seed[source]["adds_pct"]
+            assert set(adds) == {"seed0", "seed1", "seed2"}, (proto, source)
+            assert by_seed[source]["mean_adds_pct"] == pytest.approx(np.mean(list(adds.values())))
+        assert adds["seed0"] == pytest.approx(lang["random_label"]["adds_pct"])
+        assert by_seed["text"]["adds_pct"]["seed0"] == pytest.approx(lang["text_adds_pct"])
+        pair = by_seed["text_free_pair"]
+        assert pair["seeds"] == ["seed1", "seed2"] and np.isfinite(pair["reduction_pct"])
+        assert pair["ci95"][0] <= pair["ci95"][1]  # a percentile interval of a ratio
         types = m["by_instruction_type"][proto]
         assert sum(r["windows"] for r in types.values()) == t["windows"]
         for r in types.values():

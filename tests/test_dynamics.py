@@ -289,3 +289,24 @@ def test_film_decay_keeps_uninformative_text_out_of_the_film_maps() -> None:
         train_dynamics(model, bank, bank, run, film_decay=decay)
         norms[decay] = float(sum(b.film.weight.detach().norm() ** 2 for b in model.blocks) ** 0.5)
     assert norms[20.0] < 0.5 * norms[0.0], norms
+
+
+def test_object_weight_draws_object_clips_that_much_more_often() -> None:
+    """A clip whose task names an object is drawn ``object_weight`` times as often; weight 1 keeps
+    the uniform draws (bit for bit the unweighted sampler)."""
+    import numpy as np
+
+    from acrossvam_core.model.objects import NO_REFERENT
+    from acrossvam_core.train.stages import TrajectoryBank, draw_probabilities
+
+    referent = torch.tensor([0, NO_REFERENT, NO_REFERENT, 2, NO_REFERENT, NO_REFERENT])
+    bank = TrajectoryBank([str(i) for i in range(6)], torch.zeros(6, 9, 3, 6), torch.zeros(6, 4))
+    assert draw_probabilities(bank, 3.0) is None  # no referring targets: uniform
+    bank.referent = referent
+    assert draw_probabilities(bank, 1.0) is None
+    p = draw_probabilities(bank, 3.0)
+    assert p is not None and p.sum() == pytest.approx(1.0)
+    assert p[0] == pytest.approx(3 * p[1]) and p[3] == p[0] and p[4] == p[1]
+    draws = np.random.default_rng(0).choice(6, 60_000, p=p)
+    named = np.isin(draws, [0, 3]).mean()
+    assert named == pytest.approx(6 / 10, abs=0.01)  # 2 clips of weight 3 against 4 of weight 1

@@ -35,7 +35,9 @@ def test_checkpoint_round_trip_is_exact(tiny_checkpoint: Path, tmp_path: Path) -
     assert sa.keys() == sb.keys() and len(sa) > 50
     for k in sa:
         assert torch.equal(sa[k], sb[k]), k
-    assert set(a.model.variants) == {"seed1", "seed2", "pseudo_text", "random_label", "text_free"}
+    controls = {"pseudo_text", "random_label", "text_free"}
+    at_seeds = {f"{c}_seed{s}" for c in controls for s in (1, 2)}
+    assert set(a.model.variants) == {"seed1", "seed2"} | controls | at_seeds
     assert set(a.model.masks) == {"seed0", "seed1", "seed2"}
     assert a.model.proposals is not None and b.model.proposals is not None
     assert torch.equal(a.model.proposals.prototypes, b.model.proposals.prototypes)
@@ -74,6 +76,47 @@ def test_decoder_stage_rebuilds_from_the_preset(tiny_run: Path, simvrs_small: Pa
         assert torch.equal(v, after.dynamics.state_dict()[k]), k
     old = before.decoder.state_dict()
     assert any(not torch.equal(v, old[k]) for k, v in after.decoder.state_dict().items())
+
+
+def test_runs_adds_a_control_as_the_full_stage_trains_it(
+    tiny_run: Path, simvrs_small: Path, tmp_path: Path
+) -> None:
+    """``runs`` retrains one control at an extra seed bit for bit as the full dynamics stage did,
+    and keeps every other run's weights and record."""
+    import shutil
+
+    from acrossvam_core.errors import UsageError
+    from acrossvam_core.train.pipeline import run_training
+
+    def dynamics(model: object) -> dict[str, dict[str, torch.Tensor]]:
+        mods = model.stage_modules()  # type: ignore[attr-defined]
+        return {k: v.state_dict() for k, v in mods.items() if k.startswith("dynamics")}
+
+    shutil.copytree(tiny_run / "checkpoint", tmp_path / "checkpoint")
+    start = load_checkpoint(tmp_path / "checkpoint")
+    with torch.no_grad():
+        for p in start.model.variants["text_free_seed1"].parameters():
+            p.zero_()  # what the run must rebuild
+    save_model(start.model, tmp_path / "checkpoint", start.extra)
+    run_training(
+        simvrs_small, tmp_path, preset="tiny", stages=["dynamics"], runs=["text_free_seed1"], progress=False
+    )
+    after, full = load_checkpoint(tmp_path / "checkpoint"), load_checkpoint(tiny_run / "checkpoint")
+    want = dynamics(full.model)
+    assert set(dynamics(after.model)) == set(want)
+    for name, weights in dynamics(after.model).items():
+        for k, v in weights.items():
+            assert torch.equal(v, want[name][k]), (name, k)
+    assert after.extra["provenance"]["dynamics_runs"] == full.extra["provenance"]["dynamics_runs"]
+    with pytest.raises(UsageError, match="no dynamics run text_free_seed9"):
+        run_training(
+            simvrs_small,
+            tmp_path,
+            preset="tiny",
+            stages=["dynamics"],
+            runs=["text_free_seed9"],
+            progress=False,
+        )
 
 
 def test_stage_names() -> None:

@@ -74,6 +74,31 @@ def text_free(n: int) -> list[str]:
 
 
 CONTROLS = ("text_free", "pseudo_text", "random_label")
+SEED_SUFFIX = "_seed"  # a control's run at an extra seed: ``pseudo_text_seed1``
+
+
+def control_variant(control: str, seed_offset: int) -> str:
+    """The variant name of ``control`` trained at the main seed + ``seed_offset`` (0: the control
+    itself, on the main model's schedule; otherwise beside the main model's extra seed)."""
+    return control if seed_offset == 0 else f"{control}{SEED_SUFFIX}{seed_offset}"
+
+
+def parse_control_variant(name: str) -> tuple[str, int] | None:
+    """(control, seed offset) of a control's variant name, None for any other variant."""
+    if name in CONTROLS:
+        return name, 0
+    base, sep, offset = name.rpartition(SEED_SUFFIX)
+    if sep and base in CONTROLS and offset.isdigit() and int(offset) > 0:
+        return base, int(offset)
+    return None
+
+
+def seed_offset(variant: str) -> int:
+    """The extra-seed offset of a dynamics run's name (``seed2``, ``text_free_seed2``: 2; else 0)."""
+    control = parse_control_variant(variant)
+    if control is not None:
+        return control[1]
+    return int(variant[4:]) if variant.startswith("seed") and variant[4:].isdigit() else 0
 
 
 def control_texts(name: str, geometry: np.ndarray, seed: int) -> list[str]:

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from acrossvam_core.common import text_sources
 from acrossvam_core.common.bootstrap import Bootstrap, difference
 from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.common.frames import to_uint8
@@ -622,7 +623,7 @@ def dynamics_budgets(extra: dict[str, Any], variants: list[str]) -> dict[str, An
     dyn, seed = tc["dynamics"], prov.get("seed")
     out = {"main": {"steps": dyn["steps"], "batch": dyn["batch"], "seed": seed, "recorded": False}}
     for name in variants:
-        offset = int(name[4:]) if name.startswith("seed") and name[4:].isdigit() else 0
+        offset = text_sources.seed_offset(name)
         run_seed = seed + offset if isinstance(seed, int) else None
         out[name] = {"steps": tc["variant_steps"], "batch": dyn["batch"], "seed": run_seed, "recorded": False}
     return out

@@ -206,7 +206,45 @@ def language_table(m: dict[str, Any]) -> list[str]:
     if any(_defined(r.get("adds_pct")) for _, _, r in adds):
         cells = [f"{k} ({p}) {_pct_ci(r.get('adds_pct'), r.get('adds_ci95'))}" for p, k, r in adds]
         lines += ["", "What each control's text adds over the text-free control: " + "; ".join(cells) + "."]
-    return [*lines, "", *text_rows_table(m)]
+    return [*lines, "", *by_seed_table(m), *text_rows_table(m)]
+
+
+BY_SEED_SOURCES = {"text": "instruction", "pseudo_text": "pseudo-text", "random_label": "random label"}
+
+
+def by_seed_table(m: dict[str, Any]) -> list[str]:
+    """What the instruction and each control add over the text-free run of the same seed and budget,
+    per seed and their mean, beside two text-free runs' own difference (the noise of one run)."""
+    rows = {p: c["by_seed"] for p, c in m["language"].items() if c.get("by_seed")}
+    if not rows:
+        return []
+    seeds = next(iter(rows.values()))["seeds"]
+    lines = [
+        "#### Adds over the text-free run of the same seed (" + ", ".join(seeds) + "; mean)",
+        "",
+        "Every control is trained at each of the main model's seeds with that seed's budget. "
+        "The last column is what one text-free run adds over another of the same recipe and budget "
+        "(two extra seeds): a difference that size is one run's noise, not language.",
+        "",
+        "| Protocol | "
+        + " | ".join(BY_SEED_SOURCES.values())
+        + " | text-free run vs text-free run [95% CI] |",
+        "|---|---|---|---|---|",
+    ]
+    for proto, b in rows.items():
+        cells = []
+        for key in BY_SEED_SOURCES:
+            adds = b[key]["adds_pct"]
+            per = " / ".join(_pct(adds.get(s)) for s in seeds)
+            cells.append(f"{per} (mean **{_pct(b[key]['mean_adds_pct'])}**)")
+        pair = b.get("text_free_pair")
+        null = (
+            "n/a"
+            if pair is None
+            else f"{_pct_ci(pair['reduction_pct'], pair['ci95'])} ({' vs '.join(pair['seeds'][::-1])})"
+        )
+        lines.append(f"| {proto} | {' | '.join(cells)} | {null} |")
+    return [*lines, ""]
 
 
 TEXT_ROWS = {

@@ -53,6 +53,8 @@ class WindowErrors:
     seeds: dict[str, np.ndarray]
     text_rows: dict[str, np.ndarray] = field(default_factory=dict)  # (N,) or (draws, N)
     boot_seed: int = 0
+    # the controls at the main model's extra seeds: {"seed1": {"text_free": (N,), ...}, ...}
+    seed_controls: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
     @property
     def model(self) -> np.ndarray:
@@ -76,6 +78,7 @@ class WindowErrors:
             {k: v[sel] for k, v in self.seeds.items()},
             {k: v[..., sel] for k, v in self.text_rows.items()},
             self.boot_seed,
+            {k: {c: v[sel] for c, v in runs.items()} for k, runs in self.seed_controls.items()},
         )
 
 
@@ -169,7 +172,30 @@ def window_errors(
                 rollout_all(model.dynamics_variant(name), y, e_correct, ws.objects), y
             )
     rows = text_row_errors(model.dynamics, ws, text, shuffle_seed)
-    return WindowErrors(np.array(ws.units()), baselines, controls, seeds, rows, boot_seed), pred
+    inputs = _control_inputs(model, ws, text, shuffle_seed)
+    seed_controls: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
+    for name in sorted(model.variants):
+        control = text_sources.parse_control_variant(name)
+        if control is not None and control[1] > 0:
+            tower, texts = inputs[control[0]]
+            own = rollout_all(model.dynamics_variant(name), y, tower.encode(texts), ws.objects)
+            seed_controls[f"seed{control[1]}"][control[0]] = per_window_error(own, y)
+    units = np.array(ws.units())
+    errs = WindowErrors(units, baselines, controls, seeds, rows, boot_seed, dict(seed_controls))
+    return errs, pred
+
+
+def _control_inputs(
+    model: AcrossVAM, ws: WindowSet, text: TextEmbeddingCache, shuffle_seed: int
+) -> dict[str, tuple[TextEmbeddingCache, list[str]]]:
+    """Tower and texts each language control (any seed) is scored with: the empty string, the
+    kinematic pseudo-text, one random label per window."""
+    rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
+    return {
+        "text_free": (text, text_sources.text_free(len(ws.y))),
+        "pseudo_text": (text, text_sources.pseudo_text(ws.y)),
+        "random_label": (rand, text_sources.random_labels(len(ws.y), shuffle_seed + 7)),
+    }
 
 
 def _control_errors(
@@ -180,12 +206,10 @@ def _control_errors(
     sources: dict[str, tuple[ParticleDynamics, TextEmbeddingCache, list[str]]] = {
         "correct": (model.dynamics, text, ws.instructions)
     }
-    if "pseudo_text" in model.variants:
-        sources["pseudo_text"] = (model.dynamics_variant("pseudo_text"), text, text_sources.pseudo_text(y))
-    if "random_label" in model.variants:
-        rand = TextEmbeddingCache(build_text_tower("random-label", dim=model.config.dynamics.text_dim))
-        labels = text_sources.random_labels(len(y), shuffle_seed + 7)
-        sources["random_label"] = (model.dynamics_variant("random_label"), rand, labels)
+    inputs = _control_inputs(model, ws, text, shuffle_seed)
+    for name in ("pseudo_text", "random_label"):
+        if name in model.variants:
+            sources[name] = (model.dynamics_variant(name), *inputs[name])
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     pred = np.empty(0)
     for name, (net, tower, texts) in sources.items():
@@ -274,7 +298,39 @@ def language_entry(e: WindowErrors) -> dict[str, Any]:
     out.update(text_adds_pct=adds["reduction_pct"], text_adds_ci95=adds["ci95"])
     out["text_free_error"] = None if tf is None else float(tf.mean())
     out["text_rows"] = text_rows_entry(e)
+    if e.seed_controls:
+        out["by_seed"] = by_seed_entry(e)
     return out
+
+
+def by_seed_entry(e: WindowErrors) -> dict[str, Any]:
+    """``language.<protocol>.by_seed``: at each seed the main model has (seed 0 on the main schedule,
+    the extra seeds on theirs), what the instruction and each control add over the text-free control
+    of that same seed (+ CI), their mean over the seeds, and ``text_free_pair_pct`` — what one
+    text-free run adds over another of the same recipe and budget (the extra seeds): the size of a
+    difference that one run's noise alone makes."""
+    boot = e.bootstrap()
+    runs = {"seed0": {"text": e.model, "text_free": e.baselines["text_free"]}}
+    runs["seed0"].update({k: own for k, (own, _) in e.controls.items() if k != "correct"})
+    for seed, controls in sorted(e.seed_controls.items()):
+        runs[seed] = {"text": e.seeds.get(seed), **controls}
+    out: dict[str, Any] = {"seeds": [s for s, r in runs.items() if r.get("text_free") is not None]}
+    for source in ("text", "pseudo_text", "random_label"):
+        per = {s: compare(boot, r.get(source), r["text_free"]) for s, r in runs.items() if s in out["seeds"]}
+        per = {s: v for s, v in per.items() if _defined(v["reduction_pct"])}
+        out[source] = {
+            "adds_pct": {s: v["reduction_pct"] for s, v in per.items()},
+            "adds_ci95": {s: v["ci95"] for s, v in per.items()},
+            "mean_adds_pct": _float(np.mean([v["reduction_pct"] for v in per.values()])) if per else None,
+        }
+    extra = [s for s in out["seeds"] if s != "seed0"]
+    pair = compare(boot, runs[extra[1]]["text_free"], runs[extra[0]]["text_free"]) if len(extra) > 1 else None
+    out["text_free_pair"] = None if pair is None else {"seeds": extra[:2], **pair}
+    return out
+
+
+def _defined(x: Any) -> bool:
+    return x is not None and bool(np.isfinite(x))
 
 
 def text_rows_entry(e: WindowErrors) -> dict[str, Any]:

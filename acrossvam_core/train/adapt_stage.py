@@ -274,14 +274,16 @@ def _dynamics_jobs(
     for name in model.variants:
         net = model.dynamics_variant(name)
         s = seed + int(runs.get(name, {}).get("seed", 0)) - int(runs.get("main", {}).get("seed", 0))
-        if name in text_sources.CONTROLS:
-            tower = rand if name == "random_label" else text
-            t_tr = text_sources.control_texts(name, tr.pw.ws.y, s)
+        control = text_sources.parse_control_variant(name)
+        if control is not None:
+            kind = control[0]
+            tower = rand if kind == "random_label" else text
+            t_tr = text_sources.control_texts(kind, tr.pw.ws.y, s)
             banks = (
                 _bank(tr, tower, t_tr),
-                _bank(va, tower, text_sources.control_texts(name, va.pw.ws.y, s + 1)),
+                _bank(va, tower, text_sources.control_texts(kind, va.pw.ws.y, s + 1)),
             )
-            if name == "random_label":  # a fresh label per step, as in training
+            if kind == "random_label":  # a fresh label per step, as in training
                 banks[0].variants = TextVariants.shared(
                     rand.encode_tensor(text_sources.label_vocabulary()), len(tr)
                 )

@@ -30,15 +30,17 @@ class TrainConfig:
 
     ``variant_steps`` is the schedule length of the leave-one-robot-out dynamics; the language and
     text-free controls always run the main ``dynamics`` schedule (the same budget and seed as the
-    main model); the extra seeds 1–2 run it too unless ``seed_steps`` sets a shorter one (a seed
-    spread that the report marks as not like-for-like).
+    main model); the extra seeds 1–2 — the main model and each control at that seed — run it too
+    unless ``seed_steps`` sets a shorter one (then the seed pairs are like-for-like with each other,
+    not with seed 0).
     ``text_dropout`` is the chance a dynamics training example sees the empty instruction instead
     of its own (every dynamics run, controls included); ``paraphrase`` trains the instruction-fed
     dynamics on a random in-template phrasing of each clip's task per step; ``film_decay`` is AdamW's
     weight decay on the FiLM maps' weights in every dynamics run (so text that carries nothing
     leaves them near zero instead of holding the noise of its gradients); ``dynamics_ema`` is the
     decay of the weights' moving average that every dynamics run validates and keeps (0: the raw
-    weights).
+    weights); ``object_weight`` is how much more often a dynamics batch draws a clip whose task names
+    an object (reach, push) than one that names none (1: uniform; every run alike, controls included).
     """
 
     codec: StageSchedule
@@ -58,6 +60,7 @@ class TrainConfig:
     paraphrase: bool = True
     film_decay: float = 0.0
     dynamics_ema: float = 0.0
+    object_weight: float = 1.0
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
 
@@ -66,6 +69,8 @@ class TrainConfig:
             raise ValueError(f"text_dropout must be in [0, 1), got {self.text_dropout}")
         if self.film_decay < 0.0 or not 0.0 <= self.dynamics_ema < 1.0:
             raise ValueError(f"film_decay must be >= 0 and dynamics_ema in [0, 1), got {self}")
+        if self.object_weight <= 0.0:
+            raise ValueError(f"object_weight must be > 0, got {self.object_weight}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -33,7 +33,7 @@ from acrossvam_core.common import text_sources
 from acrossvam_core.common.cache import ParticleCache, build_particle_cache
 from acrossvam_core.data.dataset import Dataset, open_dataset
 from acrossvam_core.errors import UsageError
-from acrossvam_core.model.config import get_preset
+from acrossvam_core.model.config import DynamicsConfig, get_preset
 from acrossvam_core.model.decoder import MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask
 from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
@@ -97,6 +97,7 @@ def run_training(
     progress: bool = True,
     device: str | torch.device = "cpu",
     init: str | Path | None = None,
+    runs: Sequence[str] | None = None,
 ) -> TrainReport:
     """Run the requested stages on ``device``; returns where the checkpoint went and the validation
     metrics. ``stages == ["adapt"]`` fine-tunes the checkpoint ``init`` (default: OUT's) on the
@@ -104,6 +105,10 @@ def run_training(
 
     ``loro`` names robots for leave-one-robot-out dynamics variants (``dynamics@loro_<robot>``),
     trained on the train/val clips of every other robot; they need a trained codec (cache).
+
+    ``runs`` (with the ``dynamics`` stage) trains only those dynamics runs (``main``, ``seed1``,
+    ``text_free_seed2``, ...) and keeps the checkpoint's others: a control added to a trained
+    checkpoint gets the same schedule, seed and data as if every run had been trained together.
     """
     if list(stages) == [ADAPT]:
         return run_adaptation(data, out, init, preset=preset, seed=seed, progress=progress, device=device)
@@ -132,11 +137,20 @@ def run_training(
         cache = _seen_cache(ds, model, progress, extra)
         if "cache" in stages:
             _save(model, ckpt_dir, extra, "cache")
+    if runs is not None and ("dynamics" not in stages or not variants):
+        raise UsageError("--runs names dynamics runs: use it with the dynamics stage and the variants")
     if "dynamics" in stages:
         assert cache is not None
-        _fresh_dynamics(model, preset, seed, device)
+        if runs is not None and model.config.dynamics != _preset_dynamics(model, preset):
+            raise UsageError(
+                f"--runs: the checkpoint's dynamics is not the {preset!r} preset's: train all runs"
+            )
+        if runs is None or "main" in runs:
+            kept = {} if runs is None else dict(model.variants)
+            _fresh_dynamics(model, preset, seed, device)
+            model.variants.update(kept)
         _stage_dynamics(
-            model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra
+            model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra, runs
         )
         _save(model, ckpt_dir, extra, "dynamics")
     for robot in loro:
@@ -229,11 +243,15 @@ def _fresh_dynamics(model: AcrossVAM, preset: str, seed: int, device: torch.devi
     """Like stage iv: a fresh dynamics of the preset's config, also when continuing from a
     checkpoint, so the main model and its controls start alike (same init, same budget) and no
     variant of an earlier run survives."""
-    fresh = dataclasses.replace(get_preset(preset).dynamics, text_dim=model.config.dynamics.text_dim)
-    model.config = dataclasses.replace(model.config, dynamics=fresh)
+    model.config = dataclasses.replace(model.config, dynamics=_preset_dynamics(model, preset))
     torch.manual_seed(seed)
     model.dynamics = ParticleDynamics(model.config.dynamics).to(device)
     model.variants.clear()
+
+
+def _preset_dynamics(model: AcrossVAM, preset: str) -> DynamicsConfig:
+    """The preset's dynamics config at the model's text width."""
+    return dataclasses.replace(get_preset(preset).dynamics, text_dim=model.config.dynamics.text_dim)
 
 
 def _clear_states(state: Path) -> None:
@@ -301,12 +319,19 @@ def _stage_dynamics(
     state: Path | None,
     progress: bool,
     extra: dict[str, Any],
+    runs: Sequence[str] | None = None,
 ) -> None:
     """The main dynamics and (``variants``) its evaluation variants: the language and text-free
-    controls on the main schedule (steps, batch, lr) and seed, the extra seeds on it too unless
-    ``seed_steps`` shortens them. Each run's schedule and seed go to
-    ``extra["provenance"]["dynamics_runs"]``."""
+    controls on the main schedule (steps, batch, lr) and seed, the extra seeds — each with its own
+    run of every control — on it too unless ``seed_steps`` shortens them; only ``runs`` when given.
+    Each run's schedule and seed go to ``extra["provenance"]["dynamics_runs"]``."""
     jobs = _dynamics_jobs(model, train, val, cache, seed, variants, tcfg.paraphrase)
+    if runs is not None:
+        unknown = sorted(set(runs) - {j[0] for j in jobs})
+        if unknown:
+            known = ", ".join(j[0] for j in jobs)
+            raise UsageError(f"--runs: no dynamics run {', '.join(unknown)}; the runs are {known}")
+        jobs = [j for j in jobs if j[0] in runs]
     for name, s, text_kind, tbank, vbank in jobs:
         torch.manual_seed(s)
         net = (
@@ -317,12 +342,12 @@ def _stage_dynamics(
         # fp32: bf16 autocast is slower than fp32 for a model this small (benchmarks/bench_rollout.py).
         path = state / f"dynamics-{name}.pt" if state else None
         sched = tcfg.dynamics
-        if name.startswith("seed") and tcfg.seed_steps is not None:
+        if text_sources.seed_offset(name) and tcfg.seed_steps is not None:
             sched = dataclasses.replace(
                 sched, steps=tcfg.seed_steps, eval_every=min(sched.eval_every, tcfg.seed_steps)
             )
         run = StageRun(sched, s, bf16=False, state_path=path, progress=progress, ema=tcfg.dynamics_ema)
-        res = train_dynamics(net, tbank, vbank, run, tcfg.text_dropout, tcfg.film_decay)
+        res = train_dynamics(net, tbank, vbank, run, tcfg.text_dropout, tcfg.film_decay, tcfg.object_weight)
         if name != "main":
             model.variants[name] = net
         _record_run(extra, name, sched.steps, sched.batch, s, text_kind)
@@ -364,8 +389,16 @@ def _dynamics_jobs(
             banks[0].variants = TextVariants.shared(rand.encode_tensor(text_sources.label_vocabulary()), n_tr)
             source = "random label per step"
         jobs.append((name, seed, source, *banks))
-    # The seed spread last: the controls are what the report's headline figures need.
-    return jobs + [(f"seed{s}", seed + s, "instruction", tr, va) for s in VARIANT_SEEDS]
+    # The seed spread last (the controls at the main seed are what the report's headline figures
+    # need): each extra seed of the main model beside each control at that seed, on one schedule, so
+    # every control has exactly the main model's seeds and what it adds is measured per seed.
+    for offset in VARIANT_SEEDS:
+        jobs.append((f"seed{offset}", seed + offset, "instruction", tr, va))
+        jobs += [
+            (text_sources.control_variant(name, offset), seed + offset, source, tb, vb)
+            for name, _, source, tb, vb in jobs[1 : 1 + len(text_sources.CONTROLS)]
+        ]
+    return jobs
 
 
 def _record_run(extra: dict[str, Any], name: str, steps: int, batch: int, seed: int, text: str) -> None:
@@ -377,6 +410,7 @@ def _record_run(extra: dict[str, Any], name: str, steps: int, batch: int, seed: 
         "paraphrase": tcfg.get("paraphrase", False),
         "film_decay": tcfg.get("film_decay", 0.0),
         "ema": tcfg.get("dynamics_ema", 0.0),
+        "object_weight": tcfg.get("object_weight", 1.0),
     }
     recipe["paraphrase"] = bool(recipe["paraphrase"]) and text == "instruction"
     runs[name] = {"steps": steps, "batch": batch, "seed": seed, "text": text, **recipe}
@@ -407,7 +441,7 @@ def _stage_loro(
         tcfg.dynamics, steps=tcfg.variant_steps, eval_every=min(tcfg.dynamics.eval_every, tcfg.variant_steps)
     )
     run = StageRun(sched, seed, bf16=False, progress=progress, ema=tcfg.dynamics_ema)
-    res = train_dynamics(net, tr, va, run, tcfg.text_dropout, tcfg.film_decay)
+    res = train_dynamics(net, tr, va, run, tcfg.text_dropout, tcfg.film_decay, tcfg.object_weight)
     model.variants[f"loro_{robot}"] = net
     _record_run(extra, f"loro_{robot}", sched.steps, sched.batch, seed, "instruction")
     extra["metrics"][f"dynamics_loro_{robot}_val_traj_error"] = round(-res.best_score, 5)

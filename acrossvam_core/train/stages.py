@@ -211,6 +211,16 @@ def rollout_error(model: ParticleDynamics, bank: TrajectoryBank, batch: int = 25
     return float(torch.cat(errs).mean())
 
 
+def draw_probabilities(bank: TrajectoryBank, object_weight: float) -> np.ndarray | None:
+    """(N,) chance of each clip in a dynamics batch draw: ``object_weight`` times as high for a clip
+    whose task names an object as for one that names none; None (uniform) at weight 1 or without
+    referring targets."""
+    if object_weight == 1.0 or bank.referent is None:
+        return None
+    w = np.where(bank.referent.numpy() != NO_REFERENT, object_weight, 1.0)
+    return w / w.sum()
+
+
 def train_dynamics(
     model: ParticleDynamics,
     train: TrajectoryBank,
@@ -218,12 +228,15 @@ def train_dynamics(
     run: StageRun,
     text_dropout: float = 0.0,
     film_decay: float = 0.0,
+    object_weight: float = 1.0,
 ) -> LoopResult:
     """Stage (iii): teacher-forced + rollout L1; selection by validation rollout trajectory error.
     Each step's text comes from :meth:`TrajectoryBank.text` (a random phrasing where the bank has
     them; the empty instruction with probability ``text_dropout``, so "no instruction" is learnt).
     ``film_decay`` is AdamW's weight decay on the FiLM maps' weights (:data:`FILM_WEIGHTS`): text that
     carries nothing gives them gradients of mean zero, whose noise alone would otherwise stay in them.
+    ``object_weight`` draws clips whose task names an object (a ``referent``) that much more often
+    than the others (1: uniform, the draws of :func:`numpy.random.Generator.integers`).
     Under torchrun every rank draws the same global batch and text, then takes its slice of it
     (:func:`distributed.shard`), so N processes take the steps of one."""
     torch.manual_seed(run.seed)
@@ -240,8 +253,11 @@ def train_dynamics(
     train = replace(train, y=train.y.to(dev), objects=on(train.objects))
     val = replace(val, y=val.y.to(dev), e=val.e.to(dev), objects=on(val.objects))
 
+    p = draw_probabilities(train, object_weight)
+
     def step(_: int) -> tuple[torch.Tensor, dict[str, float]]:
-        idx = torch.from_numpy(rng.integers(0, n, min(sched.batch, n)))
+        b = min(sched.batch, n)
+        idx = torch.from_numpy(rng.integers(0, n, b) if p is None else rng.choice(n, b, p=p))
         e, ref = train.text(idx, rng, text_dropout)
         part = distributed.shard(len(idx))  # this rank's rows of the global batch (all in one process)
         idx, e = idx[part.rows], e[part.rows].to(dev)

@@ -45,6 +45,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--loro", default="", help="comma list of robots for leave-one-robot-out dynamics variants"
     )
+    p.add_argument(
+        "--runs",
+        default=None,
+        help="comma list of dynamics runs to train (main, seed1, text_free, pseudo_text_seed2, ...), "
+        "keeping the checkpoint's other runs: adds a control to a trained checkpoint exactly as a "
+        "full dynamics stage would train it (default: every run)",
+    )
     p.add_argument("--resume", action="store_true", help="continue interrupted stages from OUT/state")
     add_device_arg(p)
     p.set_defaults(func=_train)
@@ -70,6 +77,7 @@ def _train(args: argparse.Namespace) -> int:
         loro=[r for r in args.loro.split(",") if r],
         device=resolve_device(args.device),
         init=args.init,
+        runs=None if args.runs is None else [r for r in args.runs.split(",") if r],
     )
     if distributed.is_main():
         for line in report.lines():
