@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
@@ -310,3 +311,33 @@ def test_object_weight_draws_object_clips_that_much_more_often() -> None:
     draws = np.random.default_rng(0).choice(6, 60_000, p=p)
     named = np.isin(draws, [0, 3]).mean()
     assert named == pytest.approx(6 / 10, abs=0.01)  # 2 clips of weight 3 against 4 of weight 1
+
+
+def test_text_origin_makes_the_empty_instruction_the_unconditioned_network(tmp_path: Path) -> None:
+    """With ``text_origin`` the FiLM and referring maps see e − e_empty: however large their weights,
+    the empty instruction's rollout is the one with those weights zeroed, and it names no object;
+    the origin is saved and loaded with the weights."""
+    from safetensors.torch import load_file, save_file
+
+    m = _model(object_slots=MAX_OBJECTS, text_origin=True)
+    empty = torch.randn(384)
+    m.set_text_origin(empty)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0.0, 0.2)
+    app = torch.rand(3, MAX_OBJECTS, APPEARANCE_DIM)
+    app[..., -1] = 1.0
+    y, objects = _geometry(3), ObjectInputs(_geometry(3, k=MAX_OBJECTS, seed=1), app)
+    e_empty = empty.expand(3, -1)
+    out = m.rollout(y[:, :4], e_empty, objects=objects)
+    assert not torch.allclose(m.rollout(y[:, :4], torch.randn(3, 384), objects=objects), out)
+    assert torch.equal(m.referring_scores(e_empty, objects), torch.zeros(3, MAX_OBJECTS))
+    save_file(m.state_dict(), tmp_path / "w.safetensors")
+    with torch.no_grad():
+        for blk in m.blocks:
+            blk.film.weight.zero_()
+    assert torch.allclose(m.rollout(y[:, :4], e_empty, objects=objects), out, atol=1e-6)
+    fresh = _model(object_slots=MAX_OBJECTS, text_origin=True)
+    fresh.load_state_dict(load_file(tmp_path / "w.safetensors"))
+    assert torch.equal(fresh.state_dict()["text_origin"], empty)
+    assert "text_origin" not in _model().state_dict()  # checkpoints saved before the option load as they were

@@ -41,6 +41,10 @@ class DynamicsConfig:
     ``object_slots`` (0: off, as in the paper) is the number N of scene-object slots beside the K
     parts (:mod:`acrossvam_core.model.objects`); ``lambda_obj`` weighs their loss terms and
     ``lambda_ref`` the referring loss (which object the instruction names, where the data says).
+    ``text_origin`` feeds the FiLM and referring maps the text's departure from the empty
+    instruction's embedding (a buffer set when training starts) instead of the embedding itself: the
+    empty instruction then gives exactly the unconditioned network and names no object, and weight
+    decay on those maps acts only on what the text changes (off in checkpoints saved before it).
     """
 
     width: int = 64
@@ -63,6 +67,7 @@ class DynamicsConfig:
     object_slots: int = 0
     lambda_obj: float = 0.5
     lambda_ref: float = 0.1
+    text_origin: bool = False
 
     def __post_init__(self) -> None:
         for name in ("width", "layers", "heads", "steps", "context", "slots", "text_dim"):

@@ -185,17 +185,31 @@ class ParticleDynamics(nn.Module):
         nn.init.normal_(self.head.weight, std=0.0 if config.velocity_prior else config.head_init_std)
         nn.init.zeros_(self.head.bias)
         self.register_buffer("_vel_scale", torch.full((4,), float(config.velocity_scale)), persistent=False)
+        if config.text_origin:  # the empty instruction's embedding (E,), set by set_text_origin
+            self.register_buffer("text_origin", torch.zeros(config.text_dim))
+
+    def set_text_origin(self, empty: torch.Tensor) -> None:
+        """With ``config.text_origin``: measure text from ``empty`` (E,), the tower's embedding of the
+        empty instruction; a no-op otherwise."""
+        if self.config.text_origin:
+            origin = cast(torch.Tensor, self.text_origin)
+            origin.copy_(empty.to(origin))
+
+    def _text(self, e: torch.Tensor) -> torch.Tensor:
+        """What the FiLM and referring maps see of ``e: (B, E)``."""
+        return e - cast(torch.Tensor, self.text_origin) if self.config.text_origin else e
 
     # -- pieces -------------------------------------------------------------------------------
     def film_params(self, e: torch.Tensor) -> list[FiLM]:
         """Per-block ``(1 + γ_ℓ, β_ℓ)`` from ``e: (B, E)``; compute once per rollout."""
         if e.ndim != 2 or e.shape[-1] != self.config.text_dim:
             raise ValueError(f"text embedding must be (B, {self.config.text_dim}), got {tuple(e.shape)}")
+        e = self._text(e)
         return [cast(_Block, blk).film_params(e) for blk in self.blocks]
 
     def referring_scores(self, e: torch.Tensor, objects: ObjectInputs) -> torch.Tensor:
         """``(B, N)``: how strongly the text ``e: (B, E)`` names each object (its appearance)."""
-        t = self.ref_text(e)[:, None]  # (B, 1, R)
+        t = self.ref_text(self._text(e))[:, None]  # (B, 1, R)
         return (t * self.ref_app(objects.appearance)).sum(-1) / REF_DIM**0.5
 
     def referring_logits(self, e: torch.Tensor, objects: ObjectInputs) -> torch.Tensor:

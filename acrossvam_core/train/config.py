@@ -100,17 +100,21 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         proposals=StageSchedule(steps=2000, batch=32, lr=1e-3, eval_every=250, warmup=100),
         variant_steps=1000,
         seed_steps=1000,
+        # Text dropout 0.3 and a moving average of the dynamics weights, for every run: in 1,000-step
+        # validation pilots (2026-12-24, docs/model.md) the language controls came nearest the
+        # text-free run with them (pseudo-text / random label within −2.8 … +1.4%, against −6.7 …
+        # +2.7% with dropout 0.15 and no average) and the main model lost nothing on standard and
+        # counterfactual; 0.15 had also left the empty instruction 35% worse than text-free on
+        # standard (the fourth object model).
+        text_dropout=0.3,
+        dynamics_ema=0.998,
         name="default",
     ),
 }
-# ``objects``: the ``default`` schedules (3,000 dynamics steps, 1,000 for each extra seed); the main
-# model and its controls share that budget. A step with 7 slots costs ~0.3 s at batch 128 here.
-# Text dropout 0.3 (0.15 left the empty instruction 35% worse than text-free on the standard protocol,
-# the fourth object model) and a moving average of the dynamics weights (1,000-step validation
-# pilots: text-free and random-label 0.7-2.9% lower error per protocol with it).
-TRAIN_PRESETS["objects"] = dataclasses.replace(
-    TRAIN_PRESETS["default"], text_dropout=0.3, dynamics_ema=0.998, name="objects"
-)
+# ``objects``: the ``default`` schedules and text recipe (3,000 dynamics steps, 1,000 for each extra
+# seed); the main model and its controls share that budget. A step with 7 slots costs ~0.3 s at
+# batch 128 here.
+TRAIN_PRESETS["objects"] = dataclasses.replace(TRAIN_PRESETS["default"], name="objects")
 
 
 def get_train_preset(name: str) -> TrainConfig:

@@ -241,6 +241,8 @@ def train_dynamics(
     (:func:`distributed.shard`), so N processes take the steps of one."""
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
+    if train.empty is not None:
+        model.set_text_origin(train.empty)
     if film_decay:
         run = replace(run, decay=((FILM_WEIGHTS, film_decay), *run.decay))
     sched = run.schedule
