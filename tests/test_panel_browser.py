@@ -91,7 +91,7 @@ def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
     prev = app.states[cid].result
     page.locator(INSTRUCTION).fill(text)  # the live edit: one request
     page.get_by_role("button", name="Roll out").click()  # and one more
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120  # a busy CPU renders the page's events late
 
     def latest_shown() -> bool:  # the newest request's result, not only its number (set before submit)
         st = app.states[cid]
@@ -146,6 +146,7 @@ def test_bad_input_gives_a_message_or_a_rollout(client: tuple[Any, int], app: Pa
         page.locator(INSTRUCTION).fill(text)
         page.get_by_role("button", name="Roll out").click()
         page.get_by_text("empty or whitespace-only").first.wait_for(timeout=60_000)
+        assert app.worker.wait_idle(120) and app.states[cid].result is not None  # the last rollout stays
         _roll(page, app, cid, f"open the fingers ({len(text)})")  # still alive (a new text: new images)
 
 

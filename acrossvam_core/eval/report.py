@@ -222,7 +222,7 @@ def by_seed_table(m: dict[str, Any]) -> list[str]:
     lines = [
         "#### Adds over the text-free run of the same seed (" + ", ".join(seeds) + "; mean)",
         "",
-        "Every control is trained at each of the main model's seeds with that seed's budget. "
+        "Every control is trained beside each of the main model's seeds, on that seed's budget. "
         "The last column is what one text-free run adds over another of the same recipe and budget "
         "(two extra seeds): a difference that size is one run's noise, not language.",
         "",

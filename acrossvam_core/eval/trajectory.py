@@ -306,7 +306,7 @@ def language_entry(e: WindowErrors) -> dict[str, Any]:
 def by_seed_entry(e: WindowErrors) -> dict[str, Any]:
     """``language.<protocol>.by_seed``: at each seed the main model has (seed 0 on the main schedule,
     the extra seeds on theirs), what the instruction and each control add over the text-free control
-    of that same seed (+ CI), their mean over the seeds, and ``text_free_pair_pct`` — what one
+    of that same seed (+ CI), their mean over the seeds, and ``text_free_pair`` — what one
     text-free run adds over another of the same recipe and budget (the extra seeds): the size of a
     difference that one run's noise alone makes."""
     boot = e.bootstrap()
@@ -317,7 +317,9 @@ def by_seed_entry(e: WindowErrors) -> dict[str, Any]:
     out: dict[str, Any] = {"seeds": [s for s, r in runs.items() if r.get("text_free") is not None]}
     for source in ("text", "pseudo_text", "random_label"):
         per = {s: compare(boot, r.get(source), r["text_free"]) for s, r in runs.items() if s in out["seeds"]}
-        per = {s: v for s, v in per.items() if _defined(v["reduction_pct"])}
+        per = {
+            s: v for s, v in per.items() if v["reduction_pct"] is not None and np.isfinite(v["reduction_pct"])
+        }
         out[source] = {
             "adds_pct": {s: v["reduction_pct"] for s, v in per.items()},
             "adds_ci95": {s: v["ci95"] for s, v in per.items()},
@@ -327,10 +329,6 @@ def by_seed_entry(e: WindowErrors) -> dict[str, Any]:
     pair = compare(boot, runs[extra[1]]["text_free"], runs[extra[0]]["text_free"]) if len(extra) > 1 else None
     out["text_free_pair"] = None if pair is None else {"seeds": extra[:2], **pair}
     return out
-
-
-def _defined(x: Any) -> bool:
-    return x is not None and bool(np.isfinite(x))
 
 
 def text_rows_entry(e: WindowErrors) -> dict[str, Any]:

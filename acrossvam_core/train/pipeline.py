@@ -112,8 +112,7 @@ def run_training(
     """
     if list(stages) == [ADAPT]:
         return run_adaptation(data, out, init, preset=preset, seed=seed, progress=progress, device=device)
-    if init is not None:
-        raise UsageError("--init starts the adapt stage from a checkpoint: use it with --stages adapt")
+    _check_usage(stages, variants, init, runs)
     data, out, device = Path(data), Path(out), torch.device(device)
     distributed.init(device)
     progress = progress and distributed.is_main()
@@ -137,18 +136,9 @@ def run_training(
         cache = _seen_cache(ds, model, progress, extra)
         if "cache" in stages:
             _save(model, ckpt_dir, extra, "cache")
-    if runs is not None and ("dynamics" not in stages or not variants):
-        raise UsageError("--runs names dynamics runs: use it with the dynamics stage and the variants")
     if "dynamics" in stages:
         assert cache is not None
-        if runs is not None and model.config.dynamics != _preset_dynamics(model, preset):
-            raise UsageError(
-                f"--runs: the checkpoint's dynamics is not the {preset!r} preset's: train all runs"
-            )
-        if runs is None or "main" in runs:
-            kept = {} if runs is None else dict(model.variants)
-            _fresh_dynamics(model, preset, seed, device)
-            model.variants.update(kept)
+        _dynamics_start(model, preset, seed, device, runs)
         _stage_dynamics(
             model, train, val, cache, tcfg, seed, variants, state if resume else None, progress, extra, runs
         )
@@ -160,11 +150,7 @@ def run_training(
     if "decoder" in stages or "mask" in stages:
         assert cache is not None
         if "decoder" in stages:
-            # Stage iv starts from a fresh decoder of the preset's config, also when it continues from
-            # a checkpoint: a rerun retrains the decoder rather than fine-tuning the previous one.
-            model.config = dataclasses.replace(model.config, decoder=get_preset(preset).decoder)
-            torch.manual_seed(seed)
-            model.decoder = MotionAppearanceDecoder(model.config.decoder).to(device)
+            _fresh_decoder(model, preset, seed, device)
         _stage_decoder(model, train, val, cache, tcfg, seed, set(stages), progress, extra)
         for stage in ("decoder", "mask"):
             if stage in stages:
@@ -247,6 +233,37 @@ def _fresh_dynamics(model: AcrossVAM, preset: str, seed: int, device: torch.devi
     torch.manual_seed(seed)
     model.dynamics = ParticleDynamics(model.config.dynamics).to(device)
     model.variants.clear()
+
+
+def _check_usage(
+    stages: Sequence[str], variants: bool, init: str | Path | None, runs: Sequence[str] | None
+) -> None:
+    """One error line, before any data is read, for options that do not go together."""
+    if init is not None:
+        raise UsageError("--init starts the adapt stage from a checkpoint: use it with --stages adapt")
+    if runs is not None and ("dynamics" not in stages or not variants):
+        raise UsageError("--runs names dynamics runs: use it with the dynamics stage and the variants")
+
+
+def _dynamics_start(
+    model: AcrossVAM, preset: str, seed: int, device: torch.device, runs: Sequence[str] | None
+) -> None:
+    """Where stage iii starts: a fresh main dynamics and no variants; with ``runs``, the checkpoint's
+    other runs kept (its dynamics must be the preset's) and the main one fresh only when named."""
+    if runs is not None and model.config.dynamics != _preset_dynamics(model, preset):
+        raise UsageError(f"--runs: the checkpoint's dynamics is not the {preset!r} preset's: train all runs")
+    if runs is None or "main" in runs:
+        kept = {} if runs is None else dict(model.variants)
+        _fresh_dynamics(model, preset, seed, device)
+        model.variants.update(kept)
+
+
+def _fresh_decoder(model: AcrossVAM, preset: str, seed: int, device: torch.device) -> None:
+    """Stage iv starts from a fresh decoder of the preset's config, also when it continues from a
+    checkpoint: a rerun retrains the decoder rather than fine-tuning the previous one."""
+    model.config = dataclasses.replace(model.config, decoder=get_preset(preset).decoder)
+    torch.manual_seed(seed)
+    model.decoder = MotionAppearanceDecoder(model.config.decoder).to(device)
 
 
 def _preset_dynamics(model: AcrossVAM, preset: str) -> DynamicsConfig:
