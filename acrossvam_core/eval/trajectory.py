@@ -163,7 +163,8 @@ def window_errors(
         baselines["text_free"] = per_window_error(
             rollout_all(model.dynamics_variant("text_free"), y, e_free, ws.objects), y
         )
-    controls, pred = _control_errors(model, ws, text, shuffle_seed)
+    inputs = _control_inputs(model, ws, text, shuffle_seed)
+    controls, pred = _control_errors(model, ws, text, inputs, shuffle_seed)
     seeds = {"seed0": controls["correct"][0]}
     e_correct = text.encode(ws.instructions)
     for name in sorted(model.variants):
@@ -172,7 +173,6 @@ def window_errors(
                 rollout_all(model.dynamics_variant(name), y, e_correct, ws.objects), y
             )
     rows = text_row_errors(model.dynamics, ws, text, shuffle_seed)
-    inputs = _control_inputs(model, ws, text, shuffle_seed)
     seed_controls: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
     for name in sorted(model.variants):
         control = text_sources.parse_control_variant(name)
@@ -199,14 +199,17 @@ def _control_inputs(
 
 
 def _control_errors(
-    model: AcrossVAM, ws: WindowSet, text: TextEmbeddingCache, shuffle_seed: int
+    model: AcrossVAM,
+    ws: WindowSet,
+    text: TextEmbeddingCache,
+    inputs: dict[str, tuple[TextEmbeddingCache, list[str]]],
+    shuffle_seed: int,
 ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], np.ndarray]:
     """(own-text, shuffled-text) errors of the main dynamics and of each language-control variant."""
     y = ws.y
     sources: dict[str, tuple[ParticleDynamics, TextEmbeddingCache, list[str]]] = {
         "correct": (model.dynamics, text, ws.instructions)
     }
-    inputs = _control_inputs(model, ws, text, shuffle_seed)
     for name in ("pseudo_text", "random_label"):
         if name in model.variants:
             sources[name] = (model.dynamics_variant(name), *inputs[name])

@@ -105,7 +105,9 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         # text-free run with them (pseudo-text / random label within −2.8 … +1.4%, against −6.7 …
         # +2.7% with dropout 0.15 and no average) and the main model lost nothing on standard and
         # counterfactual; 0.15 had also left the empty instruction 35% worse than text-free on
-        # standard (the fourth object model).
+        # standard (the fourth object model). On the test split the retrained checkpoint's standard
+        # figure came out lower than the previous recipe's (model card): the pilots' 37 standard
+        # windows cannot rank recipes there.
         text_dropout=0.3,
         dynamics_ema=0.998,
         name="default",

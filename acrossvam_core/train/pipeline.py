@@ -243,6 +243,18 @@ def _check_usage(
         raise UsageError("--init starts the adapt stage from a checkpoint: use it with --stages adapt")
     if runs is not None and ("dynamics" not in stages or not variants):
         raise UsageError("--runs names dynamics runs: use it with the dynamics stage and the variants")
+    unknown = sorted(set(runs or ()) - set(dynamics_run_names()))
+    if unknown:
+        known = ", ".join(dynamics_run_names())
+        raise UsageError(f"--runs: no dynamics run {', '.join(unknown)}; the runs are {known}")
+
+
+def dynamics_run_names() -> list[str]:
+    """Every run of a full dynamics stage with its variants, in training order (:func:`_dynamics_jobs`)."""
+    names = ["main", *text_sources.CONTROLS]
+    for offset in VARIANT_SEEDS:
+        names += [f"seed{offset}", *(text_sources.control_variant(c, offset) for c in text_sources.CONTROLS)]
+    return names
 
 
 def _dynamics_start(
@@ -343,11 +355,7 @@ def _stage_dynamics(
     run of every control — on it too unless ``seed_steps`` shortens them; only ``runs`` when given.
     Each run's schedule and seed go to ``extra["provenance"]["dynamics_runs"]``."""
     jobs = _dynamics_jobs(model, train, val, cache, seed, variants, tcfg.paraphrase)
-    if runs is not None:
-        unknown = sorted(set(runs) - {j[0] for j in jobs})
-        if unknown:
-            known = ", ".join(j[0] for j in jobs)
-            raise UsageError(f"--runs: no dynamics run {', '.join(unknown)}; the runs are {known}")
+    if runs is not None:  # names checked by _check_usage, before any data was read
         jobs = [j for j in jobs if j[0] in runs]
     for name, s, text_kind, tbank, vbank in jobs:
         torch.manual_seed(s)
