@@ -34,6 +34,11 @@ ROW_IMAGE = (
 PRED_IMAGES = (
     f"(() => {{ const row = {ROW_IMAGE}; return [row('Edited text').src, row('Blend mask').src]; }})()"
 )
+# viser's client sends every control's updates through one sender throttled to 50 ms that keeps only
+# the latest message: an edit made within 50 ms of the previous message and followed by a click before
+# the window ends is lost (the click replaces it). A person cannot type and click that fast; a test
+# can, so each test action starts after the window.
+THROTTLE_S = 0.1
 pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason=f"no Chromium at {CHROMIUM}")
 
 
@@ -89,6 +94,7 @@ def _roll(page: Any, app: PanelApp, cid: int, text: str) -> None:
     """Type ``text`` into the Instruction box, click Roll out, wait for the edited views to change."""
     before, seq0 = page.evaluate(PRED_IMAGES), app.states[cid].seq
     prev = app.states[cid].result
+    time.sleep(THROTTLE_S)
     page.locator(INSTRUCTION).fill(text)  # the live edit: one request
     page.get_by_role("button", name="Roll out").click()  # and one more
     deadline = time.monotonic() + 120  # a busy CPU renders the page's events late
@@ -143,6 +149,7 @@ def test_bad_input_gives_a_message_or_a_rollout(client: tuple[Any, int], app: Pa
         if len(text) > 1000:
             page.get_by_text("cut to its first").first.wait_for(timeout=60_000)
     else:
+        time.sleep(THROTTLE_S)
         page.locator(INSTRUCTION).fill(text)
         page.get_by_role("button", name="Roll out").click()
         page.get_by_text("empty or whitespace-only").first.wait_for(timeout=60_000)
