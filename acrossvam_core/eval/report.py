@@ -252,6 +252,8 @@ TEXT_ROWS = {
     "shuffled": "shuffled (any clip)",
     "other_intent": "shuffled, another intent only",
     "sibling": "same-context sibling's text",
+    "template_wording": "own task, every in-template wording",
+    "heldout_wording": "own task, every held-out wording",
 }
 
 
@@ -349,7 +351,23 @@ def phrasing_table(m: dict[str, Any]) -> list[str]:
                 )
     kept = [f"{p}: {_pct(r['retention_pct'])}" for p, r in by.items() if _defined(r.get("retention_pct"))]
     if kept:
-        lines += ["", "Share of the in-template gain kept with held-out phrasing: " + "; ".join(kept) + "."]
+        lines += ["", "Share of the in-template gain kept with held-out phrasing (the two sets are different "
+                  "clips): " + "; ".join(kept) + "."]  # fmt: skip
+    paired = {p: r["paired"] for p, r in by.items() if r.get("paired")}
+    if paired:
+        lines += [
+            "",
+            "The same clips in both wordings (each clip's own task worded every in-template and every "
+            "held-out way, the mean over the wordings; text adds over the text-free control):",
+            "",
+            "| Protocol | windows | in-template wording adds | held-out wording adds | share kept [95% CI] |",
+            "|---|---|---|---|---|",
+        ]
+        for proto, x in paired.items():
+            lines.append(
+                f"| {proto} | {x['windows']} | {_pct(x['template_adds_pct'])} | "
+                f"{_pct(x['heldout_adds_pct'])} | {_pct_ci(x['retention_pct'], x['retention_ci95'])} |"
+            )
     return lines
 
 

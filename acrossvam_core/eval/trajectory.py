@@ -26,7 +26,7 @@ from acrossvam_core.common.windows import (
     persistence,
     rollout_all,
 )
-from acrossvam_core.data.simvrs.instructions import instruction_type, intent_key
+from acrossvam_core.data.simvrs.instructions import instruction_type, intent_key, phrasing_sets
 from acrossvam_core.eval.objects import object_entry
 from acrossvam_core.model.dynamics import ParticleDynamics
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
@@ -35,6 +35,7 @@ from acrossvam_core.model.world_model import AcrossVAM
 SHUFFLE_DRAWS = 5
 INSTRUCTION_TYPES = ("move", "reach", "push", "gripper", "reach_lift", "other")
 PHRASINGS = ("template", "heldout")
+WORDINGS = ("template_wording", "heldout_wording")  # text rows: the same clips in either phrasing set
 TEXT_FREE_MISSING = (
     "this checkpoint has no `text_free` dynamics variant (trained before the control existed): "
     "retrain the dynamics stage (`acrossvam train --stages dynamics`) to get it"
@@ -254,6 +255,28 @@ def text_row_errors(
         sums = np.bincount(ii, weights=e, minlength=len(y))
         sibling = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
     out["sibling"] = sibling
+    if "heldout" in ws.phrasings():  # the held-out set is measured where the split holds it (test)
+        out.update(wording_errors(net, ws, text))
+    return out
+
+
+def wording_errors(net: ParticleDynamics, ws: WindowSet, text: TextEmbeddingCache) -> dict[str, np.ndarray]:
+    """The dynamics' error on each window under its own task worded every in-template way
+    (``template_wording``) and every held-out way (``heldout_wording``), the mean over the wordings:
+    (N,) each, NaN where the task has no SimVRS phrasing sets. The same clips in both wordings, so
+    what held-out wording keeps is not confounded by which clips were worded which way."""
+    n = len(ws.y)
+    sets = [phrasing_sets(i, t) for i, t in zip(ws.instructions, ws.task_list(), strict=True)]
+    out: dict[str, np.ndarray] = {}
+    for k, name in enumerate(WORDINGS):
+        idx = np.array([i for i, s in enumerate(sets) if s is not None for _ in s[k]], np.int64)
+        texts = [p for s in sets if s is not None for p in s[k]]
+        out[name] = np.full(n, np.nan)
+        if len(idx):
+            y = ws.y[idx]
+            e = per_window_error(rollout_all(net, y, text.encode(texts), ws.objects_at(list(idx))), y)
+            counts, sums = np.bincount(idx, minlength=n), np.bincount(idx, weights=e, minlength=n)
+            out[name] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
     return out
 
 
@@ -410,4 +433,36 @@ def phrasing_entry(e: WindowErrors, phrasing: np.ndarray) -> dict[str, Any]:
     a_h = out.get("heldout", {}).get("text_adds_pct")
     ok = a_t is not None and a_h is not None and a_t > 0
     out["retention_pct"] = 100.0 * a_h / a_t if ok else None
+    out["paired"] = paired_wording_entry(e)
     return out
+
+
+def _kept(heldout: np.ndarray, template: np.ndarray, text_free: np.ndarray) -> np.ndarray:
+    """100 · (what held-out wording adds over text-free) / (what in-template wording adds)."""
+    a_t = reduction(template, text_free)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(a_t > 0, 100.0 * reduction(heldout, text_free) / a_t, np.nan)
+
+
+def paired_wording_entry(e: WindowErrors) -> dict[str, Any] | None:
+    """``by_phrasing.<protocol>.paired``: every window with its task worded every in-template and
+    every held-out way (the text rows of :func:`wording_errors`), what each wording adds over the
+    text-free control and ``retention_pct``, the share of the in-template gain the held-out wording
+    keeps on the same windows (+ ``retention_ci95``); None without the rows or the control."""
+    t, h, tf = e.text_rows.get(WORDINGS[0]), e.text_rows.get(WORDINGS[1]), e.baselines["text_free"]
+    if t is None or h is None or tf is None:
+        return None
+    ok = np.isfinite(t) & np.isfinite(h)
+    if not ok.any():
+        return None
+    boot, (t, h, tf) = e.select(ok).bootstrap(), (t[ok], h[ok], tf[ok])
+    return {
+        "windows": int(ok.sum()),
+        "template_error": float(t.mean()),
+        "heldout_error": float(h.mean()),
+        "text_free_error": float(tf.mean()),
+        "template_adds_pct": _float(reduction(t.mean(), tf.mean())),
+        "heldout_adds_pct": _float(reduction(h.mean(), tf.mean())),
+        "retention_pct": _float(_kept(h.mean(), t.mean(), tf.mean())),
+        "retention_ci95": boot.ci(_kept, h, t, tf),
+    }

@@ -119,6 +119,23 @@ def paraphrases(task: dict[str, Any], bimanual: bool = False, heldout: bool = Fa
     return [" ".join(w for w in (b, d, v) if w) for b in base for d in dists for v in speeds]
 
 
+def phrasing_sets(instruction: str, task: dict[str, Any] | None) -> tuple[list[str], list[str]] | None:
+    """Every in-template and every held-out phrasing of ``task`` in the instruction's own form (single
+    or bimanual nouns): the same intent in both wordings, for measuring what held-out wording keeps on
+    the same clips. None when the task is unknown or the instruction is in neither set (not a SimVRS
+    template: then another wording could change what it says)."""
+    if not task:
+        return None
+    try:
+        for bimanual in (False, True):
+            sets = paraphrases(task, bimanual), paraphrases(task, bimanual, heldout=True)
+            if instruction in sets[0] or instruction in sets[1]:
+                return sets
+    except (ValueError, KeyError):
+        pass
+    return None
+
+
 def _heldout_bases(task: dict[str, Any], bimanual: bool) -> list[str]:
     ee = "grippers" if bimanual else "gripper"
     skill = task.get("skill")
