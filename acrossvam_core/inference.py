@@ -30,6 +30,7 @@ from acrossvam_core.model.delivery import BlendMask, deliver, fixed_alpha_mask, 
 from acrossvam_core.model.objects import ObjectInputs, clip_objects
 from acrossvam_core.model.particles import Particles
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
+from acrossvam_core.model.warp import particle_warp
 from acrossvam_core.model.world_model import AcrossVAM
 from acrossvam_core.runtime import DECODE_PRECISIONS, native_bf16
 from acrossvam_core.sources import SourcedParticles, resolve_source, source_particles
@@ -479,6 +480,34 @@ def decode_future(
     and masks run in the stack's bf16, in the evaluation exactly as in the panel.
     """
     return _blend_and_deliver(stack, _generate(model, stack, ctx, future, first_step), mask_seeds)
+
+
+@torch.inference_mode()
+def warp_future(
+    model: AcrossVAM, ctx: EncodedContext, future: torch.Tensor, *, part_alpha: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Particle-guided motion frames (N·F, 3, H, W) in [0, 1] for future geometry (N, F, K, 6): the
+    last context frame's part pixels moved by the particles (``model.warp.particle_warp``). The parts
+    are selected by ``part_alpha`` (1, K, H, W) — the last context frame's part masks, which the
+    context particles were computed from — or, without it, by the codec's rendered part alpha."""
+    c, codec = CONTEXT_FRAMES, model.codec
+    geom_c = ctx.particles.geometry[:, c - 1]
+    if part_alpha is None:
+        app_c = ctx.particles.appearance[:, c - 1]  # type: ignore[index]
+        _, _, part_alpha = codec.render(
+            geom_c, app_c, ctx.background[:, c - 1], background_rgb=ctx.background_rgb, glimpses=ctx.glimpses
+        )
+    part_c = part_alpha
+    m = future.shape[0] * future.shape[1]
+    frame, _ = particle_warp(
+        codec,
+        ctx.x_c.expand(m, -1, -1, -1),
+        geom_c.expand(m, -1, -1),
+        future.flatten(0, 1),
+        part_c.expand(m, -1, -1, -1),
+        ctx.background_rgb.expand(m, -1, -1, -1),
+    )
+    return frame
 
 
 @dataclass(frozen=True)

@@ -216,6 +216,10 @@ def test_eval_reports_the_baselines_controls_and_intervals(evals: dict) -> None:
     assert 0.0 < worse["raw_generation"] <= 1.0  # a tiny decoder loses to the last frame somewhere
     assert 0.0 <= worse["learned_mask"] <= 1.0
     assert "pixels worse than persistence" in report
+    # the context frame's pixels moved along the true future particles land nearer the future
+    warp, pers = m["rows"]["particle_warp_oracle"], m["rows"]["persistence"]
+    assert warp["motion_psnr"] > pers["motion_psnr"], (warp["motion_psnr"], pers["motion_psnr"])
+    assert "Particle-guided warp" in report and m["rows"]["particle_warp"]["n_frames"] == pers["n_frames"]
 
 
 def test_eval_without_the_text_free_control_says_so(evals: dict) -> None:

@@ -59,14 +59,30 @@ from acrossvam_core.eval.mask_free import (
 )
 from acrossvam_core.eval.proposal_path import evaluate_proposal_path
 from acrossvam_core.eval.trajectory import evaluate_trajectories
-from acrossvam_core.inference import DecodeStack, decode_dtype, decode_future, encode_context, precision_name
+from acrossvam_core.inference import (
+    DecodeStack,
+    decode_dtype,
+    decode_future,
+    encode_context,
+    precision_name,
+    warp_future,
+)
 from acrossvam_core.model.delivery import deliver
 from acrossvam_core.model.world_model import AcrossVAM, load_checkpoint
 from acrossvam_core.sources import check_particles
 
 log = logging.getLogger("acrossvam")
 C = CONTEXT_FRAMES
-ROWS = ("persistence", "raw_generation", "fixed_alpha", "learned_mask", "particle_oracle", "pixel_oracle")
+ROWS = (
+    "persistence",
+    "raw_generation",
+    "fixed_alpha",
+    "learned_mask",
+    "particle_oracle",
+    "pixel_oracle",
+    "particle_warp",
+    "particle_warp_oracle",
+)
 PARTICLE_FIELDS = ("px", "py", "sx", "sy", "d", "q")  # D = 6 in predictions.npz
 METRICS_SCHEMA_VERSION = 1
 SCORE_FIELDS = ("psnr", "ssim", "lpips", "motion_psnr", "px_worse_than_persistence")
@@ -233,7 +249,9 @@ def _score_on_ray(
 @dataclass(frozen=True)
 class VideoClip:
     """What the video rows read of one clip: its frames uint8 (T, H, W, 3), motion region (H, W),
-    predicted and true geometry (T, K, 6) and its cached context appearance and background."""
+    predicted and true geometry (T, K, 6), its cached context appearance and background, and the
+    part masks of its last context frame (K, H, W) float32 — (0,) for a clip without masks, whose
+    particle-guided warp then selects parts by the codec's alpha."""
 
     clip_id: str
     frames: np.ndarray
@@ -242,6 +260,7 @@ class VideoClip:
     geometry_gt: np.ndarray
     appearance: np.ndarray
     background: np.ndarray
+    context_masks: np.ndarray
 
 
 def _video_clip(clip: Clip, inputs: VideoInputs, i: int) -> VideoClip:
@@ -254,6 +273,7 @@ def _video_clip(clip: Clip, inputs: VideoInputs, i: int) -> VideoClip:
         inputs.geometry_gt[i],
         np.asarray(inputs.cache.appearance[row, :C]),
         np.asarray(inputs.cache.background[row, :C]),
+        np.zeros(0, np.float32) if clip.masks is None else np.asarray(clip.masks[C - 1], np.float32),
     )
 
 
@@ -316,6 +336,10 @@ def _score_clips(
             seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp, pers)
         oracle = decode_future(model, stack, ctx, tensor(item.geometry_gt[C:]), mask_seeds=mask_seeds[:1])
         rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp, pers)
+        parts = tensor(item.context_masks) if item.context_masks.size else None
+        for row, geom in (("particle_warp", item.geometry_pred), ("particle_warp_oracle", item.geometry_gt)):
+            warped = warp_future(model, ctx, tensor(geom[C:]), part_alpha=parts)
+            rows[row].add(to_uint8(warped), gt, region, lp, pers)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
         rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp, pers)
         for k, v in (

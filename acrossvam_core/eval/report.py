@@ -34,6 +34,8 @@ ROW_NAMES = {
     "learned_mask": "AcrossVAM learned mask (seeds)",
     "particle_oracle": "Particle oracle (GT future particles)",
     "pixel_oracle": "Per-pixel selection oracle",
+    "particle_warp": "Particle-guided warp of x_C (no learned weights)",
+    "particle_warp_oracle": "Particle-guided warp, GT future particles",
 }
 PAPER_LANGUAGE = {"shuffled": "2.8% [1.5, 4.9]", "pseudo_text": "0.3%", "random_label": "0.2%"}
 PAPER_ROBOTS = "Franka +21.1% (136), WidowX +19.0% (68), Mobile ALOHA −16.1% (60), Sawyer −12.9% (20)"
@@ -94,7 +96,7 @@ def video_table(m: dict[str, Any]) -> list[str]:
             f"{_pm(row, 'ssim', 4)} | {_pm(row, 'lpips', 4)} | "
             f"{_pm(row, 'motion_psnr', 3)} | "
             f"{mask_free_report.share(row.get('px_worse_than_persistence'))} | "
-            f"{row['n_frames']} | {PAPER_VIDEO[name]} |"
+            f"{row['n_frames']} | {PAPER_VIDEO.get(name, '—')} |"
         )
     return [
         *lines,
