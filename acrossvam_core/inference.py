@@ -136,7 +136,9 @@ class Prediction:
     """One instruction's rollout: geometry (T, K, 6) with the context rows; per future step (F = 5):
     ``delivered``, ``raw`` (g_t), ``fixed_alpha`` and ``proposal`` (r_t) uint8 (F, H, W, 3); ``mask``
     (m_t) and ``alpha`` (α_t) float32 (F, H, W); ``persistence`` uint8 (H, W, 3); ``objects`` the
-    object slots' rollout (T, N, 6) where the context has objects (padding slots have presence 0)."""
+    object slots' rollout (T, N, 6) where the context has objects (padding slots have presence 0);
+    ``warp`` uint8 (F, H, W, 3) the particle-guided warp of x_C along this geometry (no decoder: what
+    the particles alone say the pixels do; None where not computed, e.g. a replayed archive)."""
 
     instruction: str
     geometry: np.ndarray
@@ -148,6 +150,7 @@ class Prediction:
     alpha: np.ndarray
     persistence: np.ndarray
     objects: np.ndarray | None = None
+    warp: np.ndarray | None = None
 
     @property
     def particles(self) -> Particles:
@@ -332,11 +335,24 @@ class InferenceSession:
         c = CONTEXT_FRAMES
         f = geometry.shape[1] - c
         out = self._decode_run(geometry[:, c:], 1, mask_seed)
+        warp = self._warp(geometry[:, c:])
         preds = []
         for i, text in enumerate(instructions):
             sl = slice(i * f, (i + 1) * f)
-            preds.append(_prediction(text, geometry[i].cpu().numpy(), out, rows=sl, last=ctx.last_frame))
+            pred = _prediction(text, geometry[i].cpu().numpy(), out, rows=sl, last=ctx.last_frame)
+            preds.append(dataclasses.replace(pred, warp=warp[sl]))
         return preds
+
+    def _warp(self, future: torch.Tensor) -> np.ndarray:
+        """The particle-guided warp (N·F, H, W, 3) uint8 of future geometry (N, F, K, 6), its parts
+        selected by the masks the context particles came from (the clip's, or the tracked proposals)."""
+        ctx = self.context
+        assert ctx is not None
+        masks = None
+        if ctx.sourced is not None:
+            m = ctx.sourced.masks[CONTEXT_FRAMES - 1]
+            masks = torch.from_numpy(np.asarray(m, np.float32))[None].to(self.device)
+        return to_uint8(warp_future(self.model, ctx, future, part_alpha=masks))
 
     def _decode_run(self, future: torch.Tensor, first_step: int, mask_seed: str) -> dict[str, Any]:
         """Future geometry (N, F, K, 6) of steps ``first_step …`` decoded (on two threads for a full
@@ -373,7 +389,7 @@ class InferenceSession:
             for k in _FRAME_FIELDS:
                 frames[k][lo:hi] = getattr(part, k)
         return Prediction(instruction=instructions[0], geometry=geom.copy(), persistence=reuse.persistence,
-                          **frames)  # fmt: skip
+                          warp=self._warp(geometry[:, c:]), **frames)  # fmt: skip
 
 
 _FRAME_FIELDS = ("delivered", "raw", "fixed_alpha", "proposal", "mask", "alpha")

@@ -197,6 +197,8 @@ def test_decode_reuses_the_frames_of_unchanged_steps(
     assert not np.array_equal(part.proposal[4], base.proposal[4])  # the moved particle is rendered
     np.testing.assert_array_equal(part.geometry, geom[0].numpy())
     assert part.instruction == "what if" and base.geometry[5, 0, 0] != part.geometry[5, 0, 0]
+    np.testing.assert_array_equal(part.warp, full.warp)  # the warp follows every step's geometry
+    np.testing.assert_array_equal(part.warp[[0, 2, 3]], base.warp[[0, 2, 3]])  # type: ignore[index]
     with pytest.raises(ValueError, match="one instruction"):
         session.decode(["a", "b"], Particles(geometry=geom.expand(2, -1, -1, -1)), reuse=base)
 
@@ -226,3 +228,32 @@ def test_decode_precision_follows_the_cpu(
     (b,) = other.predict("lift the arm")
     np.testing.assert_array_equal(a.geometry, b.geometry)  # the dynamics never ran in the stack's dtype
     assert np.abs(a.delivered.astype(float) - b.delivered).mean() < 2.0
+
+
+def test_the_warp_of_unmoved_particles_is_the_last_context_frame(
+    session: InferenceSession, simvrs_small: Path
+) -> None:
+    """Every future step at the context's last particles: the warp gives back x_C (the clip's hard
+    part masks select the parts); a moved gripper moves only pixels near its box."""
+    import torch
+
+    from acrossvam_core.model.particles import Particles
+
+    clip = open_dataset(simvrs_small).split("test")[0]
+    session.encode(clip)
+    (base,) = session.predict("move left")
+    assert base.warp is not None and base.warp.shape == (5, 128, 128, 3) and base.warp.dtype == np.uint8
+    geom = torch.from_numpy(base.geometry.copy())[None]
+    geom[0, 4:] = geom[0, 3]
+    (still,) = session.decode(["still"], Particles(geometry=geom))
+    assert still.warp is not None
+    last = np.asarray(clip.frames[3]).astype(np.int16)
+    assert np.abs(still.warp.astype(np.int16) - last).max() <= 1
+    geom[0, 8, 2, :2] += torch.tensor([0.1, 0.0])  # the gripper, 12.8 px right at the last step
+    (moved,) = session.decode(["moved"], Particles(geometry=geom))
+    assert moved.warp is not None
+    changed = np.abs(moved.warp[4].astype(np.int16) - last).max(-1) > 8
+    np.testing.assert_array_equal(moved.warp[:4], still.warp[:4])
+    x0, y0 = (base.geometry[3, 2, :2] * 128).astype(int)
+    ys, xs = np.nonzero(changed)
+    assert changed.any() and np.abs(ys - y0).max() < 40 and np.abs(xs - x0).max() < 60

@@ -192,7 +192,7 @@ def test_compute_result_scores_and_caches(session: InferenceSession, catalog: Cl
     assert set(rec.rollouts) == {"correct", "edited", "shuffled"}
     assert rec.rollouts["edited"].metrics["trajectory_error"].shape == (5,)
     strips = views.prediction_strips(res2.predictions, res2.gt_geometry)
-    assert set(strips) == {"correct", "edited", "shuffled", "mask"}
+    assert set(strips) == {"correct", "edited", "shuffled", "mask", "warp"}
     assert all(s.shape == (128, 5 * 128 + 4 * views.GAP, 3) and s.dtype == np.uint8 for s in strips.values())
     table = views.metrics_html(
         {**res2.request.texts, "edited": "<b>move</b> & lift"}, res2.errors, res2.gap_percent

@@ -63,7 +63,8 @@ from acrossvam_viz.sinks.base import Sink
 
 ANY = "all"
 PICK = "(pick a sibling: same context, other text)"
-ROWS = ("context", "ground_truth", "persistence", "correct", "edited", "what_if", "shuffled", "mask")
+ROWS = ("context", "ground_truth", "persistence", "correct", "edited", "warp", "what_if", "shuffled", "mask")
+EDITED_ROWS = ("mask", "warp")  # rows drawn from the edited text's prediction
 CLIP_ROWS = ("context", "ground_truth", "persistence")  # drawn per clip; the others per rollout
 Z_SCALE = 0.05  # scene height per frame of the (x, y, t) trajectories (the image is 1 × 1)
 PAUSE_3D_S = 0.4  # a typing pause this long brings the 3D scene (and the zoom) up to the last typed text
@@ -481,7 +482,7 @@ class ClientPanel:
         strips = views.prediction_strips(new, result.gt_geometry, objects=objects)  # mask row: "edited"
         for row, img in strips.items():
             self.images[row].image = img
-            self.shown[row] = result.predictions["edited" if row == "mask" else row]
+            self.shown[row] = result.predictions["edited" if row in EDITED_ROWS else row]
         return set(strips)
 
     def _objects(self) -> SceneObjects | None:

@@ -32,6 +32,7 @@ ROW_LABELS: dict[str, str] = {
     "persistence": "Persistence",
     "correct": "Correct text",
     "edited": "Edited text",
+    "warp": "Particle warp, edited text: x_C's part pixels moved along its particles (no decoder)",
     "what_if": "What-if particles: the edited text's rollout with your moves, decoded (no dynamics)",
     "shuffled": "Shuffled text",
     "mask": "Blend mask m_t, edited text (dark 0: keep x_C · yellow 1: take g_t)",
@@ -233,7 +234,7 @@ def prediction_strips(predictions: Mapping[str, Prediction], gt_geometry: np.nda
                       ) -> dict[str, np.ndarray]:  # fmt: skip
     """One strip per text (delivered frames with predicted boxes and ground-truth crosses; given
     ``objects``, each prediction's object boxes too) plus the colour-mapped blend mask of
-    ``mask_label``."""
+    ``mask_label`` and its particle-guided warp (where computed)."""
     ref = None if gt_geometry is None else future_geometry(gt_geometry)
     out = {}
     for label, p in predictions.items():
@@ -241,7 +242,10 @@ def prediction_strips(predictions: Mapping[str, Prediction], gt_geometry: np.nda
         boxes = None if rows is None or objects is None else ObjectBoxes(future_geometry(rows), objects)
         out[label] = strip(p.delivered, future_geometry(p.geometry), ref, boxes)
     if mask_label in predictions:
-        out["mask"] = strip(mask_colors(predictions[mask_label].mask))
+        p = predictions[mask_label]
+        out["mask"] = strip(mask_colors(p.mask))
+        if p.warp is not None:
+            out["warp"] = strip(p.warp, future_geometry(p.geometry), ref)
     return out
 
 

@@ -134,11 +134,13 @@ class ZoomViewer:
             return frames[CONTEXT_FRAMES - 1], None if gt is None else persistence(gt)[t], ref, frames
         preds = result.predictions if result is not None else {}
         name = row.removesuffix("_render").removesuffix("_raw")
-        pred = preds.get(name if row != "mask" else "edited")
+        pred = preds.get(name if row not in ("mask", "warp") else "edited")
         if pred is None:
             return None
         if row == "mask":
             return views.mask_colors(pred.mask[i : i + 1])[0], None, None, pred
+        if row == "warp":
+            return None if pred.warp is None else (pred.warp[i], pred.geometry[t], ref, pred)
         image = (
             pred.proposal if row.endswith("_render") else pred.raw if row.endswith("_raw") else pred.delivered
         )
