@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from _machine import speed_reference  # benchmarks/ is on sys.path when run as a script
 
 from acrossvam_core.data import open_dataset
 from acrossvam_core.inference import InferenceSession, decode_dtype
@@ -307,6 +308,7 @@ def main() -> None:
     ap.add_argument("--also-idle-server", action="store_true",
                     help="a pass of cached edits: the browser's share")  # fmt: skip
     args = ap.parse_args()
+    before = speed_reference()
     full = measure(args, screenshot_to=args.screenshot)
     out: dict[str, Any] = {
         "machine": {"cpu": platform.machine(), "cpu_model": _cpu_model(), "native_bf16": native_bf16(),
@@ -317,6 +319,7 @@ def main() -> None:
                   "browser": "headless Chromium (Playwright), software WebGL, same 2 cores as the server",
                   "edit": "new text in the Instruction box"},
         **full,
+        "machine_reference": {"before": before, "after": speed_reference()},
         "target_p50_round_trip_ms": TARGET_P50_MS,
         "meets_target": full["round_trip"]["p50_ms"] <= TARGET_P50_MS,
     }  # fmt: skip
