@@ -42,6 +42,7 @@ FIXED_ALPHA = "fixed_alpha"  # fixed particle-alpha delivery
 PROPOSAL = "proposal"  # renderer proposal r_t
 ALPHA = "alpha"  # renderer alpha α_t, float32
 MASK = "mask"  # learned blend mask m_t, float32
+WARP = "warp"  # particle-guided warp of x_C along the rollout (no decoder; absent in older archives)
 ERROR = "error"  # per-pixel |delivered − ground truth| (Rerun only: derived, so not archived)
 BOXES = "boxes"
 POINTS = "points"

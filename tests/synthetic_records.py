@@ -109,6 +109,7 @@ def _prediction(
         mask=mask,
         alpha=alpha,
         persistence=frames[CONTEXT_FRAMES - 1].copy(),
+        warp=rgb(16),
     )
 
 

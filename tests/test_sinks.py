@@ -29,6 +29,7 @@ PER_ROLLOUT = (
     n.PROPOSAL,
     n.ALPHA,
     n.MASK,
+    n.WARP,
     n.ERROR,
     n.BOXES,
     n.POINTS,

@@ -230,7 +230,7 @@ def raw_image(img: np.ndarray, ns: int) -> RawImage:
 
 def prediction_images(p: Prediction) -> list[tuple[str, np.ndarray]]:
     """A prediction's archived image leaves and their (F, ...) arrays, in message order."""
-    return [
+    leaves = [
         (n.DELIVERED, p.delivered),
         (n.RAW, p.raw),
         (n.FIXED_ALPHA, p.fixed_alpha),
@@ -238,6 +238,7 @@ def prediction_images(p: Prediction) -> list[tuple[str, np.ndarray]]:
         (n.ALPHA, p.alpha),
         (n.MASK, p.mask),
     ]
+    return leaves if p.warp is None else [*leaves, (n.WARP, p.warp)]
 
 
 def image_annotations(

@@ -235,7 +235,14 @@ class _ClipBuilder:
             geom = self._geometry(f"{n.PREDICTION}/{label}", t)
             if geom is None or any(a is None for a in arrays.values()):
                 return None
-            pred = Prediction(instruction=text, geometry=geom, persistence=frames[c - 1].copy(), **arrays)  # type: ignore[arg-type]
+            warp = self._stack(n.prediction(label, n.WARP), t - c)  # None in archives made before it
+            pred = Prediction(
+                instruction=text,
+                geometry=geom,
+                persistence=frames[c - 1].copy(),
+                warp=warp,
+                **arrays,  # type: ignore[arg-type]
+            )
             rec.rollouts[label] = Rollout(label, pred, metrics.get(label, {}))
         self._objects(rec, t)
         return rec

@@ -120,6 +120,7 @@ def blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Blueprint:
         *others,
         proposals,
         _view("raw generation g_t", pred, [n.RAW]),
+        _view("particle warp of x_C (no decoder)", pred, [n.WARP]),
         _view("proposal r_t", pred, [n.PROPOSAL]),
         _view("alpha α_t", pred, [n.ALPHA]),
         _view(f"|error| {main} (0–{ERROR_RANGE[1]})", pred, [n.ERROR]),
@@ -163,6 +164,7 @@ def mcap_blueprint(labels: Sequence[str] = ("correct", "shuffled")) -> rrb.Bluep
             rrb.Horizontal(
                 *others[:1],
                 _view("raw generation g_t", pred, [n.RAW]),
+                _view("particle warp of x_C (no decoder)", pred, [n.WARP]),
                 _view("proposal r_t", pred, [n.PROPOSAL]),
                 _view("alpha α_t", pred, [n.ALPHA]),
                 _view("fixed-alpha delivery", pred, [n.FIXED_ALPHA]),
@@ -460,6 +462,8 @@ class ClipLogger:
             p = ro.prediction
             for leaf in n.RGB_LEAVES:
                 self.rgb(n.prediction(label, leaf), getattr(p, {n.DELIVERED: "delivered"}.get(leaf, leaf)), c)
+            if p.warp is not None:
+                self.rgb(n.prediction(label, n.WARP), p.warp, c)
             self.scalar_image(n.prediction(label, n.ALPHA), p.alpha, c, CMAP.Grayscale)
             self.scalar_image(n.prediction(label, n.MASK), p.mask, c, CMAP.Viridis)
             self.scalar_image(
