@@ -150,6 +150,9 @@ def test_what_if_gui_wiring_and_recording(
         res = st.result
         assert res is not None and res.request.moves == ((GRIPPER, LAST, 12 / 128, -6 / 128),)
         assert panel.images["what_if"].visible and "What-if particles" in panel.metrics.content
+        # the warp row follows the moved particles while there are moves
+        assert panel.shown["warp"] is res.predictions["what_if"]
+        assert panel.images["warp"].label == views.WARP_LABELS["what_if"]
         assert "gripper t = 9: (+12.0, -6.0) px" in wi.note.content
         base = res.predictions["edited"].geometry[8, GRIPPER]
         assert np.allclose(wi.handle.position[:2], (base[0] + 12 / 128, 1 - (base[1] - 6 / 128)))
@@ -164,11 +167,14 @@ def test_what_if_gui_wiring_and_recording(
             assert panel._cleared(st.clear_moves(GRIPPER))
             panel._submit("particle_edit")
         assert app.worker.wait_idle(60) and not panel.images["what_if"].visible
+        assert panel.shown["warp"] is st.result.predictions["edited"]  # type: ignore[union-attr]
+        assert panel.images["warp"].label == views.WARP_LABELS["edited"]
         panel.text.value = "   "  # nothing to roll out: the shown rollout is marked stale
         assert "Stale" in panel.metrics.content and "(stale: rollout #" in panel.images["edited"].label
         panel.text.value = "lift the arm"
         assert app.worker.wait_idle(60) and "Stale" not in panel.metrics.content
         assert panel.images["edited"].label == views.ROW_LABELS["edited"]
+        assert panel.images["warp"].label == views.WARP_LABELS["edited"]
     finally:
         app.close()
     (path,) = tmp_path.glob("panel-*.mcap")

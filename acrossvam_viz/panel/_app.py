@@ -106,6 +106,7 @@ class ClientPanel:
         self.shown: dict[str, object] = {}  # view row -> the prediction its strip shows
         self.context_for: str | None = None  # the clip whose context row is drawn
         self.stale = False  # the rows and numbers are marked as an older rollout's
+        self.warp_source = "edited"  # whose particles the warp row shows: "edited" or "what_if"
         self.metrics_body = ""
         st = self.state = PanelState(
             app.catalog,
@@ -411,6 +412,7 @@ class ClientPanel:
             self.stale = False
             for row in self.app.rows:
                 self.images[row].label = self.app.row_labels[row]
+            self.images["warp"].label = views.WARP_LABELS[self.warp_source]
 
     def _deliver(self, fut: Future[PanelResult], typed: bool = False) -> None:
         """Done-callback in the worker thread: push a result's views unless a newer one is on its way;
@@ -480,9 +482,18 @@ class ClientPanel:
         new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
         objects = self._objects()
         strips = views.prediction_strips(new, result.gt_geometry, objects=objects)  # mask row: "edited"
+        strips.pop("warp", None)
         for row, img in strips.items():
             self.images[row].image = img
             self.shown[row] = result.predictions["edited" if row in EDITED_ROWS else row]
+        # The warp row follows the what-if particles while there are moves, else the edited text.
+        source = "what_if" if "what_if" in result.predictions else "edited"
+        pred = result.predictions[source]
+        if self.shown.get("warp") is not pred and pred.warp is not None:
+            self.images["warp"].image = views.warp_strip(pred, result.gt_geometry)
+            self.images["warp"].label = views.WARP_LABELS[source]
+            self.shown["warp"], self.warp_source = pred, source
+            strips["warp"] = self.images["warp"].image
         return set(strips)
 
     def _objects(self) -> SceneObjects | None:

@@ -229,6 +229,19 @@ def clip_strips(frames: np.ndarray, gt_geometry: np.ndarray | None, objects: Sce
     }
 
 
+WARP_LABELS = {
+    "edited": ROW_LABELS["warp"],
+    "what_if": "Particle warp, what-if particles (edited text + your moves): x_C's pixels moved along them",
+}
+
+
+def warp_strip(p: Prediction, gt_geometry: np.ndarray | None) -> np.ndarray:
+    """A prediction's particle-guided warp frames with its boxes and the ground-truth crosses."""
+    assert p.warp is not None
+    ref = None if gt_geometry is None else future_geometry(gt_geometry)
+    return strip(p.warp, future_geometry(p.geometry), ref)
+
+
 def prediction_strips(predictions: Mapping[str, Prediction], gt_geometry: np.ndarray | None,
                       mask_label: str = "edited", objects: SceneObjects | None = None
                       ) -> dict[str, np.ndarray]:  # fmt: skip
@@ -245,7 +258,7 @@ def prediction_strips(predictions: Mapping[str, Prediction], gt_geometry: np.nda
         p = predictions[mask_label]
         out["mask"] = strip(mask_colors(p.mask))
         if p.warp is not None:
-            out["warp"] = strip(p.warp, future_geometry(p.geometry), ref)
+            out["warp"] = warp_strip(p, gt_geometry)
     return out
 
 
