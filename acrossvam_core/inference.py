@@ -109,7 +109,9 @@ class EncodedContext:
     render ``r_C, α_C`` of the context particles, the decoded background (1, 3, H, W) and the
     particles' decoded glimpses (1, K, 4, g, g); ``sourced`` says whether the particles came from
     masks or proposals (and holds the proposals and tracks); ``objects`` the scene's object slots
-    from the context frames' label maps (1, C, N, ·), with their names, where the clip has them."""
+    from the context frames' label maps (1, C, N, ·), with their names, where the clip has them;
+    ``part_masks`` the last context frame's part masks (1, K, H, W) float, from which the context
+    particles were computed (the particle warp selects the parts by them; None: by the codec's alpha)."""
 
     clip_id: str
     particles: Particles
@@ -124,6 +126,7 @@ class EncodedContext:
     sourced: SourcedParticles | None = None
     objects: ObjectInputs | None = None
     object_names: tuple[str, ...] = ()
+    part_masks: torch.Tensor | None = None
 
     @property
     def source(self) -> str | None:
@@ -346,13 +349,8 @@ class InferenceSession:
     def _warp(self, future: torch.Tensor) -> np.ndarray:
         """The particle-guided warp (N·F, H, W, 3) uint8 of future geometry (N, F, K, 6), its parts
         selected by the masks the context particles came from (the clip's, or the tracked proposals)."""
-        ctx = self.context
-        assert ctx is not None
-        masks = None
-        if ctx.sourced is not None:
-            m = ctx.sourced.masks[CONTEXT_FRAMES - 1]
-            masks = torch.from_numpy(np.asarray(m, np.float32))[None].to(self.device)
-        return to_uint8(warp_future(self.model, ctx, future, part_alpha=masks))
+        assert self.context is not None
+        return to_uint8(warp_future(self.model, self.context, future))
 
     def _decode_run(self, future: torch.Tensor, first_step: int, mask_seed: str) -> dict[str, Any]:
         """Future geometry (N, F, K, 6) of steps ``first_step …`` decoded (on two threads for a full
@@ -448,9 +446,11 @@ def encode_context(
     appearance: torch.Tensor,
     background: torch.Tensor,
     sourced: SourcedParticles | None = None,
+    part_masks: torch.Tensor | None = None,
 ) -> EncodedContext:
     """Context tensors from the context frames (C, H, W, 3), geometry (1, C, K, 6), appearance
-    (1, C, K, A) and background latents (1, C, C_b, g, g) — shared by the session and the evaluation."""
+    (1, C, K, A) and background latents (1, C, C_b, g, g) — shared by the session and the evaluation.
+    ``part_masks`` (1, K, H, W) of the last context frame; without them, ``sourced``'s."""
     c = CONTEXT_FRAMES
     codec = model.codec
     bg_rgb = codec.decode_background(background[:, c - 1])
@@ -463,6 +463,8 @@ def encode_context(
         glimpses=glimpses,
     )
     x_c = frames_tensor(frames[c - 1], geometry.device)[None]
+    if part_masks is None and sourced is not None:
+        part_masks = torch.from_numpy(np.asarray(sourced.masks[c - 1], np.float32))[None]
     return EncodedContext(
         clip_id,
         Particles(geometry=geometry, appearance=appearance),
@@ -475,6 +477,7 @@ def encode_context(
         bg_rgb,
         glimpses,
         sourced,
+        part_masks=None if part_masks is None else part_masks.to(geometry.device).float(),
     )
 
 
@@ -504,10 +507,11 @@ def warp_future(
 ) -> torch.Tensor:
     """Particle-guided motion frames (N·F, 3, H, W) in [0, 1] for future geometry (N, F, K, 6): the
     last context frame's part pixels moved by the particles (``model.warp.particle_warp``). The parts
-    are selected by ``part_alpha`` (1, K, H, W) — the last context frame's part masks, which the
-    context particles were computed from — or, without it, by the codec's rendered part alpha."""
+    are selected by ``part_alpha`` (1, K, H, W), else the context's ``part_masks`` (the masks the
+    context particles were computed from), else the codec's rendered part alpha."""
     c, codec = CONTEXT_FRAMES, model.codec
     geom_c = ctx.particles.geometry[:, c - 1]
+    part_alpha = ctx.part_masks if part_alpha is None else part_alpha
     if part_alpha is None:
         app_c = ctx.particles.appearance[:, c - 1]  # type: ignore[index]
         _, _, part_alpha = codec.render(
@@ -554,7 +558,8 @@ def _generate(
     )
     x_c, r_c, a_c, h_c = (t.expand(*rep) for t in (ctx.x_c, ctx.r_c, ctx.a_c, ctx.h_c))
     step = torch.arange(first_step, first_step + f, device=future.device).repeat(n)
-    inputs = DecoderInputs(x_c=x_c, r_c=r_c, a_c=a_c, r_t=r_t, a_t=a_t, step=step, h_c=h_c)
+    w_t = warp_future(model, ctx, future) if stack.decoder.cfg.warp_base else None
+    inputs = DecoderInputs(x_c=x_c, r_c=r_c, a_c=a_c, r_t=r_t, a_t=a_t, step=step, h_c=h_c, w_t=w_t)
     low = inputs.images(stack.image)
     g_low, _ = stack.decoder(low)
     return Generated(g_low, inputs, low)

@@ -50,6 +50,23 @@ def test_zero_refiner_output_is_persistence() -> None:
     assert torch.equal(g, x.x_c)
 
 
+def test_warp_based_refiner_starts_from_the_warp_and_needs_it() -> None:
+    """With ``warp_base`` the residual is on the particle warp w_t: a zeroed last layer gives exactly
+    w_t; the warp is an input (it changes g_t once trained); a missing warp is one clear error."""
+    torch.manual_seed(0)
+    dec = MotionAppearanceDecoder(dataclasses.replace(get_preset("tiny").decoder, warp_base=True)).eval()
+    x = dataclasses.replace(_inputs(), w_t=_inputs(seed=1).x_c)
+    with torch.no_grad():
+        g, _ = dec(x)
+        assert torch.equal(g, x.w_t)  # type: ignore[arg-type]
+        torch.nn.init.normal_(dec.refiner.out.weight, std=0.1)
+        moved = dataclasses.replace(x, w_t=_inputs(seed=2).x_c)
+        assert not torch.allclose(dec(x)[0] - x.w_t, dec(moved)[0] - moved.w_t)  # type: ignore[operator]
+    with pytest.raises(ValueError, match="w_t is required"):
+        dec(_inputs())
+    assert x.images(lambda t: t.half()).w_t.dtype == torch.float16  # type: ignore[union-attr]
+
+
 def test_precomputed_code_equals_computed() -> None:
     dec, x = _decoder(), _inputs()
     with torch.no_grad():

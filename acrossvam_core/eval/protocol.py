@@ -325,6 +325,7 @@ def _score_clips(
             geometry=tensor(item.geometry_pred[:C]),  # context rows only
             appearance=tensor(item.appearance),
             background=tensor(item.background),
+            part_masks=tensor(item.context_masks) if item.context_masks.size else None,
         )
         out = decode_future(model, stack, ctx, tensor(item.geometry_pred[C:]), mask_seeds=mask_seeds)
         pers = persistence_frames(item.frames)
@@ -336,10 +337,8 @@ def _score_clips(
             seeds[s].add(to_uint8(deliver(out["masks"][s], out["raw"], out["x_c"])), gt, region, lp, pers)
         oracle = decode_future(model, stack, ctx, tensor(item.geometry_gt[C:]), mask_seeds=mask_seeds[:1])
         rows["particle_oracle"].add(to_uint8(oracle["delivered"]), gt, region, lp, pers)
-        parts = tensor(item.context_masks) if item.context_masks.size else None
         for row, geom in (("particle_warp", item.geometry_pred), ("particle_warp_oracle", item.geometry_gt)):
-            warped = warp_future(model, ctx, tensor(geom[C:]), part_alpha=parts)
-            rows[row].add(to_uint8(warped), gt, region, lp, pers)
+            rows[row].add(to_uint8(warp_future(model, ctx, tensor(geom[C:]))), gt, region, lp, pers)
         better = np.abs(raw.astype(np.int16) - gt).sum(-1) < np.abs(pers.astype(np.int16) - gt).sum(-1)
         rows["pixel_oracle"].add(np.where(better[..., None], raw, pers), gt, region, lp, pers)
         for k, v in (

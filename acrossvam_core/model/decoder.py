@@ -7,7 +7,10 @@ here sees a future frame.
 - ``E_app``: ``h_C = E_app(x_C)``, a 4 × 32 × 32 residual code of the last context frame only;
 - ``P_ψ`` (DensePrior, deterministic): ``ĥ_t = h_C + P_ψ(h_C, r_C, α_C, r_t, α_t, t − C)``;
 - ``R_φ``: ``g_t = clip(x_C + R_φ(r_t, α_t, ĥ_t, x_C))``, a small U-Net predicting a residual on the
-  context frame, so static pixels start out as persistence.
+  context frame, so static pixels start out as persistence. With ``warp_base`` it also sees the
+  particle-guided warp ``w_t`` (x_C's part pixels moved along the predicted particles,
+  ``model/warp.py``) and predicts a residual on it, ``g_t = clip(w_t + R_φ(r_t, α_t, ĥ_t, x_C, w_t))``:
+  a correct trajectory starts out as crisp moved pixels and the refiner corrects what warping cannot.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ class DecoderConfig:
     mask_width: int = 24
     future: int = 5
     image_size: int = 128
+    warp_base: bool = False  # the refiner's residual base: the particle warp w_t instead of x_C
 
     def __post_init__(self) -> None:
         if self.image_size % self.code_size:
@@ -44,8 +48,9 @@ class DecoderInputs:
     ``x_c`` the last context frame (B, 3, H, W); ``r_c``, ``a_c`` the render (B, 3, H, W) and alpha
     (B, 1, H, W) of the context particles; ``r_t``, ``a_t`` those of the predicted particles;
     ``step`` (B,) int64 = t − C ∈ 1..5; ``h_c`` the context's residual code (B, 4, 32, 32) when it was
-    computed once per clip (the inference session does), else the decoder computes it from ``x_c``.
-    Images are in [0, 1].
+    computed once per clip (the inference session does), else the decoder computes it from ``x_c``;
+    ``w_t`` the particle-guided warp of ``x_c`` along the predicted particles (B, 3, H, W), which a
+    ``warp_base`` decoder needs. Images are in [0, 1].
     """
 
     x_c: Tensor
@@ -55,13 +60,15 @@ class DecoderInputs:
     a_t: Tensor
     step: Tensor
     h_c: Tensor | None = None
+    w_t: Tensor | None = None
 
     def images(self, fn: Callable[[Tensor], Tensor]) -> DecoderInputs:
-        """The same inputs with ``fn`` applied to the five images (a dtype or memory-format cast);
+        """The same inputs with ``fn`` applied to the images (a dtype or memory-format cast);
         ``step`` and ``h_c`` stay as they are."""
         return replace(
-            self, x_c=fn(self.x_c), r_c=fn(self.r_c), a_c=fn(self.a_c), r_t=fn(self.r_t), a_t=fn(self.a_t)
-        )
+            self, x_c=fn(self.x_c), r_c=fn(self.r_c), a_c=fn(self.a_c), r_t=fn(self.r_t), a_t=fn(self.a_t),
+            w_t=None if self.w_t is None else fn(self.w_t),
+        )  # fmt: skip
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -133,12 +140,14 @@ class DensePrior(nn.Module):
 
 
 class Refiner(nn.Module):
-    """``R_φ``: a three-level U-Net → g_t (B, 3, H, W) = clip(x_C + residual)."""
+    """``R_φ``: a three-level U-Net → g_t (B, 3, H, W) = clip(base + residual), the base x_C, or with
+    ``warp_base`` the particle warp w_t (then also an input)."""
 
     def __init__(self, cfg: DecoderConfig) -> None:
         super().__init__()
         a, b, c = cfg.refiner_widths
-        self.e1 = nn.Sequential(_conv(3 + 1 + 3 + cfg.code_channels, a), _conv(a, a))
+        self.warp_base = cfg.warp_base
+        self.e1 = nn.Sequential(_conv(3 + 1 + 3 + 3 * cfg.warp_base + cfg.code_channels, a), _conv(a, a))
         self.e2 = nn.Sequential(_conv(a, b, stride=2), _conv(b, b))
         self.e3 = nn.Sequential(_conv(b + cfg.code_channels, c, stride=2), _conv(c, c))
         self.d2 = nn.Sequential(_conv(c + b, b), _conv(b, b))
@@ -148,16 +157,21 @@ class Refiner(nn.Module):
         nn.init.zeros_(self.out.bias)  # type: ignore[arg-type]
         self.code_size = cfg.code_size
 
-    def forward(self, r_t: Tensor, a_t: Tensor, h_t: Tensor, x_c: Tensor) -> Tensor:
+    def forward(
+        self, r_t: Tensor, a_t: Tensor, h_t: Tensor, x_c: Tensor, w_t: Tensor | None = None
+    ) -> Tensor:
         size = x_c.shape[-2:]
         h_full = F.interpolate(h_t, size=size, mode="bilinear", align_corners=False)
-        e1 = self.e1(torch.cat([r_t, a_t, x_c, h_full], 1))
+        if self.warp_base and w_t is None:
+            raise ValueError("this decoder refines the particle warp: DecoderInputs.w_t is required")
+        base = w_t if self.warp_base and w_t is not None else x_c
+        e1 = self.e1(torch.cat([r_t, a_t, x_c, *([base] if self.warp_base else []), h_full], 1))
         e2 = self.e2(e1)
         h_half = F.interpolate(h_t, size=e2.shape[-2:], mode="bilinear", align_corners=False)
         e3 = self.e3(torch.cat([e2, h_half], 1))
         d2 = self.d2(torch.cat([F.interpolate(e3, size=e2.shape[-2:], mode="nearest"), e2], 1))
         d1 = self.d1(torch.cat([F.interpolate(d2, size=size, mode="nearest"), e1], 1))
-        return (x_c + self.out(d1)).clamp(0, 1)
+        return (base + self.out(d1)).clamp(0, 1)
 
 
 class MotionAppearanceDecoder(nn.Module):
@@ -176,4 +190,4 @@ class MotionAppearanceDecoder(nn.Module):
         x = inputs
         h_c = self.app_encoder(x.x_c) if x.h_c is None else x.h_c
         h_t = self.prior(h_c, x.r_c, x.a_c, x.r_t, x.a_t, x.step)
-        return self.refiner(x.r_t, x.a_t, h_t, x.x_c), h_t
+        return self.refiner(x.r_t, x.a_t, h_t, x.x_c, x.w_t), h_t

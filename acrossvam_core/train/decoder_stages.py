@@ -26,6 +26,7 @@ from acrossvam_core.model.codec import ParticleCodec
 from acrossvam_core.model.decoder import DecoderInputs
 from acrossvam_core.model.delivery import BlendMask, deliver, mask_features
 from acrossvam_core.model.text import TextEmbeddingCache
+from acrossvam_core.model.warp import particle_warp
 from acrossvam_core.model.world_model import AcrossVAM
 from acrossvam_core.runtime import autocast
 from acrossvam_core.train.loop import LoopResult, StageRun, fit
@@ -39,7 +40,9 @@ MOTION_DILATION = 4
 class RenderBank:
     """Per clip: frames uint8 (N, T, H, W, 3), robot masks bool (N, T, H, W) (loss weights only),
     context appearance (N, K, A) and background (N, C_b, g, g) of frame C, true context geometry
-    (N, K, 6) of frame C, rolled-out geometry (N, T, K, 6)."""
+    (N, K, 6) of frame C, rolled-out geometry (N, T, K, 6), and the part masks of frame C (N, K, H, W)
+    bool, which the particle warp selects parts by (an inference-time input: the context particles
+    are computed from them; None: the codec's part alpha, as at inference without masks)."""
 
     clip_ids: list[str]
     frames: np.ndarray
@@ -48,6 +51,7 @@ class RenderBank:
     bg_c: Tensor
     geom_c: Tensor
     rollout: Tensor
+    parts_c: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.clip_ids)
@@ -78,6 +82,7 @@ def render_bank(
         torch.from_numpy(cache.background[rows, C - 1]).float(),
         torch.from_numpy(y[:, C - 1]).float(),
         torch.from_numpy(roll).float(),
+        np.stack([c.masks[C - 1] for c in clips]),  # type: ignore[index]
     )
 
 
@@ -92,14 +97,21 @@ class DecoderBatch:
 
 
 @torch.no_grad()
-def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray) -> DecoderBatch:
+def renders(
+    codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray, *, warp: bool = False
+) -> DecoderBatch:
     """Decoder inputs and targets for clips ``idx`` at frame indices ``t`` (C ≤ t < T), on the
-    codec's device."""
+    codec's device; ``warp`` adds the particle-guided warp ``w_t`` (a ``warp_base`` decoder's input)."""
     i, dev = torch.from_numpy(idx), codec.slot_embed.device
     app, bg = bank.app_c[i].to(dev), bank.bg_c[i].to(dev)
-    r_c, a_c, _ = codec.render(bank.geom_c[i].to(dev), app, bg)
-    r_t, a_t, _ = codec.render(bank.rollout[i, torch.from_numpy(t)].to(dev), app, bg)
+    geom_c, geom_t = bank.geom_c[i].to(dev), bank.rollout[i, torch.from_numpy(t)].to(dev)
+    r_c, a_c, part_alpha = codec.render(geom_c, app, bg)
+    r_t, a_t, _ = codec.render(geom_t, app, bg)
     x_c = frames_tensor(bank.frames[idx, C - 1], dev)
+    w_t = None
+    if warp:
+        parts = part_alpha if bank.parts_c is None else torch.from_numpy(bank.parts_c[idx]).to(dev).float()
+        w_t, _ = particle_warp(codec, x_c, geom_c, geom_t, parts, codec.decode_background(bg))
     x_t = frames_tensor(bank.frames[idx, t], dev)
     region = torch.from_numpy(bank.robot[idx, C - 1] | bank.robot[idx, t]).to(dev).float()[:, None]
     region = F.max_pool2d(region, 2 * MOTION_DILATION + 1, stride=1, padding=MOTION_DILATION)
@@ -110,6 +122,7 @@ def renders(codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarr
         r_t=r_t.float(),
         a_t=a_t.float(),
         step=torch.from_numpy(t - (C - 1)).long().to(dev),
+        w_t=w_t,
     )
     return DecoderBatch(inputs, x_t, region)
 
@@ -137,7 +150,7 @@ def train_decoder(
     def step(_: int) -> tuple[Tensor, dict[str, float]]:
         idx = rng.integers(0, len(train), sched.batch)
         t = rng.integers(C, C + 5, sched.batch)
-        batch = renders(model.codec, train, idx, t)
+        batch = renders(model.codec, train, idx, t, warp=decoder.cfg.warp_base)
         g, _ = decoder(batch.inputs)
         return loss_fn(g, batch.x_t, batch.region)
 
@@ -152,7 +165,7 @@ def raw_psnr(model: AcrossVAM, bank: RenderBank, bf16: bool) -> float:
     vi, vt = _val_index(bank)
     dev, scores = model.codec.slot_embed.device, []
     for s in range(0, len(vi), 64):
-        batch = renders(model.codec, bank, vi[s : s + 64], vt[s : s + 64])
+        batch = renders(model.codec, bank, vi[s : s + 64], vt[s : s + 64], warp=model.decoder.cfg.warp_base)
         with autocast(dev, bf16):
             g, _ = model.decoder(batch.inputs)
         scores.append(psnr(to_uint8(g), to_uint8(batch.x_t)))
@@ -174,7 +187,7 @@ def mask_bank(model: AcrossVAM, bank: RenderBank, *, bf16: bool, progress: bool 
     idx, t = _val_index(bank)
     feats, gs, xcs, xts = [], [], [], []
     for s in tqdm(range(0, len(idx), 64), desc="mask candidates", unit="batch", disable=not progress):
-        batch = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64])
+        batch = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64], warp=model.decoder.cfg.warp_base)
         with autocast(batch.x_t.device, bf16):
             g = model.decoder(batch.inputs)[0].float()
         feats.append(mask_features(g, batch.inputs).half())
