@@ -517,14 +517,13 @@ def warp_future(
         _, _, part_alpha = codec.render(
             geom_c, app_c, ctx.background[:, c - 1], background_rgb=ctx.background_rgb, glimpses=ctx.glimpses
         )
-    part_c = part_alpha
     m = future.shape[0] * future.shape[1]
     frame, _ = particle_warp(
         codec,
         ctx.x_c.expand(m, -1, -1, -1),
         geom_c.expand(m, -1, -1),
         future.flatten(0, 1),
-        part_c.expand(m, -1, -1, -1),
+        part_alpha.expand(m, -1, -1, -1),
         ctx.background_rgb.expand(m, -1, -1, -1),
     )
     return frame

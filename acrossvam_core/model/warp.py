@@ -1,7 +1,8 @@
 """Particle-guided motion: the last context frame's pixels moved by the predicted particle motion.
 
-Each part's pixels in ``x_C`` — selected by the codec's rendered alpha of that part at the context
-step — are carried by the affine map between the part's context box and its predicted box
+Each part's pixels in ``x_C`` — selected by the part masks of the last context frame, from which the
+context particles were computed (the codec's rendered part alpha where a clip has none) — are
+carried by the affine map between the part's context box and its predicted box
 (translation and scale, the codec's own box convention), and composited far → near over the context
 frame, whose area under the context parts is filled with the codec's background. A correct
 trajectory becomes crisp moved pixels with no learned weights; a part that does not move keeps its
@@ -46,8 +47,8 @@ def particle_warp(
     """The warped frame and its alpha.
 
     x_c (N, 3, H, W) the last context frame; geom_c (N, K, 6) its particles; geom_t (N, K, 6) the
-    predicted particles of one future step; part_alpha_c (N, K, H, W) the codec's per-part alpha of
-    the context particles; background_rgb (N, 3, H, W) the codec's decoded context background →
+    predicted particles of one future step; part_alpha_c (N, K, H, W) the parts' masks (or alpha) in
+    the context frame; background_rgb (N, 3, H, W) the codec's decoded context background →
     (N, 3, H, W) frame in [0, 1] and (N, 1, H, W) the moved parts' union alpha.
     """
     n, k = geom_t.shape[:2]
