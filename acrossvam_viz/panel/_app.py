@@ -64,7 +64,6 @@ from acrossvam_viz.sinks.base import Sink
 ANY = "all"
 PICK = "(pick a sibling: same context, other text)"
 ROWS = ("context", "ground_truth", "persistence", "correct", "edited", "warp", "what_if", "shuffled", "mask")
-EDITED_ROWS = ("mask", "warp")  # rows drawn from the edited text's prediction
 CLIP_ROWS = ("context", "ground_truth", "persistence")  # drawn per clip; the others per rollout
 Z_SCALE = 0.05  # scene height per frame of the (x, y, t) trajectories (the image is 1 × 1)
 PAUSE_3D_S = 0.4  # a typing pause this long brings the 3D scene (and the zoom) up to the last typed text
@@ -485,7 +484,7 @@ class ClientPanel:
         strips.pop("warp", None)
         for row, img in strips.items():
             self.images[row].image = img
-            self.shown[row] = result.predictions["edited" if row in EDITED_ROWS else row]
+            self.shown[row] = result.predictions["edited" if row == "mask" else row]
         # The warp row follows the what-if particles while there are moves, else the edited text.
         source = "what_if" if "what_if" in result.predictions else "edited"
         pred = result.predictions[source]
