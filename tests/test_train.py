@@ -124,3 +124,29 @@ def test_stage_names() -> None:
     assert parse_stages("dynamics,codec") == ["codec", "dynamics"]
     with pytest.raises(ValueError, match="unknown stage"):
         parse_stages("codec,warp")
+
+
+def test_candidate_noise_perturbs_training_candidates_only(tiny_checkpoint: Path, simvrs_small: Path) -> None:
+    """``candidate_noise`` shakes the rolled-out positions of training candidates (more at later
+    future steps), never a candidate rendered without the training rng (validation)."""
+    from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
+    from acrossvam_core.train import decoder_stages as ds
+    from acrossvam_core.train.config import TrainConfig, get_train_preset
+
+    model = load_checkpoint(tiny_checkpoint).model
+    train = open_dataset(simvrs_small).split("train")
+    h = model.codec_hash()
+    cache = build_particle_cache(train, model.codec, h, simvrs_small / ".cache", progress=False)
+    text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
+    bank = ds.render_bank(model, train, cache, text, progress=False, noise=0.02)
+    idx, early, late = np.arange(len(bank)), np.full(len(bank), 4), np.full(len(bank), 8)
+
+    def alpha(t: np.ndarray, rng: np.random.Generator | None) -> torch.Tensor:
+        return ds.renders(model.codec, bank, idx, t, rng=rng).inputs.a_t
+
+    assert torch.equal(alpha(late, None), alpha(late, None))  # validation: the rollout as it is
+    moved_early = (alpha(early, np.random.default_rng(0)) - alpha(early, None)).abs().mean()
+    moved_late = (alpha(late, np.random.default_rng(0)) - alpha(late, None)).abs().mean()
+    assert 0 < moved_early < moved_late
+    with pytest.raises(ValueError, match="candidate_noise"):
+        TrainConfig(**{**get_train_preset("tiny").__dict__, "candidate_noise": -1.0})

@@ -40,7 +40,11 @@ class TrainConfig:
     leaves them near zero instead of holding the noise of its gradients); ``dynamics_ema`` is the
     decay of the weights' moving average that every dynamics run validates and keeps (0: the raw
     weights); ``object_weight`` is how much more often a dynamics batch draws a clip whose task names
-    an object (reach, push) than one that names none (1: uniform; every run alike, controls included).
+    an object (reach, push) than one that names none (1: uniform; every run alike, controls included);
+    ``candidate_noise`` is the std (image units) of Gaussian position noise, times the future step,
+    added to the rolled-out particles of the *training* candidates of stages iv and v (the dynamics
+    fits its training clips closely, so unperturbed candidates teach the decoder and the masks to trust
+    particles more than they deserve on new clips; validation candidates are never perturbed; 0: off).
     """
 
     codec: StageSchedule
@@ -61,6 +65,7 @@ class TrainConfig:
     film_decay: float = 0.0
     dynamics_ema: float = 0.0
     object_weight: float = 1.0
+    candidate_noise: float = 0.0
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
 
@@ -71,6 +76,8 @@ class TrainConfig:
             raise ValueError(f"film_decay must be >= 0 and dynamics_ema in [0, 1), got {self}")
         if self.object_weight <= 0.0:
             raise ValueError(f"object_weight must be > 0, got {self.object_weight}")
+        if self.candidate_noise < 0.0:
+            raise ValueError(f"candidate_noise must be >= 0, got {self.candidate_noise}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

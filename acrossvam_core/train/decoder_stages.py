@@ -42,7 +42,8 @@ class RenderBank:
     context appearance (N, K, A) and background (N, C_b, g, g) of frame C, true context geometry
     (N, K, 6) of frame C, rolled-out geometry (N, T, K, 6), and the part masks of frame C (N, K, H, W)
     bool, which the particle warp selects parts by (an inference-time input: the context particles
-    are computed from them; None: the codec's part alpha, as at inference without masks)."""
+    are computed from them; None: the codec's part alpha, as at inference without masks); ``noise``
+    the candidate perturbation of :class:`~acrossvam_core.train.config.TrainConfig` (0 for validation)."""
 
     clip_ids: list[str]
     frames: np.ndarray
@@ -52,6 +53,7 @@ class RenderBank:
     geom_c: Tensor
     rollout: Tensor
     parts_c: np.ndarray | None = None
+    noise: float = 0.0
 
     def __len__(self) -> int:
         return len(self.clip_ids)
@@ -65,6 +67,7 @@ def render_bank(
     *,
     limit: int | None = None,
     progress: bool = True,
+    noise: float = 0.0,
 ) -> RenderBank:
     clips = [c for c in ds if c.has_masks][:limit]
     ids = [c.clip_id for c in clips]
@@ -83,6 +86,7 @@ def render_bank(
         torch.from_numpy(y[:, C - 1]).float(),
         torch.from_numpy(roll).float(),
         np.stack([c.masks[C - 1] for c in clips]),  # type: ignore[index]
+        noise,
     )
 
 
@@ -98,13 +102,24 @@ class DecoderBatch:
 
 @torch.no_grad()
 def renders(
-    codec: ParticleCodec, bank: RenderBank, idx: np.ndarray, t: np.ndarray, *, warp: bool = False
+    codec: ParticleCodec,
+    bank: RenderBank,
+    idx: np.ndarray,
+    t: np.ndarray,
+    *,
+    warp: bool = False,
+    rng: np.random.Generator | None = None,
 ) -> DecoderBatch:
     """Decoder inputs and targets for clips ``idx`` at frame indices ``t`` (C ≤ t < T), on the
-    codec's device; ``warp`` adds the particle-guided warp ``w_t`` (a ``warp_base`` decoder's input)."""
+    codec's device; ``warp`` adds the particle-guided warp ``w_t`` (a ``warp_base`` decoder's input);
+    with ``rng`` and a bank's ``noise``, the rolled-out positions get that noise × the future step."""
     i, dev = torch.from_numpy(idx), codec.slot_embed.device
     app, bg = bank.app_c[i].to(dev), bank.bg_c[i].to(dev)
     geom_c, geom_t = bank.geom_c[i].to(dev), bank.rollout[i, torch.from_numpy(t)].to(dev)
+    if rng is not None and bank.noise > 0:
+        shake = rng.normal(0.0, bank.noise, (*geom_t.shape[:2], 2)) * (t - C + 1)[:, None, None]
+        geom_t = geom_t.clone()
+        geom_t[..., :2] += torch.from_numpy(shake).to(geom_t)
     r_c, a_c, part_alpha = codec.render(geom_c, app, bg)
     r_t, a_t, _ = codec.render(geom_t, app, bg)
     x_c = frames_tensor(bank.frames[idx, C - 1], dev)
@@ -150,7 +165,7 @@ def train_decoder(
     def step(_: int) -> tuple[Tensor, dict[str, float]]:
         idx = rng.integers(0, len(train), sched.batch)
         t = rng.integers(C, C + 5, sched.batch)
-        batch = renders(model.codec, train, idx, t, warp=decoder.cfg.warp_base)
+        batch = renders(model.codec, train, idx, t, warp=decoder.cfg.warp_base, rng=rng)
         g, _ = decoder(batch.inputs)
         return loss_fn(g, batch.x_t, batch.region)
 
@@ -184,10 +199,14 @@ class MaskBank:
 
 @torch.no_grad()
 def mask_bank(model: AcrossVAM, bank: RenderBank, *, bf16: bool, progress: bool = True) -> MaskBank:
+    """Every future step of every clip of ``bank`` as a stage-v candidate (perturbed by the bank's
+    ``noise``, seeded, where it has one)."""
     idx, t = _val_index(bank)
+    rng = np.random.default_rng(0) if bank.noise > 0 else None
     feats, gs, xcs, xts = [], [], [], []
     for s in tqdm(range(0, len(idx), 64), desc="mask candidates", unit="batch", disable=not progress):
-        batch = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64], warp=model.decoder.cfg.warp_base)
+        warp = model.decoder.cfg.warp_base
+        batch = renders(model.codec, bank, idx[s : s + 64], t[s : s + 64], warp=warp, rng=rng)
         with autocast(batch.x_t.device, bf16):
             g = model.decoder(batch.inputs)[0].float()
         feats.append(mask_features(g, batch.inputs).half())

@@ -490,7 +490,9 @@ def _stage_decoder(
         model, val, cache, text, limit=tcfg.decoder_val_clips, progress=progress
     )
     if "decoder" in stages:
-        tbank = decoder_stages.render_bank(model, train, cache, text, progress=progress)
+        tbank = decoder_stages.render_bank(
+            model, train, cache, text, progress=progress, noise=tcfg.candidate_noise
+        )
         run = StageRun(tcfg.decoder, seed, tcfg.bf16, progress=progress)
         res, has_lpips = decoder_stages.train_decoder(model, tbank, vbank, run)
         model.decoder.requires_grad_(False)
@@ -505,8 +507,9 @@ def _stage_decoder(
         del tbank
     if "mask" in stages:
         mtrain_bank = decoder_stages.render_bank(
-            model, train, cache, text, limit=tcfg.mask_train_clips, progress=progress
-        )
+            model, train, cache, text, limit=tcfg.mask_train_clips, progress=progress,
+            noise=tcfg.candidate_noise,
+        )  # fmt: skip
         mtrain = decoder_stages.mask_bank(model, mtrain_bank, bf16=tcfg.bf16, progress=progress)
         mval = decoder_stages.mask_bank(model, vbank, bf16=tcfg.bf16, progress=progress)
         for s in range(tcfg.mask_seeds):
