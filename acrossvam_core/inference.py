@@ -110,8 +110,8 @@ class EncodedContext:
     particles' decoded glimpses (1, K, 4, g, g); ``sourced`` says whether the particles came from
     masks or proposals (and holds the proposals and tracks); ``objects`` the scene's object slots
     from the context frames' label maps (1, C, N, ·), with their names, where the clip has them;
-    ``part_masks`` the last context frame's part masks (1, K, H, W) float, from which the context
-    particles were computed (the particle warp selects the parts by them; None: by the codec's alpha)."""
+    ``part_masks`` (1, K, H, W) float, what the particle warp selects the parts by: the last context
+    frame's masks the context particles were computed from, else the codec's rendered part alpha."""
 
     clip_id: str
     particles: Particles
@@ -123,10 +123,10 @@ class EncodedContext:
     a_c: torch.Tensor
     background_rgb: torch.Tensor
     glimpses: torch.Tensor
+    part_masks: torch.Tensor
     sourced: SourcedParticles | None = None
     objects: ObjectInputs | None = None
     object_names: tuple[str, ...] = ()
-    part_masks: torch.Tensor | None = None
 
     @property
     def source(self) -> str | None:
@@ -450,12 +450,13 @@ def encode_context(
 ) -> EncodedContext:
     """Context tensors from the context frames (C, H, W, 3), geometry (1, C, K, 6), appearance
     (1, C, K, A) and background latents (1, C, C_b, g, g) — shared by the session and the evaluation.
-    ``part_masks`` (1, K, H, W) of the last context frame; without them, ``sourced``'s."""
+    ``part_masks`` (1, K, H, W) of the last context frame; without them, ``sourced``'s, else the
+    codec's part alpha of the context particles."""
     c = CONTEXT_FRAMES
     codec = model.codec
     bg_rgb = codec.decode_background(background[:, c - 1])
     glimpses = codec.decode_glimpses(appearance[:, c - 1])
-    r_c, a_c, _ = codec.render(
+    r_c, a_c, part_alpha = codec.render(
         geometry[:, c - 1],
         appearance[:, c - 1],
         background[:, c - 1],
@@ -465,6 +466,7 @@ def encode_context(
     x_c = frames_tensor(frames[c - 1], geometry.device)[None]
     if part_masks is None and sourced is not None:
         part_masks = torch.from_numpy(np.asarray(sourced.masks[c - 1], np.float32))[None]
+    part_masks = part_alpha if part_masks is None else part_masks.to(geometry.device).float()
     return EncodedContext(
         clip_id,
         Particles(geometry=geometry, appearance=appearance),
@@ -476,8 +478,8 @@ def encode_context(
         a_c,
         bg_rgb,
         glimpses,
+        part_masks,
         sourced,
-        part_masks=None if part_masks is None else part_masks.to(geometry.device).float(),
     )
 
 
@@ -502,28 +504,18 @@ def decode_future(
 
 
 @torch.inference_mode()
-def warp_future(
-    model: AcrossVAM, ctx: EncodedContext, future: torch.Tensor, *, part_alpha: torch.Tensor | None = None
-) -> torch.Tensor:
+def warp_future(model: AcrossVAM, ctx: EncodedContext, future: torch.Tensor) -> torch.Tensor:
     """Particle-guided motion frames (N·F, 3, H, W) in [0, 1] for future geometry (N, F, K, 6): the
-    last context frame's part pixels moved by the particles (``model.warp.particle_warp``). The parts
-    are selected by ``part_alpha`` (1, K, H, W), else the context's ``part_masks`` (the masks the
-    context particles were computed from), else the codec's rendered part alpha."""
-    c, codec = CONTEXT_FRAMES, model.codec
-    geom_c = ctx.particles.geometry[:, c - 1]
-    part_alpha = ctx.part_masks if part_alpha is None else part_alpha
-    if part_alpha is None:
-        app_c = ctx.particles.appearance[:, c - 1]  # type: ignore[index]
-        _, _, part_alpha = codec.render(
-            geom_c, app_c, ctx.background[:, c - 1], background_rgb=ctx.background_rgb, glimpses=ctx.glimpses
-        )
+    last context frame's part pixels, selected by the context's ``part_masks``, moved by the particles
+    (``model.warp.particle_warp``)."""
+    geom_c = ctx.particles.geometry[:, CONTEXT_FRAMES - 1]
     m = future.shape[0] * future.shape[1]
     frame, _ = particle_warp(
-        codec,
+        model.codec,
         ctx.x_c.expand(m, -1, -1, -1),
         geom_c.expand(m, -1, -1),
         future.flatten(0, 1),
-        part_alpha.expand(m, -1, -1, -1),
+        ctx.part_masks.expand(m, -1, -1, -1),
         ctx.background_rgb.expand(m, -1, -1, -1),
     )
     return frame

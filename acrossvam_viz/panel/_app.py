@@ -481,7 +481,7 @@ class ClientPanel:
         new = {k: p for k, p in result.predictions.items() if self.shown.get(k) is not p}
         objects = self._objects()
         strips = views.prediction_strips(new, result.gt_geometry, objects=objects)  # mask row: "edited"
-        strips.pop("warp", None)
+        warp_image = strips.pop("warp", None)  # drawn below: the row may follow the what-if instead
         for row, img in strips.items():
             self.images[row].image = img
             self.shown[row] = result.predictions["edited" if row == "mask" else row]
@@ -489,7 +489,9 @@ class ClientPanel:
         source = "what_if" if "what_if" in result.predictions else "edited"
         pred = result.predictions[source]
         if self.shown.get("warp") is not pred and pred.warp is not None:
-            self.images["warp"].image = views.warp_strip(pred, result.gt_geometry)
+            if warp_image is None or source != "edited":
+                warp_image = views.warp_strip(pred, result.gt_geometry)
+            self.images["warp"].image = warp_image
             self.images["warp"].label = views.WARP_LABELS[source]
             self.shown["warp"], self.warp_source = pred, source
             strips["warp"] = self.images["warp"].image
