@@ -4,11 +4,12 @@ inputs, the step conditioning, delivery's blend and both masks."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 import torch
 
-from acrossvam_core.model.config import get_preset
+from acrossvam_core.model.config import ModelConfig, get_preset
 from acrossvam_core.model.decoder import DecoderInputs, MotionAppearanceDecoder
 from acrossvam_core.model.delivery import BlendMask, deliver, fixed_alpha_mask, mask_features
 
@@ -139,3 +140,68 @@ def test_decoder_batch_sizes(b: int) -> None:
     with torch.no_grad():
         g, _ = _decoder()(_inputs(b=b))
     assert g.shape[0] == b
+
+
+def _diff_decoder(seed: int = 0, **kw: object) -> MotionAppearanceDecoder:
+    torch.manual_seed(seed)
+    cfg = dataclasses.replace(get_preset("tiny").decoder, prior="diff", **kw)  # type: ignore[arg-type]
+    return MotionAppearanceDecoder(cfg).eval()
+
+
+def test_diff_prior_is_deterministic_and_shaped_like_the_dense_one() -> None:
+    """The DiffPrior decodes the same frame twice (inference integrates from h_C, no noise), has the
+    DensePrior's output shapes, and starts (zero last layer) at h_C like it."""
+    dec, x = _diff_decoder(), _inputs()
+    assert type(dec.prior).__name__ == "FlowPrior"
+    with torch.no_grad():
+        g1, h1 = dec(x)
+        g2, h2 = dec(x)
+        assert torch.equal(g1, g2) and torch.equal(h1, h2)
+        assert h1.shape == _decoder()(x)[1].shape
+        assert torch.equal(h1, dec.app_encoder(x.x_c))  # zero-initialised velocity: ĥ_t = h_C
+        torch.nn.init.normal_(dec.prior.out.weight, std=0.1)
+        one, two = _diff_decoder(prior_steps=1), _diff_decoder(prior_steps=2)
+        one.load_state_dict(dec.state_dict())
+        two.load_state_dict(dec.state_dict())
+        assert not torch.allclose(one(x)[1], two(x)[1])  # the Euler steps are real steps
+
+
+def test_prior_losses_train_towards_the_true_code() -> None:
+    """``fit``'s code loss falls on a fixed batch for both priors (the target is E_app(x_t), without
+    gradient into the encoder through the target), and DensePrior's loss is its L1 error."""
+    x, x_t = _inputs(b=4), _inputs(b=4, seed=3).x_c
+    for dec in (_decoder(), _diff_decoder()):
+        dec.train()
+        opt = torch.optim.Adam(dec.prior.parameters(), lr=3e-3)
+        losses = []
+        for _ in range(30):
+            torch.manual_seed(0)  # the same noise and τ each step: a fixed objective
+            g, loss = dec.fit(x, x_t)
+            assert g.shape == x_t.shape
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert losses[-1] < 0.7 * losses[0], (type(dec.prior).__name__, losses[0], losses[-1])
+    dense = _decoder()
+    with torch.no_grad():
+        h_c, target = dense.app_encoder(x.x_c), dense.app_encoder(x_t)
+        h_t, l1 = dense.prior.fit(h_c, x.r_c, x.a_c, x.r_t, x.a_t, x.step, target)
+    assert torch.allclose(l1, (h_t - target).abs().mean())
+
+
+def test_dense_prior_keeps_its_checkpoint_names_and_configs_round_trip() -> None:
+    """Committed checkpoints load: the DensePrior's parameter names are unchanged (no flow-time
+    embedding); the DiffPrior adds only ``time_embed``; the new config keys survive JSON."""
+    dense = set(_decoder().prior.state_dict())
+    assert not any(k.startswith("time_embed") for k in dense)
+    assert {"step_embed.weight", "inp.weight", "out.weight", "out.bias"} <= dense
+    diff = set(_diff_decoder().prior.state_dict())
+    assert {k.split(".")[0] for k in diff - dense} == {"time_embed"}
+    cfg = dataclasses.replace(get_preset("tiny").decoder, prior="diff", prior_steps=3, flow_noise=0.25)
+    model_cfg = dataclasses.replace(get_preset("tiny"), decoder=cfg)
+    assert ModelConfig.from_dict(json.loads(json.dumps(model_cfg.to_dict()))) == model_cfg
+    with pytest.raises(ValueError, match="prior"):
+        dataclasses.replace(cfg, prior="ddpm")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="prior_steps"):
+        dataclasses.replace(cfg, prior_steps=0)

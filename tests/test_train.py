@@ -61,9 +61,11 @@ def test_particle_cache_is_keyed_by_codec(tiny_checkpoint: Path, simvrs_small: P
 
 
 def test_decoder_stage_rebuilds_from_the_preset(tiny_run: Path, simvrs_small: Path, tmp_path: Path) -> None:
-    """Rerunning stage iv on a checkpoint retrains a fresh decoder of the preset's config."""
+    """Rerunning stage iv on a checkpoint retrains a fresh decoder of the preset's config (its prior
+    replaced by ``prior``; that option needs the decoder stage)."""
     import shutil
 
+    from acrossvam_core.errors import UsageError
     from acrossvam_core.model.config import get_preset
     from acrossvam_core.train.pipeline import run_training
 
@@ -76,6 +78,15 @@ def test_decoder_stage_rebuilds_from_the_preset(tiny_run: Path, simvrs_small: Pa
         assert torch.equal(v, after.dynamics.state_dict()[k]), k
     old = before.decoder.state_dict()
     assert any(not torch.equal(v, old[k]) for k, v in after.decoder.state_dict().items())
+    # --prior diff: the same stage with the flow-matching prior, its code loss logged per step.
+    run_training(simvrs_small, tmp_path, preset="tiny", stages=["decoder"], progress=False, prior="diff")
+    diff = load_checkpoint(tmp_path / "checkpoint")
+    assert diff.model.config.decoder.prior == "diff"
+    assert type(diff.model.decoder.prior).__name__ == "FlowPrior"
+    assert all(h["code"] >= 0 for h in diff.extra["history"]["decoder"] if "code" in h)
+    assert any("code" in h for h in diff.extra["history"]["decoder"])
+    with pytest.raises(UsageError, match="--prior"):
+        run_training(simvrs_small, tmp_path, preset="tiny", stages=["mask"], progress=False, prior="diff")
 
 
 def test_runs_adds_a_control_as_the_full_stage_trains_it(

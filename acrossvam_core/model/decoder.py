@@ -5,7 +5,10 @@ proposals from context particles (``r_C, α_C``) and from predicted particles (`
 here sees a future frame.
 
 - ``E_app``: ``h_C = E_app(x_C)``, a 4 × 32 × 32 residual code of the last context frame only;
-- ``P_ψ`` (DensePrior, deterministic): ``ĥ_t = h_C + P_ψ(h_C, r_C, α_C, r_t, α_t, t − C)``;
+- ``P_ψ``: the residual code of frame t, ``ĥ_t``, from ``(h_C, r_C, α_C, r_t, α_t, t − C)``: the
+  DensePrior regresses it, ``ĥ_t = h_C + P_ψ(…)``; the DiffPrior (``prior="diff"``) integrates a
+  flow-matching velocity field from ``h_C`` in ``prior_steps`` Euler steps. Both learn from the true
+  frame's code ``E_app(x_t)`` — a target only, never an input;
 - ``R_φ``: ``g_t = clip(x_C + R_φ(r_t, α_t, ĥ_t, x_C))``, a small U-Net predicting a residual on the
   context frame, so static pixels start out as persistence. With ``warp_base`` it also sees the
   particle-guided warp ``w_t`` (x_C's part pixels moved along the predicted particles,
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -35,10 +39,17 @@ class DecoderConfig:
     future: int = 5
     image_size: int = 128
     warp_base: bool = False  # the refiner's residual base: the particle warp w_t instead of x_C
+    prior: Literal["dense", "diff"] = "dense"  # P_ψ: DensePrior (regression) or DiffPrior (flow matching)
+    prior_steps: int = 2  # the DiffPrior's Euler steps at inference
+    flow_noise: float = 0.5  # std of the DiffPrior's source around h_C during training, in code units
 
     def __post_init__(self) -> None:
         if self.image_size % self.code_size:
             raise ValueError("decoder.image_size must be a multiple of code_size")
+        if self.prior not in ("dense", "diff"):
+            raise ValueError(f"decoder.prior must be 'dense' or 'diff', got {self.prior!r}")
+        if self.prior_steps < 1 or self.flow_noise < 0:
+            raise ValueError("decoder.prior_steps must be >= 1 and flow_noise >= 0")
 
 
 @dataclass(frozen=True)
@@ -112,31 +123,87 @@ class AppearanceEncoder(nn.Module):
         return self.net(x)
 
 
-class DensePrior(nn.Module):
-    """``P_ψ``: residual-code prediction at the code resolution, conditioned on the step ``t − C``."""
+class _PriorNet(nn.Module):
+    """The residual network both priors are: the code and the pooled renders at the code
+    resolution, FiLM-conditioned on the step ``t − C`` (and the DiffPrior's flow time τ). Its
+    parameter names are the DensePrior's since the first checkpoint."""
 
-    def __init__(self, cfg: DecoderConfig) -> None:
+    def __init__(self, cfg: DecoderConfig, *, flow_time: bool) -> None:
         super().__init__()
-        self.cfg = cfg
         w = cfg.prior_width
         self.step_embed = nn.Embedding(cfg.future + 1, 32)
+        self.time_embed = nn.Sequential(nn.Linear(1, 32), nn.SiLU(), nn.Linear(32, 32)) if flow_time else None
         self.inp = nn.Conv2d(cfg.code_channels + 8, w, 3, padding=1)
         self.blocks = nn.ModuleList(_ResBlock(w, 32) for _ in range(cfg.prior_blocks))
         self.out = nn.Conv2d(w, cfg.code_channels, 3, padding=1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)  # type: ignore[arg-type]
 
+    def net(self, h: Tensor, ctx: Tensor, step: Tensor, tau: Tensor | None = None) -> Tensor:
+        """h (B, 4, 32, 32); ctx (B, 8, 32, 32) pooled renders; step (B,); τ (B,) in [0, 1]."""
+        x = self.inp(torch.cat([h, ctx], 1))
+        cond = self.step_embed(step)
+        if self.time_embed is not None and tau is not None:
+            cond = cond + self.time_embed(tau[:, None].to(cond.dtype))
+        for blk in self.blocks:
+            x = blk(x, cond)
+        return self.out(x)
+
+
+def _pooled(h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor) -> Tensor:
+    size = h_c.shape[-2:]
+    return F.adaptive_avg_pool2d(torch.cat([r_c, a_c, r_t, a_t], 1), (size[0], size[1]))
+
+
+class DensePrior(_PriorNet):
+    """``P_ψ``, deterministic: ``ĥ_t = h_C + net(h_C, renders, t − C)``, regressed on ``E_app(x_t)``."""
+
+    def __init__(self, cfg: DecoderConfig) -> None:
+        super().__init__(cfg, flow_time=False)
+
     def forward(
         self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor
     ) -> Tensor:
         """h_c (B, 4, 32, 32); r (B, 3, H, W); α (B, 1, H, W); step (B,) in 1..future → ĥ_t (B, 4, 32, 32)."""
-        size = h_c.shape[-2:]
-        ctx = F.adaptive_avg_pool2d(torch.cat([r_c, a_c, r_t, a_t], 1), (size[0], size[1]))
-        x = self.inp(torch.cat([h_c, ctx], 1))
-        cond = self.step_embed(step)
-        for blk in self.blocks:
-            x = blk(x, cond)
-        return h_c + self.out(x)
+        return h_c + self.net(h_c, _pooled(h_c, r_c, a_c, r_t, a_t), step)
+
+    def fit(self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor,
+            target: Tensor) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """Training: (ĥ_t, its L1 error against the true frame's code ``target``)."""
+        h_t = self(h_c, r_c, a_c, r_t, a_t, step)
+        return h_t, (h_t - target).abs().mean()
+
+
+class FlowPrior(_PriorNet):
+    """``P_ψ`` as the DiffPrior: a velocity field ``v(h_τ, τ | h_C, renders, t − C)`` trained by flow
+    matching on the straight path from ``h_0 = h_C + σ·ε`` to ``h_1 = E_app(x_t)`` (one noise level τ
+    per example per step, so a training step costs what the DensePrior's does, plus the sample the
+    refiner reads). Inference integrates from ``h_C`` itself (ε = 0: deterministic, so a panel edit
+    or a rerun decodes the same frame) in ``prior_steps`` Euler steps."""
+
+    def __init__(self, cfg: DecoderConfig) -> None:
+        super().__init__(cfg, flow_time=True)
+        self.steps, self.noise = cfg.prior_steps, cfg.flow_noise
+
+    def forward(
+        self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor
+    ) -> Tensor:
+        """The same inputs and output as :class:`DensePrior`: ``prior_steps`` Euler steps from h_C."""
+        ctx, h = _pooled(h_c, r_c, a_c, r_t, a_t), h_c
+        for k in range(self.steps):
+            tau = torch.full((h.shape[0],), k / self.steps, device=h.device)
+            h = h + self.net(h, ctx, step, tau) / self.steps
+        return h
+
+    def fit(self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor,
+            target: Tensor) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """Training: (the inference sample ĥ_t, the flow-matching loss ‖v(h_τ, τ) − (h_1 − h_0)‖²)."""
+        ctx = _pooled(h_c, r_c, a_c, r_t, a_t)
+        h0 = h_c + self.noise * torch.randn_like(h_c)
+        tau = torch.rand(h_c.shape[0], device=h_c.device)
+        t4 = tau[:, None, None, None].to(h_c.dtype)
+        v = self.net((1 - t4) * h0 + t4 * target, ctx, step, tau)
+        return self(h_c, r_c, a_c, r_t, a_t, step), (v.float() - (target - h0).float()).pow(2).mean()
 
 
 class Refiner(nn.Module):
@@ -181,7 +248,7 @@ class MotionAppearanceDecoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.app_encoder = AppearanceEncoder(cfg)
-        self.prior = DensePrior(cfg)
+        self.prior: DensePrior | FlowPrior = DensePrior(cfg) if cfg.prior == "dense" else FlowPrior(cfg)
         self.refiner = Refiner(cfg)
 
     def forward(self, inputs: DecoderInputs) -> tuple[Tensor, Tensor]:
@@ -191,3 +258,13 @@ class MotionAppearanceDecoder(nn.Module):
         h_c = self.app_encoder(x.x_c) if x.h_c is None else x.h_c
         h_t = self.prior(h_c, x.r_c, x.a_c, x.r_t, x.a_t, x.step)
         return self.refiner(x.r_t, x.a_t, h_t, x.x_c, x.w_t), h_t
+
+    def fit(self, inputs: DecoderInputs, x_t: Tensor) -> tuple[Tensor, Tensor]:
+        """Training: (g_t, the prior's loss against ``E_app(x_t)``, the true frame's residual code — a
+        target only, without gradient, so the encoder is shaped by the frames it must reconstruct)."""
+        x = inputs
+        h_c = self.app_encoder(x.x_c) if x.h_c is None else x.h_c
+        with torch.no_grad():
+            target = self.app_encoder(x_t)
+        h_t, code_loss = self.prior.fit(h_c, x.r_c, x.a_c, x.r_t, x.a_t, x.step, target)
+        return self.refiner(x.r_t, x.a_t, h_t, x.x_c, x.w_t), code_loss

@@ -110,6 +110,7 @@ def model_summary(config: ModelConfig) -> dict[str, Any]:
     summary["preset"] = config.name
     summary["text_tower"] = config.text_tower
     summary["text_dim"] = config.dynamics.text_dim
+    summary["decoder_prior"] = config.decoder.prior  # dense (DensePrior) or diff (flow-matching DiffPrior)
     summary["dynamics_config"] = config.to_dict()["dynamics"]
     # The object slots (one shared embedding, the appearance projection, the referring score's text
     # and appearance maps and vector, the named-object offset's input weights); the paper has none.

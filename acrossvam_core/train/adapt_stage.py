@@ -52,6 +52,9 @@ from acrossvam_core.train.loop import LoopResult, StageRun
 from acrossvam_core.train.stages import TextVariants, TrajectoryBank, rollout_error, train_dynamics
 
 C = CONTEXT_FRAMES
+# The adapt stage's decoder fine-tuning keeps the appearance loss alone, as checkpoints/droid-adapted
+# was trained (before the prior's residual-code supervision, TrainConfig.code_weight, existed).
+ADAPT_CODE_WEIGHT = 0.0
 
 
 @dataclass(frozen=True)
@@ -172,7 +175,9 @@ def oof_mask_bank(
         rest = [i for i in range(len(rw)) if i not in held_set]
         model.decoder = copy.deepcopy(start).requires_grad_(True)
         run = StageRun(acfg.fold_decoder, seed + 10 + f, bf16, progress=progress)
-        decoder_stages.train_decoder(model, render_bank(model, rw.subset(rest)), vbank, run)
+        decoder_stages.train_decoder(
+            model, render_bank(model, rw.subset(rest)), vbank, run, ADAPT_CODE_WEIGHT
+        )
         held_bank = render_bank(model, rw.subset(held))
         banks.append(decoder_stages.mask_bank(model, held_bank, bf16=bf16, progress=progress))
     model.decoder = final
@@ -208,7 +213,9 @@ def run_adapt(
     model.decoder.requires_grad_(True)
     score0 = decoder_stages.raw_psnr(model, vbank, bf16)
     out["decoder"] = keep_if_better(
-        model.decoder, score0, lambda: decoder_stages.train_decoder(model, tbank, vbank, run)[0]
+        model.decoder,
+        score0,
+        lambda: decoder_stages.train_decoder(model, tbank, vbank, run, ADAPT_CODE_WEIGHT)[0],
     )
     model.decoder.requires_grad_(False)
     mtrain = oof_mask_bank(model, start, tr, vbank, acfg, seed, bf16, progress)

@@ -44,7 +44,9 @@ class TrainConfig:
     ``candidate_noise`` is the std (image units) of Gaussian position noise, times the future step,
     added to the rolled-out particles of the *training* candidates of stages iv and v (the dynamics
     fits its training clips closely, so unperturbed candidates teach the decoder and the masks to trust
-    particles more than they deserve on new clips; validation candidates are never perturbed; 0: off).
+    particles more than they deserve on new clips; validation candidates are never perturbed; 0: off);
+    ``code_weight`` weighs the prior's own loss against the true frame's residual code (L1 for the
+    DensePrior, the flow-matching loss for the DiffPrior) beside the appearance loss in stage iv.
     """
 
     codec: StageSchedule
@@ -66,6 +68,7 @@ class TrainConfig:
     dynamics_ema: float = 0.0
     object_weight: float = 1.0
     candidate_noise: float = 0.0
+    code_weight: float = 0.1
     name: str = "custom"
     notes: dict[str, Any] = field(default_factory=dict)
 
@@ -78,6 +81,8 @@ class TrainConfig:
             raise ValueError(f"object_weight must be > 0, got {self.object_weight}")
         if self.candidate_noise < 0.0:
             raise ValueError(f"candidate_noise must be >= 0, got {self.candidate_noise}")
+        if self.code_weight < 0.0:
+            raise ValueError(f"code_weight must be >= 0, got {self.code_weight}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

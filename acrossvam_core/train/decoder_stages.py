@@ -150,9 +150,10 @@ def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
 
 
 def train_decoder(
-    model: AcrossVAM, train: RenderBank, val: RenderBank, run: StageRun
+    model: AcrossVAM, train: RenderBank, val: RenderBank, run: StageRun, code_weight: float = 0.1
 ) -> tuple[LoopResult, bool]:
-    """Stage (iv): returns the loop result and whether LPIPS (real weights) was part of the loss."""
+    """Stage (iv): the appearance loss of g_t plus ``code_weight`` × the prior's loss against the
+    true frame's code; returns the loop result and whether LPIPS (real weights) was part of the loss."""
     torch.manual_seed(run.seed)
     rng = np.random.default_rng(run.seed)
     sched, bf16 = run.schedule, run.bf16
@@ -166,8 +167,10 @@ def train_decoder(
         idx = rng.integers(0, len(train), sched.batch)
         t = rng.integers(C, C + 5, sched.batch)
         batch = renders(model.codec, train, idx, t, warp=decoder.cfg.warp_base, rng=rng)
-        g, _ = decoder(batch.inputs)
-        return loss_fn(g, batch.x_t, batch.region)
+        g, code_loss = decoder.fit(batch.inputs, batch.x_t)
+        loss, logs = loss_fn(g, batch.x_t, batch.region)
+        logs["code"] = code_loss.item()
+        return loss + code_weight * code_loss.float(), logs
 
     res = fit(decoder, step, lambda: raw_psnr(model, val, bf16), run, desc="stage iv: prior+refiner")
     return res, loss_fn.has_lpips

@@ -40,7 +40,7 @@ from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
 from acrossvam_core.model.proposals import ProposalEncoder
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
-from acrossvam_core.runtime import module_device
+from acrossvam_core.runtime import module_device, native_bf16
 from acrossvam_core.train import decoder_stages, distributed
 from acrossvam_core.train.adapt_stage import run_adapt
 from acrossvam_core.train.config import ADAPT, STAGES, TrainConfig, get_adapt_preset, get_train_preset
@@ -98,6 +98,7 @@ def run_training(
     device: str | torch.device = "cpu",
     init: str | Path | None = None,
     runs: Sequence[str] | None = None,
+    prior: str | None = None,
 ) -> TrainReport:
     """Run the requested stages on ``device``; returns where the checkpoint went and the validation
     metrics. ``stages == ["adapt"]`` fine-tunes the checkpoint ``init`` (default: OUT's) on the
@@ -105,19 +106,18 @@ def run_training(
 
     ``loro`` names robots for leave-one-robot-out dynamics variants (``dynamics@loro_<robot>``),
     trained on the train/val clips of every other robot; they need a trained codec (cache).
-
     ``runs`` (with the ``dynamics`` stage) trains only those dynamics runs (``main``, ``seed1``,
     ``text_free_seed2``, ...) and keeps the checkpoint's others: a control added to a trained
     checkpoint gets the same schedule, seed and data as if every run had been trained together.
-    """
+    ``prior`` (``dense`` or ``diff``, with the ``decoder`` stage) overrides the preset decoder's P_ψ."""
     if list(stages) == [ADAPT]:
         return run_adaptation(data, out, init, preset=preset, seed=seed, progress=progress, device=device)
-    _check_usage(stages, variants, init, runs)
+    _check_usage(stages, variants, init, runs, prior)
     data, out, device = Path(data), Path(out), torch.device(device)
     distributed.init(device)
     progress = progress and distributed.is_main()
     ds = open_dataset(data)
-    tcfg = get_train_preset(preset)
+    tcfg = _train_config(preset, device)
     ckpt_dir, state = out / CHECKPOINT_DIR, out / "state"
     if not resume and distributed.is_main():
         _clear_states(state)
@@ -150,7 +150,7 @@ def run_training(
     if "decoder" in stages or "mask" in stages:
         assert cache is not None
         if "decoder" in stages:
-            _fresh_decoder(model, preset, seed, device)
+            _fresh_decoder(model, preset, seed, device, prior)
         _stage_decoder(model, train, val, cache, tcfg, seed, set(stages), progress, extra)
         for stage in ("decoder", "mask"):
             if stage in stages:
@@ -235,10 +235,26 @@ def _fresh_dynamics(model: AcrossVAM, preset: str, seed: int, device: torch.devi
     model.variants.clear()
 
 
+def _train_config(preset: str, device: torch.device) -> TrainConfig:
+    """The preset's schedules, bf16 off on a CPU that would emulate it: oneDNN emulates bf16 without
+    AVX512-BF16 / AMX, and a stage-iv step ran ~20x slower than fp32 on an AVX2-only EPYC (52 s
+    against 2.7 s at batch 16); the record says which one ran."""
+    tcfg = get_train_preset(preset)
+    if tcfg.bf16 and device.type == "cpu" and not native_bf16():
+        tcfg = dataclasses.replace(tcfg, bf16=False)
+    return tcfg
+
+
 def _check_usage(
-    stages: Sequence[str], variants: bool, init: str | Path | None, runs: Sequence[str] | None
+    stages: Sequence[str],
+    variants: bool,
+    init: str | Path | None,
+    runs: Sequence[str] | None,
+    prior: str | None = None,
 ) -> None:
     """One error line, before any data is read, for options that do not go together."""
+    if prior is not None and "decoder" not in stages:
+        raise UsageError("--prior picks the decoder's prior: use it with the decoder stage")
     if init is not None:
         raise UsageError("--init starts the adapt stage from a checkpoint: use it with --stages adapt")
     if runs is not None and ("dynamics" not in stages or not variants):
@@ -270,10 +286,16 @@ def _dynamics_start(
         model.variants.update(kept)
 
 
-def _fresh_decoder(model: AcrossVAM, preset: str, seed: int, device: torch.device) -> None:
-    """Stage iv starts from a fresh decoder of the preset's config, also when it continues from a
-    checkpoint: a rerun retrains the decoder rather than fine-tuning the previous one."""
-    model.config = dataclasses.replace(model.config, decoder=get_preset(preset).decoder)
+def _fresh_decoder(
+    model: AcrossVAM, preset: str, seed: int, device: torch.device, prior: str | None = None
+) -> None:
+    """Stage iv starts from a fresh decoder of the preset's config (its prior replaced by ``prior``
+    where given), also when it continues from a checkpoint: a rerun retrains the decoder rather than
+    fine-tuning the previous one."""
+    dcfg = get_preset(preset).decoder
+    if prior is not None:
+        dcfg = dataclasses.replace(dcfg, prior=prior)  # type: ignore[arg-type]  # validated there
+    model.config = dataclasses.replace(model.config, decoder=dcfg)
     torch.manual_seed(seed)
     model.decoder = MotionAppearanceDecoder(model.config.decoder).to(device)
 
@@ -494,7 +516,7 @@ def _stage_decoder(
             model, train, cache, text, progress=progress, noise=tcfg.candidate_noise
         )
         run = StageRun(tcfg.decoder, seed, tcfg.bf16, progress=progress)
-        res, has_lpips = decoder_stages.train_decoder(model, tbank, vbank, run)
+        res, has_lpips = decoder_stages.train_decoder(model, tbank, vbank, run, tcfg.code_weight)
         model.decoder.requires_grad_(False)
         extra["metrics"].update(
             decoder_val_raw_psnr=round(res.best_score, 3),

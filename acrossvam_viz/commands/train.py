@@ -52,6 +52,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "keeping the checkpoint's other runs: adds a control to a trained checkpoint exactly as a "
         "full dynamics stage would train it (default: every run)",
     )
+    p.add_argument(
+        "--prior",
+        choices=("dense", "diff"),
+        default=None,
+        help="the decoder's residual prior P_ψ for the decoder stage: dense (regression) or diff "
+        "(flow matching, 2 Euler steps at inference); default: the preset's",
+    )
     p.add_argument("--resume", action="store_true", help="continue interrupted stages from OUT/state")
     add_device_arg(p)
     p.set_defaults(func=_train)
@@ -78,6 +85,7 @@ def _train(args: argparse.Namespace) -> int:
         device=resolve_device(args.device),
         init=args.init,
         runs=None if args.runs is None else [r for r in args.runs.split(",") if r],
+        prior=args.prior,
     )
     if distributed.is_main():
         for line in report.lines():
