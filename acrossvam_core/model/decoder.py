@@ -189,7 +189,10 @@ class FlowPrior(_PriorNet):
         self, h_c: Tensor, r_c: Tensor, a_c: Tensor, r_t: Tensor, a_t: Tensor, step: Tensor
     ) -> Tensor:
         """The same inputs and output as :class:`DensePrior`: ``prior_steps`` Euler steps from h_C."""
-        ctx, h = _pooled(h_c, r_c, a_c, r_t, a_t), h_c
+        return self._integrate(h_c, _pooled(h_c, r_c, a_c, r_t, a_t), step)
+
+    def _integrate(self, h_c: Tensor, ctx: Tensor, step: Tensor) -> Tensor:
+        h = h_c
         for k in range(self.steps):
             tau = torch.full((h.shape[0],), k / self.steps, device=h.device)
             h = h + self.net(h, ctx, step, tau) / self.steps
@@ -203,7 +206,8 @@ class FlowPrior(_PriorNet):
         tau = torch.rand(h_c.shape[0], device=h_c.device)
         t4 = tau[:, None, None, None].to(h_c.dtype)
         v = self.net((1 - t4) * h0 + t4 * target, ctx, step, tau)
-        return self(h_c, r_c, a_c, r_t, a_t, step), (v.float() - (target - h0).float()).pow(2).mean()
+        loss = (v.float() - (target - h0).float()).pow(2).mean()
+        return self._integrate(h_c, ctx, step), loss
 
 
 class Refiner(nn.Module):

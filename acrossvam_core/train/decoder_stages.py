@@ -150,7 +150,7 @@ def _val_index(bank: RenderBank) -> tuple[np.ndarray, np.ndarray]:
 
 
 def train_decoder(
-    model: AcrossVAM, train: RenderBank, val: RenderBank, run: StageRun, code_weight: float = 0.1
+    model: AcrossVAM, train: RenderBank, val: RenderBank, run: StageRun, code_weight: float
 ) -> tuple[LoopResult, bool]:
     """Stage (iv): the appearance loss of g_t plus ``code_weight`` × the prior's loss against the
     true frame's code; returns the loop result and whether LPIPS (real weights) was part of the loss."""
