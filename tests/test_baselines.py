@@ -63,6 +63,40 @@ def test_bootstrap_resamples_a_group_as_one_unit() -> None:
     assert np.isnan(reduction(0.5, 0.0))  # undefined where the reference error is 0
 
 
+def _seed_errors(adds: dict[str, float], noise: float, n: int = 60) -> object:
+    """WindowErrors with a text-free run per seed and a control that adds ``adds[seed]`` (as a share of
+    each window's text-free error) plus independent per-window noise of relative size ``noise``."""
+    from acrossvam_core.eval.trajectory import WindowErrors
+
+    rng = np.random.default_rng(3)
+    free = {s: rng.uniform(0.01, 0.03, n) for s in adds}
+    ctl = {s: free[s] * (1 - adds[s] / 100) * (1 + noise * rng.standard_normal(n)) for s in adds}
+    pe = free["seed0"] * 2
+    base: dict[str, np.ndarray | None] = {"persistence": pe, "constant_velocity": pe}
+    base["text_free"] = free["seed0"]
+    controls = {"correct": (free["seed0"] / 2, pe)}
+    controls.update({k: (ctl["seed0"], pe) for k in ("pseudo_text", "random_label")})
+    seeds = {s: free[s] / 2 for s in adds if s != "seed0"}
+    extra = {s: {k: free[s] if k == "text_free" else ctl[s] for k in text_sources.CONTROLS} for s in seeds}
+    return WindowErrors(np.arange(n), base, controls, {"seed0": free["seed0"] / 2, **seeds}, {}, 0, extra)
+
+
+def test_the_seed_mean_of_what_a_control_adds_has_its_own_interval() -> None:
+    """Without per-window noise every resample gives each seed's exact share, so the interval of the
+    mean collapses on the mean; with independent noise per seed it is narrower than one seed's."""
+    from acrossvam_core.eval.trajectory import by_seed_entry
+
+    adds = {"seed0": -4.0, "seed1": 1.0, "seed2": 6.0}
+    exact = by_seed_entry(_seed_errors(adds, 0.0))["pseudo_text"]  # type: ignore[arg-type]
+    assert exact["mean_adds_pct"] == pytest.approx(1.0)
+    np.testing.assert_allclose(exact["mean_adds_ci95"], [1.0, 1.0], atol=1e-9)
+    noisy = by_seed_entry(_seed_errors(adds, 0.3))["pseudo_text"]  # type: ignore[arg-type]
+    lo, hi = noisy["mean_adds_ci95"]
+    assert lo < noisy["mean_adds_pct"] < hi
+    single = [c[1] - c[0] for c in noisy["adds_ci95"].values()]
+    assert hi - lo < 0.8 * float(np.mean(single))
+
+
 def _every_task() -> list[dict]:
     from acrossvam_core.data.simvrs.scene import COLOURS, SHAPES
 
@@ -186,6 +220,8 @@ def test_eval_reports_the_baselines_controls_and_intervals(evals: dict) -> None:
             adds = by_seed[source]["adds_pct"]
             assert set(adds) == {"seed0", "seed1", "seed2"}, (proto, source)
             assert by_seed[source]["mean_adds_pct"] == pytest.approx(np.mean(list(adds.values())))
+            lo, hi = by_seed[source]["mean_adds_ci95"]
+            assert lo <= hi, (proto, source)
         assert adds["seed0"] == pytest.approx(lang["random_label"]["adds_pct"])
         assert by_seed["text"]["adds_pct"]["seed0"] == pytest.approx(lang["text_adds_pct"])
         pair = by_seed["text_free_pair"]

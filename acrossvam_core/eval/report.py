@@ -225,8 +225,9 @@ def by_seed_table(m: dict[str, Any]) -> list[str]:
         "#### Adds over the text-free run of the same seed (" + ", ".join(seeds) + "; mean)",
         "",
         "Every control is trained beside each of the main model's seeds, on that seed's budget. "
-        "The last column is what one text-free run adds over another of the same recipe and budget "
-        "(two extra seeds): a difference that size is one run's noise, not language.",
+        "The mean's interval resamples the same clips for every seed. The last column is what one "
+        "text-free run adds over another of the same recipe and budget (two extra seeds): a "
+        "difference that size is one run's noise, not language.",
         "",
         "| Protocol | "
         + " | ".join(BY_SEED_SOURCES.values())
@@ -238,7 +239,8 @@ def by_seed_table(m: dict[str, Any]) -> list[str]:
         for key in BY_SEED_SOURCES:
             adds = b[key]["adds_pct"]
             per = " / ".join(_pct(adds.get(s)) for s in seeds)
-            cells.append(f"{per} (mean **{_pct(b[key]['mean_adds_pct'])}**)")
+            mean = _pct_ci(b[key]["mean_adds_pct"], b[key].get("mean_adds_ci95"))
+            cells.append(f"{per} (mean **{mean}**)")
         pair = b.get("text_free_pair")
         null = (
             "n/a"

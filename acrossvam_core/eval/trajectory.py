@@ -332,9 +332,11 @@ def language_entry(e: WindowErrors) -> dict[str, Any]:
 def by_seed_entry(e: WindowErrors) -> dict[str, Any]:
     """``language.<protocol>.by_seed``: at each seed the main model has (seed 0 on the main schedule,
     the extra seeds on theirs), what the instruction and each control add over the text-free control
-    of that same seed (+ CI), their mean over the seeds, and ``text_free_pair`` — what one
-    text-free run adds over another of the same recipe and budget (the extra seeds): the size of a
-    difference that one run's noise alone makes."""
+    of that same seed (+ CI), their mean over the seeds (+ ``mean_adds_ci95``: the same clips
+    resampled for every seed at once, so the interval holds the clips' noise, and the mean over
+    seeds averages out much of one run's), and ``text_free_pair`` — what one text-free run adds over
+    another of the same recipe and budget (the extra seeds): the size of a difference that one run's
+    noise alone makes."""
     boot = e.bootstrap()
     runs = {"seed0": {"text": e.model, "text_free": e.baselines["text_free"]}}
     runs["seed0"].update({k: own for k, (own, _) in e.controls.items() if k != "correct"})
@@ -346,15 +348,24 @@ def by_seed_entry(e: WindowErrors) -> dict[str, Any]:
         per = {
             s: v for s, v in per.items() if v["reduction_pct"] is not None and np.isfinite(v["reduction_pct"])
         }
+        # (source, text-free) per seed; both are defined wherever ``per`` has the seed
+        pairs = [a for s in per for a in (runs[s][source], runs[s]["text_free"]) if a is not None]
         out[source] = {
             "adds_pct": {s: v["reduction_pct"] for s, v in per.items()},
             "adds_ci95": {s: v["ci95"] for s, v in per.items()},
             "mean_adds_pct": _float(np.mean([v["reduction_pct"] for v in per.values()])) if per else None,
+            "mean_adds_ci95": boot.ci(_mean_adds, *pairs) if per else None,
         }
     extra = [s for s in out["seeds"] if s != "seed0"]
     pair = compare(boot, runs[extra[1]]["text_free"], runs[extra[0]]["text_free"]) if len(extra) > 1 else None
     out["text_free_pair"] = None if pair is None else {"seeds": extra[:2], **pair}
     return out
+
+
+def _mean_adds(*pairs: np.ndarray) -> np.ndarray:
+    """Resampled means ``(source_s, text_free_s)`` for each seed s → the mean over seeds of what the
+    source adds over its seed's text-free run (vectorised over resamples)."""
+    return np.mean([reduction(pairs[i], pairs[i + 1]) for i in range(0, len(pairs), 2)], axis=0)
 
 
 def text_rows_entry(e: WindowErrors) -> dict[str, Any]:

@@ -111,7 +111,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         mask=StageSchedule(steps=400, batch=16, lr=2e-3, eval_every=100, warmup=20),
         proposals=StageSchedule(steps=2000, batch=32, lr=1e-3, eval_every=250, warmup=100),
         variant_steps=1000,
-        seed_steps=1000,
+        # The extra seeds 1–2 (the main model and each control) run the full 3,000 steps too: every
+        # control has exactly the main model's budget at every seed (they ran 1,000 until 2026-12-25).
         # Text dropout 0.3 and a moving average of the dynamics weights, for every run: in 1,000-step
         # validation pilots (2026-12-24, docs/model.md) the language controls came nearest the
         # text-free run with them (pseudo-text / random label within −2.8 … +1.4%, against −6.7 …
