@@ -85,6 +85,13 @@ def native_bf16() -> bool | None:
     return bool(flags & BF16_FLAGS) if flags else None
 
 
+def use_bf16(wanted: bool, device: torch.device) -> bool:
+    """Whether training on ``device`` runs bf16 autocast when a schedule ``wanted`` it: on CUDA, or on
+    a CPU that computes bf16 natively. oneDNN emulates it elsewhere, and a stage-iv decoder step ran
+    ~20x slower than fp32 on an AVX2-only EPYC (52 s against 2.7 s at batch 16)."""
+    return wanted and (device.type != "cpu" or bool(native_bf16()))
+
+
 def verbose() -> bool:
     """Whether the ``acrossvam`` logger shows debug messages (the CLI's ``-v``)."""
     return logging.getLogger("acrossvam").isEnabledFor(logging.DEBUG)

@@ -161,3 +161,23 @@ def test_candidate_noise_perturbs_training_candidates_only(tiny_checkpoint: Path
     assert 0 < moved_early < moved_late
     with pytest.raises(ValueError, match="candidate_noise"):
         TrainConfig(**{**get_train_preset("tiny").__dict__, "candidate_noise": -1.0})
+
+
+@pytest.mark.parametrize(
+    ("native", "device", "want"),
+    [(True, "cpu", True), (False, "cpu", False), (None, "cpu", False), (False, "cuda", True)],
+)
+def test_training_runs_bf16_only_where_it_is_native(
+    monkeypatch: pytest.MonkeyPatch, native: bool | None, device: str, want: bool
+) -> None:
+    """One rule for every stage and the adaptation: bf16 autocast on CUDA or a CPU with native bf16,
+    fp32 where oneDNN would emulate it (or the flags are unknown); never where the preset says fp32."""
+    import torch
+
+    from acrossvam_core import runtime
+    from acrossvam_core.train import pipeline
+
+    monkeypatch.setattr(runtime, "native_bf16", lambda: native)
+    assert runtime.use_bf16(True, torch.device(device)) is want
+    assert runtime.use_bf16(False, torch.device(device)) is False
+    assert pipeline._train_config("default", torch.device(device)).bf16 is want

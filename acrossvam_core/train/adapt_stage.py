@@ -45,7 +45,7 @@ from acrossvam_core.model.delivery import BlendMask
 from acrossvam_core.model.dynamics import ParticleDynamics
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM
-from acrossvam_core.runtime import module_device, native_bf16
+from acrossvam_core.runtime import module_device, use_bf16
 from acrossvam_core.train import decoder_stages
 from acrossvam_core.train.config import AdaptConfig
 from acrossvam_core.train.loop import LoopResult, StageRun
@@ -198,7 +198,7 @@ def run_adapt(
     """Fine-tune ``model`` in place (every dynamics, the decoder, new blend masks); returns the
     metrics and histories for the checkpoint's record. ``dynamics_runs``: the checkpoint's
     ``provenance.dynamics_runs`` (the variants' seeds)."""
-    bf16 = acfg.bf16 and bool(native_bf16())  # emulated bf16 is ~7x slower than fp32
+    bf16 = use_bf16(acfg.bf16, module_device(model))  # the rule of the other stages
     text = TextEmbeddingCache(build_text_tower(model.config.text_tower))
     tr, va = (real_windows(model, ds, text, progress=progress) for ds in (train, val))
     out: dict[str, Any] = {"train_windows": len(tr), "val_windows": len(va), "bf16": bf16}

@@ -40,7 +40,7 @@ from acrossvam_core.model.dynamics import ParticleDynamics, count_trainable
 from acrossvam_core.model.proposals import ProposalEncoder
 from acrossvam_core.model.text import TextEmbeddingCache, build_text_tower
 from acrossvam_core.model.world_model import AcrossVAM, build_model, load_checkpoint, save_model
-from acrossvam_core.runtime import module_device, native_bf16
+from acrossvam_core.runtime import module_device, use_bf16
 from acrossvam_core.train import decoder_stages, distributed
 from acrossvam_core.train.adapt_stage import run_adapt
 from acrossvam_core.train.config import ADAPT, STAGES, TrainConfig, get_adapt_preset, get_train_preset
@@ -236,13 +236,10 @@ def _fresh_dynamics(model: AcrossVAM, preset: str, seed: int, device: torch.devi
 
 
 def _train_config(preset: str, device: torch.device) -> TrainConfig:
-    """The preset's schedules, bf16 off on a CPU that would emulate it: oneDNN emulates bf16 without
-    AVX512-BF16 / AMX, and a stage-iv step ran ~20x slower than fp32 on an AVX2-only EPYC (52 s
-    against 2.7 s at batch 16); the record says which one ran."""
+    """The preset's schedules, bf16 off where it would be emulated (:func:`use_bf16`); the record says
+    which one ran."""
     tcfg = get_train_preset(preset)
-    if tcfg.bf16 and device.type == "cpu" and not native_bf16():
-        tcfg = dataclasses.replace(tcfg, bf16=False)
-    return tcfg
+    return dataclasses.replace(tcfg, bf16=use_bf16(tcfg.bf16, device))
 
 
 def _check_usage(
