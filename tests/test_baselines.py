@@ -293,3 +293,41 @@ def test_the_motion_region_gain_leaves_out_clips_without_a_region() -> None:
     assert summary["raw_generation"]["motion_psnr_vs_persistence"] == pytest.approx(1.0)  # (1 + 1) / 2 clips
     assert summary["learned_mask"]["motion_psnr_vs_persistence"] == pytest.approx(1.0)
     assert summary["raw_generation"]["psnr_vs_persistence"] == 0.0
+
+
+def test_a_types_loss_is_given_in_pixels_beside_the_percentages() -> None:
+    """A loss of hundreds of percent to persistence on a near-still type is a fraction of a pixel:
+    the report says both; a type that loses to nothing gets no pixel line."""
+    from acrossvam_core.eval.report import losses_section
+
+    def row(model: float, ref_red: float) -> dict:
+        vs = {
+            n: {"reduction_pct": ref_red, "ci95": [ref_red - 5, ref_red + 5]}
+            for n in ("constant_velocity", "text_free")
+        }
+        return {
+            "windows": 9,
+            "persistence": {"error": 0.0008},
+            "constant_velocity": {"error": 0.002},
+            "text_free": {"error": 0.004},
+            "model": {
+                "error": model,
+                "reduction_pct": 100 * (1 - model / 0.0008),
+                "ci95": [-900.0, -100.0],
+                "vs": vs,
+            },
+        }
+
+    good = row(0.0004, 50.0)
+    good["model"]["ci95"] = [40.0, 60.0]
+    m = {
+        "trajectory": {"standard": {"reduction_pct": 10.0, "ci95": [5.0, 15.0], "baselines": {}}},
+        "by_instruction_type": {"standard": {"gripper": row(0.0044, -20.0), "move": good}},
+    }
+    lines = losses_section(m)
+    gripper = next(ln for ln in lines if "gripper" in ln)
+    assert "**loses to persistence**" in gripper
+    assert (
+        "px: the model 0.56, persistence 0.10, constant velocity 0.26, the text-free control 0.51" in gripper
+    )
+    assert "px" not in next(ln for ln in lines if "direction move" in ln)

@@ -13,6 +13,7 @@ from typing import Any
 import matplotlib
 
 from acrossvam_core.common.metrics import WORSE_MARGIN
+from acrossvam_core.data.format import IMAGE_SIZE
 from acrossvam_core.eval import mask_free_report
 
 matplotlib.use("Agg")
@@ -425,6 +426,17 @@ def _verdicts(refs: list[tuple[str, Any, Any]]) -> str:
     return "; ".join(parts) or "has no reference to compare with"
 
 
+def _loss_size(r: dict[str, Any], said: str) -> str:
+    """Where a type's verdict has a loss, the errors it compares in pixels of the 128² frame: a
+    loss of hundreds of percent to persistence can be a fraction of a pixel."""
+    if "loses to" not in said:
+        return ""
+    errs = {"the model": r["model"]["error"], "persistence": r["persistence"]["error"]}
+    errs.update({VERDICT_NAMES[n]: r[n]["error"] for n in ("constant_velocity", "text_free")})
+    cells = [f"{name} {err * IMAGE_SIZE:.2f}" for name, err in errs.items() if _defined(err)]
+    return f" Mean position error in px: {', '.join(cells)}."
+
+
 def losses_section(m: dict[str, Any]) -> list[str]:
     """Where the model loses (to persistence, constant velocity, the text-free control), said plainly,
     per protocol and per instruction type; the figure is the model's reduction below the reference."""
@@ -445,7 +457,10 @@ def losses_section(m: dict[str, Any]) -> list[str]:
                 for n, v in r["model"]["vs"].items()
                 if _defined(v["reduction_pct"])
             ]
-            lines.append(f"  - {TYPE_NAMES.get(kind, kind)} ({r['windows']} windows): {_verdicts(refs)}.")
+            said = _verdicts(refs)
+            lines.append(
+                f"  - {TYPE_NAMES.get(kind, kind)} ({r['windows']} windows): {said}.{_loss_size(r, said)}"
+            )
     if not any(
         t.get("baselines", {}).get("text_free", {}).get("available") for t in m["trajectory"].values()
     ):
