@@ -331,3 +331,28 @@ def test_a_types_loss_is_given_in_pixels_beside_the_percentages() -> None:
         "px: the model 0.56, persistence 0.10, constant velocity 0.26, the text-free control 0.51" in gripper
     )
     assert "px" not in next(ln for ln in lines if "direction move" in ln)
+
+
+def test_the_report_leads_held_out_wording_with_the_same_clips_figure() -> None:
+    """The share kept on the same clips in both wordings comes first, with its interval; the split's
+    own wording (different clips each way) follows, said to be different clips."""
+    from acrossvam_core.eval.report import phrasing_table
+
+    arm = {
+        "windows": 5,
+        "model_error": 0.01,
+        "text_free_error": 0.02,
+        "text_adds_pct": 50.0,
+        "text_adds_ci95": [40.0, 60.0],
+    }
+    paired = {"windows": 10, "template_adds_pct": 50.0, "heldout_adds_pct": 30.0, "retention_pct": 60.0}
+    paired["retention_ci95"] = [45.0, 75.0]
+    m = {
+        "by_phrasing": {
+            "redirect": {"template": arm, "heldout": arm, "retention_pct": 100.0, "paired": paired}
+        }
+    }
+    text = "\n".join(phrasing_table(m))
+    assert "| redirect | 10 | +50.0% | +30.0% | +60.0% [+45.0, +75.0] |" in text
+    assert text.index("same clips in both wordings") < text.index("different clips in each set")
+    assert "(the two sets are different clips): redirect: +100.0%" in text

@@ -335,13 +335,32 @@ def type_table(m: dict[str, Any]) -> list[str]:
 
 def phrasing_table(m: dict[str, Any]) -> list[str]:
     """In-template against held-out phrasing (verbs and words no training clip used): what text adds
-    over the text-free control in each, and the share of the in-template gain kept."""
+    over the text-free control in each, and the share of the in-template gain kept — first on the same
+    clips in both wordings (the figure to read), then on the clips the split worded each way."""
     by = m.get("by_phrasing") or {}
     if not by:
         return []
     lines = [
         "### Held-out phrasing (test instructions worded with verbs and modifiers never used in training)",
         "",
+    ]
+    paired = {p: r["paired"] for p, r in by.items() if r.get("paired")}
+    if paired:
+        lines += [
+            "The same clips in both wordings (each clip's own task worded every in-template and every "
+            "held-out way, the mean over the wordings; text adds over the text-free control):",
+            "",
+            "| Protocol | windows | in-template wording adds | held-out wording adds | share kept [95% CI] |",
+            "|---|---|---|---|---|",
+        ]
+        for proto, x in paired.items():
+            lines.append(
+                f"| {proto} | {x['windows']} | {_pct(x['template_adds_pct'])} | "
+                f"{_pct(x['heldout_adds_pct'])} | {_pct_ci(x['retention_pct'], x['retention_ci95'])} |"
+            )
+        lines += ["", "The clips as the split worded them (different clips in each set, so which clips were "
+                  "worded which way also moves the share):", ""]  # fmt: skip
+    lines += [
         "| Protocol | phrasing | windows | model | text-free | text adds [95% CI] |",
         "|---|---|---|---|---|---|",
     ]
@@ -358,21 +377,6 @@ def phrasing_table(m: dict[str, Any]) -> list[str]:
     if kept:
         lines += ["", "Share of the in-template gain kept with held-out phrasing (the two sets are different "
                   "clips): " + "; ".join(kept) + "."]  # fmt: skip
-    paired = {p: r["paired"] for p, r in by.items() if r.get("paired")}
-    if paired:
-        lines += [
-            "",
-            "The same clips in both wordings (each clip's own task worded every in-template and every "
-            "held-out way, the mean over the wordings; text adds over the text-free control):",
-            "",
-            "| Protocol | windows | in-template wording adds | held-out wording adds | share kept [95% CI] |",
-            "|---|---|---|---|---|",
-        ]
-        for proto, x in paired.items():
-            lines.append(
-                f"| {proto} | {x['windows']} | {_pct(x['template_adds_pct'])} | "
-                f"{_pct(x['heldout_adds_pct'])} | {_pct_ci(x['retention_pct'], x['retention_ci95'])} |"
-            )
     return lines
 
 
